@@ -1,0 +1,237 @@
+//! The `stac` command line. Every option is documented here; these doc comments are
+//! the `--help` text.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::{Args, Parser, Subcommand, ValueEnum};
+
+use crate::bench::{bench_backends, bench_env};
+use crate::control::{Controller, HoverController, PdController};
+use crate::device::{DEFAULT_DEVICE, DeviceChoice, init_device};
+use crate::env::ScenarioKind;
+use crate::eval::plot::{PolicyTraces, plot_episodes};
+use crate::eval::{metrics, metrics_table, run_episodes, write_trajectories_csv};
+use crate::io::write_atomic;
+use crate::preset::Preset;
+use crate::quadrotor::Quadrotor;
+
+/// Stable Transformer-Actor-Critic MPC for a 3D quadrotor.
+#[derive(Debug, Parser)]
+#[command(name = "stac", version, about, long_about = None)]
+pub struct Cli {
+    /// Backend for tensor work: `flex` (default, the faster CPU backend as measured by
+    /// `stac bench backends`), `ndarray`, or `wgpu` (GPU; fails with a clear message when
+    /// no adapter is usable). The pd and hover controllers run on the host in f64.
+    #[arg(long, global = true, value_enum, default_value_t = DEFAULT_DEVICE)]
+    pub device: DeviceChoice,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+/// Subcommands.
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Fly evaluation episodes with a classical controller; print metrics, write the
+    /// trajectories (CSV), the metrics (JSON) and a plot (PNG).
+    Fly(FlyArgs),
+    /// Print throughput figures.
+    #[command(subcommand)]
+    Bench(BenchCommand),
+}
+
+/// Controllers `stac fly` can use.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum FlyController {
+    /// Cascaded position/attitude PD (src/control/pd.rs); it does not know the obstacle.
+    Pd,
+    /// Open loop at the hover input: what the plant does alone.
+    Hover,
+}
+
+/// Options of `stac fly`.
+#[derive(Debug, Args)]
+pub struct FlyArgs {
+    /// Controller to fly.
+    #[arg(long, value_enum, default_value_t = FlyController::Pd)]
+    pub controller: FlyController,
+    /// Scenario: selects the shipped preset model/<scenario>.toml unless --preset is given.
+    #[arg(long, value_enum, default_value_t = ScenarioKind::Reach)]
+    pub scenario: ScenarioKind,
+    /// Preset file to read instead of the shipped one (its `kind` wins over --scenario).
+    #[arg(long, value_name = "FILE")]
+    pub preset: Option<PathBuf>,
+    /// Number of evaluation episodes (run as one batch).
+    #[arg(long, default_value_t = 10)]
+    pub episodes: usize,
+    /// Observation-noise bound for all 12 tangent components (x̃ = x ⊞ n, n ~ U(−X, X));
+    /// default: the preset's (paper: 0.4).
+    #[arg(long, value_name = "X")]
+    pub noise: Option<f64>,
+    /// Process-disturbance bound for all 12 tangent components (x⁺ = Φ(x, u) ⊞ Δt·d,
+    /// d ~ U(−X, X)); default: the preset's (paper: 0.5).
+    #[arg(long, value_name = "X")]
+    pub disturbance: Option<f64>,
+    /// Seed of every random draw (starts, noise, disturbance).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output directory (created); default runs/fly-<scenario>-<controller>.
+    #[arg(long, value_name = "DIR")]
+    pub out: Option<PathBuf>,
+}
+
+/// `stac bench` subcommands.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Environment steps per second of the batched simulator (training resets,
+    /// noise and disturbance at the preset's levels, automatic resets).
+    Env(BenchEnvArgs),
+    /// Forward + backward passes per second of an MLP on each backend (the measurement
+    /// behind the default --device).
+    Backends(BenchBackendsArgs),
+}
+
+/// Options of `stac bench env`.
+#[derive(Debug, Args)]
+pub struct BenchEnvArgs {
+    /// Environments in the batch.
+    #[arg(long, default_value_t = 2048)]
+    pub envs: usize,
+    /// Batch steps to time (each pass).
+    #[arg(long, default_value_t = 200)]
+    pub steps: usize,
+    /// Scenario whose shipped preset is used.
+    #[arg(long, value_enum, default_value_t = ScenarioKind::Reach)]
+    pub scenario: ScenarioKind,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+}
+
+/// Options of `stac bench backends`.
+#[derive(Debug, Args)]
+pub struct BenchBackendsArgs {
+    /// Batch size of the MLP workload.
+    #[arg(long, default_value_t = 1024)]
+    pub batch: usize,
+    /// Timed forward + backward passes per backend.
+    #[arg(long, default_value_t = 20)]
+    pub iters: usize,
+    /// Also time wgpu (skipped with its reason when no adapter is usable).
+    #[arg(long)]
+    pub wgpu: bool,
+}
+
+/// Parses the command line and runs it.
+pub fn run() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match &cli.command {
+        Command::Fly(args) => fly(cli.device, args),
+        Command::Bench(BenchCommand::Env(args)) => {
+            let preset = Preset::builtin(args.scenario);
+            let model = Quadrotor::new(preset.quadrotor)?;
+            anyhow::ensure!(args.envs > 0 && args.steps > 0, "--envs and --steps must be at least 1");
+            let b = bench_env(&model, &preset.scenario, args.envs, args.steps, args.seed)?;
+            println!(
+                "bench env: scenario {}, {} envs × {} steps, {} rayon threads",
+                args.scenario.name(),
+                b.envs,
+                b.steps,
+                rayon::current_num_threads()
+            );
+            println!("  step only            {:>12.0} env-steps/s", b.step_only_per_s);
+            println!("  step + [N,L,17] hist {:>12.0} env-steps/s", b.step_and_history_per_s);
+            Ok(())
+        }
+        Command::Bench(BenchCommand::Backends(args)) => {
+            let mut choices = vec![DeviceChoice::Ndarray, DeviceChoice::Flex];
+            if args.wgpu {
+                choices.push(DeviceChoice::Wgpu);
+            }
+            println!("bench backends: MLP 187→256→256→64 tanh, batch {}, forward + backward", args.batch);
+            for r in bench_backends(&choices, args.batch, args.iters) {
+                match r.passes_per_s {
+                    Ok(p) => println!("  {:<8} {:>10.1} passes/s", r.device.name(), p),
+                    Err(e) => println!("  {:<8} unavailable: {}", r.device.name(), e.lines().next().unwrap_or("")),
+                }
+            }
+            Ok(())
+        }
+    }
+}
+
+fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
+    anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
+    // Validate the device choice even though the classical controllers do not use it,
+    // so a bad --device fails the same way in every subcommand.
+    init_device(device)?;
+    let (preset, origin) = match &args.preset {
+        Some(path) => (Preset::load(path)?, path.display().to_string()),
+        None => (Preset::builtin(args.scenario), format!("model/{}.toml (built in)", args.scenario.name())),
+    };
+    let mut cfg = preset.scenario.clone();
+    for (name, v) in [("--noise", args.noise), ("--disturbance", args.disturbance)] {
+        if let Some(x) = v {
+            anyhow::ensure!(x >= 0.0 && x.is_finite(), "{name} must be a finite number ≥ 0, got {x}");
+        }
+    }
+    if let Some(x) = args.noise {
+        cfg.set_noise(x);
+    }
+    if let Some(x) = args.disturbance {
+        cfg.set_disturbance(x);
+    }
+    let model = Quadrotor::new(preset.quadrotor.clone())?;
+    let mut controller: Box<dyn Controller> = match args.controller {
+        FlyController::Pd => Box::new(PdController { gains: preset.pd.clone() }),
+        FlyController::Hover => Box::new(HoverController),
+    };
+    let name = controller.name().to_string();
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/fly-{}-{}", cfg.kind.name(), name)));
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create output directory {}", out.display()))?;
+
+    let noise_max = cfg.noise.iter().cloned().fold(0.0, f64::max);
+    let dist_max = cfg.disturbance.iter().cloned().fold(0.0, f64::max);
+    println!(
+        "stac fly: scenario {}, controller {}, {} episodes, seed {}, noise ≤ {}, disturbance ≤ {} (preset {})",
+        cfg.kind.name(),
+        name,
+        args.episodes,
+        args.seed,
+        noise_max,
+        dist_max,
+        origin
+    );
+    let traces = run_episodes(&model, &cfg, controller.as_mut(), args.episodes, args.seed)?;
+    let m = metrics(&name, &traces, cfg.success_radius_m);
+    print!("{}", metrics_table(std::slice::from_ref(&m)));
+
+    let csv = out.join("trajectories.csv");
+    write_trajectories_csv(&csv, &traces, model.params.dt_s)?;
+    let json = out.join("metrics.json");
+    let record = serde_json::json!({
+        "scenario": cfg.kind.name(),
+        "seed": args.seed,
+        "noise": cfg.noise,
+        "disturbance": cfg.disturbance,
+        "preset": origin,
+        "metrics": m,
+    });
+    write_atomic(&json, serde_json::to_string_pretty(&record)?.as_bytes())?;
+    let png = out.join("fly.png");
+    let title = format!(
+        "{} — {} — noise {noise_max}, disturbance {dist_max}, {} episodes",
+        cfg.kind.name(),
+        name,
+        args.episodes
+    );
+    plot_episodes(&png, &title, &[PolicyTraces { label: &name, traces: &traces }], model.params.dt_s)?;
+    for p in [&csv, &json, &png] {
+        println!("wrote {}", display(p));
+    }
+    Ok(())
+}
+
+fn display(p: &Path) -> String {
+    p.display().to_string()
+}

@@ -1,0 +1,33 @@
+//! Controllers that fly the batched environments from the observed (noisy) state x̃.
+
+pub mod pd;
+
+pub use pd::{PdController, PdGains, pd_input};
+
+use crate::env::BatchEnv;
+use crate::quadrotor::Input;
+
+/// A feedback law over a batch of environments.
+pub trait Controller {
+    /// Short name, as on the command line.
+    fn name(&self) -> &str;
+    /// Writes the commanded input of every environment (`out.len() == env.n_envs()`);
+    /// it must only read what a real controller could see: the observed state
+    /// [`BatchEnv::observed`], the target and the obstacle.
+    fn act(&mut self, env: &BatchEnv, out: &mut [Input]);
+}
+
+/// Open loop at the hover input u_h = [m g, 0, 0, 0]: shows what the plant does alone
+/// (it drifts under disturbance and never moves toward the target).
+#[derive(Clone, Copy, Debug, Default)]
+pub struct HoverController;
+
+impl Controller for HoverController {
+    fn name(&self) -> &str {
+        "hover"
+    }
+
+    fn act(&mut self, env: &BatchEnv, out: &mut [Input]) {
+        out.fill(env.model().params.hover_input());
+    }
+}

@@ -1,0 +1,119 @@
+//! Backend selection shared by every subcommand (`--device ndarray|flex|wgpu`).
+//!
+//! In Burn 0.22 the backend is picked at run time by the [`Device`]; modules and tensors
+//! carry no backend type. The default CPU device is the one `stac bench backends`
+//! measured faster on a representative workload (see [`DEFAULT_DEVICE`]).
+
+use std::sync::OnceLock;
+
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+
+use crate::error::DeviceError;
+
+/// A backend a user can pick.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum DeviceChoice {
+    /// Burn's NdArray CPU backend (deprecated upstream in 0.22, still supported here).
+    Ndarray,
+    /// Burn's Flex backend: pure-Rust CPU, Burn's recommendation in 0.22.
+    Flex,
+    /// Burn's wgpu backend: a GPU through Vulkan/Metal/DX12 (or a software Vulkan driver
+    /// such as Mesa's lavapipe).
+    Wgpu,
+}
+
+/// The default device: Flex. `stac bench backends` on the 2-core development machine
+/// (MLP 187→256→256→64, batch 1024, forward + backward) measured Flex faster than
+/// NdArray; the figures are in the README.
+pub const DEFAULT_DEVICE: DeviceChoice = DeviceChoice::Flex;
+
+impl DeviceChoice {
+    /// Name as on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            DeviceChoice::Ndarray => "ndarray",
+            DeviceChoice::Flex => "flex",
+            DeviceChoice::Wgpu => "wgpu",
+        }
+    }
+}
+
+/// Initialises the chosen backend's device (without autodiff; call `.autodiff()` on it
+/// for training). For wgpu the adapter is acquired once per process; without a usable
+/// adapter this returns [`DeviceError::NoAdapter`] with what to do.
+pub fn init_device(choice: DeviceChoice) -> Result<Device, DeviceError> {
+    match choice {
+        #[allow(deprecated)] // NdArray is deprecated upstream but one of our supported backends.
+        DeviceChoice::Ndarray => Ok(Device::ndarray()),
+        DeviceChoice::Flex => Ok(Device::flex()),
+        DeviceChoice::Wgpu => wgpu_device(),
+    }
+}
+
+fn wgpu_device() -> Result<Device, DeviceError> {
+    static WGPU: OnceLock<Result<Device, String>> = OnceLock::new();
+    WGPU.get_or_init(|| {
+        // Adapter acquisition can panic inside the driver stack on broken setups; turn
+        // that into the same clear error as a missing adapter.
+        match std::panic::catch_unwind(|| Device::wgpu_options().init()) {
+            Ok(Ok(device)) => Ok(device),
+            Ok(Err(e)) => Err(e.to_string()),
+            Err(panic) => Err(panic
+                .downcast_ref::<String>()
+                .cloned()
+                .or_else(|| panic.downcast_ref::<&str>().map(|s| s.to_string()))
+                .unwrap_or_else(|| "adapter initialisation panicked".into())),
+        }
+    })
+    .clone()
+    .map_err(|reason| DeviceError::NoAdapter { reason })
+}
+
+#[cfg(test)]
+mod tests {
+    use std::io::Write;
+
+    use burn::tensor::{Tensor, TensorData};
+
+    use super::*;
+
+    /// A small matmul + tanh on `device`, compared with the same arithmetic on the host.
+    fn check_device(device: &Device) {
+        let a: Vec<f32> = (0..6).map(|i| 0.25 * i as f32 - 0.5).collect();
+        let b: Vec<f32> = (0..12).map(|i| 0.1 * (i as f32).sin()).collect();
+        let ta = Tensor::<2>::from_data(TensorData::new(a.clone(), [2, 3]), device);
+        let tb = Tensor::<2>::from_data(TensorData::new(b.clone(), [3, 4]), device);
+        let got: Vec<f32> = ta.matmul(tb).tanh().into_data().to_vec().unwrap();
+        for i in 0..2 {
+            for j in 0..4 {
+                let want = (0..3).map(|k| a[i * 3 + k] * b[k * 4 + j]).sum::<f32>().tanh();
+                assert!((got[i * 4 + j] - want).abs() < 1e-5, "({i},{j}): {} vs {want}", got[i * 4 + j]);
+            }
+        }
+    }
+
+    #[test]
+    fn cpu_backends_compute_correctly() {
+        for c in [DeviceChoice::Ndarray, DeviceChoice::Flex] {
+            check_device(&init_device(c).unwrap());
+        }
+    }
+
+    /// Runs when a wgpu adapter exists (CI installs Mesa's lavapipe); otherwise prints
+    /// why it is skipped. With STAC_REQUIRE_WGPU=1 (set by .ci/run) a missing adapter fails.
+    #[test]
+    fn wgpu_backend_computes_correctly_when_an_adapter_exists() {
+        match init_device(DeviceChoice::Wgpu) {
+            Ok(device) => check_device(&device),
+            Err(e) => {
+                if std::env::var("STAC_REQUIRE_WGPU").as_deref() == Ok("1") {
+                    panic!("STAC_REQUIRE_WGPU=1 but wgpu is unavailable: {e}");
+                }
+                // Written past the test harness's capture so the reason is always shown.
+                let _ = writeln!(std::io::stderr(), "SKIPPED wgpu test: {e}");
+            }
+        }
+    }
+}

@@ -1,0 +1,46 @@
+//! Typed errors a user can hit, each with a message that says what to do.
+
+use std::path::PathBuf;
+
+/// A preset or configuration value that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// A field holds a value outside its valid range.
+    #[error("invalid value for `{field}`: {reason}")]
+    InvalidField { field: String, reason: String },
+    /// The preset file could not be read.
+    #[error("cannot read preset {path}: {source}")]
+    Read { path: PathBuf, source: std::io::Error },
+    /// The preset is not valid TOML for our schema (unknown field, wrong type, ...).
+    #[error("malformed preset {path}:\n{message}\n(every field is documented in the presets under model/)")]
+    Parse { path: PathBuf, message: String },
+    /// A field was invalid; `path` names the preset it came from.
+    #[error("in preset {path}: {inner}")]
+    InFile { path: PathBuf, inner: Box<ConfigError> },
+}
+
+/// `Ok(())` when `ok`, else an [`ConfigError::InvalidField`] naming `field`.
+pub fn field_check(field: &str, ok: bool, reason: &str) -> Result<(), ConfigError> {
+    if ok { Ok(()) } else { Err(ConfigError::InvalidField { field: field.to_string(), reason: reason.to_string() }) }
+}
+
+/// Input the simulator or a controller refuses.
+#[derive(Debug, thiserror::Error)]
+pub enum InputError {
+    /// A batch argument has the wrong length.
+    #[error("{what}: expected {expected} entries (one per environment), got {got}")]
+    Shape { what: &'static str, expected: usize, got: usize },
+}
+
+/// A backend device that cannot be used.
+#[derive(Debug, thiserror::Error)]
+pub enum DeviceError {
+    /// wgpu found no adapter or failed to start.
+    #[error(
+        "the wgpu backend has no usable adapter: {reason}\n\
+         Install a GPU driver with Vulkan support, or a software Vulkan driver \
+         (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers libvulkan1`), \
+         or choose a CPU backend with `--device flex` or `--device ndarray`."
+    )]
+    NoAdapter { reason: String },
+}

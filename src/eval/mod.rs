@@ -1,0 +1,286 @@
+//! Evaluation episodes (SPEC §9): run a controller on the evaluation reset distribution,
+//! record the trajectories, reduce them to metrics, and write CSV, JSON and PNG.
+
+pub mod plot;
+
+use std::io::Write;
+use std::path::Path;
+
+use nalgebra::Vector3;
+use serde::Serialize;
+
+use crate::control::Controller;
+use crate::env::{BatchEnv, ResetMode, ScenarioConfig, Sphere, StepOutcome, Target, Termination};
+use crate::io::write_atomic;
+use crate::quadrotor::{Input, Quadrotor, State, wrap_angle, yaw_of};
+use crate::rng::EnvRng;
+
+/// One recorded episode. Index k = 0 is the reset state; index k ≥ 1 is the state after
+/// step k, with the input applied and the reward earned on that step.
+#[derive(Clone, Debug)]
+pub struct EpisodeTrace {
+    /// True states x_k.
+    pub states: Vec<State>,
+    /// Applied (saturated) inputs; `inputs[k − 1]` produced `states[k]`.
+    pub inputs: Vec<Input>,
+    /// Rewards; `rewards[k − 1]` was earned on step k.
+    pub rewards: Vec<f64>,
+    /// The goal.
+    pub target: Target,
+    /// The obstacle, if any.
+    pub obstacle: Option<Sphere>,
+    /// How the episode ended early, if it did.
+    pub termination: Option<Termination>,
+}
+
+impl EpisodeTrace {
+    /// ‖p_k − p_d‖ for every recorded state [m].
+    pub fn position_errors(&self) -> Vec<f64> {
+        self.states.iter().map(|x| (x.p - self.target.p).norm()).collect()
+    }
+
+    /// |wrap(ψ_k − ψ_d)| for every recorded state [rad].
+    pub fn yaw_errors(&self) -> Vec<f64> {
+        self.states.iter().map(|x| wrap_angle(yaw_of(&x.q) - self.target.yaw_rad).abs()).collect()
+    }
+}
+
+/// Runs `episodes` evaluation episodes of `cfg` in one batch with `controller`; the
+/// noise and starts come from `seed`. Episodes run until they terminate or time out.
+pub fn run_episodes(
+    model: &Quadrotor,
+    cfg: &ScenarioConfig,
+    controller: &mut dyn Controller,
+    episodes: usize,
+    seed: u64,
+) -> anyhow::Result<Vec<EpisodeTrace>> {
+    let mut rng = EnvRng::new(seed, episodes);
+    let mut env = BatchEnv::new(model.clone(), cfg.clone(), ResetMode::Eval, episodes, false, &mut rng)?;
+    let mut traces: Vec<EpisodeTrace> = (0..episodes)
+        .map(|i| EpisodeTrace {
+            states: vec![*env.state(i)],
+            inputs: Vec::new(),
+            rewards: Vec::new(),
+            target: *env.target(i),
+            obstacle: env.obstacle(i).copied(),
+            termination: None,
+        })
+        .collect();
+    let mut u = vec![Input::zeros(); episodes];
+    let mut out = vec![StepOutcome::default(); episodes];
+    for _ in 0..cfg.episode_steps {
+        controller.act(&env, &mut u);
+        let active: Vec<bool> = (0..episodes).map(|i| !env.is_done(i)).collect();
+        env.step(&u, &mut rng, &mut out)?;
+        for i in (0..episodes).filter(|i| active[*i]) {
+            let t = &mut traces[i];
+            t.states.push(*env.state(i));
+            t.inputs.push(*env.last_input(i));
+            t.rewards.push(out[i].reward);
+            t.termination = out[i].terminated;
+        }
+        if (0..episodes).all(|i| env.is_done(i)) {
+            break;
+        }
+    }
+    Ok(traces)
+}
+
+/// Mean and (population) standard deviation.
+pub fn mean_std(xs: &[f64]) -> (f64, f64) {
+    if xs.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = xs.len() as f64;
+    let m = xs.iter().sum::<f64>() / n;
+    let v = xs.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n;
+    (m, v.sqrt())
+}
+
+/// Summary of a set of evaluation episodes.
+#[derive(Clone, Debug, Serialize)]
+pub struct Metrics {
+    /// Controller name.
+    pub controller: String,
+    /// Number of episodes.
+    pub episodes: usize,
+    /// Final ‖p − p_d‖ (at time-out or termination), mean over episodes [m].
+    pub final_pos_err_mean_m: f64,
+    /// ... and its standard deviation [m].
+    pub final_pos_err_std_m: f64,
+    /// Largest final position error [m].
+    pub final_pos_err_max_m: f64,
+    /// ‖p − p_d‖ averaged over all recorded steps and episodes [m].
+    pub mean_tracking_err_m: f64,
+    /// Final |yaw error|, mean over episodes [rad].
+    pub final_yaw_err_mean_rad: f64,
+    /// Episodes that timed out with a final error under the success radius.
+    pub successes: usize,
+    /// Episodes terminated by leaving the safety box, tilting over or a non-finite state.
+    pub crashes: usize,
+    /// Episodes terminated by hitting the obstacle.
+    pub collisions: usize,
+    /// Undiscounted return, mean over episodes.
+    pub return_mean: f64,
+}
+
+/// Reduces traces to [`Metrics`].
+pub fn metrics(controller: &str, traces: &[EpisodeTrace], success_radius_m: f64) -> Metrics {
+    let finals: Vec<f64> = traces.iter().map(|t| *t.position_errors().last().unwrap()).collect();
+    let all: Vec<f64> = traces.iter().flat_map(|t| t.position_errors()).collect();
+    let yaw: Vec<f64> = traces.iter().map(|t| *t.yaw_errors().last().unwrap()).collect();
+    let returns: Vec<f64> = traces.iter().map(|t| t.rewards.iter().sum()).collect();
+    let (fm, fs) = mean_std(&finals);
+    let count = |f: &dyn Fn(&EpisodeTrace) -> bool| traces.iter().filter(|t| f(t)).count();
+    Metrics {
+        controller: controller.to_string(),
+        episodes: traces.len(),
+        final_pos_err_mean_m: fm,
+        final_pos_err_std_m: fs,
+        final_pos_err_max_m: finals.iter().cloned().fold(f64::NAN, f64::max),
+        mean_tracking_err_m: mean_std(&all).0,
+        final_yaw_err_mean_rad: mean_std(&yaw).0,
+        successes: traces
+            .iter()
+            .zip(&finals)
+            .filter(|(t, e)| t.termination.is_none() && **e < success_radius_m)
+            .count(),
+        crashes: count(&|t| matches!(
+            t.termination,
+            Some(Termination::LeftSafetyBox | Termination::Tilt | Termination::NonFinite)
+        )),
+        collisions: count(&|t| t.termination == Some(Termination::Collision)),
+        return_mean: mean_std(&returns).0,
+    }
+}
+
+/// The metrics as an aligned text table (one row per metric, one column per controller).
+pub fn metrics_table(rows: &[Metrics]) -> String {
+    let mut s = format!("{:<28}", "metric");
+    for m in rows {
+        s += &format!("{:>16}", m.controller);
+    }
+    s.push('\n');
+    let line = |name: &str, f: &dyn Fn(&Metrics) -> String| {
+        let mut l = format!("{name:<28}");
+        for m in rows {
+            l += &format!("{:>16}", f(m));
+        }
+        l + "\n"
+    };
+    s += &line("episodes", &|m| m.episodes.to_string());
+    s += &line("final pos err [m] mean±std", &|m| format!("{:.3}±{:.3}", m.final_pos_err_mean_m, m.final_pos_err_std_m));
+    s += &line("final pos err max [m]", &|m| format!("{:.3}", m.final_pos_err_max_m));
+    s += &line("mean tracking err [m]", &|m| format!("{:.3}", m.mean_tracking_err_m));
+    s += &line("final yaw err [rad]", &|m| format!("{:.3}", m.final_yaw_err_mean_rad));
+    s += &line("successes", &|m| format!("{}/{}", m.successes, m.episodes));
+    s += &line("crashes", &|m| format!("{}/{}", m.crashes, m.episodes));
+    s += &line("collisions", &|m| format!("{}/{}", m.collisions, m.episodes));
+    s += &line("return (mean)", &|m| format!("{:.1}", m.return_mean));
+    s
+}
+
+/// Writes every trace as CSV rows (see [`EpisodeTrace`] for the indexing; row k = 0 has
+/// empty input and reward fields).
+pub fn write_trajectories_csv(path: &Path, traces: &[EpisodeTrace], dt_s: f64) -> anyhow::Result<()> {
+    let mut buf = Vec::new();
+    writeln!(
+        buf,
+        "episode,step,t_s,px,py,pz,vx,vy,vz,qw,qx,qy,qz,wx,wy,wz,f_n,tau_x_nm,tau_y_nm,tau_z_nm,reward,pos_err_m,yaw_err_rad,target_x,target_y,target_z,target_yaw_rad"
+    )?;
+    for (e, t) in traces.iter().enumerate() {
+        let pe = t.position_errors();
+        let ye = t.yaw_errors();
+        for (k, x) in t.states.iter().enumerate() {
+            let a = x.to_array();
+            write!(buf, "{e},{k},{:.4}", k as f64 * dt_s)?;
+            for v in a {
+                write!(buf, ",{v:.6}")?;
+            }
+            if k == 0 {
+                write!(buf, ",,,,,")?;
+            } else {
+                let u = &t.inputs[k - 1];
+                write!(buf, ",{:.6},{:.6},{:.6},{:.6},{:.6}", u[0], u[1], u[2], u[3], t.rewards[k - 1])?;
+            }
+            let tp: Vector3<f64> = t.target.p;
+            writeln!(buf, ",{:.6},{:.6},{:.4},{:.4},{:.4},{:.4}", pe[k], ye[k], tp.x, tp.y, tp.z, t.target.yaw_rad)?;
+        }
+    }
+    write_atomic(path, &buf)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::{HoverController, PdController};
+    use crate::env::ScenarioKind;
+    use crate::preset::Preset;
+
+    fn quiet(kind: ScenarioKind) -> (Quadrotor, ScenarioConfig, PdController) {
+        let preset = Preset::builtin(kind);
+        let mut cfg = preset.scenario.clone();
+        cfg.set_noise(0.0);
+        cfg.set_disturbance(0.0);
+        (Quadrotor::new(preset.quadrotor).unwrap(), cfg, PdController { gains: preset.pd })
+    }
+
+    #[test]
+    fn pd_reaches_every_reach_eval_target_within_5cm_without_noise() {
+        let (model, cfg, mut pd) = quiet(ScenarioKind::Reach);
+        let traces = run_episodes(&model, &cfg, &mut pd, 20, 1).unwrap();
+        for (i, t) in traces.iter().enumerate() {
+            assert_eq!(t.termination, None, "episode {i} terminated");
+            assert_eq!(t.states.len(), cfg.episode_steps + 1);
+            let e = *t.position_errors().last().unwrap();
+            assert!(e < 0.05, "episode {i}: final error {e:.4} m");
+        }
+        let m = metrics("pd", &traces, cfg.success_radius_m);
+        assert_eq!(m.successes, 20);
+        assert!(m.final_yaw_err_mean_rad < 0.05, "yaw {}", m.final_yaw_err_mean_rad);
+    }
+
+    #[test]
+    fn pd_collides_with_the_unknown_obstacle_on_its_straight_path() {
+        // Documented failure: the PD law does not know the obstacle, which sits on the
+        // straight line from start to target, so every noise-free episode collides.
+        let (model, cfg, mut pd) = quiet(ScenarioKind::Obstacle);
+        let traces = run_episodes(&model, &cfg, &mut pd, 3, 1).unwrap();
+        let m = metrics("pd", &traces, cfg.success_radius_m);
+        assert_eq!(m.collisions, 3, "{m:?}");
+        // It is the obstacle, not the controller, that stops it: without the sphere it
+        // reaches the target.
+        let mut free = cfg.clone();
+        free.kind = ScenarioKind::Reach;
+        let traces = run_episodes(&model, &free, &mut pd, 3, 1).unwrap();
+        assert!(traces.iter().all(|t| t.termination.is_none() && *t.position_errors().last().unwrap() < 0.05));
+    }
+
+    #[test]
+    fn hover_does_not_move_without_noise_and_metrics_count_it() {
+        let (model, cfg, _) = quiet(ScenarioKind::Reach);
+        let traces = run_episodes(&model, &cfg, &mut HoverController, 4, 2).unwrap();
+        for t in &traces {
+            let d = (t.states.last().unwrap().p - t.states[0].p).norm();
+            assert!(d < 1e-9, "hover moved {d}");
+        }
+        let m = metrics("hover", &traces, cfg.success_radius_m);
+        assert_eq!(m.crashes + m.collisions, 0);
+        let (mean, _) = mean_std(&traces.iter().map(|t| t.position_errors()[0]).collect::<Vec<_>>());
+        assert!((m.final_pos_err_mean_m - mean).abs() < 1e-9);
+    }
+
+    #[test]
+    fn trajectories_csv_has_one_row_per_state() {
+        let (model, cfg, mut pd) = quiet(ScenarioKind::Reach);
+        let traces = run_episodes(&model, &cfg, &mut pd, 2, 0).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.csv");
+        write_trajectories_csv(&path, &traces, 0.02).unwrap();
+        let text = std::fs::read_to_string(&path).unwrap();
+        let rows: Vec<&str> = text.lines().collect();
+        assert_eq!(rows.len(), 1 + traces.iter().map(|t| t.states.len()).sum::<usize>());
+        let ncol = rows[0].split(',').count();
+        assert!(rows.iter().all(|r| r.split(',').count() == ncol));
+    }
+}

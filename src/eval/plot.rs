@@ -1,0 +1,212 @@
+//! PNG plots of evaluation episodes: position error over time (mean ± std band per
+//! policy, over the episodes still flying at each time) and x–y / x–z views of the
+//! paths with the target (×), the starts (•) and the obstacle (circle, its section
+//! through the centre). Text uses a font embedded in the binary (no system fonts needed).
+
+use std::path::Path;
+use std::sync::OnceLock;
+
+use anyhow::anyhow;
+use plotters::prelude::*;
+use plotters::style::FontStyle;
+
+use super::{EpisodeTrace, mean_std};
+use crate::io::atomic_with;
+
+const FONT: &str = "sans-serif";
+const PALETTE: [RGBColor; 6] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(148, 103, 189),
+    RGBColor(255, 127, 14),
+    RGBColor(140, 86, 75),
+];
+
+fn ensure_font() -> anyhow::Result<()> {
+    static DONE: OnceLock<bool> = OnceLock::new();
+    let ok = *DONE.get_or_init(|| {
+        plotters::style::register_font(FONT, FontStyle::Normal, epaint_default_fonts::UBUNTU_LIGHT).is_ok()
+    });
+    if ok { Ok(()) } else { Err(anyhow!("the embedded plot font failed to load")) }
+}
+
+/// One policy's episodes, drawn in one colour.
+pub struct PolicyTraces<'a> {
+    /// Legend label.
+    pub label: &'a str,
+    /// Its episodes.
+    pub traces: &'a [EpisodeTrace],
+}
+
+fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
+    anyhow!("plotting failed: {e:?}")
+}
+
+/// Draws the error-over-time panel and the two path views into `path` (PNG, written
+/// atomically). `dt_s` converts steps to seconds.
+pub fn plot_episodes(path: &Path, title: &str, policies: &[PolicyTraces], dt_s: f64) -> anyhow::Result<()> {
+    ensure_font()?;
+    atomic_with(path, |tmp| draw(tmp, title, policies, dt_s))
+}
+
+fn draw(path: &Path, title: &str, policies: &[PolicyTraces], dt_s: f64) -> anyhow::Result<()> {
+    let root = BitMapBackend::new(path, (1400, 1050)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let root = root.titled(title, (FONT, 26)).map_err(err)?;
+    let (top, bottom) = root.split_vertically(470);
+    let (left, right) = bottom.split_horizontally(700);
+
+    // Error over time.
+    let steps = policies.iter().flat_map(|p| p.traces.iter().map(|t| t.states.len())).max().unwrap_or(1);
+    let t_max = (steps.max(2) - 1) as f64 * dt_s;
+    let bands: Vec<Vec<(f64, f64, f64)>> = policies.iter().map(|p| error_band(p.traces, steps, dt_s)).collect();
+    let y_max = bands.iter().flatten().map(|(_, m, s)| m + s).fold(0.1f64, f64::max) * 1.05;
+    let mut chart = ChartBuilder::on(&top)
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(0f64..t_max, 0f64..y_max)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("time [s]")
+        .y_desc("position error [m]")
+        .label_style((FONT, 15))
+        .draw()
+        .map_err(err)?;
+    for (k, (p, band)) in policies.iter().zip(&bands).enumerate() {
+        let c = PALETTE[k % PALETTE.len()];
+        let upper = band.iter().map(|(t, m, s)| (*t, m + s));
+        let lower = band.iter().rev().map(|(t, m, s)| (*t, (m - s).max(0.0)));
+        chart.draw_series(std::iter::once(Polygon::new(upper.chain(lower).collect::<Vec<_>>(), c.mix(0.2).filled()))).map_err(err)?;
+        chart
+            .draw_series(LineSeries::new(band.iter().map(|(t, m, _)| (*t, *m)), c.stroke_width(2)))
+            .map_err(err)?
+            .label(format!("{} (mean ± std, {} episodes)", p.label, p.traces.len()))
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .label_font((FONT, 15))
+        .draw()
+        .map_err(err)?;
+
+    draw_view(&left, policies, (0, 1), ("x [m]", "y [m]"))?;
+    draw_view(&right, policies, (0, 2), ("x [m]", "z [m]"))?;
+    root.present().map_err(err)?;
+    Ok(())
+}
+
+/// (t, mean, std) of the position error over the episodes that are still flying at
+/// each step.
+fn error_band(traces: &[EpisodeTrace], steps: usize, dt_s: f64) -> Vec<(f64, f64, f64)> {
+    let errs: Vec<Vec<f64>> = traces.iter().map(|t| t.position_errors()).collect();
+    (0..steps)
+        .filter_map(|k| {
+            let at: Vec<f64> = errs.iter().filter_map(|e| e.get(k).copied()).collect();
+            (!at.is_empty()).then(|| {
+                let (m, s) = mean_std(&at);
+                (k as f64 * dt_s, m, s)
+            })
+        })
+        .collect()
+}
+
+type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+
+fn draw_view(area: &Area, policies: &[PolicyTraces], (a, b): (usize, usize), labels: (&str, &str)) -> anyhow::Result<()> {
+    // Range: the data plus targets and obstacles, padded, with equal spans on both axes.
+    let mut lo = [f64::INFINITY; 2];
+    let mut hi = [f64::NEG_INFINITY; 2];
+    let mut include = |u: f64, v: f64| {
+        for (i, w) in [u, v].into_iter().enumerate() {
+            if w.is_finite() {
+                lo[i] = lo[i].min(w);
+                hi[i] = hi[i].max(w);
+            }
+        }
+    };
+    for p in policies {
+        for t in p.traces {
+            for x in &t.states {
+                include(x.p[a], x.p[b]);
+            }
+            include(t.target.p[a], t.target.p[b]);
+            if let Some(s) = &t.obstacle {
+                include(s.centre[a] - s.radius_m, s.centre[b] - s.radius_m);
+                include(s.centre[a] + s.radius_m, s.centre[b] + s.radius_m);
+            }
+        }
+    }
+    if !lo[0].is_finite() {
+        lo = [-1.0, -1.0];
+        hi = [1.0, 1.0];
+    }
+    let span = (hi[0] - lo[0]).max(hi[1] - lo[1]).max(0.2) * 1.1;
+    let centre = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
+    let range = |i: usize| (centre[i] - span / 2.0)..(centre[i] + span / 2.0);
+    let mut chart = ChartBuilder::on(area)
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(55)
+        .build_cartesian_2d(range(0), range(1))
+        .map_err(err)?;
+    chart.configure_mesh().x_desc(labels.0).y_desc(labels.1).label_style((FONT, 15)).draw().map_err(err)?;
+
+    let mut obstacles_drawn = Vec::new();
+    for (k, p) in policies.iter().enumerate() {
+        let c = PALETTE[k % PALETTE.len()];
+        for t in p.traces {
+            chart
+                .draw_series(LineSeries::new(t.states.iter().map(|x| (x.p[a], x.p[b])), c.mix(0.7).stroke_width(1)))
+                .map_err(err)?;
+            let s0 = &t.states[0];
+            chart.draw_series(std::iter::once(Circle::new((s0.p[a], s0.p[b]), 3, c.filled()))).map_err(err)?;
+            chart
+                .draw_series(std::iter::once(Cross::new((t.target.p[a], t.target.p[b]), 7, BLACK.stroke_width(2))))
+                .map_err(err)?;
+            if let Some(s) = t.obstacle {
+                let key = (s.centre[a], s.centre[b], s.radius_m);
+                if !obstacles_drawn.contains(&key) {
+                    obstacles_drawn.push(key);
+                    let ring: Vec<(f64, f64)> = (0..=72)
+                        .map(|i| {
+                            let th = i as f64 / 72.0 * std::f64::consts::TAU;
+                            (s.centre[a] + s.radius_m * th.cos(), s.centre[b] + s.radius_m * th.sin())
+                        })
+                        .collect();
+                    chart.draw_series(std::iter::once(Polygon::new(ring.clone(), RGBColor(120, 120, 120).mix(0.35).filled()))).map_err(err)?;
+                    chart.draw_series(std::iter::once(PathElement::new(ring, BLACK.stroke_width(1)))).map_err(err)?;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::control::PdController;
+    use crate::env::ScenarioKind;
+    use crate::preset::Preset;
+    use crate::quadrotor::Quadrotor;
+
+    #[test]
+    fn plot_writes_a_png() {
+        let preset = Preset::builtin(ScenarioKind::Obstacle);
+        let model = Quadrotor::new(preset.quadrotor).unwrap();
+        let mut cfg = preset.scenario.clone();
+        cfg.episode_steps = 30;
+        let traces = super::super::run_episodes(&model, &cfg, &mut PdController::default(), 2, 0).unwrap();
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("p.png");
+        plot_episodes(&path, "test", &[PolicyTraces { label: "pd", traces: &traces }], 0.02).unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        assert_eq!(&bytes[1..4], b"PNG");
+        assert!(bytes.len() > 10_000, "suspiciously small PNG ({} bytes)", bytes.len());
+    }
+}

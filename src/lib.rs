@@ -1,0 +1,25 @@
+//! stac-mpc: Stable Transformer-Actor-Critic Model Predictive Control for a 3D
+//! quadrotor (Marino, Modugno, Cognetti), on Burn 0.22.
+//!
+//! Modules, one concern each:
+//! - [`quadrotor`]: the vehicle model Φ, the tangent chart and its Jacobians (SPEC §3);
+//! - [`env`]: batched `reach` / `obstacle` scenarios with the paper's reward (SPEC §4);
+//! - [`control`]: classical controllers (cascaded PD, hover);
+//! - [`eval`]: evaluation episodes, metrics, CSV and PNG output (SPEC §9);
+//! - [`preset`]: the TOML presets under `model/`;
+//! - [`device`]: backend selection (`--device`);
+//! - [`bench`]: throughput measurements behind `stac bench`;
+//! - [`rng`]: the seeded random streams; [`io`]: atomic file output; [`error`]: typed errors;
+//! - [`cli`]: the `stac` command line.
+
+pub mod bench;
+pub mod cli;
+pub mod control;
+pub mod device;
+pub mod env;
+pub mod error;
+pub mod eval;
+pub mod io;
+pub mod preset;
+pub mod quadrotor;
+pub mod rng;

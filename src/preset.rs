@@ -1,0 +1,110 @@
+//! Presets: the TOML files under `model/` that hold a scenario, its noise and the
+//! vehicle and baseline-controller parameters. Unknown fields, wrong types and invalid
+//! values are errors that name the field and the file.
+//!
+//! The presets shipped in `model/` are also compiled into the binary, so `stac` works
+//! from any directory; `--preset FILE` reads a file instead.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use crate::control::PdGains;
+use crate::env::{ScenarioConfig, ScenarioKind};
+use crate::error::ConfigError;
+use crate::quadrotor::QuadrotorParams;
+
+/// One preset file.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Preset {
+    /// The vehicle (`[quadrotor]`, SPEC §3); defaults to the authors' model.
+    #[serde(default)]
+    pub quadrotor: QuadrotorParams,
+    /// The task (`[scenario]`, SPEC §4).
+    pub scenario: ScenarioConfig,
+    /// Gains of the classical PD baseline (`[pd]`).
+    #[serde(default)]
+    pub pd: PdGains,
+}
+
+/// `model/reach.toml`, compiled in.
+pub const REACH_TOML: &str = include_str!("../model/reach.toml");
+/// `model/obstacle.toml`, compiled in.
+pub const OBSTACLE_TOML: &str = include_str!("../model/obstacle.toml");
+
+impl Preset {
+    /// Parses preset text; `origin` names it in errors.
+    pub fn from_toml(text: &str, origin: &Path) -> Result<Self, ConfigError> {
+        let preset: Preset = toml::from_str(text)
+            .map_err(|e| ConfigError::Parse { path: origin.to_path_buf(), message: e.to_string() })?;
+        preset.validate().map_err(|e| ConfigError::InFile { path: origin.to_path_buf(), inner: Box::new(e) })?;
+        Ok(preset)
+    }
+
+    /// Reads and parses a preset file.
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read { path: path.to_path_buf(), source: e })?;
+        Self::from_toml(&text, path)
+    }
+
+    /// The shipped default preset of a scenario (`model/<name>.toml`).
+    pub fn builtin(kind: ScenarioKind) -> Self {
+        let (text, name) = match kind {
+            ScenarioKind::Reach => (REACH_TOML, "model/reach.toml"),
+            ScenarioKind::Obstacle => (OBSTACLE_TOML, "model/obstacle.toml"),
+        };
+        Self::from_toml(text, &PathBuf::from(name)).expect("shipped presets are valid (tested)")
+    }
+
+    /// Checks every section.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        self.quadrotor.validate()?;
+        self.scenario.validate()?;
+        self.pd.validate()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shipped_presets_parse_and_match_the_spec_defaults() {
+        let reach = Preset::builtin(ScenarioKind::Reach);
+        assert_eq!(reach.scenario, ScenarioConfig::for_kind(ScenarioKind::Reach));
+        assert_eq!(reach.quadrotor, QuadrotorParams::default());
+        let obstacle = Preset::builtin(ScenarioKind::Obstacle);
+        assert_eq!(obstacle.scenario, ScenarioConfig::for_kind(ScenarioKind::Obstacle));
+        assert_eq!(obstacle.pd, PdGains::default());
+    }
+
+    #[test]
+    fn unknown_field_is_an_error_naming_field_and_file() {
+        let text = REACH_TOML.replace("mass_kg", "masss_kg");
+        let err = Preset::from_toml(&text, Path::new("my.toml")).unwrap_err().to_string();
+        assert!(err.contains("my.toml") && err.contains("masss_kg"), "{err}");
+    }
+
+    #[test]
+    fn wrong_type_is_an_error_naming_field_and_file() {
+        let text = REACH_TOML.replace("episode_steps = 200", "episode_steps = \"long\"");
+        assert_ne!(text, REACH_TOML);
+        let err = Preset::from_toml(&text, Path::new("bad.toml")).unwrap_err().to_string();
+        assert!(err.contains("bad.toml") && err.contains("episode_steps"), "{err}");
+    }
+
+    #[test]
+    fn invalid_value_is_an_error_naming_field_and_file() {
+        let text = REACH_TOML.replace("mass_kg = 1.4", "mass_kg = -1.0");
+        assert_ne!(text, REACH_TOML);
+        let err = Preset::from_toml(&text, Path::new("neg.toml")).unwrap_err().to_string();
+        assert!(err.contains("neg.toml") && err.contains("quadrotor.mass_kg"), "{err}");
+    }
+
+    #[test]
+    fn missing_file_is_a_clear_error() {
+        let err = Preset::load(Path::new("/nonexistent/preset.toml")).unwrap_err().to_string();
+        assert!(err.contains("cannot read preset /nonexistent/preset.toml"), "{err}");
+    }
+}
