@@ -79,27 +79,44 @@ fn forward_backward(layers: &[Linear; 3], x: &Tensor<2>) -> f32 {
     g.sum().into_scalar::<f32>()
 }
 
-/// Times an MLP 187→256→256→64 (tanh) forward + backward at `batch` on each backend:
-/// the shape of the actor/critic heads and the feature MLP over an 11 × 17 history.
-pub fn bench_backends(choices: &[DeviceChoice], batch: usize, iters: usize) -> Vec<BackendBench> {
-    choices
+/// Times an MLP 187→256→256→64 (tanh) forward + backward at each batch size on each
+/// backend: the shape of the actor/critic heads and of the feature MLP over an 11 × 17
+/// history. Each (batch, backend) is timed `reps` times, interleaved across backends so
+/// that warm-up and machine noise do not favour one; the best rate is kept.
+pub fn bench_backends(choices: &[DeviceChoice], batches: &[usize], iters: usize, reps: usize) -> Vec<(usize, Vec<BackendBench>)> {
+    let devices: Vec<Result<Device, String>> = choices
         .iter()
-        .map(|&choice| {
-            let run = || -> Result<f64, String> {
-                let device = init_device(choice).map_err(|e| e.to_string())?.autodiff();
-                device.seed(0);
-                let layers = mlp(&device);
-                let x = Tensor::<2>::random([batch, 187], Distribution::Uniform(-1.0, 1.0), &device);
-                for _ in 0..3 {
-                    forward_backward(&layers, &x);
+        .map(|&c| {
+            init_device(c).map(|d| d.autodiff()).map_err(|e| e.to_string())
+        })
+        .collect();
+    batches
+        .iter()
+        .map(|&batch| {
+            let mut best = vec![0.0f64; choices.len()];
+            for _ in 0..reps.max(1) {
+                for (k, device) in devices.iter().enumerate() {
+                    let Ok(device) = device else { continue };
+                    device.seed(0);
+                    let layers = mlp(device);
+                    let x = Tensor::<2>::random([batch, 187], Distribution::Uniform(-1.0, 1.0), device);
+                    for _ in 0..2 {
+                        forward_backward(&layers, &x);
+                    }
+                    let t0 = Instant::now();
+                    for _ in 0..iters {
+                        forward_backward(&layers, &x);
+                    }
+                    best[k] = best[k].max(iters as f64 / t0.elapsed().as_secs_f64());
                 }
-                let t0 = Instant::now();
-                for _ in 0..iters {
-                    forward_backward(&layers, &x);
-                }
-                Ok(iters as f64 / t0.elapsed().as_secs_f64())
-            };
-            BackendBench { device: choice, passes_per_s: run() }
+            }
+            let rows = choices
+                .iter()
+                .zip(&devices)
+                .zip(&best)
+                .map(|((&device, d), &b)| BackendBench { device, passes_per_s: d.as_ref().map(|_| b).map_err(|e| e.clone()) })
+                .collect();
+            (batch, rows)
         })
         .collect()
 }

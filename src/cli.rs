@@ -20,9 +20,9 @@ use crate::quadrotor::Quadrotor;
 #[derive(Debug, Parser)]
 #[command(name = "stac", version, about, long_about = None)]
 pub struct Cli {
-    /// Backend for tensor work: `flex` (default, the faster CPU backend as measured by
-    /// `stac bench backends`), `ndarray`, or `wgpu` (GPU; fails with a clear message when
-    /// no adapter is usable). The pd and hover controllers run on the host in f64.
+    /// Backend for tensor work: `ndarray` (default: the faster CPU backend as measured by
+    /// `stac bench backends`), `flex`, or `wgpu` (GPU; fails with a clear message when no
+    /// adapter is usable). The pd and hover controllers run on the host in f64.
     #[arg(long, global = true, value_enum, default_value_t = DEFAULT_DEVICE)]
     pub device: DeviceChoice,
     #[command(subcommand)]
@@ -111,12 +111,15 @@ pub struct BenchEnvArgs {
 /// Options of `stac bench backends`.
 #[derive(Debug, Args)]
 pub struct BenchBackendsArgs {
-    /// Batch size of the MLP workload.
-    #[arg(long, default_value_t = 1024)]
-    pub batch: usize,
-    /// Timed forward + backward passes per backend.
-    #[arg(long, default_value_t = 20)]
+    /// Batch sizes of the MLP workload (comma-separated).
+    #[arg(long, value_delimiter = ',', default_values_t = [256, 1024, 4096])]
+    pub batch: Vec<usize>,
+    /// Timed forward + backward passes per backend, batch and repetition.
+    #[arg(long, default_value_t = 10)]
     pub iters: usize,
+    /// Repetitions (interleaved across backends; the best rate is kept).
+    #[arg(long, default_value_t = 3)]
+    pub reps: usize,
     /// Also time wgpu (skipped with its reason when no adapter is usable).
     #[arg(long)]
     pub wgpu: bool,
@@ -148,11 +151,15 @@ pub fn run() -> anyhow::Result<()> {
             if args.wgpu {
                 choices.push(DeviceChoice::Wgpu);
             }
-            println!("bench backends: MLP 187→256→256→64 tanh, batch {}, forward + backward", args.batch);
-            for r in bench_backends(&choices, args.batch, args.iters) {
-                match r.passes_per_s {
-                    Ok(p) => println!("  {:<8} {:>10.1} passes/s", r.device.name(), p),
-                    Err(e) => println!("  {:<8} unavailable: {}", r.device.name(), e.lines().next().unwrap_or("")),
+            anyhow::ensure!(args.batch.iter().all(|b| *b > 0) && args.iters > 0, "--batch and --iters must be at least 1");
+            println!("bench backends: MLP 187→256→256→64 tanh, forward + backward, best of {} × {} passes", args.reps, args.iters);
+            for (batch, rows) in bench_backends(&choices, &args.batch, args.iters, args.reps) {
+                println!("  batch {batch}");
+                for r in rows {
+                    match r.passes_per_s {
+                        Ok(p) => println!("    {:<8} {:>10.1} passes/s", r.device.name(), p),
+                        Err(e) => println!("    {:<8} unavailable: {}", r.device.name(), e.lines().next().unwrap_or("")),
+                    }
                 }
             }
             Ok(())

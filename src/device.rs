@@ -24,10 +24,12 @@ pub enum DeviceChoice {
     Wgpu,
 }
 
-/// The default device: Flex. `stac bench backends` on the 2-core development machine
-/// (MLP 187→256→256→64, batch 1024, forward + backward) measured Flex faster than
-/// NdArray; the figures are in the README.
-pub const DEFAULT_DEVICE: DeviceChoice = DeviceChoice::Flex;
+/// The default device: NdArray. `stac bench backends` on the 2-core development machine
+/// (MLP 187→256→256→64 tanh, forward + backward, best of 3 × 10 passes) measured
+/// NdArray 140.6 / 35.9 / 9.0 passes/s against Flex 138.0 / 31.8 / 9.0 at batch
+/// 256 / 1024 / 4096: equal or faster everywhere, so it is the default although Burn
+/// marks it deprecated in 0.22. Re-measure when the workload changes (README, "Devices").
+pub const DEFAULT_DEVICE: DeviceChoice = DeviceChoice::Ndarray;
 
 impl DeviceChoice {
     /// Name as on the command line.
@@ -85,7 +87,7 @@ mod tests {
         let b: Vec<f32> = (0..12).map(|i| 0.1 * (i as f32).sin()).collect();
         let ta = Tensor::<2>::from_data(TensorData::new(a.clone(), [2, 3]), device);
         let tb = Tensor::<2>::from_data(TensorData::new(b.clone(), [3, 4]), device);
-        let got: Vec<f32> = ta.matmul(tb).tanh().into_data().to_vec().unwrap();
+        let got: Vec<f32> = ta.matmul(tb).tanh().into_data().try_to_vec::<f32>().unwrap();
         for i in 0..2 {
             for j in 0..4 {
                 let want = (0..3).map(|k| a[i * 3 + k] * b[k * 4 + j]).sum::<f32>().tanh();
