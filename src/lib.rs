@@ -20,6 +20,7 @@ pub mod env;
 pub mod error;
 pub mod eval;
 pub mod io;
+pub mod mpc;
 pub mod preset;
 pub mod quadrotor;
 pub mod rng;

@@ -1,0 +1,333 @@
+//! The LQ subproblem of one SQP iteration and its exact solve by a Riccati recursion,
+//! plus the adjoint (IFT) solve that reuses the factorisation.
+//!
+//! Problem, stages i = 0..T with z_i = [x_i; u_i] (x ∈ R¹², u ∈ R⁴; here x and u are the
+//! tangent-chart perturbations of the SQP iterate):
+//! ```text
+//! min  Σ_{i=0}^{T} ½ z_iᵀ H_i z_i + g_iᵀ z_i
+//! s.t. x_{i+1} = A_i x_i + B_i u_i + c_i   (i = 0..T−1),   x_0 = x_init
+//! ```
+//! The last stage keeps its input u_T (it only meets its own cost), as in SPEC §5.
+//!
+//! Riccati recursion (backward, V_T from stage T alone; for i < T with the value
+//! function ½ xᵀV_{i+1}x + v_{i+1}ᵀx of the next stage):
+//! ```text
+//! Q_xx = H_xx + AᵀVA   Q_ux = H_ux + BᵀVA   Q_uu = H_uu + BᵀVB
+//! q_x  = g_x + Aᵀ(Vc + v)                   q_u  = g_u + Bᵀ(Vc + v)
+//! K = −Q_uu⁻¹Q_ux   k = −Q_uu⁻¹q_u   V_i = Q_xx + Q_uxᵀK   v_i = q_x + Q_uxᵀk
+//! ```
+//! and forward u_i = K_i x_i + k_i, x_{i+1} = A x + B u + c. The costate of the dynamics
+//! constraint into stage i is λ_i = V_i x_i + v_i (λ_0: the multiplier of x_0 = x_init).
+//!
+//! KKT and IFT: with η = (z, λ) the solution satisfies the linear KKT system K η = r(θ),
+//! K symmetric (H blocks and the constraint Jacobian), r = (−g, −c, x_init) in the
+//! constraint sign convention of [`dense_kkt_solve`]. For a loss ℓ(z*), the IFT gives
+//! dℓ = η̂ᵀ(dr − dK η*) with η̂ = K⁻¹ ∂ℓ/∂η. η̂ is the solution of the same LQ with
+//! g := −∂ℓ/∂z, c := 0, x_init := 0, i.e. one more pass of the *same* factorisation
+//! (K_i, V_i, the Cholesky factors of Q_uu are reused; only k, v change). Hence
+//! ```text
+//! ∂ℓ/∂g_i = −ẑ_i,   ∂ℓ/∂H_i = −ẑ_i z_iᵀ (use its symmetric part),
+//! ∂ℓ/∂x_init = −λ̂_0,   ∂ℓ/∂c_i = −λ̂_{i+1},
+//! ∂ℓ/∂A_i = −(λ̂_{i+1} x_iᵀ + λ_{i+1} x̂_iᵀ),   ∂ℓ/∂B_i = −(λ̂_{i+1} u_iᵀ + λ_{i+1} ûᵢᵀ)
+//! ```
+//! (signs fixed by the test against finite differences).
+
+use nalgebra::{Cholesky, SMatrix, SVector};
+
+/// State (tangent) dimension.
+pub const NX: usize = 12;
+/// Input dimension.
+pub const NU: usize = 4;
+
+pub type VecX = SVector<f64, NX>;
+pub type VecU = SVector<f64, NU>;
+pub type MatXX = SMatrix<f64, NX, NX>;
+pub type MatXU = SMatrix<f64, NX, NU>;
+pub type MatUX = SMatrix<f64, NU, NX>;
+pub type MatUU = SMatrix<f64, NU, NU>;
+
+/// Cost of one stage: ½ [x;u]ᵀ [[H_xx, H_uxᵀ],[H_ux, H_uu]] [x;u] + g_xᵀx + g_uᵀu.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StageCost {
+    pub h_xx: MatXX,
+    pub h_ux: MatUX,
+    pub h_uu: MatUU,
+    pub g_x: VecX,
+    pub g_u: VecU,
+}
+
+impl StageCost {
+    /// All zeros.
+    pub fn zeros() -> Self {
+        Self { h_xx: MatXX::zeros(), h_ux: MatUX::zeros(), h_uu: MatUU::zeros(), g_x: VecX::zeros(), g_u: VecU::zeros() }
+    }
+}
+
+/// Linear dynamics of one transition: x⁺ = A x + B u + c.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StageDynamics {
+    pub a: MatXX,
+    pub b: MatXU,
+    pub c: VecX,
+}
+
+/// An LQ problem over stages 0..=T (`costs.len() == T + 1`, `dynamics.len() == T`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct LqProblem {
+    pub costs: Vec<StageCost>,
+    pub dynamics: Vec<StageDynamics>,
+    pub x_init: VecX,
+}
+
+/// Solution of an LQ problem: trajectory and costates.
+#[derive(Clone, Debug, PartialEq)]
+pub struct LqSolution {
+    /// x_0..x_T.
+    pub x: Vec<VecX>,
+    /// u_0..u_T.
+    pub u: Vec<VecU>,
+    /// λ_0..λ_T, λ_i = V_i x_i + v_i.
+    pub lambda: Vec<VecX>,
+}
+
+/// The Riccati factorisation of an LQ problem's KKT matrix: everything that does not
+/// depend on g, c or x_init.
+#[derive(Clone, Debug)]
+pub struct RiccatiFactor {
+    /// Feedback gains K_0..K_T.
+    pub gain: Vec<MatUX>,
+    /// Value Hessians V_0..V_T.
+    pub value: Vec<MatXX>,
+    /// Cholesky factors of Q_uu per stage.
+    chol: Vec<Cholesky<f64, nalgebra::Const<NU>>>,
+    /// Q_ux per stage (needed to propagate v in a re-solve).
+    q_ux: Vec<MatUX>,
+    /// Stages whose Q_uu needed the regularisation μI to be positive definite.
+    pub regularised_stages: usize,
+}
+
+/// Failure of the factorisation.
+#[derive(Clone, Debug, PartialEq, thiserror::Error)]
+pub enum LqError {
+    /// Q_uu stayed indefinite even after regularisation, or the data are not finite.
+    #[error("Riccati step {stage}: Q_uu is not positive definite even with μ = {mu:e}")]
+    NotPositiveDefinite { stage: usize, mu: f64 },
+}
+
+/// Regularisation policy: when Q_uu is not positive definite, add μI with μ growing
+/// from `mu0` by ×10 up to `mu_max`.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Regularisation {
+    pub mu0: f64,
+    pub mu_max: f64,
+}
+
+impl Default for Regularisation {
+    fn default() -> Self {
+        Self { mu0: 1e-8, mu_max: 1e4 }
+    }
+}
+
+fn sym(m: &MatXX) -> MatXX {
+    (m + m.transpose()) * 0.5
+}
+
+/// Backward Riccati pass: the factorisation of the KKT matrix.
+pub fn factorize(p: &LqProblem, reg: Regularisation) -> Result<RiccatiFactor, LqError> {
+    let t = p.dynamics.len();
+    assert_eq!(p.costs.len(), t + 1, "LqProblem: costs must have one more stage than dynamics");
+    let mut gain = vec![MatUX::zeros(); t + 1];
+    let mut value = vec![MatXX::zeros(); t + 1];
+    let mut q_ux_all = vec![MatUX::zeros(); t + 1];
+    let mut chol = Vec::with_capacity(t + 1);
+    let mut regularised = 0;
+    for i in (0..=t).rev() {
+        let c = &p.costs[i];
+        let (q_xx, q_ux, q_uu) = if i == t {
+            (c.h_xx, c.h_ux, c.h_uu)
+        } else {
+            let d = &p.dynamics[i];
+            let v = &value[i + 1];
+            let va = v * d.a;
+            (c.h_xx + d.a.transpose() * va, c.h_ux + d.b.transpose() * va, c.h_uu + d.b.transpose() * v * d.b)
+        };
+        let q_uu = (q_uu + q_uu.transpose()) * 0.5;
+        let (f, was_reg) = cholesky_regularised(&q_uu, reg).ok_or(LqError::NotPositiveDefinite { stage: i, mu: reg.mu_max })?;
+        regularised += was_reg as usize;
+        let k = -f.solve(&q_ux);
+        value[i] = sym(&(q_xx + q_ux.transpose() * k));
+        gain[i] = k;
+        q_ux_all[i] = q_ux;
+        chol.push(f);
+    }
+    chol.reverse();
+    Ok(RiccatiFactor { gain, value, chol, q_ux: q_ux_all, regularised_stages: regularised })
+}
+
+fn cholesky_regularised(m: &MatUU, reg: Regularisation) -> Option<(Cholesky<f64, nalgebra::Const<NU>>, bool)> {
+    if m.iter().any(|v| !v.is_finite()) {
+        return None;
+    }
+    if let Some(c) = Cholesky::new(*m) {
+        return Some((c, false));
+    }
+    let mut mu = reg.mu0;
+    while mu <= reg.mu_max {
+        if let Some(c) = Cholesky::new(m + MatUU::identity() * mu) {
+            return Some((c, true));
+        }
+        mu *= 10.0;
+    }
+    None
+}
+
+/// Solves the LQ problem with a factorisation of its KKT matrix (from [`factorize`] on
+/// the same H, A, B; g, c and x_init may differ from the factorised problem's).
+pub fn solve_with(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
+    let t = p.dynamics.len();
+    // Backward: affine terms k_i, v_i.
+    let mut k_ff = vec![VecU::zeros(); t + 1];
+    let mut v = vec![VecX::zeros(); t + 1];
+    for i in (0..=t).rev() {
+        let c = &p.costs[i];
+        let (q_x, q_u) = if i == t {
+            (c.g_x, c.g_u)
+        } else {
+            let d = &p.dynamics[i];
+            let w = f.value[i + 1] * d.c + v[i + 1];
+            (c.g_x + d.a.transpose() * w, c.g_u + d.b.transpose() * w)
+        };
+        let k = -f.chol[i].solve(&q_u);
+        v[i] = q_x + f.q_ux[i].transpose() * k;
+        k_ff[i] = k;
+    }
+    // Forward.
+    let mut x = vec![VecX::zeros(); t + 1];
+    let mut u = vec![VecU::zeros(); t + 1];
+    let mut lambda = vec![VecX::zeros(); t + 1];
+    x[0] = p.x_init;
+    for i in 0..=t {
+        u[i] = f.gain[i] * x[i] + k_ff[i];
+        lambda[i] = f.value[i] * x[i] + v[i];
+        if i < t {
+            let d = &p.dynamics[i];
+            x[i + 1] = d.a * x[i] + d.b * u[i] + d.c;
+        }
+    }
+    LqSolution { x, u, lambda }
+}
+
+/// Gradients of a loss ℓ(z*) with respect to the LQ data, from the IFT.
+#[derive(Clone, Debug)]
+pub struct LqGradients {
+    /// ∂ℓ/∂H_i as the pair (∂ℓ/∂H_xx, ∂ℓ/∂H_ux, ∂ℓ/∂H_uu) of a *symmetric* parameterisation
+    /// (the full 16×16 gradient −ẑ zᵀ symmetrised).
+    pub h_xx: Vec<MatXX>,
+    pub h_ux: Vec<MatUX>,
+    pub h_uu: Vec<MatUU>,
+    /// ∂ℓ/∂g_x,i and ∂ℓ/∂g_u,i.
+    pub g_x: Vec<VecX>,
+    pub g_u: Vec<VecU>,
+    /// ∂ℓ/∂A_i, ∂ℓ/∂B_i, ∂ℓ/∂c_i.
+    pub a: Vec<MatXX>,
+    pub b: Vec<MatXU>,
+    pub c: Vec<VecX>,
+    /// ∂ℓ/∂x_init.
+    pub x_init: VecX,
+    /// The adjoint solution η̂ (for callers that chain further).
+    pub adjoint: LqSolution,
+}
+
+/// IFT backward of the LQ solve: `dl_dx[i] = ∂ℓ/∂x_i*`, `dl_du[i] = ∂ℓ/∂u_i*`; reuses
+/// the factorisation `f` of `p` and its solution `sol`.
+pub fn backward(f: &RiccatiFactor, p: &LqProblem, sol: &LqSolution, dl_dx: &[VecX], dl_du: &[VecU]) -> LqGradients {
+    let t = p.dynamics.len();
+    let adj_problem = LqProblem {
+        costs: (0..=t)
+            .map(|i| StageCost { g_x: -dl_dx[i], g_u: -dl_du[i], ..StageCost::zeros() })
+            .collect(),
+        dynamics: p.dynamics.iter().map(|d| StageDynamics { c: VecX::zeros(), ..*d }).collect(),
+        x_init: VecX::zeros(),
+    };
+    let adj = solve_with(f, &adj_problem);
+    let mut h_xx = Vec::with_capacity(t + 1);
+    let mut h_ux = Vec::with_capacity(t + 1);
+    let mut h_uu = Vec::with_capacity(t + 1);
+    for i in 0..=t {
+        let (x, u, xh, uh) = (&sol.x[i], &sol.u[i], &adj.x[i], &adj.u[i]);
+        // ∂ℓ/∂H = −½(ẑ zᵀ + z ẑᵀ) for a symmetric H; the ux block appears twice in H.
+        h_xx.push(-(xh * x.transpose() + x * xh.transpose()) * 0.5);
+        h_ux.push(-(uh * x.transpose() + u * xh.transpose()));
+        h_uu.push(-(uh * u.transpose() + u * uh.transpose()) * 0.5);
+    }
+    let mut a = Vec::with_capacity(t);
+    let mut b = Vec::with_capacity(t);
+    let mut c = Vec::with_capacity(t);
+    for i in 0..t {
+        let (lh, l) = (&adj.lambda[i + 1], &sol.lambda[i + 1]);
+        a.push(-(lh * sol.x[i].transpose() + l * adj.x[i].transpose()));
+        b.push(-(lh * sol.u[i].transpose() + l * adj.u[i].transpose()));
+        c.push(-lh);
+    }
+    LqGradients {
+        h_xx,
+        h_ux,
+        h_uu,
+        g_x: adj.x.iter().map(|v| -v).collect(),
+        g_u: adj.u.iter().map(|v| -v).collect(),
+        a,
+        b,
+        c,
+        x_init: -adj.lambda[0],
+        adjoint: adj,
+    }
+}
+
+/// Independent oracle: builds the full KKT matrix of `p` with nalgebra and solves it
+/// densely (LU). Returns the same [`LqSolution`] layout (costates with the sign of
+/// [`solve_with`]). Used by the tests only; O((T·16)³).
+pub fn dense_kkt_solve(p: &LqProblem) -> LqSolution {
+    use nalgebra::{DMatrix, DVector};
+    let t = p.dynamics.len();
+    let nz = (t + 1) * (NX + NU);
+    let nc = (t + 1) * NX; // x_0 = x_init, then T dynamics rows
+    let n = nz + nc;
+    let mut k = DMatrix::<f64>::zeros(n, n);
+    let mut r = DVector::<f64>::zeros(n);
+    let zx = |i: usize| i * (NX + NU);
+    let zu = |i: usize| i * (NX + NU) + NX;
+    for (i, c) in p.costs.iter().enumerate() {
+        k.view_mut((zx(i), zx(i)), (NX, NX)).copy_from(&c.h_xx);
+        k.view_mut((zu(i), zx(i)), (NU, NX)).copy_from(&c.h_ux);
+        k.view_mut((zx(i), zu(i)), (NX, NU)).copy_from(&c.h_ux.transpose());
+        k.view_mut((zu(i), zu(i)), (NU, NU)).copy_from(&c.h_uu);
+        r.rows_mut(zx(i), NX).copy_from(&(-c.g_x));
+        r.rows_mut(zu(i), NU).copy_from(&(-c.g_u));
+    }
+    // Constraint rows (multiplier ν_j): row block 0: −x_0 = −x_init; block i+1:
+    // A_i x_i + B_i u_i − x_{i+1} = −c_i. With L = cost + Σ ν_jᵀ(G z − b) the costate
+    // convention of the Riccati solve is λ_j = ν_j.
+    let row = |j: usize| nz + j * NX;
+    let eye = MatXX::identity();
+    k.view_mut((row(0), zx(0)), (NX, NX)).copy_from(&(-eye));
+    r.rows_mut(row(0), NX).copy_from(&(-p.x_init));
+    for (i, d) in p.dynamics.iter().enumerate() {
+        let rj = row(i + 1);
+        k.view_mut((rj, zx(i)), (NX, NX)).copy_from(&d.a);
+        k.view_mut((rj, zu(i)), (NX, NU)).copy_from(&d.b);
+        k.view_mut((rj, zx(i + 1)), (NX, NX)).copy_from(&(-eye));
+        r.rows_mut(rj, NX).copy_from(&(-d.c));
+    }
+    // Symmetric: constraint columns = transpose of the rows.
+    let g = k.view((nz, 0), (nc, nz)).into_owned();
+    k.view_mut((0, nz), (nz, nc)).copy_from(&g.transpose());
+    let eta = k.lu().solve(&r).expect("dense KKT matrix is singular");
+    let x = (0..=t).map(|i| VecX::from_iterator(eta.rows(zx(i), NX).iter().cloned())).collect();
+    let u = (0..=t).map(|i| VecU::from_iterator(eta.rows(zu(i), NU).iter().cloned())).collect();
+    // Stationarity in x_i: H z + g + A_iᵀν_{i+1} − ν_i = 0, so ν_i = ∂(cost-to-go)/∂x_i = λ_i.
+    let lambda = (0..=t).map(|j| VecX::from_iterator(eta.rows(row(j), NX).iter().cloned())).collect();
+    LqSolution { x, u, lambda }
+}
+
+#[cfg(test)]
+mod tests;

@@ -1,0 +1,152 @@
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::*;
+
+fn rand_mat<const R: usize, const C: usize>(rng: &mut ChaCha8Rng, scale: f64) -> SMatrix<f64, R, C> {
+    SMatrix::<f64, R, C>::from_fn(|_, _| scale * (2.0 * rng.random::<f64>() - 1.0))
+}
+
+/// A random LQ problem with positive definite stage Hessians and A near the identity
+/// (like a discretised plant).
+fn random_problem(rng: &mut ChaCha8Rng, t: usize) -> LqProblem {
+    let costs = (0..=t)
+        .map(|_| {
+            let m: SMatrix<f64, 16, 16> = rand_mat(rng, 1.0);
+            let h = m * m.transpose() * 0.2 + SMatrix::<f64, 16, 16>::identity() * 0.1;
+            StageCost {
+                h_xx: h.fixed_view::<NX, NX>(0, 0).into_owned(),
+                h_ux: h.fixed_view::<NU, NX>(NX, 0).into_owned(),
+                h_uu: h.fixed_view::<NU, NU>(NX, NX).into_owned(),
+                g_x: rand_mat(rng, 1.0),
+                g_u: rand_mat(rng, 1.0),
+            }
+        })
+        .collect();
+    let dynamics = (0..t)
+        .map(|_| StageDynamics { a: MatXX::identity() + rand_mat::<NX, NX>(rng, 0.1), b: rand_mat(rng, 0.3), c: rand_mat(rng, 0.1) })
+        .collect();
+    LqProblem { costs, dynamics, x_init: rand_mat(rng, 1.0) }
+}
+
+fn rel(a: &[f64], b: &[f64]) -> f64 {
+    let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
+    let den: f64 = b.iter().map(|y| y * y).sum::<f64>().sqrt();
+    num / den.max(1e-300)
+}
+
+fn flat(s: &LqSolution) -> Vec<f64> {
+    s.x.iter().flat_map(|v| v.iter().cloned()).chain(s.u.iter().flat_map(|v| v.iter().cloned())).collect()
+}
+
+#[test]
+fn riccati_matches_dense_kkt() {
+    let mut rng = ChaCha8Rng::seed_from_u64(1);
+    for t in [1, 3, 10] {
+        for _ in 0..5 {
+            let p = random_problem(&mut rng, t);
+            let f = factorize(&p, Regularisation::default()).unwrap();
+            assert_eq!(f.regularised_stages, 0);
+            let s = solve_with(&f, &p);
+            let d = dense_kkt_solve(&p);
+            let e = rel(&flat(&s), &flat(&d));
+            assert!(e <= 1e-9, "T={t}: primal rel err {e:e}");
+            let l: Vec<f64> = s.lambda.iter().flat_map(|v| v.iter().cloned()).collect();
+            let ld: Vec<f64> = d.lambda.iter().flat_map(|v| v.iter().cloned()).collect();
+            assert!(rel(&l, &ld) <= 1e-9, "T={t}: costate rel err {:e}", rel(&l, &ld));
+        }
+    }
+}
+
+/// ℓ(z*) = wᵀ u_0 + Σ_i w_iᵀ x_i: a loss that sees the first input (as the MPC op does)
+/// and the whole state trajectory.
+struct Loss {
+    w_u0: VecU,
+    w_x: Vec<VecX>,
+}
+
+impl Loss {
+    fn eval(&self, s: &LqSolution) -> f64 {
+        self.w_u0.dot(&s.u[0]) + s.x.iter().zip(&self.w_x).map(|(x, w)| w.dot(x)).sum::<f64>()
+    }
+}
+
+#[test]
+fn ift_gradients_match_finite_differences() {
+    let mut rng = ChaCha8Rng::seed_from_u64(2);
+    let t = 4;
+    let p = random_problem(&mut rng, t);
+    let loss = Loss { w_u0: rand_mat(&mut rng, 1.0), w_x: (0..=t).map(|_| rand_mat(&mut rng, 1.0)).collect() };
+    let f = factorize(&p, Regularisation::default()).unwrap();
+    let s = solve_with(&f, &p);
+    let mut dl_du = vec![VecU::zeros(); t + 1];
+    dl_du[0] = loss.w_u0;
+    let g = backward(&f, &p, &s, &loss.w_x, &dl_du);
+    let value = |q: &LqProblem| loss.eval(&solve_with(&factorize(q, Regularisation::default()).unwrap(), q));
+    let h = 1e-6;
+    let fd = |perturb: &dyn Fn(&mut LqProblem, f64)| {
+        let mut a = p.clone();
+        perturb(&mut a, h);
+        let mut b = p.clone();
+        perturb(&mut b, -h);
+        (value(&a) - value(&b)) / (2.0 * h)
+    };
+    let mut analytic = Vec::new();
+    let mut numeric = Vec::new();
+    for i in [0, 2, t] {
+        for j in [0, 5, 11] {
+            analytic.push(g.g_x[i][j]);
+            numeric.push(fd(&|q, e| q.costs[i].g_x[j] += e));
+            // symmetric perturbation of H_xx (j, (j + 3) % 12)
+            let k = (j + 3) % NX;
+            analytic.push(2.0 * g.h_xx[i][(j, k)]);
+            numeric.push(fd(&|q, e| {
+                q.costs[i].h_xx[(j, k)] += e;
+                q.costs[i].h_xx[(k, j)] += e;
+            }));
+        }
+        for j in 0..NU {
+            analytic.push(g.g_u[i][j]);
+            numeric.push(fd(&|q, e| q.costs[i].g_u[j] += e));
+            analytic.push(g.h_ux[i][(j, 7)]);
+            numeric.push(fd(&|q, e| q.costs[i].h_ux[(j, 7)] += e));
+            analytic.push(g.h_uu[i][(j, j)]);
+            numeric.push(fd(&|q, e| q.costs[i].h_uu[(j, j)] += e));
+        }
+    }
+    for i in [0, t - 1] {
+        for (r, c) in [(0, 0), (3, 7), (11, 2)] {
+            analytic.push(g.a[i][(r, c)]);
+            numeric.push(fd(&|q, e| q.dynamics[i].a[(r, c)] += e));
+        }
+        for (r, c) in [(0, 0), (9, 3)] {
+            analytic.push(g.b[i][(r, c)]);
+            numeric.push(fd(&|q, e| q.dynamics[i].b[(r, c)] += e));
+        }
+        analytic.push(g.c[i][4]);
+        numeric.push(fd(&|q, e| q.dynamics[i].c[4] += e));
+    }
+    for j in 0..NX {
+        analytic.push(g.x_init[j]);
+        numeric.push(fd(&|q, e| q.x_init[j] += e));
+    }
+    for (k, (a, n)) in analytic.iter().zip(&numeric).enumerate() {
+        assert!((a - n).abs() <= 1e-6 * (1.0 + n.abs()), "entry {k}: IFT {a} vs FD {n}");
+    }
+    assert!(rel(&analytic, &numeric) <= 1e-6, "rel err {:e}", rel(&analytic, &numeric));
+}
+
+#[test]
+fn indefinite_input_hessian_is_regularised_and_counted() {
+    let mut rng = ChaCha8Rng::seed_from_u64(3);
+    let mut p = random_problem(&mut rng, 2);
+    // Terminal stage: make H_uu indefinite (it meets no dynamics, so nothing fixes it).
+    p.costs[2].h_uu = MatUU::from_diagonal(&VecU::new(1.0, 1.0, 1.0, -1e-3));
+    p.costs[2].h_ux = MatUX::zeros();
+    let f = factorize(&p, Regularisation::default()).unwrap();
+    assert_eq!(f.regularised_stages, 1);
+    p.costs[2].h_uu[(3, 3)] = -1e6;
+    assert!(matches!(factorize(&p, Regularisation::default()), Err(LqError::NotPositiveDefinite { stage: 2, .. })));
+    p.costs[2].h_uu[(3, 3)] = f64::NAN;
+    assert!(factorize(&p, Regularisation::default()).is_err());
+}

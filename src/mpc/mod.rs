@@ -1,0 +1,6 @@
+//! Differentiable MPC (SPEC §5). Built so far: the LQ subproblem's Riccati solve, its
+//! IFT adjoint, and a dense KKT oracle ([`lq`]). The SQP loop, soft constraints and the
+//! Burn op follow (issue 3).
+
+pub mod lq;
+pub mod pcg;
