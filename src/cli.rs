@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::bench::{bench_backends, bench_env};
-use crate::control::{Controller, HoverController, PdController};
+use crate::control::{Controller, FixedMpcController, HoverController, PdController};
 use crate::device::{DEFAULT_DEVICE, DeviceChoice, init_device};
 use crate::env::ScenarioKind;
 use crate::eval::plot::{PolicyTraces, plot_episodes};
@@ -47,6 +47,8 @@ pub enum FlyController {
     Pd,
     /// Open loop at the hover input: what the plant does alone.
     Hover,
+    /// The MPC with its default (raw = 0) weights and no network (preset `[mpc]`).
+    FixedMpc,
 }
 
 /// Options of `stac fly`.
@@ -192,6 +194,7 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     let mut controller: Box<dyn Controller> = match args.controller {
         FlyController::Pd => Box::new(PdController { gains: preset.pd.clone() }),
         FlyController::Hover => Box::new(HoverController),
+        FlyController::FixedMpc => Box::new(FixedMpcController::new(preset.mpc.clone())),
     };
     let name = controller.name().to_string();
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/fly-{}-{}", cfg.kind.name(), name)));
@@ -212,6 +215,9 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     let traces = run_episodes(&model, &cfg, controller.as_mut(), args.episodes, args.seed)?;
     let m = metrics(&name, &traces, cfg.success_radius_m);
     print!("{}", metrics_table(std::slice::from_ref(&m)));
+    if let Some(line) = controller.summary() {
+        println!("{line}");
+    }
 
     let csv = out.join("trajectories.csv");
     write_trajectories_csv(&csv, &traces, model.params.dt_s)?;

@@ -12,6 +12,7 @@ use serde::{Deserialize, Serialize};
 use crate::control::PdGains;
 use crate::env::{ScenarioConfig, ScenarioKind};
 use crate::error::ConfigError;
+use crate::mpc::config::MpcConfig;
 use crate::quadrotor::QuadrotorParams;
 
 /// One preset file.
@@ -26,6 +27,9 @@ pub struct Preset {
     /// Gains of the classical PD baseline (`[pd]`).
     #[serde(default)]
     pub pd: PdGains,
+    /// The MPC and its cost parameterisation (`[mpc]`, SPEC §5).
+    #[serde(default)]
+    pub mpc: MpcConfig,
 }
 
 /// `model/reach.toml`, compiled in.
@@ -61,7 +65,8 @@ impl Preset {
     pub fn validate(&self) -> Result<(), ConfigError> {
         self.quadrotor.validate()?;
         self.scenario.validate()?;
-        self.pd.validate()
+        self.pd.validate()?;
+        self.mpc.validate()
     }
 }
 

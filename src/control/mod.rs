@@ -1,7 +1,9 @@
 //! Controllers that fly the batched environments from the observed (noisy) state x̃.
 
+pub mod mpc;
 pub mod pd;
 
+pub use mpc::FixedMpcController;
 pub use pd::{PdController, PdGains, pd_input};
 
 use crate::env::BatchEnv;
@@ -15,6 +17,10 @@ pub trait Controller {
     /// it must only read what a real controller could see: the observed state
     /// [`BatchEnv::observed`], the target and the obstacle.
     fn act(&mut self, env: &BatchEnv, out: &mut [Input]);
+    /// A line about the controller's internals after a run (solver statistics), if any.
+    fn summary(&self) -> Option<String> {
+        None
+    }
 }
 
 /// Open loop at the hover input u_h = [m g, 0, 0, 0]: shows what the plant does alone

@@ -2,5 +2,8 @@
 //! IFT adjoint, and a dense KKT oracle ([`lq`]). The SQP loop, soft constraints and the
 //! Burn op follow (issue 3).
 
+pub mod config;
 pub mod lq;
 pub mod pcg;
+pub mod problem;
+pub mod solver;

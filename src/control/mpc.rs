@@ -1,0 +1,122 @@
+//! The fixed-weight MPC controller (`fixed-mpc`): the differentiable MPC of
+//! [`crate::mpc`] with the parameterisation at raw outputs 0, no network. It sees the
+//! observed state x̃, the target and the obstacle, like every controller.
+
+use rayon::prelude::*;
+
+use super::Controller;
+use crate::env::BatchEnv;
+use crate::mpc::config::{InitialGuess, MpcConfig};
+use crate::mpc::problem::{Reference, SoftConstraints, VecW};
+use crate::mpc::solver::{MpcInstance, SolveStats, SqpOptions, solve};
+use crate::quadrotor::Input;
+
+/// Batches below this size are solved on the calling thread.
+const PAR_MIN_BATCH: usize = 16;
+
+/// Running totals of the solver statistics.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct MpcTotals {
+    /// Solves run.
+    pub solves: usize,
+    /// Solves that fell back to the hover input.
+    pub fallbacks: usize,
+    /// Regularised Riccati stages.
+    pub regularised_stages: usize,
+    /// Largest KKT residual seen.
+    pub max_kkt_residual: f64,
+}
+
+impl MpcTotals {
+    fn add(&mut self, s: &SolveStats) {
+        self.solves += 1;
+        self.fallbacks += s.fallback.is_some() as usize;
+        self.regularised_stages += s.regularised_stages;
+        if s.kkt_residual.is_finite() {
+            self.max_kkt_residual = self.max_kkt_residual.max(s.kkt_residual);
+        }
+    }
+}
+
+/// MPC with fixed weights.
+#[derive(Clone, Debug)]
+pub struct FixedMpcController {
+    cfg: MpcConfig,
+    opts: SqpOptions,
+    q: Vec<VecW>,
+    p: Vec<VecW>,
+    /// Solver statistics so far.
+    pub totals: MpcTotals,
+    /// Previous predicted inputs per environment (for the shifted initial guess).
+    previous: Vec<Option<Vec<Input>>>,
+}
+
+impl FixedMpcController {
+    /// The controller of `cfg` (raw network outputs = 0).
+    pub fn new(cfg: MpcConfig) -> Self {
+        let (q, p) = cfg.fixed_weights();
+        Self { opts: cfg.sqp_options(), cfg, q, p, totals: MpcTotals::default(), previous: Vec::new() }
+    }
+}
+
+impl Controller for FixedMpcController {
+    fn name(&self) -> &str {
+        "fixed-mpc"
+    }
+
+    fn act(&mut self, env: &BatchEnv, out: &mut [Input]) {
+        let params = &env.model().params;
+        let model = env.model();
+        let shifted = self.cfg.initial_guess == InitialGuess::Shifted;
+        if self.previous.len() != out.len() {
+            self.previous = vec![None; out.len()];
+        }
+        // A new episode (step 0) starts from the hover guess.
+        for i in 0..out.len() {
+            if env.episode_step(i) == 0 {
+                self.previous[i] = None;
+            }
+        }
+        let previous = &self.previous;
+        let solve_one = |i: usize| {
+            let target = env.target(i);
+            let soft = SoftConstraints {
+                weight: self.cfg.soft_weight,
+                sharpness: self.cfg.input_sharpness,
+                obstacle_sharpness: self.cfg.obstacle_sharpness,
+                u_min: params.input_min(),
+                u_max: params.input_max(),
+                spheres: env.obstacle(i).into_iter().copied().collect(),
+                margin_m: self.cfg.safety_margin_m,
+            };
+            let inst = MpcInstance {
+                x0: *env.observed(i),
+                reference: Reference { p: target.p, q_d: target.q_d },
+                q: &self.q,
+                p: &self.p,
+                soft: &soft,
+                warm_start: if shifted { previous[i].as_deref() } else { None },
+            };
+            let s = solve(model, &self.opts, &inst);
+            (s.u0, s.stats, s.inputs)
+        };
+        let results: Vec<(Input, SolveStats, Vec<Input>)> = if out.len() < PAR_MIN_BATCH {
+            (0..out.len()).map(solve_one).collect()
+        } else {
+            (0..out.len()).into_par_iter().map(solve_one).collect()
+        };
+        for (i, (o, (u, s, plan))) in out.iter_mut().zip(results).enumerate() {
+            *o = u;
+            self.totals.add(&s);
+            self.previous[i] = shifted.then_some(plan);
+        }
+    }
+
+    fn summary(&self) -> Option<String> {
+        let t = &self.totals;
+        Some(format!(
+            "MPC: {} solves, {} hover fallbacks, {} regularised Riccati stages, max KKT residual {:.3e}",
+            t.solves, t.fallbacks, t.regularised_stages, t.max_kkt_residual
+        ))
+    }
+}

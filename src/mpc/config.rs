@@ -1,0 +1,159 @@
+//! MPC configuration (`[mpc]` in a preset) and the parameterisation of network outputs
+//! into cost weights (SPEC §5):
+//! ```text
+//! Q_i = diag(q_floor + q_scale ⊙ softplus(raw_Q,i))      P_i = p_scale ⊙ tanh(raw_P,i)
+//! ```
+//! with separate floor/scale for the terminal stage i = T. `fixed-mpc` is raw = 0:
+//! Q = q_floor + ln 2 · q_scale, P = 0. The floor gives the strong convexity μ₂ of the
+//! paper's Assumption 3.
+
+use serde::{Deserialize, Serialize};
+
+use super::problem::VecW;
+use super::solver::SqpOptions;
+use crate::error::{ConfigError, field_check};
+
+/// Weights of one stage kind as [p(3), v(3), θ(3), ω(3), f, τx, τy, τz].
+pub type Weights = [f64; 16];
+
+/// Default weights at raw = 0 (Q_i = floor + ln 2 · scale) for the running stages...
+/// Chosen by a sweep of `stac fly --controller fixed-mpc` on `reach` without noise (100
+/// episodes, seeds 1–2): the most aggressive weights with no crash. Stiffer position
+/// weights flip the vehicle: one Gauss-Newton iteration linearised at the hover input
+/// sees almost no curvature of the softplus input box, so large errors ask for torques
+/// far beyond ±3 N m.
+const STAGE_Q: Weights = [50.0, 50.0, 60.0, 4.0, 4.0, 6.0, 4.0, 4.0, 1.0, 0.1, 0.1, 0.1, 0.01, 0.5, 0.5, 0.3];
+/// ... and for the terminal stage.
+const TERMINAL_Q: Weights =
+    [1200.0, 1200.0, 1200.0, 150.0, 150.0, 150.0, 40.0, 40.0, 10.0, 2.0, 2.0, 2.0, 0.01, 0.5, 0.5, 0.3];
+/// Floor as a fraction of the default weight.
+const FLOOR_FRACTION: f64 = 0.1;
+
+fn floor(w: &Weights) -> Weights {
+    w.map(|v| FLOOR_FRACTION * v)
+}
+
+fn scale(w: &Weights) -> Weights {
+    w.map(|v| (1.0 - FLOOR_FRACTION) * v / std::f64::consts::LN_2)
+}
+
+/// Initial guess of the SQP iterate.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum InitialGuess {
+    /// Rollout of the hover input from x̃.
+    Hover,
+    /// Rollout of the previous solution's inputs shifted by one step.
+    Shifted,
+}
+
+/// The MPC and its cost parameterisation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MpcConfig {
+    /// Horizon T (stages 0..=T).
+    pub horizon: usize,
+    /// SQP iterations per solve (paper: 1).
+    pub iterations: usize,
+    /// Line-search halvings per SQP iteration.
+    pub line_search_steps: usize,
+    /// Initial guess: `hover` (hover-input rollout from x̃, deterministic; the default so
+    /// that PPO recomputes the rollout's action exactly) or `shifted` (the previous
+    /// solve's inputs shifted by one step, per environment).
+    pub initial_guess: InitialGuess,
+    /// Softplus weight γ of the soft constraints.
+    pub soft_weight: f64,
+    /// Softplus sharpness β for the input box [1/N, 1/(N m)].
+    pub input_sharpness: f64,
+    /// Softplus sharpness β for the obstacle constraint [1/m].
+    pub obstacle_sharpness: f64,
+    /// Safety margin added to obstacle radii [m].
+    pub safety_margin_m: f64,
+    /// q_floor for stages 0..T−1 ([p, v, θ, ω, f, τ]).
+    pub q_floor: Weights,
+    /// q_scale for stages 0..T−1.
+    pub q_scale: Weights,
+    /// q_floor for the terminal stage T.
+    pub q_floor_terminal: Weights,
+    /// q_scale for the terminal stage T.
+    pub q_scale_terminal: Weights,
+    /// p_scale (all stages).
+    pub p_scale: Weights,
+    /// Initial μ of the Q_uu regularisation.
+    pub reg_mu0: f64,
+    /// Largest μ tried before the solve falls back to hover.
+    pub reg_mu_max: f64,
+}
+
+impl Default for MpcConfig {
+    fn default() -> Self {
+        Self {
+            horizon: 10,
+            iterations: 1,
+            line_search_steps: 10,
+            initial_guess: InitialGuess::Hover,
+            soft_weight: 20.0,
+            input_sharpness: 1.0,
+            obstacle_sharpness: 30.0,
+            safety_margin_m: 0.1,
+            q_floor: floor(&STAGE_Q),
+            q_scale: scale(&STAGE_Q),
+            q_floor_terminal: floor(&TERMINAL_Q),
+            q_scale_terminal: scale(&TERMINAL_Q),
+            p_scale: [1.0; 16],
+            reg_mu0: 1e-8,
+            reg_mu_max: 1e4,
+        }
+    }
+}
+
+fn softplus(x: f64) -> f64 {
+    if x > 30.0 { x } else { x.exp().ln_1p() }
+}
+
+impl MpcConfig {
+    /// Checks ranges; the error names the field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        field_check("mpc.horizon", self.horizon >= 1, "must be at least 1")?;
+        field_check("mpc.iterations", self.iterations >= 1, "must be at least 1")?;
+        let pos = |w: &Weights| w.iter().all(|v| *v > 0.0 && v.is_finite());
+        let nonneg = |w: &Weights| w.iter().all(|v| *v >= 0.0 && v.is_finite());
+        field_check("mpc.q_floor", pos(&self.q_floor), "every entry must be > 0 (strong convexity)")?;
+        field_check("mpc.q_floor_terminal", pos(&self.q_floor_terminal), "every entry must be > 0")?;
+        field_check("mpc.q_scale", nonneg(&self.q_scale), "entries must be ≥ 0")?;
+        field_check("mpc.q_scale_terminal", nonneg(&self.q_scale_terminal), "entries must be ≥ 0")?;
+        field_check("mpc.p_scale", nonneg(&self.p_scale), "entries must be ≥ 0")?;
+        field_check("mpc.soft_weight", self.soft_weight >= 0.0, "must be ≥ 0")?;
+        field_check("mpc.input_sharpness", self.input_sharpness > 0.0, "must be > 0")?;
+        field_check("mpc.obstacle_sharpness", self.obstacle_sharpness > 0.0, "must be > 0")?;
+        field_check("mpc.reg_mu_max", self.reg_mu_max >= self.reg_mu0 && self.reg_mu0 > 0.0, "need 0 < reg_mu0 ≤ reg_mu_max")
+    }
+
+    /// SQP options from this configuration.
+    pub fn sqp_options(&self) -> SqpOptions {
+        SqpOptions {
+            iterations: self.iterations,
+            line_search_steps: self.line_search_steps,
+            regularisation: super::lq::Regularisation { mu0: self.reg_mu0, mu_max: self.reg_mu_max },
+        }
+    }
+
+    /// Q_i and P_i from raw network outputs (`raw_q[i]`, `raw_p[i]`, i = 0..=T) on the host.
+    pub fn parameterise(&self, raw_q: &[VecW], raw_p: &[VecW]) -> (Vec<VecW>, Vec<VecW>) {
+        let t = self.horizon;
+        let q = (0..=t)
+            .map(|i| {
+                let (fl, sc) = if i == t { (&self.q_floor_terminal, &self.q_scale_terminal) } else { (&self.q_floor, &self.q_scale) };
+                VecW::from_fn(|k, _| fl[k] + sc[k] * softplus(raw_q[i][k]))
+            })
+            .collect();
+        let p = (0..=t).map(|i| VecW::from_fn(|k, _| self.p_scale[k] * raw_p[i][k].tanh())).collect();
+        (q, p)
+    }
+
+    /// The fixed-weight MPC's Q and P (raw outputs = 0).
+    pub fn fixed_weights(&self) -> (Vec<VecW>, Vec<VecW>) {
+        let zeros = vec![VecW::zeros(); self.horizon + 1];
+        self.parameterise(&zeros, &zeros)
+    }
+}

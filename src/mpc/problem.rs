@@ -1,0 +1,249 @@
+//! The MPC problem of SPEC §5 and its Gauss-Newton quadratisation.
+//!
+//! Stages i = 0..T, decision ω_i = [e_i; u_i − u_h] ∈ R¹⁶ with the error of x_i to the
+//! reference x^d = (p_d, 0, q_d, 0)
+//! ```text
+//! e(x) = [p − p_d, v, θ(q; q_d), ω],   θ(q; q_d) = 2 sgn(w_e) v_e,  q_e = q_d⁻¹ ⊗ q
+//! ```
+//! and the cost
+//! ```text
+//! J = Σ_i ω_iᵀ diag(Q_i) ω_i + P_iᵀ ω_i + γ Σ_c So_β(h_c(ω_i)),   So_β(h) = log(1 + e^{βh})/β
+//! ```
+//! subject to x_{i+1} = Φ(x_i, u_i), x_0 = x̃. Soft constraints h ≤ 0: the input box
+//! (u − u_max ≤ 0, u_min − u ≤ 0) and, per obstacle sphere (c, r), r + margin − ‖p − c‖ ≤ 0.
+//!
+//! Quadratisation at an iterate (x̄_i, ū_i), in the tangent chart x = x̄ ⊞ δx, u = ū + δu,
+//! with W = blockdiag(E, I₄) the Jacobian of ω in (δx, δu) and
+//! E = blockdiag(I, I, Θ, I), Θ = ∂θ(q̄ ⊗ Exp(δθ); q_d)/∂δθ = sgn(w_e)(w_e I + [v_e]×):
+//! ```text
+//! g = Wᵀ(2 Q ω̄ + P) + γ Σ_c σ(βh_c) ∇h_c                       (exact gradient)
+//! H = Wᵀ 2Q W + γ Σ_c β σ(βh_c)(1 − σ(βh_c)) ∇h_c ∇h_cᵀ        (Gauss-Newton)
+//! ```
+//! Gauss-Newton keeps the PSD part of the curvature: the second derivative of θ and the
+//! (negative semidefinite) curvature of −‖p − c‖ are dropped.
+
+use nalgebra::{Matrix3, SVector, Vector3};
+
+use super::lq::{MatUU, MatUX, MatXX, StageCost, VecU, VecX};
+use crate::env::Sphere;
+use crate::quadrotor::{Input, QuadrotorParams, State, attitude_error, skew};
+
+/// Decision dimension per stage: 12 error + 4 input components.
+pub const NW: usize = 16;
+/// Per-stage vector of the decision space.
+pub type VecW = SVector<f64, NW>;
+
+/// Reference of one MPC problem.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Reference {
+    /// Target position p_d [m].
+    pub p: Vector3<f64>,
+    /// Reference attitude q_d (yaw-only).
+    pub q_d: nalgebra::UnitQuaternion<f64>,
+}
+
+/// Soft-constraint data shared by every stage.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SoftConstraints {
+    /// Weight γ of the softplus penalties.
+    pub weight: f64,
+    /// Sharpness β of So_β for the input box.
+    pub sharpness: f64,
+    /// Sharpness β of So_β for the obstacle spheres.
+    pub obstacle_sharpness: f64,
+    /// Input box lower corner.
+    pub u_min: Input,
+    /// Input box upper corner.
+    pub u_max: Input,
+    /// Spheres to keep out of; each uses radius + margin.
+    pub spheres: Vec<Sphere>,
+    /// Safety margin added to every sphere radius [m].
+    pub margin_m: f64,
+}
+
+/// So_β(h) and its derivative σ(βh), overflow-safe.
+pub fn softplus(h: f64, beta: f64) -> (f64, f64) {
+    let z = beta * h;
+    let value = if z > 30.0 { h } else if z < -30.0 { z.exp() / beta } else { z.exp().ln_1p() / beta };
+    let sigma = 1.0 / (1.0 + (-z).exp());
+    (value, sigma)
+}
+
+/// The error e(x) to the reference, 12 components.
+pub fn error(x: &State, r: &Reference) -> VecX {
+    let th = attitude_error(&x.q, &r.q_d);
+    let mut e = VecX::zeros();
+    e.fixed_rows_mut::<3>(0).copy_from(&(x.p - r.p));
+    e.fixed_rows_mut::<3>(3).copy_from(&x.v);
+    e.fixed_rows_mut::<3>(6).copy_from(&th);
+    e.fixed_rows_mut::<3>(9).copy_from(&x.w);
+    e
+}
+
+/// Θ = ∂θ(q ⊗ Exp(δθ); q_d)/∂δθ at δθ = 0.
+pub fn attitude_error_jacobian(x: &State, r: &Reference) -> Matrix3<f64> {
+    let qe = (r.q_d.inverse() * x.q).into_inner();
+    let sgn = if qe.w >= 0.0 { 1.0 } else { -1.0 };
+    (Matrix3::identity() * qe.w + skew(&qe.vector().into_owned())) * sgn
+}
+
+/// ω = [e(x); u − u_h].
+pub fn decision(x: &State, u: &Input, r: &Reference, params: &QuadrotorParams) -> VecW {
+    let mut w = VecW::zeros();
+    w.fixed_rows_mut::<12>(0).copy_from(&error(x, r));
+    w.fixed_rows_mut::<4>(12).copy_from(&(u - params.hover_input()));
+    w
+}
+
+/// One stage's cost ωᵀ diag(q) ω + pᵀω + γ Σ So_β(h).
+pub fn stage_cost(x: &State, u: &Input, q: &VecW, p: &VecW, r: &Reference, soft: &SoftConstraints, params: &QuadrotorParams) -> f64 {
+    let w = decision(x, u, r, params);
+    let mut c = w.dot(&q.component_mul(&w)) + p.dot(&w);
+    for (h, beta, _) in soft_terms(x, u, soft) {
+        c += soft.weight * softplus(h, beta).0;
+    }
+    c
+}
+
+/// Gradient of a soft constraint in the chart: which block it touches.
+enum SoftGrad {
+    /// ∂h/∂u: ±e_k.
+    Input(usize, f64),
+    /// ∂h/∂δp.
+    Position(Vector3<f64>),
+}
+
+/// (h, β, ∂h) of every soft constraint at (x, u).
+fn soft_terms<'a>(x: &'a State, u: &'a Input, soft: &'a SoftConstraints) -> impl Iterator<Item = (f64, f64, SoftGrad)> + 'a {
+    let box_terms = (0..4).flat_map(move |k| {
+        [
+            (u[k] - soft.u_max[k], soft.sharpness, SoftGrad::Input(k, 1.0)),
+            (soft.u_min[k] - u[k], soft.sharpness, SoftGrad::Input(k, -1.0)),
+        ]
+    });
+    let sphere_terms = soft.spheres.iter().map(move |s| {
+        let d = x.p - s.centre;
+        let dist = d.norm().max(1e-9);
+        (s.radius_m + soft.margin_m - dist, soft.obstacle_sharpness, SoftGrad::Position(-d / dist))
+    });
+    box_terms.chain(sphere_terms)
+}
+
+/// Gauss-Newton quadratisation of stage i's cost at (x̄, ū) in (δx, δu).
+pub fn quadratise(x: &State, u: &Input, q: &VecW, p: &VecW, r: &Reference, soft: &SoftConstraints, params: &QuadrotorParams) -> StageCost {
+    let w = decision(x, u, r, params);
+    let theta_jac = attitude_error_jacobian(x, r);
+    // d = 2 Q ω + P in ω-space; then pull back through W.
+    let d = q.component_mul(&w) * 2.0 + p;
+    let mut g_x = d.fixed_rows::<12>(0).into_owned();
+    let dth = theta_jac.transpose() * g_x.fixed_rows::<3>(6);
+    g_x.fixed_rows_mut::<3>(6).copy_from(&dth);
+    let mut g_u = d.fixed_rows::<4>(12).into_owned();
+    // H_xx = Eᵀ 2 diag(q_x) E: identity blocks except the attitude block Θᵀ 2 diag(q_θ) Θ.
+    let mut h_xx = MatXX::from_diagonal(&(q.fixed_rows::<12>(0) * 2.0));
+    let q_th = Matrix3::from_diagonal(&(q.fixed_rows::<3>(6) * 2.0));
+    h_xx.fixed_view_mut::<3, 3>(6, 6).copy_from(&(theta_jac.transpose() * q_th * theta_jac));
+    let mut h_uu = MatUU::from_diagonal(&(q.fixed_rows::<4>(12) * 2.0));
+    for (h, beta, grad) in soft_terms(x, u, soft) {
+        let (_, s) = softplus(h, beta);
+        let curv = soft.weight * beta * s * (1.0 - s);
+        match grad {
+            SoftGrad::Input(k, sign) => {
+                g_u[k] += soft.weight * s * sign;
+                h_uu[(k, k)] += curv;
+            }
+            SoftGrad::Position(n) => {
+                let gp = n * (soft.weight * s);
+                for j in 0..3 {
+                    g_x[j] += gp[j];
+                }
+                let nn = n * n.transpose() * curv;
+                let block = h_xx.fixed_view::<3, 3>(0, 0) + nn;
+                h_xx.fixed_view_mut::<3, 3>(0, 0).copy_from(&block);
+            }
+        }
+    }
+    StageCost { h_xx, h_ux: MatUX::zeros(), h_uu, g_x, g_u: VecU::from(g_u) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::quadrotor::{Tangent, boxplus, quat_exp, yaw_quat};
+
+    fn setup() -> (State, Input, VecW, VecW, Reference, SoftConstraints, QuadrotorParams) {
+        let params = QuadrotorParams::default();
+        let x = State {
+            p: Vector3::new(0.1, -0.15, 0.45),
+            v: Vector3::new(0.3, -0.2, 0.1),
+            q: quat_exp(&Vector3::new(0.2, -0.3, 0.9)),
+            w: Vector3::new(0.4, 0.1, -0.3),
+        };
+        let u = Input::new(24.9, 0.3, -2.95, 0.2);
+        let q = VecW::from_fn(|i, _| 0.5 + 0.1 * i as f64);
+        let p = VecW::from_fn(|i, _| 0.05 * (i as f64 - 7.0));
+        let r = Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.5) };
+        let soft = SoftConstraints {
+            weight: 2.0,
+            sharpness: 10.0,
+            obstacle_sharpness: 20.0,
+            u_min: params.input_min(),
+            u_max: params.input_max(),
+            spheres: vec![Sphere { centre: Vector3::new(0.0, 0.0, 0.5), radius_m: 0.2 }],
+            margin_m: 0.05,
+        };
+        (x, u, q, p, r, soft, params)
+    }
+
+    #[test]
+    fn quadratised_gradient_matches_finite_differences_of_the_cost() {
+        let (x, u, q, p, r, soft, params) = setup();
+        let sc = quadratise(&x, &u, &q, &p, &r, &soft, &params);
+        let f = |dx: &Tangent, du: &Input| stage_cost(&boxplus(&x, dx), &(u + du), &q, &p, &r, &soft, &params);
+        let h = 1e-6;
+        for j in 0..12 {
+            let mut d = Tangent::zeros();
+            d[j] = h;
+            let fd = (f(&d, &Input::zeros()) - f(&(-d), &Input::zeros())) / (2.0 * h);
+            assert!((fd - sc.g_x[j]).abs() < 1e-6 * (1.0 + fd.abs()), "g_x[{j}]: {} vs FD {fd}", sc.g_x[j]);
+        }
+        for j in 0..4 {
+            let mut d = Input::zeros();
+            d[j] = h;
+            let fd = (f(&Tangent::zeros(), &d) - f(&Tangent::zeros(), &(-d))) / (2.0 * h);
+            assert!((fd - sc.g_u[j]).abs() < 1e-6 * (1.0 + fd.abs()), "g_u[{j}]: {} vs FD {fd}", sc.g_u[j]);
+        }
+    }
+
+    #[test]
+    fn gauss_newton_hessian_is_psd_and_exact_for_the_input_box() {
+        let (x, u, q, p, r, soft, params) = setup();
+        let sc = quadratise(&x, &u, &q, &p, &r, &soft, &params);
+        let eig = sc.h_xx.symmetric_eigenvalues();
+        assert!(eig.min() > 0.0, "H_xx not PD: {eig:?}");
+        // The input part of the cost is exactly quadratic + softplus box terms: its true
+        // Hessian (FD of the gradient) equals the Gauss-Newton one.
+        let h = 1e-5;
+        for j in 0..4 {
+            let mut d = Input::zeros();
+            d[j] = h;
+            let gp = quadratise(&x, &(u + d), &q, &p, &r, &soft, &params).g_u;
+            let gm = quadratise(&x, &(u - d), &q, &p, &r, &soft, &params).g_u;
+            let col = (gp - gm) / (2.0 * h);
+            for i in 0..4 {
+                assert!((col[i] - sc.h_uu[(i, j)]).abs() < 1e-5 * (1.0 + col[i].abs()), "H_uu[{i},{j}]");
+            }
+        }
+    }
+
+    #[test]
+    fn softplus_is_stable_and_matches_its_definition() {
+        for &(h, b) in &[(0.3, 5.0), (-0.2, 10.0), (10.0, 50.0), (-10.0, 50.0)] {
+            let (v, s) = softplus(h, b);
+            let exact = ((b * h as f64).exp()).ln_1p() / b;
+            assert!((v - exact).abs() < 1e-12 * (1.0 + exact), "So({h}, {b})");
+            assert!((s - 1.0 / (1.0 + (-b * h).exp())).abs() < 1e-15);
+        }
+        assert!(softplus(1e6, 10.0).0.is_finite() && softplus(-1e6, 10.0).0 >= 0.0);
+    }
+}

@@ -1,0 +1,317 @@
+//! Gauss-Newton SQP for the MPC problem of [`super::problem`], on the host in f64.
+//!
+//! Iterate: nominal (x̄_i, ū_i) from a rollout of x̃ (initial guess: the hover input, or a
+//! caller's input sequence shifted by one step). Each iteration linearises Φ (A_i, B_i in
+//! the tangent chart, defects c_i = 0 because the nominal is a rollout), quadratises the
+//! cost (Gauss-Newton) and solves the LQ subproblem exactly ([`super::lq`]). Between
+//! iterations the new nominal is the rollout of u_i = ū_i + α k'_i + K_i (x_i ⊟ x̄_i)
+//! (k'_i = δu*_i − K_i δx*_i), with α halved until the cost decreases. The output is the
+//! last LQ solution: u*_0 = ū_0 + δu*_0 and the trajectory x̄ ⊞ δx*, ū + δu*.
+//!
+//! KKT residual: ‖∇_u J‖∞ of the reduced (rollout) problem at the last nominal, by the
+//! adjoint λ_T = g_x,T, λ_i = g_x,i + A_iᵀλ_{i+1}, ∇_{u_i}J = g_u,i + B_iᵀλ_{i+1}.
+//!
+//! Failure policy (counted in [`SolveStats`], never silent, never a panic): non-finite
+//! x̃, Q or P, an LQ factorisation that stays indefinite after regularisation, or a
+//! non-finite result → the output is the hover input and `fallback` says why.
+//! Q_uu made positive definite by μI is counted in `regularised_stages`.
+
+use super::lq::{LqProblem, LqSolution, Regularisation, RiccatiFactor, StageDynamics, VecX, factorize, solve_with};
+use super::problem::{Reference, SoftConstraints, VecW, quadratise, stage_cost};
+use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, boxminus, boxplus};
+
+/// Options of the SQP solve.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SqpOptions {
+    /// SQP iterations K (paper: 1).
+    pub iterations: usize,
+    /// Line-search halvings tried before an iteration is declared stalled.
+    pub line_search_steps: usize,
+    /// Regularisation of indefinite Q_uu.
+    pub regularisation: Regularisation,
+}
+
+impl Default for SqpOptions {
+    fn default() -> Self {
+        Self { iterations: 1, line_search_steps: 10, regularisation: Regularisation::default() }
+    }
+}
+
+/// Why a solve fell back to the hover input.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fallback {
+    /// x̃, Q or P held a non-finite number.
+    NonFiniteInput,
+    /// Q_uu stayed indefinite after regularisation.
+    Indefinite,
+    /// The solution was not finite.
+    NonFiniteOutput,
+}
+
+/// What the solver did.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SolveStats {
+    /// SQP iterations run (LQ solves).
+    pub iterations: usize,
+    /// ‖∇_u J‖∞ at the last nominal trajectory.
+    pub kkt_residual: f64,
+    /// Stages whose Q_uu needed regularisation (summed over iterations).
+    pub regularised_stages: usize,
+    /// Line searches that found no decrease.
+    pub stalled: usize,
+    /// Set when the output is the hover fallback.
+    pub fallback: Option<Fallback>,
+}
+
+/// One MPC problem instance.
+#[derive(Clone, Debug)]
+pub struct MpcInstance<'a> {
+    /// Observed state x̃ (= x_0).
+    pub x0: State,
+    /// Reference.
+    pub reference: Reference,
+    /// diag(Q_i), i = 0..T (already ≥ its floor).
+    pub q: &'a [VecW],
+    /// P_i, i = 0..T.
+    pub p: &'a [VecW],
+    /// Soft constraints.
+    pub soft: &'a SoftConstraints,
+    /// Optional previous input sequence u_0..u_T to shift as the initial guess.
+    pub warm_start: Option<&'a [Input]>,
+}
+
+/// The solution with everything the IFT backward and the certificate need.
+#[derive(Clone, Debug)]
+pub struct MpcSolution {
+    /// u*_0, the input to apply.
+    pub u0: Input,
+    /// Predicted states x̄_i ⊞ δx*_i, i = 0..T.
+    pub states: Vec<State>,
+    /// Predicted inputs ū_i + δu*_i, i = 0..T.
+    pub inputs: Vec<Input>,
+    /// The nominal (linearisation) trajectory of the last iteration.
+    pub nominal_states: Vec<State>,
+    /// Its inputs.
+    pub nominal_inputs: Vec<Input>,
+    /// The last LQ subproblem (A_i, B_i, H_i, g_i).
+    pub lq: LqProblem,
+    /// Its factorisation (reused by the backward).
+    pub factor: Option<RiccatiFactor>,
+    /// Its solution (δx*, δu*, λ).
+    pub lq_solution: Option<LqSolution>,
+    /// Solver statistics.
+    pub stats: SolveStats,
+}
+
+fn rollout(model: &Quadrotor, x0: &State, inputs: &[Input]) -> Vec<State> {
+    let mut xs = Vec::with_capacity(inputs.len());
+    xs.push(*x0);
+    for u in &inputs[..inputs.len() - 1] {
+        let next = model.step(xs.last().unwrap(), u);
+        xs.push(next);
+    }
+    xs
+}
+
+fn total_cost(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> f64 {
+    (0..xs.len()).map(|i| stage_cost(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)).sum()
+}
+
+fn build_lq(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> LqProblem {
+    let t = xs.len() - 1;
+    let costs = (0..=t)
+        .map(|i| quadratise(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params))
+        .collect();
+    let dynamics = (0..t)
+        .map(|i| {
+            let (a, b): (MatA, MatB) = model.jacobians(&xs[i], &us[i]);
+            StageDynamics { a, b, c: VecX::zeros() }
+        })
+        .collect();
+    LqProblem { costs, dynamics, x_init: boxminus(&inst.x0, &xs[0]) }
+}
+
+fn reduced_gradient_norm(lq: &LqProblem) -> f64 {
+    let t = lq.dynamics.len();
+    let mut lambda = lq.costs[t].g_x;
+    let mut worst = lq.costs[t].g_u.amax();
+    for i in (0..t).rev() {
+        let d = &lq.dynamics[i];
+        let gu = lq.costs[i].g_u + d.b.transpose() * lambda;
+        worst = worst.max(gu.amax());
+        lambda = lq.costs[i].g_x + d.a.transpose() * lambda;
+    }
+    worst
+}
+
+fn finite_instance(inst: &MpcInstance) -> bool {
+    inst.x0.is_finite() && inst.q.iter().chain(inst.p).all(|v| v.iter().all(|x| x.is_finite()))
+}
+
+/// Solves one MPC problem (horizon T = `inst.q.len() − 1`).
+pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSolution {
+    let t = inst.q.len() - 1;
+    assert!(t >= 1 && inst.p.len() == t + 1, "MPC instance: q and p need T + 1 ≥ 2 stages");
+    let hover = model.params.hover_input();
+    let mut us: Vec<Input> = match inst.warm_start {
+        Some(w) if w.len() == t + 1 => (0..=t).map(|i| w[(i + 1).min(t)]).collect(),
+        _ => vec![hover; t + 1],
+    };
+    let mut stats = SolveStats { iterations: 0, kkt_residual: f64::NAN, regularised_stages: 0, stalled: 0, fallback: None };
+    let fail = |xs: Vec<State>, us: Vec<Input>, lq: LqProblem, mut stats: SolveStats, why: Fallback| {
+        stats.fallback = Some(why);
+        MpcSolution {
+            u0: hover,
+            states: xs.clone(),
+            inputs: us.clone(),
+            nominal_states: xs,
+            nominal_inputs: us,
+            lq,
+            factor: None,
+            lq_solution: None,
+            stats,
+        }
+    };
+    let empty_lq = LqProblem { costs: Vec::new(), dynamics: Vec::new(), x_init: VecX::zeros() };
+    if !finite_instance(inst) {
+        return fail(vec![inst.x0; t + 1], us, empty_lq, stats, Fallback::NonFiniteInput);
+    }
+    let mut xs = rollout(model, &inst.x0, &us);
+    let mut cost = total_cost(model, inst, &xs, &us);
+    loop {
+        let lq = build_lq(model, inst, &xs, &us);
+        stats.kkt_residual = reduced_gradient_norm(&lq);
+        let factor = match factorize(&lq, opts.regularisation) {
+            Ok(f) => f,
+            Err(_) => return fail(xs, us, lq, stats, Fallback::Indefinite),
+        };
+        stats.regularised_stages += factor.regularised_stages;
+        let sol = solve_with(&factor, &lq);
+        stats.iterations += 1;
+        if stats.iterations >= opts.iterations.max(1) {
+            let states: Vec<State> = (0..=t).map(|i| boxplus(&xs[i], &sol.x[i])).collect();
+            let inputs: Vec<Input> = (0..=t).map(|i| us[i] + sol.u[i]).collect();
+            let u0 = inputs[0];
+            if !u0.iter().all(|v| v.is_finite()) {
+                return fail(xs, us, lq, stats, Fallback::NonFiniteOutput);
+            }
+            return MpcSolution {
+                u0,
+                states,
+                inputs,
+                nominal_states: xs,
+                nominal_inputs: us,
+                lq,
+                factor: Some(factor),
+                lq_solution: Some(sol),
+                stats,
+            };
+        }
+        // Line search on the rollout of the feedback update.
+        let mut alpha = 1.0;
+        let mut accepted = false;
+        for _ in 0..=opts.line_search_steps {
+            let mut new_x = Vec::with_capacity(t + 1);
+            let mut new_u = Vec::with_capacity(t + 1);
+            new_x.push(inst.x0);
+            for i in 0..=t {
+                let dx = boxminus(&new_x[i], &xs[i]);
+                let k_ff = sol.u[i] - factor.gain[i] * sol.x[i];
+                let u = us[i] + k_ff * alpha + factor.gain[i] * dx;
+                new_u.push(u);
+                if i < t {
+                    new_x.push(model.step(&new_x[i], &u));
+                }
+            }
+            let c = total_cost(model, inst, &new_x, &new_u);
+            if c.is_finite() && c < cost {
+                xs = new_x;
+                us = new_u;
+                cost = c;
+                accepted = true;
+                break;
+            }
+            alpha *= 0.5;
+        }
+        if !accepted {
+            stats.stalled += 1;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use nalgebra::Vector3;
+
+    use super::*;
+    use crate::mpc::config::MpcConfig;
+    use crate::quadrotor::{QuadrotorParams, yaw_quat};
+
+    fn problem() -> (Quadrotor, Vec<VecW>, Vec<VecW>, SoftConstraints) {
+        let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
+        let (q, p) = MpcConfig::default().fixed_weights();
+        let soft = SoftConstraints {
+            weight: 20.0,
+            sharpness: 1.0,
+            obstacle_sharpness: 30.0,
+            u_min: model.params.input_min(),
+            u_max: model.params.input_max(),
+            spheres: Vec::new(),
+            margin_m: 0.1,
+        };
+        (model, q, p, soft)
+    }
+
+    fn instance<'a>(q: &'a [VecW], p: &'a [VecW], soft: &'a SoftConstraints) -> MpcInstance<'a> {
+        MpcInstance {
+            x0: State::at_rest(Vector3::new(0.15, -0.1, 0.45), 0.1),
+            reference: Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.2) },
+            q,
+            p,
+            soft,
+            warm_start: None,
+        }
+    }
+
+    #[test]
+    fn more_sqp_iterations_converge_on_a_nominal_problem() {
+        let (model, q, p, soft) = problem();
+        let inst = instance(&q, &p, &soft);
+        let residual = |k: usize| {
+            let s = solve(&model, &SqpOptions { iterations: k, ..SqpOptions::default() }, &inst);
+            assert_eq!(s.stats.fallback, None);
+            s.stats.kkt_residual
+        };
+        let r: Vec<f64> = [1, 2, 4, 8, 30].iter().map(|&k| residual(k)).collect();
+        for w in r.windows(2) {
+            assert!(w[1] < w[0], "KKT residual did not decrease: {r:?}");
+        }
+        assert!(r[4] < 1e-6 * r[0], "not converged after 30 iterations: {r:?}");
+    }
+
+    #[test]
+    fn non_finite_input_falls_back_to_hover() {
+        let (model, q, p, soft) = problem();
+        let mut inst = instance(&q, &p, &soft);
+        inst.x0.v.x = f64::NAN;
+        let s = solve(&model, &SqpOptions::default(), &inst);
+        assert_eq!(s.stats.fallback, Some(Fallback::NonFiniteInput));
+        assert_eq!(s.u0, model.params.hover_input());
+        let mut bad_q = q.clone();
+        bad_q[3][2] = f64::INFINITY;
+        let inst = MpcInstance { q: &bad_q, ..instance(&q, &p, &soft) };
+        assert_eq!(solve(&model, &SqpOptions::default(), &inst).stats.fallback, Some(Fallback::NonFiniteInput));
+    }
+
+    #[test]
+    fn predicted_trajectory_starts_at_the_observed_state_and_follows_the_lq_model() {
+        let (model, q, p, soft) = problem();
+        let inst = instance(&q, &p, &soft);
+        let s = solve(&model, &SqpOptions::default(), &inst);
+        assert!(boxminus(&s.states[0], &inst.x0).amax() < 1e-12);
+        // The first step of the prediction moves toward the target (dx < 0 from x = 0.15).
+        let sol = s.lq_solution.as_ref().unwrap();
+        assert_eq!(s.u0, s.nominal_inputs[0] + sol.u[0]);
+        assert!(s.states[s.states.len() - 1].p.x < inst.x0.p.x);
+    }
+}
