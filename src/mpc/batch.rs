@@ -1,0 +1,336 @@
+//! Batched host solves and their IFT backward, in flat arrays (the layout of the Burn op).
+//!
+//! Layout: `q`, `p`: `[B, T+1, 16]` row-major; `x0`: `[B, 13]` as [p, v, q_w, q_x, q_y, q_z, ω];
+//! output u*_0: `[B, 4]`.
+//!
+//! Backward for a loss ℓ(u*_0) with incoming gradient ḡ = ∂ℓ/∂u*_0 (see [`super::lq`]):
+//! the adjoint η̂ = (x̂, û, λ̂) is one more pass of the forward factorisation with
+//! ∂ℓ/∂u_0 = ḡ as the only right-hand side; with W = blockdiag(E, I₄) (E the error-chart
+//! Jacobian), ω̄ the nominal decision and z* = (δx*, δu*) the LQ solution (paper eq. 9,
+//! ∂η*/∂Y = −K⁻¹[2 diag(ω*) I; 0 0]):
+//! ```text
+//! ∂ℓ/∂Q_i,k = −2 (W ẑ_i)_k (ω̄_i + W z*_i)_k        ∂ℓ/∂P_i,k = −(W ẑ_i)_k
+//! ∂ℓ/∂x̃ = −λ̂_0   (chart, the linearisation held fixed; mapped to [p, v, q, ω] by
+//!                   ∂ℓ/∂q = 2 q ⊗ [0, ∂ℓ/∂δθ])
+//! ```
+//! The Q and P gradients are the exact derivative of the forward when the linearisation
+//! does not depend on Q and P, i.e. for one SQP iteration from the hover (or a supplied)
+//! initial guess. With more iterations they are the IFT of the final LQ subproblem, which
+//! omits the dependence of the final nominal on Q and P and the curvature Gauss-Newton
+//! drops. The x̃ gradient always holds the linearisation point fixed.
+
+use nalgebra::{Quaternion, Vector3};
+use rayon::prelude::*;
+
+use super::lq::{VecU, VecX, backward};
+use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
+use super::solver::{MpcInstance, MpcSolution, SqpOptions, solve};
+use crate::quadrotor::{Quadrotor, State};
+
+/// Host data of one batch that is not a tensor.
+#[derive(Clone, Debug)]
+pub struct MpcBatch {
+    /// The prediction model.
+    pub model: Quadrotor,
+    /// Solver options.
+    pub opts: SqpOptions,
+    /// Horizon T.
+    pub horizon: usize,
+    /// Per environment: the reference.
+    pub references: Vec<Reference>,
+    /// Per environment: the soft constraints.
+    pub soft: Vec<SoftConstraints>,
+}
+
+impl MpcBatch {
+    /// Number of problems.
+    pub fn len(&self) -> usize {
+        self.references.len()
+    }
+
+    /// True when the batch is empty.
+    pub fn is_empty(&self) -> bool {
+        self.references.is_empty()
+    }
+}
+
+fn stage_vectors(flat: &[f64], b: usize, t: usize) -> Vec<VecW> {
+    (0..=t).map(|i| VecW::from_column_slice(&flat[(b * (t + 1) + i) * NW..(b * (t + 1) + i + 1) * NW])).collect()
+}
+
+/// Solves every problem of the batch (in parallel): `q`, `p` `[B, T+1, 16]`, `x0` `[B, 13]`.
+/// A state that is not a valid 13-vector (non-finite, zero quaternion) is passed on as
+/// non-finite so that the solver's fallback policy handles and counts it.
+pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<MpcSolution> {
+    let n = batch.len();
+    let t = batch.horizon;
+    assert_eq!(q.len(), n * (t + 1) * NW, "q: expected [{n}, {}, {NW}]", t + 1);
+    assert_eq!(p.len(), n * (t + 1) * NW, "p: expected [{n}, {}, {NW}]", t + 1);
+    assert_eq!(x0.len(), n * 13, "x0: expected [{n}, 13]");
+    (0..n)
+        .into_par_iter()
+        .with_min_len(8)
+        .map(|b| {
+            let qb = stage_vectors(q, b, t);
+            let pb = stage_vectors(p, b, t);
+            let a: [f64; 13] = x0[b * 13..(b + 1) * 13].try_into().unwrap();
+            let state = State::from_array(&a).unwrap_or_else(|| {
+                let mut s = State::at_rest(Vector3::zeros(), 0.0);
+                s.p.x = f64::NAN;
+                s
+            });
+            let inst = MpcInstance {
+                x0: state,
+                reference: batch.references[b],
+                q: &qb,
+                p: &pb,
+                soft: &batch.soft[b],
+                warm_start: None,
+            };
+            solve(&batch.model, &batch.opts, &inst)
+        })
+        .collect()
+}
+
+/// The first inputs u*_0 of solved problems, `[B, 4]`.
+pub fn first_inputs(solutions: &[MpcSolution]) -> Vec<f64> {
+    solutions.iter().flat_map(|s| s.u0.iter().cloned().collect::<Vec<_>>()).collect()
+}
+
+/// Gradients of ℓ with respect to the op's inputs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct BatchGradients {
+    /// ∂ℓ/∂Q diag, `[B, T+1, 16]`.
+    pub q: Vec<f64>,
+    /// ∂ℓ/∂P, `[B, T+1, 16]`.
+    pub p: Vec<f64>,
+    /// ∂ℓ/∂x̃, `[B, 13]`.
+    pub x0: Vec<f64>,
+}
+
+/// IFT backward of [`solve_batch`] for the incoming gradient `grad_u0` `[B, 4]`. A
+/// problem that fell back to hover gets zero gradients (its output does not depend on
+/// the inputs).
+pub fn backward_batch(batch: &MpcBatch, solutions: &[MpcSolution], grad_u0: &[f64]) -> BatchGradients {
+    let n = solutions.len();
+    let t = batch.horizon;
+    assert_eq!(grad_u0.len(), n * 4, "grad_u0: expected [{n}, 4]");
+    let per: Vec<(Vec<f64>, Vec<f64>, [f64; 13])> = solutions
+        .par_iter()
+        .enumerate()
+        .with_min_len(8)
+        .map(|(b, s)| {
+            let mut gq = vec![0.0; (t + 1) * NW];
+            let mut gp = vec![0.0; (t + 1) * NW];
+            let mut gx = [0.0; 13];
+            let (Some(f), Some(sol)) = (&s.factor, &s.lq_solution) else { return (gq, gp, gx) };
+            let mut dl_du = vec![VecU::zeros(); t + 1];
+            dl_du[0] = VecU::from_column_slice(&grad_u0[b * 4..b * 4 + 4]);
+            let dl_dx = vec![VecX::zeros(); t + 1];
+            let g = backward(f, &s.lq, sol, &dl_dx, &dl_du);
+            let reference = &batch.references[b];
+            let params = &batch.model.params;
+            for i in 0..=t {
+                let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
+                let theta = attitude_error_jacobian(xn, reference);
+                let to_w = |dx: &VecX, du: &VecU| {
+                    let mut w = VecW::zeros();
+                    w.fixed_rows_mut::<12>(0).copy_from(dx);
+                    let th = theta * dx.fixed_rows::<3>(6);
+                    w.fixed_rows_mut::<3>(6).copy_from(&th);
+                    w.fixed_rows_mut::<4>(12).copy_from(du);
+                    w
+                };
+                let w_hat = to_w(&g.adjoint.x[i], &g.adjoint.u[i]);
+                let w_star = decision(xn, un, reference, params) + to_w(&sol.x[i], &sol.u[i]);
+                for k in 0..NW {
+                    gq[i * NW + k] = -2.0 * w_hat[k] * w_star[k];
+                    gp[i * NW + k] = -w_hat[k];
+                }
+            }
+            // x̃: the chart gradient −λ̂_0 → [p, v, q, ω] coordinates.
+            let gc = g.x_init;
+            gx[..6].copy_from_slice(&gc.as_slice()[..6]);
+            let q = s.nominal_states[0].q.into_inner();
+            let gq4 = q * Quaternion::from_parts(0.0, Vector3::new(gc[6], gc[7], gc[8])) * 2.0;
+            gx[6..10].copy_from_slice(&[gq4.w, gq4.i, gq4.j, gq4.k]);
+            gx[10..13].copy_from_slice(&gc.as_slice()[9..12]);
+            (gq, gp, gx)
+        })
+        .collect();
+    let mut out = BatchGradients { q: Vec::with_capacity(n * (t + 1) * NW), p: Vec::new(), x0: Vec::new() };
+    for (gq, gp, gx) in per {
+        out.q.extend(gq);
+        out.p.extend(gp);
+        out.x0.extend(gx);
+    }
+    out
+}
+
+/// A small batch for tests: targets around (0, 0, 0.5), optional obstacle.
+#[cfg(test)]
+pub(crate) fn test_batch(n: usize, iterations: usize, with_obstacle: bool) -> MpcBatch {
+    use crate::env::Sphere;
+    use crate::quadrotor::{QuadrotorParams, yaw_quat};
+    let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
+    let soft = SoftConstraints {
+        weight: 20.0,
+        sharpness: 1.0,
+        obstacle_sharpness: 20.0,
+        u_min: model.params.input_min(),
+        u_max: model.params.input_max(),
+        spheres: if with_obstacle {
+            vec![Sphere { centre: Vector3::new(0.05, 0.1, 0.5), radius_m: 0.2 }]
+        } else {
+            Vec::new()
+        },
+        margin_m: 0.1,
+    };
+    MpcBatch {
+        opts: SqpOptions { iterations, ..SqpOptions::default() },
+        horizon: 10,
+        references: (0..n).map(|b| Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.1 * b as f64) }).collect(),
+        soft: vec![soft; n],
+        model,
+    }
+}
+
+/// Deterministic test inputs: Q `[n, T+1, 16]` around the default weights, P small, x0
+/// near the targets (moving toward the obstacle when there is one).
+#[cfg(test)]
+pub(crate) fn test_inputs(batch: &MpcBatch, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let (q0, _) = crate::mpc::config::MpcConfig::default().fixed_weights();
+    let n = batch.len();
+    let t = batch.horizon;
+    let mut q = Vec::new();
+    let mut p = Vec::new();
+    for _ in 0..n {
+        for qi in q0.iter().take(t + 1) {
+            for k in 0..NW {
+                q.push(qi[k] * (0.5 + rng.random::<f64>()));
+                p.push(0.5 * (2.0 * rng.random::<f64>() - 1.0));
+            }
+        }
+    }
+    let mut x0 = Vec::new();
+    for b in 0..n {
+        let s = State {
+            p: Vector3::new(0.1 + 0.05 * b as f64, -0.25, 0.45),
+            v: Vector3::new(-0.2, 1.2, 0.1),
+            q: crate::quadrotor::quat_exp(&Vector3::new(0.1, -0.05, 0.2)),
+            w: Vector3::new(0.3, -0.2, 0.1),
+        };
+        x0.extend(s.to_array());
+    }
+    (q, p, x0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn loss(batch: &MpcBatch, w: &[f64], q: &[f64], p: &[f64], x0: &[f64]) -> f64 {
+        first_inputs(&solve_batch(batch, q, p, x0)).iter().zip(w).map(|(a, b)| a * b).sum()
+    }
+
+    fn check_qp_gradients(with_obstacle: bool) {
+        let batch = test_batch(2, 1, with_obstacle);
+        let (q, p, x0) = test_inputs(&batch, 7);
+        let w = [0.3, -1.2, 0.7, 2.0, -0.4, 0.9, 1.5, -0.8];
+        let sols = solve_batch(&batch, &q, &p, &x0);
+        assert!(sols.iter().all(|s| s.stats.fallback.is_none()));
+        if with_obstacle {
+            // The sphere constraint is active on the predicted trajectory.
+            let s = &sols[0];
+            let sphere = &batch.soft[0].spheres[0];
+            let active = s.nominal_states.iter().any(|x| (x.p - sphere.centre).norm() < sphere.radius_m + 0.1 + 0.1);
+            assert!(active, "obstacle constraint not active");
+        }
+        let g = backward_batch(&batch, &sols, &w);
+        let h = 1e-6;
+        let stride = 7; // a spread of entries over stages and components
+        for (which, base, grad) in [("Q", &q, &g.q), ("P", &p, &g.p)] {
+            let mut ift = Vec::new();
+            let mut fds = Vec::new();
+            for idx in (0..q.len()).step_by(stride) {
+                let mut plus = base.clone();
+                let mut minus = base.clone();
+                plus[idx] += h;
+                minus[idx] -= h;
+                let (lp, lm) = if which == "Q" {
+                    (loss(&batch, &w, &plus, &p, &x0), loss(&batch, &w, &minus, &p, &x0))
+                } else {
+                    (loss(&batch, &w, &q, &plus, &x0), loss(&batch, &w, &q, &minus, &x0))
+                };
+                ift.push(grad[idx]);
+                fds.push((lp - lm) / (2.0 * h));
+            }
+            let scale = fds.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            let err = ift.iter().zip(&fds).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt()
+                / fds.iter().map(|b| b * b).sum::<f64>().sqrt();
+            assert!(err <= 1e-6, "{which}: relative error {err:e}");
+            for (k, (a, b)) in ift.iter().zip(&fds).enumerate() {
+                assert!((a - b).abs() <= 1e-6 * scale, "{which} entry {k}: IFT {a} vs FD {b}");
+            }
+        }
+        // The gradients are not trivially zero.
+        assert!(g.q.iter().any(|v| v.abs() > 1e-6) && g.p.iter().any(|v| v.abs() > 1e-6));
+    }
+
+    #[test]
+    fn ift_gradients_wrt_q_and_p_match_finite_differences_of_the_forward() {
+        check_qp_gradients(false);
+    }
+
+    #[test]
+    fn ift_gradients_wrt_q_and_p_match_finite_differences_with_active_soft_constraints() {
+        check_qp_gradients(true);
+    }
+
+    #[test]
+    fn x0_gradient_is_the_initial_state_dual_of_the_lq_subproblem() {
+        // ∂ℓ/∂x̃ holds the linearisation fixed: compare with finite differences of the LQ
+        // solve in x_init (same factorisation), not of the whole forward.
+        let batch = test_batch(1, 1, false);
+        let (q, p, x0) = test_inputs(&batch, 3);
+        let sols = solve_batch(&batch, &q, &p, &x0);
+        let w = [0.5, -1.0, 2.0, 0.25];
+        let g = backward_batch(&batch, &sols, &w);
+        let s = &sols[0];
+        let f = s.factor.as_ref().unwrap();
+        let h = 1e-6;
+        for j in [0usize, 4, 10] {
+            let lq_loss = |e: f64| {
+                let mut lq = s.lq.clone();
+                lq.x_init[j] += e;
+                let u = super::super::lq::solve_with(f, &lq).u[0];
+                u.iter().zip(&w).map(|(a, b)| a * b).sum::<f64>()
+            };
+            let fd = (lq_loss(h) - lq_loss(-h)) / (2.0 * h);
+            // chart index j → 13-vector index (p, v: same; ω: +1 for the quaternion).
+            let k = if j < 6 { j } else { j + 1 };
+            assert!((g.x0[k] - fd).abs() <= 1e-6 * (1.0 + fd.abs()), "x0[{k}]: {} vs {fd}", g.x0[k]);
+        }
+        // The quaternion part is tangent to the unit sphere.
+        let q = &x0[6..10];
+        let dot: f64 = q.iter().zip(&g.x0[6..10]).map(|(a, b)| a * b).sum();
+        assert!(dot.abs() < 1e-10);
+    }
+
+    #[test]
+    fn fallback_problems_get_zero_gradients() {
+        let batch = test_batch(2, 1, false);
+        let (q, p, mut x0) = test_inputs(&batch, 1);
+        x0[13 + 3] = f64::NAN;
+        let sols = solve_batch(&batch, &q, &p, &x0);
+        assert!(sols[0].stats.fallback.is_none());
+        assert!(sols[1].stats.fallback.is_some());
+        assert_eq!(&first_inputs(&sols)[4..], batch.model.params.hover_input().as_slice());
+        let g = backward_batch(&batch, &sols, &[1.0; 8]);
+        let per = (batch.horizon + 1) * NW;
+        assert!(g.q[per..].iter().all(|v| *v == 0.0));
+        assert!(g.q[..per].iter().any(|v| *v != 0.0));
+    }
+}

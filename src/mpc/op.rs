@@ -1,0 +1,282 @@
+//! The differentiable MPC as a Burn operation: `u*_0 = mpc(Q diag, P, x̃)` with its IFT
+//! backward ([`super::batch`]), on every backend (NdArray, Flex, Cube/wgpu) and under
+//! Autodiff.
+//!
+//! Forward and backward run on the host in f64, in parallel over the batch: the op reads
+//! its inputs from the device, solves, and writes u*_0 back in the input's dtype. The
+//! solutions (predicted trajectory, linearisation A_i, B_i, solver statistics) are left in
+//! a [`SolutionSlot`] for the caller, without gradient; the backward reuses them (the
+//! forward factorisation), so nothing is solved twice.
+
+// NdArray is deprecated upstream in Burn 0.22; it stays one of our supported backends.
+#![allow(deprecated)]
+
+use std::sync::{Arc, Mutex};
+
+use burn::backend::autodiff::checkpoint::base::Checkpointer;
+use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
+use burn::backend::autodiff::grads::Gradients;
+use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
+use burn::backend::tensor::FloatTensor;
+use burn::backend::{Autodiff, Backend, Cube, Dispatch, Flex, NdArray, TensorMetadata, backend_extension};
+use burn::tensor::{DType, Tensor, TensorData, try_read_sync};
+
+use super::batch::{MpcBatch, backward_batch, first_inputs, solve_batch};
+use super::solver::MpcSolution;
+
+/// Where the op leaves its solutions for the caller.
+pub type SolutionSlot = Arc<Mutex<Vec<MpcSolution>>>;
+
+fn read_host<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
+    let data = try_read_sync(B::float_into_data(t))
+        .expect("the MPC op needs synchronous reads from the device")
+        .expect("reading an MPC op input from the device failed");
+    data.iter::<f64>().collect()
+}
+
+fn to_device<B: Backend>(values: Vec<f64>, shape: Vec<usize>, dtype: DType, device: &B::Device) -> FloatTensor<B> {
+    B::float_from_data(TensorData::new(values, shape).convert_dtype(dtype), device)
+}
+
+/// Backends that can run the MPC op.
+#[backend_extension(NdArray, Flex, Cube, Autodiff)]
+pub trait MpcBackend: Backend {
+    /// u*_0 `[B, 4]` of the batch for `q_diag`, `p` `[B, T+1, 16]` and `x0` `[B, 13]`.
+    fn mpc_first_input(
+        q_diag: FloatTensor<Self>,
+        p: FloatTensor<Self>,
+        x0: FloatTensor<Self>,
+        batch: Arc<MpcBatch>,
+        slot: SolutionSlot,
+    ) -> FloatTensor<Self> {
+        let dtype = q_diag.dtype();
+        let device = q_diag.device();
+        let n = batch.len();
+        let solutions = solve_batch(&batch, &read_host::<Self>(q_diag), &read_host::<Self>(p), &read_host::<Self>(x0));
+        let u0 = first_inputs(&solutions);
+        *slot.lock().expect("MPC solution slot poisoned") = solutions;
+        to_device::<Self>(u0, vec![n, 4], dtype, &device)
+    }
+}
+
+impl MpcBackend for NdArray {}
+impl MpcBackend for Flex {}
+impl MpcBackend for Cube {}
+
+/// State kept for the backward: the batch and its solutions.
+#[derive(Clone, Debug)]
+struct MpcState {
+    batch: Arc<MpcBatch>,
+    solutions: Arc<Vec<MpcSolution>>,
+    dtype: DType,
+}
+
+#[derive(Debug)]
+struct MpcBackward;
+
+impl<B: Backend> Backward<B, 3> for MpcBackward {
+    type State = MpcState;
+
+    fn backward(self, ops: Ops<Self::State, 3>, grads: &mut Gradients, _checkpointer: &mut Checkpointer) {
+        let [node_q, node_p, node_x] = ops.parents;
+        let grad = grads.consume::<B>(&ops.node);
+        let device = grad.device();
+        let state = ops.state;
+        let g = backward_batch(&state.batch, &state.solutions, &read_host::<B>(grad));
+        let n = state.batch.len();
+        let stages = state.batch.horizon + 1;
+        if let Some(node) = node_q {
+            grads.register::<B>(node.id, to_device::<B>(g.q, vec![n, stages, 16], state.dtype, &device));
+        }
+        if let Some(node) = node_p {
+            grads.register::<B>(node.id, to_device::<B>(g.p, vec![n, stages, 16], state.dtype, &device));
+        }
+        if let Some(node) = node_x {
+            grads.register::<B>(node.id, to_device::<B>(g.x0, vec![n, 13], state.dtype, &device));
+        }
+    }
+}
+
+impl<B: Backend + MpcBackend, C: CheckpointStrategy> MpcBackend for Autodiff<B, C> {
+    fn mpc_first_input(
+        q_diag: FloatTensor<Self>,
+        p: FloatTensor<Self>,
+        x0: FloatTensor<Self>,
+        batch: Arc<MpcBatch>,
+        slot: SolutionSlot,
+    ) -> FloatTensor<Self> {
+        let dtype = q_diag.dtype();
+        let guards = [q_diag.node(), p.node(), x0.node()];
+        let out = B::mpc_first_input(q_diag.into_primitive(), p.into_primitive(), x0.into_primitive(), batch.clone(), slot.clone());
+        match MpcBackward.prepare::<C>(guards).compute_bound().stateful() {
+            OpsKind::Tracked(prep) => {
+                let solutions = Arc::new(slot.lock().expect("MPC solution slot poisoned").clone());
+                prep.finish(MpcState { batch, solutions, dtype }, out)
+            }
+            OpsKind::UnTracked(prep) => prep.finish(out),
+        }
+    }
+}
+
+/// Shape errors of the op's tensor arguments.
+#[derive(Debug, thiserror::Error)]
+#[error("MPC op: {what} has shape {got:?}, expected {expected:?}")]
+pub struct ShapeError {
+    what: &'static str,
+    got: Vec<usize>,
+    expected: Vec<usize>,
+}
+
+/// The differentiable MPC on tensors: u*_0 `[B, 4]` for `q_diag` `[B, T+1, 16]` (already ≥
+/// its floor), `p` `[B, T+1, 16]` and `x0` `[B, 13]`. Gradients flow to every input that
+/// requires them. The solutions (trajectory, linearisation, statistics) are returned too.
+pub fn mpc_first_input(
+    q_diag: Tensor<3>,
+    p: Tensor<3>,
+    x0: Tensor<2>,
+    batch: Arc<MpcBatch>,
+) -> Result<(Tensor<2>, Vec<MpcSolution>), ShapeError> {
+    let n = batch.len();
+    let stages = batch.horizon + 1;
+    for (what, got, expected) in [
+        ("q_diag", q_diag.dims().to_vec(), vec![n, stages, 16]),
+        ("p", p.dims().to_vec(), vec![n, stages, 16]),
+        ("x0", x0.dims().to_vec(), vec![n, 13]),
+    ] {
+        if got != expected {
+            return Err(ShapeError { what, got, expected });
+        }
+    }
+    let slot: SolutionSlot = Arc::new(Mutex::new(Vec::new()));
+    let out = <Dispatch as MpcBackend>::mpc_first_input(
+        q_diag.into_dispatch(),
+        p.into_dispatch(),
+        x0.into_dispatch(),
+        batch,
+        slot.clone(),
+    );
+    let solutions = std::mem::take(&mut *slot.lock().expect("MPC solution slot poisoned"));
+    Ok((Tensor::from_dispatch(out), solutions))
+}
+
+#[cfg(test)]
+mod tests {
+    use std::io::Write;
+
+    use burn::nn::LinearConfig;
+    use burn::tensor::Device;
+
+    use super::*;
+    use crate::device::{DeviceChoice, init_device};
+    use crate::mpc::batch::{test_batch, test_inputs};
+
+    fn tensor3(v: &[f64], shape: [usize; 3], device: &Device) -> Tensor<3> {
+        Tensor::<3>::from_data(TensorData::new(v.iter().map(|x| *x as f32).collect::<Vec<_>>(), shape), device)
+    }
+
+    fn rounded(v: &[f64]) -> Vec<f64> {
+        v.iter().map(|x| *x as f32 as f64).collect()
+    }
+
+    /// Gradients through the op on `device` equal the host IFT gradients (on the same
+    /// f32-rounded inputs).
+    fn check_backend(device: Device) {
+        let device = device.autodiff();
+        let batch = Arc::new(test_batch(3, 1, true));
+        let (q, p, x0) = test_inputs(&batch, 11);
+        let (n, s) = (batch.len(), batch.horizon + 1);
+        let tq = tensor3(&q, [n, s, 16], &device).require_grad();
+        let tp = tensor3(&p, [n, s, 16], &device).require_grad();
+        let tx = Tensor::<2>::from_data(TensorData::new(x0.iter().map(|x| *x as f32).collect::<Vec<_>>(), [n, 13]), &device)
+            .require_grad();
+        let w: Vec<f32> = (0..n * 4).map(|i| ((i as f32) * 0.7).sin()).collect();
+        let tw = Tensor::<2>::from_data(TensorData::new(w.clone(), [n, 4]), &device);
+        let (u0, sols) = mpc_first_input(tq.clone(), tp.clone(), tx.clone(), batch.clone()).unwrap();
+        assert_eq!(sols.len(), n);
+        let grads = (u0.clone() * tw).sum().backward();
+        let host_sols = solve_batch(&batch, &rounded(&q), &rounded(&p), &rounded(&x0));
+        let host_u0 = first_inputs(&host_sols);
+        let got_u0: Vec<f64> = u0.into_data().iter::<f64>().collect();
+        for (a, b) in got_u0.iter().zip(&host_u0) {
+            assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "u0 {a} vs host {b}");
+        }
+        let w64: Vec<f64> = w.iter().map(|x| *x as f64).collect();
+        let host = backward_batch(&batch, &host_sols, &w64);
+        for (name, t, want) in [("q", tq.grad(&grads), &host.q), ("p", tp.grad(&grads), &host.p)] {
+            let got: Vec<f64> = t.expect("gradient").into_data().iter::<f64>().collect();
+            let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(scale > 0.0);
+            for (a, b) in got.iter().zip(want.iter()) {
+                assert!((a - b).abs() <= 1e-4 * scale, "{name}: {a} vs host {b}");
+            }
+        }
+        let gx: Vec<f64> = tx.grad(&grads).expect("x0 gradient").into_data().iter::<f64>().collect();
+        let scale = host.x0.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for (a, b) in gx.iter().zip(&host.x0) {
+            assert!((a - b).abs() <= 1e-4 * scale, "x0: {a} vs host {b}");
+        }
+    }
+
+    #[test]
+    fn op_gradient_equals_host_gradient_on_ndarray_and_flex() {
+        check_backend(init_device(DeviceChoice::Ndarray).unwrap());
+        check_backend(init_device(DeviceChoice::Flex).unwrap());
+    }
+
+    #[test]
+    fn op_gradient_equals_host_gradient_on_wgpu_when_an_adapter_exists() {
+        match init_device(DeviceChoice::Wgpu) {
+            Ok(d) => check_backend(d),
+            Err(e) => {
+                if std::env::var("STAC_REQUIRE_WGPU").as_deref() == Ok("1") {
+                    panic!("STAC_REQUIRE_WGPU=1 but wgpu is unavailable: {e}");
+                }
+                let _ = writeln!(std::io::stderr(), "SKIPPED wgpu MPC op test: {e}");
+            }
+        }
+    }
+
+    #[test]
+    fn op_runs_on_untracked_tensors_and_checks_shapes() {
+        let device = init_device(DeviceChoice::Flex).unwrap();
+        let batch = Arc::new(test_batch(2, 1, false));
+        let (q, p, x0) = test_inputs(&batch, 2);
+        let (n, s) = (batch.len(), batch.horizon + 1);
+        let tx = Tensor::<2>::from_data(TensorData::new(x0.iter().map(|x| *x as f32).collect::<Vec<_>>(), [n, 13]), &device);
+        let (u0, sols) = mpc_first_input(tensor3(&q, [n, s, 16], &device), tensor3(&p, [n, s, 16], &device), tx.clone(), batch.clone()).unwrap();
+        assert_eq!(u0.dims(), [n, 4]);
+        assert!(sols.iter().all(|s| s.lq.dynamics.len() == 10 && s.stats.iterations == 1));
+        let err = mpc_first_input(tensor3(&q, [n, s, 16], &device), tensor3(&p[..n * 16 * 10], [n, 10, 16], &device), tx, batch)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("p has shape [2, 10, 16], expected [2, 11, 16]"), "{err}");
+    }
+
+    #[test]
+    fn loss_on_the_op_backpropagates_into_an_upstream_linear_layer() {
+        let device = init_device(DeviceChoice::Ndarray).unwrap().autodiff();
+        device.seed(3);
+        let batch = Arc::new(test_batch(2, 1, false));
+        let (_, _, x0) = test_inputs(&batch, 5);
+        let (n, s) = (batch.len(), batch.horizon + 1);
+        let layer = LinearConfig::new(13, s * 32).init(&device);
+        let tx = Tensor::<2>::from_data(TensorData::new(x0.iter().map(|x| *x as f32).collect::<Vec<_>>(), [n, 13]), &device);
+        let loss_of = |layer: &burn::nn::Linear| {
+            let raw = layer.forward(tx.clone()).reshape([n, s, 32]);
+            let raw_q = raw.clone().slice([0..n, 0..s, 0..16]);
+            let raw_p = raw.slice([0..n, 0..s, 16..32]);
+            // Q = floor + scale · softplus(raw), P = tanh(raw): the parameterisation as tensor code.
+            let q = burn::tensor::activation::softplus(raw_q, 1.0) * 10.0 + 0.5;
+            let p = raw_p.tanh();
+            let (u0, _) = mpc_first_input(q, p, tx.clone(), batch.clone()).unwrap();
+            u0.powi_scalar(2).sum()
+        };
+        let loss = loss_of(&layer);
+        let grads = loss.backward();
+        let gw = layer.weight.grad(&grads).expect("weight gradient");
+        let gw: Vec<f64> = gw.into_data().iter::<f64>().collect();
+        assert!(gw.iter().all(|v| v.is_finite()));
+        let norm = gw.iter().map(|v| v * v).sum::<f64>().sqrt();
+        assert!(norm > 1e-3, "no gradient reached the Linear layer (|g| = {norm})");
+    }
+}
