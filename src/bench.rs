@@ -120,3 +120,130 @@ pub fn bench_backends(choices: &[DeviceChoice], batches: &[usize], iters: usize,
         })
         .collect()
 }
+
+/// Throughput of the MPC (host solves and the Burn op on a device).
+#[derive(Clone, Debug)]
+pub struct MpcBench {
+    /// Problems per batch.
+    pub batch: usize,
+    /// Host forward solves per second.
+    pub host_forward_per_s: f64,
+    /// Host forward + IFT backward per second.
+    pub host_forward_backward_per_s: f64,
+    /// The op on the device: forward (untracked) per second.
+    pub op_forward_per_s: f64,
+    /// The op on the device under autodiff: forward + backward per second.
+    pub op_forward_backward_per_s: f64,
+    /// Mean PCG relative residual of the forward solves (NaN with Riccati).
+    pub mean_pcg_residual: f64,
+}
+
+/// A batch of `n` reach problems with the fixed-mpc weights from pseudo-random starts.
+pub fn mpc_bench_problem(
+    model: &Quadrotor,
+    cfg: &crate::mpc::config::MpcConfig,
+    n: usize,
+    seed: u64,
+) -> (crate::mpc::batch::MpcBatch, Vec<f64>, Vec<f64>, Vec<f64>) {
+    use crate::mpc::problem::{Reference, SoftConstraints};
+    use crate::quadrotor::{State, yaw_quat};
+    use nalgebra::Vector3;
+    use rand::{Rng, SeedableRng};
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let (q, p) = cfg.fixed_weights();
+    let soft = SoftConstraints {
+        weight: cfg.soft_weight,
+        sharpness: cfg.input_sharpness,
+        obstacle_sharpness: cfg.obstacle_sharpness,
+        u_min: model.params.input_min(),
+        u_max: model.params.input_max(),
+        spheres: Vec::new(),
+        margin_m: cfg.safety_margin_m,
+    };
+    let batch = crate::mpc::batch::MpcBatch {
+        model: model.clone(),
+        opts: cfg.sqp_options(),
+        horizon: cfg.horizon,
+        references: vec![Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.5) }; n],
+        soft: vec![soft; n],
+    };
+    let flat = |v: &[crate::mpc::problem::VecW]| v.iter().flat_map(|w| w.iter().cloned().collect::<Vec<_>>()).collect::<Vec<f64>>();
+    let (qf, pf) = (flat(&q), flat(&p));
+    let qs: Vec<f64> = (0..n).flat_map(|_| qf.iter().cloned()).collect();
+    let ps: Vec<f64> = (0..n).flat_map(|_| pf.iter().cloned()).collect();
+    let x0: Vec<f64> = (0..n)
+        .flat_map(|_| {
+            let p = Vector3::from_fn(|_, _| 2.0 * rng.random::<f64>() - 1.0);
+            State::at_rest(p + Vector3::new(0.0, 0.0, 0.5), 0.0).to_array()
+        })
+        .collect();
+    (batch, qs, ps, x0)
+}
+
+/// Times `reps` batches of `n` problems on the host and through the op on `device`.
+pub fn bench_mpc(
+    model: &Quadrotor,
+    cfg: &crate::mpc::config::MpcConfig,
+    device: &Device,
+    n: usize,
+    reps: usize,
+) -> anyhow::Result<MpcBench> {
+    use crate::mpc::batch::{backward_batch, solve_batch};
+    use crate::mpc::op::mpc_first_input;
+    use burn::tensor::TensorData;
+    use std::sync::Arc;
+    let (batch, q, p, x0) = mpc_bench_problem(model, cfg, n, 0);
+    let grad: Vec<f64> = (0..n * 4).map(|i| ((i % 5) as f64 - 2.0) * 0.1).collect();
+    let reps = reps.max(1);
+    let _ = solve_batch(&batch, &q, &p, &x0);
+    let t0 = Instant::now();
+    let mut residual = 0.0;
+    for _ in 0..reps {
+        let s = solve_batch(&batch, &q, &p, &x0);
+        residual = s.iter().map(|s| s.stats.pcg_residual).sum::<f64>() / n as f64;
+    }
+    let fwd = (n * reps) as f64 / t0.elapsed().as_secs_f64();
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        let s = solve_batch(&batch, &q, &p, &x0);
+        let _ = backward_batch(&batch, &s, &grad);
+    }
+    let fwd_bwd = (n * reps) as f64 / t0.elapsed().as_secs_f64();
+
+    let stages = cfg.horizon + 1;
+    let batch = Arc::new(batch);
+    let to32 = |v: &[f64]| v.iter().map(|x| *x as f32).collect::<Vec<f32>>();
+    let make = |device: &Device| {
+        (
+            Tensor::<3>::from_data(TensorData::new(to32(&q), [n, stages, 16]), device),
+            Tensor::<3>::from_data(TensorData::new(to32(&p), [n, stages, 16]), device),
+            Tensor::<2>::from_data(TensorData::new(to32(&x0), [n, 13]), device),
+        )
+    };
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        let (tq, tp, tx) = make(device);
+        let (u, _) = mpc_first_input(tq, tp, tx, batch.clone())?;
+        let _ = u.sum().into_scalar::<f32>();
+    }
+    let op_fwd = (n * reps) as f64 / t0.elapsed().as_secs_f64();
+    let ad = device.clone().autodiff();
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        let (tq, tp, tx) = make(&ad);
+        let tq = tq.require_grad();
+        let tp = tp.require_grad();
+        let (u, _) = mpc_first_input(tq.clone(), tp, tx, batch.clone())?;
+        let grads = u.powi_scalar(2).sum().backward();
+        let _ = tq.grad(&grads).map(|g| g.sum().into_scalar::<f32>());
+    }
+    let op_fwd_bwd = (n * reps) as f64 / t0.elapsed().as_secs_f64();
+    Ok(MpcBench {
+        batch: n,
+        host_forward_per_s: fwd,
+        host_forward_backward_per_s: fwd_bwd,
+        op_forward_per_s: op_fwd,
+        op_forward_backward_per_s: op_fwd_bwd,
+        mean_pcg_residual: residual,
+    })
+}

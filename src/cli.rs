@@ -6,7 +6,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
-use crate::bench::{bench_backends, bench_env};
+use crate::bench::{bench_backends, bench_env, bench_mpc};
+use crate::mpc::solver::LqSolver;
 use crate::control::{Controller, FixedMpcController, HoverController, PdController};
 use crate::device::{DEFAULT_DEVICE, DeviceChoice, init_device};
 use crate::env::ScenarioKind;
@@ -91,6 +92,30 @@ pub enum BenchCommand {
     /// Forward + backward passes per second of an MLP on each backend (the measurement
     /// behind the default --device).
     Backends(BenchBackendsArgs),
+    /// MPC solves per second: host forward, host forward + IFT backward, and the Burn op
+    /// on --device (forward untracked, forward + backward under autodiff). Fixed-mpc
+    /// weights, reach problems from random starts.
+    Mpc(BenchMpcArgs),
+}
+
+/// Options of `stac bench mpc`.
+#[derive(Debug, Args)]
+pub struct BenchMpcArgs {
+    /// Problems per batch.
+    #[arg(long, default_value_t = 2048)]
+    pub batch: usize,
+    /// SQP iterations per solve.
+    #[arg(long, default_value_t = 1)]
+    pub iterations: usize,
+    /// LQ solver.
+    #[arg(long, value_enum, default_value_t = LqSolver::Riccati)]
+    pub solver: LqSolver,
+    /// PCG iterations (with --solver pcg).
+    #[arg(long, default_value_t = 20)]
+    pub pcg_iters: usize,
+    /// Timed batches per figure.
+    #[arg(long, default_value_t = 5)]
+    pub reps: usize,
 }
 
 /// Options of `stac bench env`.
@@ -146,6 +171,34 @@ pub fn run() -> anyhow::Result<()> {
             );
             println!("  step only            {:>12.0} env-steps/s", b.step_only_per_s);
             println!("  step + [N,L,17] hist {:>12.0} env-steps/s", b.step_and_history_per_s);
+            Ok(())
+        }
+        Command::Bench(BenchCommand::Mpc(args)) => {
+            anyhow::ensure!(args.batch > 0 && args.iterations > 0, "--batch and --iterations must be at least 1");
+            let preset = Preset::builtin(ScenarioKind::Reach);
+            let model = Quadrotor::new(preset.quadrotor)?;
+            let mut cfg = preset.mpc.clone();
+            cfg.iterations = args.iterations;
+            cfg.solver = args.solver;
+            cfg.pcg_max_iters = args.pcg_iters;
+            let device = init_device(cli.device)?;
+            let b = bench_mpc(&model, &cfg, &device, args.batch, args.reps)?;
+            println!(
+                "bench mpc: batch {}, T = {}, {} SQP iteration(s), {:?} LQ solver, device {}, {} rayon threads",
+                b.batch,
+                cfg.horizon,
+                cfg.iterations,
+                cfg.solver,
+                cli.device.name(),
+                rayon::current_num_threads()
+            );
+            println!("  host forward              {:>10.0} solves/s", b.host_forward_per_s);
+            println!("  host forward + backward   {:>10.0} solves/s", b.host_forward_backward_per_s);
+            println!("  op forward ({:<7})      {:>10.0} solves/s", cli.device.name(), b.op_forward_per_s);
+            println!("  op forward + backward     {:>10.0} solves/s", b.op_forward_backward_per_s);
+            if b.mean_pcg_residual.is_finite() {
+                println!("  mean PCG relative residual {:.2e}", b.mean_pcg_residual);
+            }
             Ok(())
         }
         Command::Bench(BenchCommand::Backends(args)) => {

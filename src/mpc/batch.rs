@@ -22,9 +22,10 @@
 use nalgebra::{Quaternion, Vector3};
 use rayon::prelude::*;
 
-use super::lq::{VecU, VecX, backward};
+use super::lq::{VecU, VecX, adjoint_problem, gradients_from_adjoint, solve_with};
+use super::pcg::solve_pcg;
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
-use super::solver::{MpcInstance, MpcSolution, SqpOptions, solve};
+use super::solver::{LqSolver, MpcInstance, MpcSolution, SqpOptions, solve};
 use crate::quadrotor::{Quadrotor, State};
 
 /// Host data of one batch that is not a tensor.
@@ -127,7 +128,17 @@ pub fn backward_batch(batch: &MpcBatch, solutions: &[MpcSolution], grad_u0: &[f6
             let mut dl_du = vec![VecU::zeros(); t + 1];
             dl_du[0] = VecU::from_column_slice(&grad_u0[b * 4..b * 4 + 4]);
             let dl_dx = vec![VecX::zeros(); t + 1];
-            let g = backward(f, &s.lq, sol, &dl_dx, &dl_du);
+            let adj_problem = adjoint_problem(&s.lq, &dl_dx, &dl_du);
+            // The adjoint solve uses the forward's solver: the Riccati factorisation again,
+            // or PCG on the adjoint system (with its own residual).
+            let adj = match batch.opts.solver {
+                LqSolver::Riccati => solve_with(f, &adj_problem),
+                LqSolver::Pcg => match solve_pcg(&adj_problem, &batch.opts.pcg) {
+                    Ok((adj, _)) => adj,
+                    Err(_) => return (gq, gp, gx),
+                },
+            };
+            let g = gradients_from_adjoint(&s.lq, sol, adj);
             let reference = &batch.references[b];
             let params = &batch.model.params;
             for i in 0..=t {
@@ -317,6 +328,33 @@ mod tests {
         let q = &x0[6..10];
         let dot: f64 = q.iter().zip(&g.x0[6..10]).map(|(a, b)| a * b).sum();
         assert!(dot.abs() < 1e-10);
+    }
+
+    #[test]
+    fn pcg_with_enough_iterations_equals_riccati_in_forward_and_backward() {
+        let riccati = test_batch(2, 1, true);
+        let mut pcg = riccati.clone();
+        pcg.opts.solver = LqSolver::Pcg;
+        pcg.opts.pcg = crate::mpc::pcg::PcgOptions { max_iters: 400, tol: 1e-14 };
+        let (q, p, x0) = test_inputs(&riccati, 9);
+        let (sr, sp) = (solve_batch(&riccati, &q, &p, &x0), solve_batch(&pcg, &q, &p, &x0));
+        let (ur, up) = (first_inputs(&sr), first_inputs(&sp));
+        for (a, b) in ur.iter().zip(&up) {
+            assert!((a - b).abs() <= 1e-8 * (1.0 + a.abs()), "u0: riccati {a} vs pcg {b}");
+        }
+        assert!(sp.iter().all(|s| s.stats.pcg_residual <= 1e-10), "PCG residual not reported or too large");
+        assert!(sr.iter().all(|s| s.stats.pcg_residual.is_nan()));
+        let w = [1.0, -0.5, 0.25, 2.0, 0.3, 0.1, -1.0, 0.7];
+        let (gr, gp) = (backward_batch(&riccati, &sr, &w), backward_batch(&pcg, &sp, &w));
+        let scale = gr.q.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        for (a, b) in gr.q.iter().zip(&gp.q) {
+            assert!((a - b).abs() <= 1e-7 * scale, "dQ: {a} vs {b}");
+        }
+        // The paper's 20 iterations are an approximate solve: its residual is reported.
+        let mut paper = pcg.clone();
+        paper.opts.pcg.max_iters = 20;
+        let s20 = solve_batch(&paper, &q, &p, &x0);
+        assert!(s20.iter().all(|s| s.stats.pcg_residual.is_finite() && s.stats.pcg_residual > 1e-10));
     }
 
     #[test]

@@ -10,7 +10,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::problem::VecW;
-use super::solver::SqpOptions;
+use super::solver::{LqSolver, SqpOptions};
 use crate::error::{ConfigError, field_check};
 
 /// Weights of one stage kind as [p(3), v(3), θ(3), ω(3), f, τx, τy, τz].
@@ -57,6 +57,12 @@ pub struct MpcConfig {
     pub iterations: usize,
     /// Line-search halvings per SQP iteration.
     pub line_search_steps: usize,
+    /// LQ solver: `riccati` (exact) or `pcg` (paper: 20 iterations).
+    pub solver: LqSolver,
+    /// PCG iterations per LQ solve.
+    pub pcg_max_iters: usize,
+    /// PCG relative-residual tolerance.
+    pub pcg_tol: f64,
     /// Initial guess: `hover` (hover-input rollout from x̃, deterministic; the default so
     /// that PPO recomputes the rollout's action exactly) or `shifted` (the previous
     /// solve's inputs shifted by one step, per environment).
@@ -91,6 +97,9 @@ impl Default for MpcConfig {
             horizon: 10,
             iterations: 1,
             line_search_steps: 10,
+            solver: LqSolver::Riccati,
+            pcg_max_iters: 20,
+            pcg_tol: 1e-10,
             initial_guess: InitialGuess::Hover,
             soft_weight: 20.0,
             input_sharpness: 1.0,
@@ -116,6 +125,8 @@ impl MpcConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         field_check("mpc.horizon", self.horizon >= 1, "must be at least 1")?;
         field_check("mpc.iterations", self.iterations >= 1, "must be at least 1")?;
+        field_check("mpc.pcg_max_iters", self.pcg_max_iters >= 1, "must be at least 1")?;
+        field_check("mpc.pcg_tol", self.pcg_tol >= 0.0, "must be ≥ 0")?;
         let pos = |w: &Weights| w.iter().all(|v| *v > 0.0 && v.is_finite());
         let nonneg = |w: &Weights| w.iter().all(|v| *v >= 0.0 && v.is_finite());
         field_check("mpc.q_floor", pos(&self.q_floor), "every entry must be > 0 (strong convexity)")?;
@@ -133,6 +144,8 @@ impl MpcConfig {
     pub fn sqp_options(&self) -> SqpOptions {
         SqpOptions {
             iterations: self.iterations,
+            solver: self.solver,
+            pcg: super::pcg::PcgOptions { max_iters: self.pcg_max_iters, tol: self.pcg_tol },
             line_search_steps: self.line_search_steps,
             regularisation: super::lq::Regularisation { mu0: self.reg_mu0, mu_max: self.reg_mu_max },
         }

@@ -238,18 +238,32 @@ pub struct LqGradients {
     pub adjoint: LqSolution,
 }
 
-/// IFT backward of the LQ solve: `dl_dx[i] = ∂ℓ/∂x_i*`, `dl_du[i] = ∂ℓ/∂u_i*`; reuses
-/// the factorisation `f` of `p` and its solution `sol`.
-pub fn backward(f: &RiccatiFactor, p: &LqProblem, sol: &LqSolution, dl_dx: &[VecX], dl_du: &[VecU]) -> LqGradients {
-    let t = p.dynamics.len();
-    let adj_problem = LqProblem {
-        costs: (0..=t)
-            .map(|i| StageCost { g_x: -dl_dx[i], g_u: -dl_du[i], ..StageCost::zeros() })
+/// The adjoint LQ problem of `p` for a loss with `dl_dx[i] = ∂ℓ/∂x_i*`, `dl_du[i] = ∂ℓ/∂u_i*`:
+/// same H, A, B; g := −∂ℓ/∂z; c := 0; x_init := 0. Its solution is η̂ = K⁻¹ ∂ℓ/∂η.
+pub fn adjoint_problem(p: &LqProblem, dl_dx: &[VecX], dl_du: &[VecU]) -> LqProblem {
+    LqProblem {
+        costs: p
+            .costs
+            .iter()
+            .enumerate()
+            .map(|(i, c)| StageCost { g_x: -dl_dx[i], g_u: -dl_du[i], ..*c })
             .collect(),
         dynamics: p.dynamics.iter().map(|d| StageDynamics { c: VecX::zeros(), ..*d }).collect(),
         x_init: VecX::zeros(),
-    };
-    let adj = solve_with(f, &adj_problem);
+    }
+}
+
+/// IFT backward of the LQ solve: `dl_dx[i] = ∂ℓ/∂x_i*`, `dl_du[i] = ∂ℓ/∂u_i*`; reuses
+/// the factorisation `f` of `p` and its solution `sol`.
+pub fn backward(f: &RiccatiFactor, p: &LqProblem, sol: &LqSolution, dl_dx: &[VecX], dl_du: &[VecU]) -> LqGradients {
+    let adj = solve_with(f, &adjoint_problem(p, dl_dx, dl_du));
+    gradients_from_adjoint(p, sol, adj)
+}
+
+/// The IFT gradients from the solution `sol` and the adjoint solution `adj` (however
+/// the adjoint problem was solved: Riccati or PCG).
+pub fn gradients_from_adjoint(p: &LqProblem, sol: &LqSolution, adj: LqSolution) -> LqGradients {
+    let t = p.dynamics.len();
     let mut h_xx = Vec::with_capacity(t + 1);
     let mut h_ux = Vec::with_capacity(t + 1);
     let mut h_uu = Vec::with_capacity(t + 1);

@@ -25,7 +25,7 @@ use super::batch::{MpcBatch, backward_batch, first_inputs, solve_batch};
 use super::solver::MpcSolution;
 
 /// Where the op leaves its solutions for the caller.
-pub type SolutionSlot = Arc<Mutex<Vec<MpcSolution>>>;
+pub type SolutionSlot = Arc<Mutex<Arc<Vec<MpcSolution>>>>;
 
 fn read_host<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
     let data = try_read_sync(B::float_into_data(t))
@@ -54,7 +54,7 @@ pub trait MpcBackend: Backend {
         let n = batch.len();
         let solutions = solve_batch(&batch, &read_host::<Self>(q_diag), &read_host::<Self>(p), &read_host::<Self>(x0));
         let u0 = first_inputs(&solutions);
-        *slot.lock().expect("MPC solution slot poisoned") = solutions;
+        *slot.lock().expect("MPC solution slot poisoned") = Arc::new(solutions);
         to_device::<Self>(u0, vec![n, 4], dtype, &device)
     }
 }
@@ -110,7 +110,7 @@ impl<B: Backend + MpcBackend, C: CheckpointStrategy> MpcBackend for Autodiff<B, 
         let out = B::mpc_first_input(q_diag.into_primitive(), p.into_primitive(), x0.into_primitive(), batch.clone(), slot.clone());
         match MpcBackward.prepare::<C>(guards).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
-                let solutions = Arc::new(slot.lock().expect("MPC solution slot poisoned").clone());
+                let solutions = slot.lock().expect("MPC solution slot poisoned").clone();
                 prep.finish(MpcState { batch, solutions, dtype }, out)
             }
             OpsKind::UnTracked(prep) => prep.finish(out),
@@ -135,7 +135,7 @@ pub fn mpc_first_input(
     p: Tensor<3>,
     x0: Tensor<2>,
     batch: Arc<MpcBatch>,
-) -> Result<(Tensor<2>, Vec<MpcSolution>), ShapeError> {
+) -> Result<(Tensor<2>, Arc<Vec<MpcSolution>>), ShapeError> {
     let n = batch.len();
     let stages = batch.horizon + 1;
     for (what, got, expected) in [
@@ -147,7 +147,7 @@ pub fn mpc_first_input(
             return Err(ShapeError { what, got, expected });
         }
     }
-    let slot: SolutionSlot = Arc::new(Mutex::new(Vec::new()));
+    let slot: SolutionSlot = Arc::new(Mutex::new(Arc::new(Vec::new())));
     let out = <Dispatch as MpcBackend>::mpc_first_input(
         q_diag.into_dispatch(),
         p.into_dispatch(),
@@ -155,7 +155,7 @@ pub fn mpc_first_input(
         batch,
         slot.clone(),
     );
-    let solutions = std::mem::take(&mut *slot.lock().expect("MPC solution slot poisoned"));
+    let solutions = slot.lock().expect("MPC solution slot poisoned").clone();
     Ok((Tensor::from_dispatch(out), solutions))
 }
 

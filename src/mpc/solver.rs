@@ -17,14 +17,31 @@
 //! Q_uu made positive definite by μI is counted in `regularised_stages`.
 
 use super::lq::{LqProblem, LqSolution, Regularisation, RiccatiFactor, StageDynamics, VecX, factorize, solve_with};
+use super::pcg::{PcgOptions, solve_pcg};
 use super::problem::{Reference, SoftConstraints, VecW, quadratise, stage_cost};
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, boxminus, boxplus};
+
+/// How each LQ subproblem is solved.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum LqSolver {
+    /// Exact Riccati recursion (default); the backward reuses its factorisation.
+    Riccati,
+    /// Block-Jacobi PCG on the dual Schur complement ([`super::pcg`]), `pcg_max_iters`
+    /// iterations (paper: 20); the backward runs PCG on the adjoint problem. The final
+    /// relative residuals are reported in [`SolveStats`].
+    Pcg,
+}
 
 /// Options of the SQP solve.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SqpOptions {
     /// SQP iterations K (paper: 1).
     pub iterations: usize,
+    /// LQ solver.
+    pub solver: LqSolver,
+    /// PCG options (used with [`LqSolver::Pcg`]).
+    pub pcg: PcgOptions,
     /// Line-search halvings tried before an iteration is declared stalled.
     pub line_search_steps: usize,
     /// Regularisation of indefinite Q_uu.
@@ -33,7 +50,13 @@ pub struct SqpOptions {
 
 impl Default for SqpOptions {
     fn default() -> Self {
-        Self { iterations: 1, line_search_steps: 10, regularisation: Regularisation::default() }
+        Self {
+            iterations: 1,
+            solver: LqSolver::Riccati,
+            pcg: PcgOptions::default(),
+            line_search_steps: 10,
+            regularisation: Regularisation::default(),
+        }
     }
 }
 
@@ -61,6 +84,8 @@ pub struct SolveStats {
     pub stalled: usize,
     /// Set when the output is the hover fallback.
     pub fallback: Option<Fallback>,
+    /// With PCG: the last forward solve's relative residual ‖γ − Sλ‖/‖γ‖ (NaN with Riccati).
+    pub pcg_residual: f64,
 }
 
 /// One MPC problem instance.
@@ -157,7 +182,14 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
         Some(w) if w.len() == t + 1 => (0..=t).map(|i| w[(i + 1).min(t)]).collect(),
         _ => vec![hover; t + 1],
     };
-    let mut stats = SolveStats { iterations: 0, kkt_residual: f64::NAN, regularised_stages: 0, stalled: 0, fallback: None };
+    let mut stats = SolveStats {
+        iterations: 0,
+        kkt_residual: f64::NAN,
+        regularised_stages: 0,
+        stalled: 0,
+        fallback: None,
+        pcg_residual: f64::NAN,
+    };
     let fail = |xs: Vec<State>, us: Vec<Input>, lq: LqProblem, mut stats: SolveStats, why: Fallback| {
         stats.fallback = Some(why);
         MpcSolution {
@@ -181,12 +213,23 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
     loop {
         let lq = build_lq(model, inst, &xs, &us);
         stats.kkt_residual = reduced_gradient_norm(&lq);
+        // The Riccati factorisation also gives the feedback gains of the line search, so
+        // it is computed with PCG too; PCG then provides the LQ solution itself.
         let factor = match factorize(&lq, opts.regularisation) {
             Ok(f) => f,
             Err(_) => return fail(xs, us, lq, stats, Fallback::Indefinite),
         };
         stats.regularised_stages += factor.regularised_stages;
-        let sol = solve_with(&factor, &lq);
+        let sol = match opts.solver {
+            LqSolver::Riccati => solve_with(&factor, &lq),
+            LqSolver::Pcg => match solve_pcg(&lq, &opts.pcg) {
+                Ok((sol, pcg_stats)) => {
+                    stats.pcg_residual = pcg_stats.relative_residual;
+                    sol
+                }
+                Err(_) => return fail(xs, us, lq, stats, Fallback::Indefinite),
+            },
+        };
         stats.iterations += 1;
         if stats.iterations >= opts.iterations.max(1) {
             let states: Vec<State> = (0..=t).map(|i| boxplus(&xs[i], &sol.x[i])).collect();
