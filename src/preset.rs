@@ -82,6 +82,8 @@ mod tests {
         let obstacle = Preset::builtin(ScenarioKind::Obstacle);
         assert_eq!(obstacle.scenario, ScenarioConfig::for_kind(ScenarioKind::Obstacle));
         assert_eq!(obstacle.pd, PdGains::default());
+        assert_eq!(reach.mpc, MpcConfig::default());
+        assert_eq!(obstacle.mpc, MpcConfig::default());
     }
 
     #[test]

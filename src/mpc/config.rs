@@ -3,9 +3,10 @@
 //! ```text
 //! Q_i = diag(q_floor + q_scale ⊙ softplus(raw_Q,i))      P_i = p_scale ⊙ tanh(raw_P,i)
 //! ```
-//! with separate floor/scale for the terminal stage i = T. `fixed-mpc` is raw = 0:
-//! Q = q_floor + ln 2 · q_scale, P = 0. The floor gives the strong convexity μ₂ of the
-//! paper's Assumption 3.
+//! A preset gives the weights at raw = 0 (`q_stage` for i < T, `q_terminal` for i = T)
+//! and the floor as a fraction φ of them: q_floor = φ q₀, q_scale = (1 − φ) q₀ / ln 2, so
+//! `fixed-mpc` (raw = 0) runs with exactly Q = q₀, P = 0. The floor gives the strong
+//! convexity μ₂ of the paper's Assumption 3.
 
 use serde::{Deserialize, Serialize};
 
@@ -28,14 +29,6 @@ const TERMINAL_Q: Weights =
     [1200.0, 1200.0, 1200.0, 150.0, 150.0, 150.0, 40.0, 40.0, 10.0, 2.0, 2.0, 2.0, 0.01, 0.5, 0.5, 0.3];
 /// Floor as a fraction of the default weight.
 const FLOOR_FRACTION: f64 = 0.1;
-
-fn floor(w: &Weights) -> Weights {
-    w.map(|v| FLOOR_FRACTION * v)
-}
-
-fn scale(w: &Weights) -> Weights {
-    w.map(|v| (1.0 - FLOOR_FRACTION) * v / std::f64::consts::LN_2)
-}
 
 /// Initial guess of the SQP iterate.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -75,14 +68,12 @@ pub struct MpcConfig {
     pub obstacle_sharpness: f64,
     /// Safety margin added to obstacle radii [m].
     pub safety_margin_m: f64,
-    /// q_floor for stages 0..T−1 ([p, v, θ, ω, f, τ]).
-    pub q_floor: Weights,
-    /// q_scale for stages 0..T−1.
-    pub q_scale: Weights,
-    /// q_floor for the terminal stage T.
-    pub q_floor_terminal: Weights,
-    /// q_scale for the terminal stage T.
-    pub q_scale_terminal: Weights,
+    /// diag(Q_i) at raw = 0 for the stages i < T, as [p(3), v(3), θ(3), ω(3), f, τ(3)].
+    pub q_stage: Weights,
+    /// diag(Q_T) at raw = 0 for the terminal stage.
+    pub q_terminal: Weights,
+    /// φ: q_floor = φ q₀ (0 < φ < 1).
+    pub q_floor_fraction: f64,
     /// p_scale (all stages).
     pub p_scale: Weights,
     /// Initial μ of the Q_uu regularisation.
@@ -105,10 +96,9 @@ impl Default for MpcConfig {
             input_sharpness: 1.0,
             obstacle_sharpness: 30.0,
             safety_margin_m: 0.1,
-            q_floor: floor(&STAGE_Q),
-            q_scale: scale(&STAGE_Q),
-            q_floor_terminal: floor(&TERMINAL_Q),
-            q_scale_terminal: scale(&TERMINAL_Q),
+            q_stage: STAGE_Q,
+            q_terminal: TERMINAL_Q,
+            q_floor_fraction: FLOOR_FRACTION,
             p_scale: [1.0; 16],
             reg_mu0: 1e-8,
             reg_mu_max: 1e4,
@@ -129,10 +119,13 @@ impl MpcConfig {
         field_check("mpc.pcg_tol", self.pcg_tol >= 0.0, "must be ≥ 0")?;
         let pos = |w: &Weights| w.iter().all(|v| *v > 0.0 && v.is_finite());
         let nonneg = |w: &Weights| w.iter().all(|v| *v >= 0.0 && v.is_finite());
-        field_check("mpc.q_floor", pos(&self.q_floor), "every entry must be > 0 (strong convexity)")?;
-        field_check("mpc.q_floor_terminal", pos(&self.q_floor_terminal), "every entry must be > 0")?;
-        field_check("mpc.q_scale", nonneg(&self.q_scale), "entries must be ≥ 0")?;
-        field_check("mpc.q_scale_terminal", nonneg(&self.q_scale_terminal), "entries must be ≥ 0")?;
+        field_check("mpc.q_stage", pos(&self.q_stage), "every entry must be > 0 (strong convexity)")?;
+        field_check("mpc.q_terminal", pos(&self.q_terminal), "every entry must be > 0 (strong convexity)")?;
+        field_check(
+            "mpc.q_floor_fraction",
+            self.q_floor_fraction > 0.0 && self.q_floor_fraction < 1.0,
+            "must lie in (0, 1)",
+        )?;
         field_check("mpc.p_scale", nonneg(&self.p_scale), "entries must be ≥ 0")?;
         field_check("mpc.soft_weight", self.soft_weight >= 0.0, "must be ≥ 0")?;
         field_check("mpc.input_sharpness", self.input_sharpness > 0.0, "must be > 0")?;
@@ -151,12 +144,19 @@ impl MpcConfig {
         }
     }
 
+    /// (q_floor, q_scale) of stage i.
+    pub fn floor_and_scale(&self, terminal: bool) -> (Weights, Weights) {
+        let q0 = if terminal { &self.q_terminal } else { &self.q_stage };
+        let phi = self.q_floor_fraction;
+        (q0.map(|v| phi * v), q0.map(|v| (1.0 - phi) * v / std::f64::consts::LN_2))
+    }
+
     /// Q_i and P_i from raw network outputs (`raw_q[i]`, `raw_p[i]`, i = 0..=T) on the host.
     pub fn parameterise(&self, raw_q: &[VecW], raw_p: &[VecW]) -> (Vec<VecW>, Vec<VecW>) {
         let t = self.horizon;
         let q = (0..=t)
             .map(|i| {
-                let (fl, sc) = if i == t { (&self.q_floor_terminal, &self.q_scale_terminal) } else { (&self.q_floor, &self.q_scale) };
+                let (fl, sc) = self.floor_and_scale(i == t);
                 VecW::from_fn(|k, _| fl[k] + sc[k] * softplus(raw_q[i][k]))
             })
             .collect();
@@ -168,5 +168,27 @@ impl MpcConfig {
     pub fn fixed_weights(&self) -> (Vec<VecW>, Vec<VecW>) {
         let zeros = vec![VecW::zeros(); self.horizon + 1];
         self.parameterise(&zeros, &zeros)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn raw_zero_gives_the_preset_weights_and_the_floor_bounds_q() {
+        let cfg = MpcConfig::default();
+        let (q, p) = cfg.fixed_weights();
+        for k in 0..16 {
+            assert!((q[0][k] - cfg.q_stage[k]).abs() <= 1e-12 * cfg.q_stage[k]);
+            assert!((q[cfg.horizon][k] - cfg.q_terminal[k]).abs() <= 1e-12 * cfg.q_terminal[k]);
+        }
+        assert!(p.iter().all(|v| v.iter().all(|x| *x == 0.0)));
+        let very_negative = vec![VecW::repeat(-50.0); cfg.horizon + 1];
+        let (q, _) = cfg.parameterise(&very_negative, &very_negative);
+        for k in 0..16 {
+            let floor = cfg.q_floor_fraction * cfg.q_stage[k];
+            assert!(q[0][k] >= floor && q[0][k] < floor * (1.0 + 1e-6));
+        }
     }
 }

@@ -209,7 +209,8 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
         return fail(vec![inst.x0; t + 1], us, empty_lq, stats, Fallback::NonFiniteInput);
     }
     let mut xs = rollout(model, &inst.x0, &us);
-    let mut cost = total_cost(model, inst, &xs, &us);
+    // The cost is only needed by the line search between iterations.
+    let mut cost = if opts.iterations > 1 { total_cost(model, inst, &xs, &us) } else { f64::NAN };
     loop {
         let lq = build_lq(model, inst, &xs, &us);
         stats.kkt_residual = reduced_gradient_norm(&lq);
