@@ -58,6 +58,28 @@ fn riccati_matches_dense_kkt() {
     }
 }
 
+#[test]
+fn riccati_matches_dense_kkt_on_the_plants_structured_jacobians() {
+    // The block-sparse products must agree with dense algebra on the real A, B (zero and
+    // identity blocks) as well as on random dense ones (test above).
+    use crate::quadrotor::{Input, Quadrotor, QuadrotorParams, State, quat_exp};
+    use nalgebra::Vector3;
+    let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(4);
+    let mut p = random_problem(&mut rng, 10);
+    let mut x = State { w: Vector3::new(0.5, -0.3, 0.8), q: quat_exp(&Vector3::new(0.2, 0.1, -0.4)), ..State::at_rest(Vector3::zeros(), 0.0) };
+    let u = Input::new(15.0, 0.1, -0.2, 0.05);
+    for d in p.dynamics.iter_mut() {
+        let (a, b) = model.jacobians(&x, &u);
+        d.a = a;
+        d.b = b;
+        x = model.step(&x, &u);
+    }
+    let f = factorize(&p, Regularisation::default()).unwrap();
+    let e = rel(&flat(&solve_with(&f, &p)), &flat(&dense_kkt_solve(&p)));
+    assert!(e <= 1e-9, "rel err {e:e}");
+}
+
 /// ℓ(z*) = wᵀ u_0 + Σ_i w_iᵀ x_i: a loss that sees the first input (as the MPC op does)
 /// and the whole state trajectory.
 struct Loss {
