@@ -344,4 +344,4 @@ pub fn dense_kkt_solve(p: &LqProblem) -> LqSolution {
 }
 
 #[cfg(test)]
-mod tests;
+pub(crate) mod tests;

@@ -280,45 +280,18 @@ pub fn solve_pcg(p: &LqProblem, opts: &PcgOptions) -> Result<(LqSolution, PcgSta
 #[cfg(test)]
 mod tests {
     use nalgebra::{DMatrix, DVector};
-    use rand::{Rng, SeedableRng};
+    use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
 
-    use super::super::lq::{dense_kkt_solve, factorize, solve_with, Regularisation, StageCost, StageDynamics};
+    use super::super::lq::{dense_kkt_solve, factorize, solve_with, Regularisation};
     use super::*;
 
-    fn rand_mat<const R: usize, const C: usize>(rng: &mut ChaCha8Rng, scale: f64) -> SMatrix<f64, R, C> {
-        SMatrix::<f64, R, C>::from_fn(|_, _| scale * (2.0 * rng.random::<f64>() - 1.0))
-    }
-
-    /// As in `lq::tests`: PD stage Hessians, A near the identity.
-    fn random_problem(rng: &mut ChaCha8Rng, t: usize) -> LqProblem {
-        let costs = (0..=t)
-            .map(|_| {
-                let m: MatZZ = rand_mat(rng, 1.0);
-                let h = m * m.transpose() * 0.2 + MatZZ::identity() * 0.1;
-                StageCost {
-                    h_xx: h.fixed_view::<NX, NX>(0, 0).into_owned(),
-                    h_ux: h.fixed_view::<NU, NX>(NX, 0).into_owned(),
-                    h_uu: h.fixed_view::<NU, NU>(NX, NX).into_owned(),
-                    g_x: rand_mat(rng, 1.0),
-                    g_u: rand_mat(rng, 1.0),
-                }
-            })
-            .collect();
-        let dynamics = (0..t)
-            .map(|_| StageDynamics { a: MatXX::identity() + rand_mat::<NX, NX>(rng, 0.1), b: rand_mat(rng, 0.3), c: rand_mat(rng, 0.1) })
-            .collect();
-        LqProblem { costs, dynamics, x_init: rand_mat(rng, 1.0) }
-    }
+    use super::super::lq::tests::{random_problem, rel};
 
     fn flat<const D: usize>(v: &[SVector<f64, D>]) -> Vec<f64> {
         v.iter().flat_map(|x| x.iter().cloned()).collect()
     }
 
-    fn rel(a: &[f64], b: &[f64]) -> f64 {
-        let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
-        num / b.iter().map(|y| y * y).sum::<f64>().sqrt().max(1e-300)
-    }
 
     #[test]
     fn pcg_with_enough_iterations_equals_riccati() {

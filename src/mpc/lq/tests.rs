@@ -3,13 +3,13 @@ use rand_chacha::ChaCha8Rng;
 
 use super::*;
 
-fn rand_mat<const R: usize, const C: usize>(rng: &mut ChaCha8Rng, scale: f64) -> SMatrix<f64, R, C> {
+pub(crate) fn rand_mat<const R: usize, const C: usize>(rng: &mut ChaCha8Rng, scale: f64) -> SMatrix<f64, R, C> {
     SMatrix::<f64, R, C>::from_fn(|_, _| scale * (2.0 * rng.random::<f64>() - 1.0))
 }
 
 /// A random LQ problem with positive definite stage Hessians and A near the identity
 /// (like a discretised plant).
-fn random_problem(rng: &mut ChaCha8Rng, t: usize) -> LqProblem {
+pub(crate) fn random_problem(rng: &mut ChaCha8Rng, t: usize) -> LqProblem {
     let costs = (0..=t)
         .map(|_| {
             let m: SMatrix<f64, 16, 16> = rand_mat(rng, 1.0);
@@ -29,7 +29,7 @@ fn random_problem(rng: &mut ChaCha8Rng, t: usize) -> LqProblem {
     LqProblem { costs, dynamics, x_init: rand_mat(rng, 1.0) }
 }
 
-fn rel(a: &[f64], b: &[f64]) -> f64 {
+pub(crate) fn rel(a: &[f64], b: &[f64]) -> f64 {
     let num: f64 = a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt();
     let den: f64 = b.iter().map(|y| y * y).sum::<f64>().sqrt();
     num / den.max(1e-300)
