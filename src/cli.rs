@@ -23,7 +23,8 @@ use crate::quadrotor::Quadrotor;
 pub struct Cli {
     /// Backend for tensor work: `ndarray` (default: the faster CPU backend as measured by
     /// `stac bench backends`), `flex`, or `wgpu` (GPU; fails with a clear message when no
-    /// adapter is usable). The pd and hover controllers run on the host in f64.
+    /// adapter is usable). Simulation, controllers and MPC solves run on the host in f64;
+    /// the device carries the tensor work (the MPC op in `bench mpc`, later the networks).
     #[arg(long, global = true, value_enum, default_value_t = DEFAULT_DEVICE)]
     pub device: DeviceChoice,
     #[command(subcommand)]
@@ -33,8 +34,8 @@ pub struct Cli {
 /// Subcommands.
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Fly evaluation episodes with a classical controller; print metrics, write the
-    /// trajectories (CSV), the metrics (JSON) and a plot (PNG).
+    /// Fly evaluation episodes with a baseline controller (pd, hover, fixed-mpc); print
+    /// metrics, write the trajectories (CSV), the metrics (JSON) and a plot (PNG).
     Fly(FlyArgs),
     /// Print throughput figures.
     #[command(subcommand)]
