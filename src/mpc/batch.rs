@@ -22,7 +22,7 @@
 use nalgebra::{Quaternion, Vector3};
 use rayon::prelude::*;
 
-use super::lq::{VecU, VecX, adjoint_problem, gradients_from_adjoint, solve_with};
+use super::lq::{VecU, VecX, adjoint_problem, solve_adjoint};
 use super::pcg::solve_pcg;
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
 use super::solver::{LqSolver, MpcInstance, MpcSolution, SqpOptions, solve};
@@ -128,17 +128,16 @@ pub fn backward_batch(batch: &MpcBatch, solutions: &[MpcSolution], grad_u0: &[f6
             let mut dl_du = vec![VecU::zeros(); t + 1];
             dl_du[0] = VecU::from_column_slice(&grad_u0[b * 4..b * 4 + 4]);
             let dl_dx = vec![VecX::zeros(); t + 1];
-            let adj_problem = adjoint_problem(&s.lq, &dl_dx, &dl_du);
             // The adjoint solve uses the forward's solver: the Riccati factorisation again,
-            // or PCG on the adjoint system (with its own residual).
+            // or PCG on the adjoint system. Only η̂ is needed (not the ∂ℓ/∂A, B, H outer
+            // products of `lq::gradients_from_adjoint`).
             let adj = match batch.opts.solver {
-                LqSolver::Riccati => solve_with(f, &adj_problem),
-                LqSolver::Pcg => match solve_pcg(&adj_problem, &batch.opts.pcg) {
+                LqSolver::Riccati => solve_adjoint(f, &s.lq, &dl_dx, &dl_du),
+                LqSolver::Pcg => match solve_pcg(&adjoint_problem(&s.lq, &dl_dx, &dl_du), &batch.opts.pcg) {
                     Ok((adj, _)) => adj,
                     Err(_) => return (gq, gp, gx),
                 },
             };
-            let g = gradients_from_adjoint(&s.lq, sol, adj);
             let reference = &batch.references[b];
             let params = &batch.model.params;
             for i in 0..=t {
@@ -152,7 +151,7 @@ pub fn backward_batch(batch: &MpcBatch, solutions: &[MpcSolution], grad_u0: &[f6
                     w.fixed_rows_mut::<4>(12).copy_from(du);
                     w
                 };
-                let w_hat = to_w(&g.adjoint.x[i], &g.adjoint.u[i]);
+                let w_hat = to_w(&adj.x[i], &adj.u[i]);
                 let w_star = decision(xn, un, reference, params) + to_w(&sol.x[i], &sol.u[i]);
                 for k in 0..NW {
                     gq[i * NW + k] = -2.0 * w_hat[k] * w_star[k];
@@ -160,7 +159,7 @@ pub fn backward_batch(batch: &MpcBatch, solutions: &[MpcSolution], grad_u0: &[f6
                 }
             }
             // x̃: the chart gradient −λ̂_0 → [p, v, q, ω] coordinates.
-            let gc = g.x_init;
+            let gc = -adj.lambda[0];
             gx[..6].copy_from_slice(&gc.as_slice()[..6]);
             let q = s.nominal_states[0].q.into_inner();
             let gq4 = q * Quaternion::from_parts(0.0, Vector3::new(gc[6], gc[7], gc[8])) * 2.0;

@@ -184,18 +184,37 @@ fn cholesky_regularised(m: &MatUU, reg: Regularisation) -> Option<(Cholesky<f64,
 /// Solves the LQ problem with a factorisation of its KKT matrix (from [`factorize`] on
 /// the same H, A, B; g, c and x_init may differ from the factorised problem's).
 pub fn solve_with(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
-    let t = p.dynamics.len();
+    solve_rhs(f, &p.dynamics, |i| (p.costs[i].g_x, p.costs[i].g_u), true, &p.x_init)
+}
+
+/// The adjoint solution η̂ = K⁻¹ ∂ℓ/∂η of `p` (the solution of [`adjoint_problem`]) from
+/// the factorisation `f`, without building the adjoint problem.
+pub fn solve_adjoint(f: &RiccatiFactor, p: &LqProblem, dl_dx: &[VecX], dl_du: &[VecU]) -> LqSolution {
+    solve_rhs(f, &p.dynamics, |i| (-dl_dx[i], -dl_du[i]), false, &VecX::zeros())
+}
+
+/// Backward affine pass and forward rollout for linear terms `g(i)`, the defects c_i of
+/// `dynamics` (or zero when `with_defects` is false) and the initial state `x_init`.
+fn solve_rhs(
+    f: &RiccatiFactor,
+    dynamics: &[StageDynamics],
+    g: impl Fn(usize) -> (VecX, VecU),
+    with_defects: bool,
+    x_init: &VecX,
+) -> LqSolution {
+    let t = dynamics.len();
+    let defect = |i: usize| if with_defects { dynamics[i].c } else { VecX::zeros() };
     // Backward: affine terms k_i, v_i.
     let mut k_ff = vec![VecU::zeros(); t + 1];
     let mut v = vec![VecX::zeros(); t + 1];
     for i in (0..=t).rev() {
-        let c = &p.costs[i];
+        let (g_x, g_u) = g(i);
         let (q_x, q_u) = if i == t {
-            (c.g_x, c.g_u)
+            (g_x, g_u)
         } else {
-            let d = &p.dynamics[i];
-            let w = f.value[i + 1] * d.c + v[i + 1];
-            (c.g_x + d.a.transpose() * w, c.g_u + d.b.transpose() * w)
+            let d = &dynamics[i];
+            let w = f.value[i + 1] * defect(i) + v[i + 1];
+            (g_x + d.a.transpose() * w, g_u + d.b.transpose() * w)
         };
         let k = -f.chol[i].solve(&q_u);
         v[i] = q_x + f.q_ux[i].transpose() * k;
@@ -205,13 +224,13 @@ pub fn solve_with(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
     let mut x = vec![VecX::zeros(); t + 1];
     let mut u = vec![VecU::zeros(); t + 1];
     let mut lambda = vec![VecX::zeros(); t + 1];
-    x[0] = p.x_init;
+    x[0] = *x_init;
     for i in 0..=t {
         u[i] = f.gain[i] * x[i] + k_ff[i];
         lambda[i] = f.value[i] * x[i] + v[i];
         if i < t {
-            let d = &p.dynamics[i];
-            x[i + 1] = d.a * x[i] + d.b * u[i] + d.c;
+            let d = &dynamics[i];
+            x[i + 1] = d.a * x[i] + d.b * u[i] + defect(i);
         }
     }
     LqSolution { x, u, lambda }
@@ -256,8 +275,7 @@ pub fn adjoint_problem(p: &LqProblem, dl_dx: &[VecX], dl_du: &[VecU]) -> LqProbl
 /// IFT backward of the LQ solve: `dl_dx[i] = ∂ℓ/∂x_i*`, `dl_du[i] = ∂ℓ/∂u_i*`; reuses
 /// the factorisation `f` of `p` and its solution `sol`.
 pub fn backward(f: &RiccatiFactor, p: &LqProblem, sol: &LqSolution, dl_dx: &[VecX], dl_du: &[VecU]) -> LqGradients {
-    let adj = solve_with(f, &adjoint_problem(p, dl_dx, dl_du));
-    gradients_from_adjoint(p, sol, adj)
+    gradients_from_adjoint(p, sol, solve_adjoint(f, p, dl_dx, dl_du))
 }
 
 /// The IFT gradients from the solution `sol` and the adjoint solution `adj` (however
