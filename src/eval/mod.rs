@@ -258,21 +258,22 @@ mod tests {
 
     #[test]
     fn fixed_mpc_without_noise_reaches_and_avoids() {
-        // What the shipped fixed-mpc weights achieve without noise: every `reach`
-        // evaluation episode ends inside the success radius (0.1 m; issue 3 asks for
-        // 5 cm, not met yet: the worst final error is 0.067 m) and the `obstacle`
-        // evaluation flies past the sphere without collision.
+        // Without noise, the shipped fixed-mpc weights end every `reach` evaluation
+        // episode within 5 cm of the target and fly the `obstacle` evaluation past the
+        // sphere without collision.
         use crate::control::FixedMpcController;
         let (model, cfg, _) = quiet(ScenarioKind::Reach);
         let preset = Preset::builtin(ScenarioKind::Reach);
-        let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(preset.mpc.clone()), 10, 0).unwrap();
+        let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(preset.mpc.clone()), 20, 0).unwrap();
         let m = metrics("fixed-mpc", &traces, cfg.success_radius_m);
-        assert_eq!((m.crashes, m.successes), (0, 10), "{m:?}");
+        assert_eq!(m.crashes, 0, "{m:?}");
+        assert!(m.final_pos_err_max_m < 0.05, "worst final error {:.4} m", m.final_pos_err_max_m);
         let (model, cfg, _) = quiet(ScenarioKind::Obstacle);
         let preset = Preset::builtin(ScenarioKind::Obstacle);
         let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(preset.mpc.clone()), 1, 0).unwrap();
         let m = metrics("fixed-mpc", &traces, cfg.success_radius_m);
-        assert_eq!((m.crashes, m.collisions, m.successes), (0, 0, 1), "{m:?}");
+        assert_eq!((m.crashes, m.collisions), (0, 0), "{m:?}");
+        assert!(m.final_pos_err_max_m < 0.1, "obstacle final error {:.4} m", m.final_pos_err_max_m);
     }
 
     #[test]

@@ -20,15 +20,16 @@ pub type Weights = [f64; 16];
 /// Default weights at raw = 0 (Q_i = floor + ln 2 · scale) for the running stages...
 /// Chosen by sweeps of `stac fly --controller fixed-mpc` without noise (`reach`: 100
 /// episodes, seeds 1–2; `obstacle`: the evaluation episode), together with
-/// `soft_weight` = 1000 and `input_sharpness` = 1: the stiffest weights with no crash and
-/// no collision. With one Gauss-Newton iteration linearised at the hover input the
+/// `soft_weight` = 1000 and `input_sharpness` = 1: among the settings with no crash and no
+/// collision, the one with the smallest worst final error (0.037 m over 200 `reach`
+/// episodes, seeds 1–5). A stiffer terminal roll/pitch weight (80) is what settles it. With one Gauss-Newton iteration linearised at the hover input the
 /// softplus input box acts mostly through its curvature there (γβσ(1 − σ) ≈ 45 per
 /// N m² for the torques); with a weak box (γ = 20) stiffer weights ask for torques far
 /// beyond ±3 N m and flip the vehicle from the 2 m start of the obstacle evaluation.
 const STAGE_Q: Weights = [75.0, 75.0, 90.0, 4.0, 4.0, 6.0, 4.0, 4.0, 1.0, 0.1, 0.1, 0.1, 0.01, 0.5, 0.5, 0.3];
 /// ... and for the terminal stage.
 const TERMINAL_Q: Weights =
-    [1800.0, 1800.0, 1800.0, 150.0, 150.0, 150.0, 40.0, 40.0, 10.0, 2.0, 2.0, 2.0, 0.01, 0.5, 0.5, 0.3];
+    [2600.0, 2600.0, 2600.0, 150.0, 150.0, 150.0, 80.0, 80.0, 10.0, 2.0, 2.0, 2.0, 0.01, 0.5, 0.5, 0.3];
 /// Floor as a fraction of the default weight.
 const FLOOR_FRACTION: f64 = 0.1;
 
