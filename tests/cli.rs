@@ -83,3 +83,20 @@ fn bench_env_prints_figures() {
         .unwrap_or_else(|| panic!("no figure in: {s}"));
     assert!(rate > 0.0);
 }
+
+#[test]
+fn wgpu_without_an_adapter_is_a_clear_error() {
+    // Hide every Vulkan and EGL driver from the loader: wgpu then finds no adapter.
+    let dir = tempfile::tempdir().unwrap();
+    let o = Command::new(env!("CARGO_BIN_EXE_stac"))
+        .args(["fly", "--device", "wgpu", "--episodes", "1", "--out", dir.path().to_str().unwrap()])
+        .env("VK_ICD_FILENAMES", "/nonexistent/icd.json")
+        .env("VK_DRIVER_FILES", "/nonexistent/icd.json")
+        .env("__EGL_VENDOR_LIBRARY_FILENAMES", "/nonexistent/egl.json")
+        .output()
+        .expect("stac runs");
+    assert!(!o.status.success(), "wgpu without drivers should fail");
+    let err = text(&o.stderr);
+    assert!(err.contains("no usable adapter") && err.contains("--device flex"), "{err}");
+    assert!(!dir.path().join("metrics.json").exists());
+}
