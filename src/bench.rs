@@ -206,7 +206,7 @@ pub fn bench_mpc(
     let t0 = Instant::now();
     for _ in 0..reps {
         let s = solve_batch(&batch, &q, &p, &x0);
-        let _ = backward_batch(&batch, &s, &grad);
+        let _ = backward_batch(&batch, &s, &q, &p, &grad, false);
     }
     let fwd_bwd = (n * reps) as f64 / t0.elapsed().as_secs_f64();
 

@@ -222,10 +222,13 @@ pub fn quat_log(q: &UnitQuaternion<f64>) -> Vector3<f64> {
 /// Right Jacobian of SO(3): Exp(φ + δ) ≈ Exp(φ) Exp(J_r(φ) δ).
 pub fn right_jacobian(phi: &Vector3<f64>) -> Matrix3<f64> {
     let a = phi.norm();
-    let (c1, c2) = if a > 1e-4 {
+    // Below 1e-2 the closed forms lose digits to cancellation; the series are exact to
+    // machine precision there.
+    let (c1, c2) = if a > 1e-2 {
         ((1.0 - a.cos()) / (a * a), (a - a.sin()) / (a * a * a))
     } else {
-        (0.5 - a * a / 24.0, 1.0 / 6.0 - a * a / 120.0)
+        let a2 = a * a;
+        (0.5 - a2 / 24.0 + a2 * a2 / 720.0, 1.0 / 6.0 - a2 / 120.0 + a2 * a2 / 5040.0)
     };
     let k = skew(phi);
     Matrix3::identity() - k * c1 + k * k * c2

@@ -10,23 +10,25 @@
 //! ∂η*/∂Y = −K⁻¹[2 diag(ω*) I; 0 0]):
 //! ```text
 //! ∂ℓ/∂Q_i,k = −2 (W ẑ_i)_k (ω̄_i + W z*_i)_k        ∂ℓ/∂P_i,k = −(W ẑ_i)_k
-//! ∂ℓ/∂x̃ = −λ̂_0   (chart, the linearisation held fixed; mapped to [p, v, q, ω] by
-//!                   ∂ℓ/∂q = 2 q ⊗ [0, ∂ℓ/∂δθ])
+//! ∂ℓ/∂x̃ = μ_0       (chart; see [`super::tangent`]: the linearisation moves with x̃)
 //! ```
-//! The Q and P gradients are the exact derivative of the forward when the linearisation
-//! does not depend on Q and P, i.e. for one SQP iteration from the hover (or a supplied)
-//! initial guess. With more iterations they are the IFT of the final LQ subproblem, which
-//! omits the dependence of the final nominal on Q and P and the curvature Gauss-Newton
-//! drops. The x̃ gradient always holds the linearisation point fixed.
+//! mapped to the [p, v, q, ω] coordinates by ∂ℓ/∂q = 2 q ⊗ [0, ∂ℓ/∂δθ] (tangent to |q| = 1).
+//! For one SQP iteration from the hover rollout all three are the exact derivative of the
+//! forward (tested against finite differences of the whole forward). With more iterations
+//! they are the IFT of the final LQ subproblem with the final nominal inputs held fixed:
+//! they omit how the nominal depends on the inputs and the curvature Gauss-Newton drops.
+//! The x̃ gradient costs 12 directional derivatives per stage; it is computed only when
+//! asked for.
 
 use nalgebra::{Quaternion, Vector3};
 use rayon::prelude::*;
 
-use super::lq::{VecU, VecX, adjoint_problem, solve_adjoint};
+use super::lq::{MatXX, VecU, VecX, adjoint_problem, gradients_from_adjoint, solve_adjoint};
 use super::pcg::solve_pcg;
+use super::tangent::{d_jacobians, d_quadratise};
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
 use super::solver::{LqSolver, MpcInstance, MpcSolution, SqpOptions, solve};
-use crate::quadrotor::{Quadrotor, State};
+use crate::quadrotor::{Quadrotor, State, Tangent};
 
 /// Host data of one batch that is not a tensor.
 #[derive(Clone, Debug)]
@@ -109,10 +111,17 @@ pub struct BatchGradients {
     pub x0: Vec<f64>,
 }
 
-/// IFT backward of [`solve_batch`] for the incoming gradient `grad_u0` `[B, 4]`. A
-/// problem that fell back to hover gets zero gradients (its output does not depend on
-/// the inputs).
-pub fn backward_batch(batch: &MpcBatch, solutions: &[MpcSolution], grad_u0: &[f64]) -> BatchGradients {
+/// IFT backward of [`solve_batch`] for the incoming gradient `grad_u0` `[B, 4]`, given the
+/// forward's `q`, `p` `[B, T+1, 16]`. `want_x0` adds ∂ℓ/∂x̃ (otherwise zeros). A problem
+/// that fell back to hover gets zero gradients (its output does not depend on the inputs).
+pub fn backward_batch(
+    batch: &MpcBatch,
+    solutions: &[MpcSolution],
+    q: &[f64],
+    p: &[f64],
+    grad_u0: &[f64],
+    want_x0: bool,
+) -> BatchGradients {
     let n = solutions.len();
     let t = batch.horizon;
     assert_eq!(grad_u0.len(), n * 4, "grad_u0: expected [{n}, 4]");
@@ -158,11 +167,35 @@ pub fn backward_batch(batch: &MpcBatch, solutions: &[MpcSolution], grad_u0: &[f6
                     gp[i * NW + k] = -w_hat[k];
                 }
             }
-            // x̃: the chart gradient −λ̂_0 → [p, v, q, ω] coordinates.
-            let gc = -adj.lambda[0];
+            if !want_x0 {
+                return (gq, gp, gx);
+            }
+            // x̃: μ_0 by the backward recursion of `tangent`, then [p, v, q, ω] coordinates.
+            let qb = stage_vectors(q, b, t);
+            let pb = stage_vectors(p, b, t);
+            let lg = gradients_from_adjoint(&s.lq, sol, adj);
+            let inner = |a: &MatXX, b: &MatXX| a.component_mul(b).sum();
+            let mut mu = VecX::zeros();
+            for i in (0..=t).rev() {
+                let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
+                let mut c = VecX::zeros();
+                for k in 0..12 {
+                    let mut e = Tangent::zeros();
+                    e[k] = 1.0;
+                    let (dh, dg) = d_quadratise(xn, un, &qb[i], &pb[i], reference, &batch.soft[b], params, &e);
+                    let mut v = inner(&lg.h_xx[i], &dh) + lg.g_x[i].dot(&dg);
+                    if i < t {
+                        let (da, db) = d_jacobians(&batch.model, xn, un, &e);
+                        v += inner(&lg.a[i], &da) + lg.b[i].component_mul(&db).sum();
+                    }
+                    c[k] = v;
+                }
+                mu = if i < t { c + s.lq.dynamics[i].a.transpose() * mu } else { c };
+            }
+            let gc = mu;
             gx[..6].copy_from_slice(&gc.as_slice()[..6]);
-            let q = s.nominal_states[0].q.into_inner();
-            let gq4 = q * Quaternion::from_parts(0.0, Vector3::new(gc[6], gc[7], gc[8])) * 2.0;
+            let q0 = s.nominal_states[0].q.into_inner();
+            let gq4 = q0 * Quaternion::from_parts(0.0, Vector3::new(gc[6], gc[7], gc[8])) * 2.0;
             gx[6..10].copy_from_slice(&[gq4.w, gq4.i, gq4.j, gq4.k]);
             gx[10..13].copy_from_slice(&gc.as_slice()[9..12]);
             (gq, gp, gx)
@@ -258,7 +291,7 @@ mod tests {
             let active = s.nominal_states.iter().any(|x| (x.p - sphere.centre).norm() < sphere.radius_m + 0.1 + 0.1);
             assert!(active, "obstacle constraint not active");
         }
-        let g = backward_batch(&batch, &sols, &w);
+        let g = backward_batch(&batch, &sols, &q, &p, &w, false);
         let h = 1e-6;
         let stride = 7; // a spread of entries over stages and components
         for (which, base, grad) in [("Q", &q, &g.q), ("P", &p, &g.p)] {
@@ -299,34 +332,40 @@ mod tests {
         check_qp_gradients(true);
     }
 
-    #[test]
-    fn x0_gradient_is_the_initial_state_dual_of_the_lq_subproblem() {
-        // ∂ℓ/∂x̃ holds the linearisation fixed: compare with finite differences of the LQ
-        // solve in x_init (same factorisation), not of the whole forward.
-        let batch = test_batch(1, 1, false);
+    fn check_x0_gradient(with_obstacle: bool) {
+        let batch = test_batch(2, 1, with_obstacle);
         let (q, p, x0) = test_inputs(&batch, 3);
+        let w = [0.5, -1.0, 2.0, 0.25, -0.3, 0.8, 0.1, 1.2];
         let sols = solve_batch(&batch, &q, &p, &x0);
-        let w = [0.5, -1.0, 2.0, 0.25];
-        let g = backward_batch(&batch, &sols, &w);
-        let s = &sols[0];
-        let f = s.factor.as_ref().unwrap();
+        let g = backward_batch(&batch, &sols, &q, &p, &w, true);
         let h = 1e-6;
-        for j in [0usize, 4, 10] {
-            let lq_loss = |e: f64| {
-                let mut lq = s.lq.clone();
-                lq.x_init[j] += e;
-                let u = super::super::lq::solve_with(f, &lq).u[0];
-                u.iter().zip(&w).map(|(a, b)| a * b).sum::<f64>()
-            };
-            let fd = (lq_loss(h) - lq_loss(-h)) / (2.0 * h);
-            // chart index j → 13-vector index (p, v: same; ω: +1 for the quaternion).
-            let k = if j < 6 { j } else { j + 1 };
-            assert!((g.x0[k] - fd).abs() <= 1e-6 * (1.0 + fd.abs()), "x0[{k}]: {} vs {fd}", g.x0[k]);
+        let mut ift = Vec::new();
+        let mut fds = Vec::new();
+        for k in 0..x0.len() {
+            let mut plus = x0.clone();
+            let mut minus = x0.clone();
+            plus[k] += h;
+            minus[k] -= h;
+            ift.push(g.x0[k]);
+            fds.push((loss(&batch, &w, &q, &p, &plus) - loss(&batch, &w, &q, &p, &minus)) / (2.0 * h));
         }
-        // The quaternion part is tangent to the unit sphere.
-        let q = &x0[6..10];
-        let dot: f64 = q.iter().zip(&g.x0[6..10]).map(|(a, b)| a * b).sum();
-        assert!(dot.abs() < 1e-10);
+        let scale = fds.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let err = ift.iter().zip(&fds).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt()
+            / fds.iter().map(|b| b * b).sum::<f64>().sqrt();
+        assert!(err <= 1e-6, "x0: relative error {err:e}\nIFT {ift:?}\nFD  {fds:?}");
+        for (k, (a, b)) in ift.iter().zip(&fds).enumerate() {
+            assert!((a - b).abs() <= 1e-6 * scale, "x0[{k}]: IFT {a} vs FD {b}");
+        }
+    }
+
+    #[test]
+    fn x0_gradient_matches_finite_differences_of_the_whole_forward() {
+        check_x0_gradient(false);
+    }
+
+    #[test]
+    fn x0_gradient_matches_finite_differences_with_active_soft_constraints() {
+        check_x0_gradient(true);
     }
 
     #[test]
@@ -344,7 +383,7 @@ mod tests {
         assert!(sp.iter().all(|s| s.stats.pcg_residual <= 1e-10), "PCG residual not reported or too large");
         assert!(sr.iter().all(|s| s.stats.pcg_residual.is_nan()));
         let w = [1.0, -0.5, 0.25, 2.0, 0.3, 0.1, -1.0, 0.7];
-        let (gr, gp) = (backward_batch(&riccati, &sr, &w), backward_batch(&pcg, &sp, &w));
+        let (gr, gp) = (backward_batch(&riccati, &sr, &q, &p, &w, false), backward_batch(&pcg, &sp, &q, &p, &w, false));
         let scale = gr.q.iter().fold(0.0f64, |m, v| m.max(v.abs()));
         for (a, b) in gr.q.iter().zip(&gp.q) {
             assert!((a - b).abs() <= 1e-7 * scale, "dQ: {a} vs {b}");
@@ -365,7 +404,7 @@ mod tests {
         assert!(sols[0].stats.fallback.is_none());
         assert!(sols[1].stats.fallback.is_some());
         assert_eq!(&first_inputs(&sols)[4..], batch.model.params.hover_input().as_slice());
-        let g = backward_batch(&batch, &sols, &[1.0; 8]);
+        let g = backward_batch(&batch, &sols, &q, &p, &[1.0; 8], true);
         let per = (batch.horizon + 1) * NW;
         assert!(g.q[per..].iter().all(|v| *v == 0.0));
         assert!(g.q[..per].iter().any(|v| *v != 0.0));

@@ -9,3 +9,4 @@ pub mod op;
 pub mod pcg;
 pub mod problem;
 pub mod solver;
+pub mod tangent;

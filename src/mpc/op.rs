@@ -63,11 +63,13 @@ impl MpcBackend for NdArray {}
 impl MpcBackend for Flex {}
 impl MpcBackend for Cube {}
 
-/// State kept for the backward: the batch and its solutions.
+/// State kept for the backward: the batch, its solutions and the host copies of Q, P.
 #[derive(Clone, Debug)]
 struct MpcState {
     batch: Arc<MpcBatch>,
     solutions: Arc<Vec<MpcSolution>>,
+    q: Arc<Vec<f64>>,
+    p: Arc<Vec<f64>>,
     dtype: DType,
 }
 
@@ -82,7 +84,7 @@ impl<B: Backend> Backward<B, 3> for MpcBackward {
         let grad = grads.consume::<B>(&ops.node);
         let device = grad.device();
         let state = ops.state;
-        let g = backward_batch(&state.batch, &state.solutions, &read_host::<B>(grad));
+        let g = backward_batch(&state.batch, &state.solutions, &state.q, &state.p, &read_host::<B>(grad), node_x.is_some());
         let n = state.batch.len();
         let stages = state.batch.horizon + 1;
         if let Some(node) = node_q {
@@ -107,11 +109,18 @@ impl<B: Backend + MpcBackend, C: CheckpointStrategy> MpcBackend for Autodiff<B, 
     ) -> FloatTensor<Self> {
         let dtype = q_diag.dtype();
         let guards = [q_diag.node(), p.node(), x0.node()];
-        let out = B::mpc_first_input(q_diag.into_primitive(), p.into_primitive(), x0.into_primitive(), batch.clone(), slot.clone());
+        // The host solve, as in the inner backend's default body, keeping Q and P on the
+        // host for the backward.
+        let q_prim = q_diag.into_primitive();
+        let device = q_prim.device();
+        let q_host = read_host::<B>(q_prim);
+        let p_host = read_host::<B>(p.into_primitive());
+        let solutions = Arc::new(solve_batch(&batch, &q_host, &p_host, &read_host::<B>(x0.into_primitive())));
+        *slot.lock().expect("MPC solution slot poisoned") = solutions.clone();
+        let out = to_device::<B>(first_inputs(&solutions), vec![batch.len(), 4], dtype, &device);
         match MpcBackward.prepare::<C>(guards).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
-                let solutions = slot.lock().expect("MPC solution slot poisoned").clone();
-                prep.finish(MpcState { batch, solutions, dtype }, out)
+                prep.finish(MpcState { batch, solutions, q: Arc::new(q_host), p: Arc::new(p_host), dtype }, out)
             }
             OpsKind::UnTracked(prep) => prep.finish(out),
         }
@@ -201,7 +210,7 @@ mod tests {
             assert!((a - b).abs() <= 1e-5 * (1.0 + b.abs()), "u0 {a} vs host {b}");
         }
         let w64: Vec<f64> = w.iter().map(|x| *x as f64).collect();
-        let host = backward_batch(&batch, &host_sols, &w64);
+        let host = backward_batch(&batch, &host_sols, &rounded(&q), &rounded(&p), &w64, true);
         for (name, t, want) in [("q", tq.grad(&grads), &host.q), ("p", tp.grad(&grads), &host.p)] {
             let got: Vec<f64> = t.expect("gradient").into_data().iter::<f64>().collect();
             let scale = want.iter().fold(0.0f64, |m, v| m.max(v.abs()));

@@ -1,0 +1,215 @@
+//! Directional derivatives of the SQP linearisation with respect to the linearisation
+//! point, for the exact ∂u*₀/∂x̃ of a one-iteration solve.
+//!
+//! With one SQP iteration from the hover rollout, x̄_0 = x̃ and x̄_{i+1} = Φ(x̄_i, u_h), so
+//! the LQ data D_i = (A_i, B_i, H_i, g_i) are functions of x̃ through x̄_i, while
+//! x_init = x̃ ⊟ x̄_0 ≡ 0. A chart perturbation δ of x̃ moves x̄_i by δx̄_i = A_{i−1}⋯A_0 δ, so
+//! ```text
+//! dℓ/dx̃ = μ_0,   μ_T = c_T,   μ_i = c_i + A_iᵀ μ_{i+1},   c_i[k] = ⟨∂ℓ/∂D_i, ∂D_i[e_k]⟩
+//! ```
+//! with ∂ℓ/∂D_i from the IFT ([`super::lq::gradients_from_adjoint`]) and ∂D_i[δ] the
+//! directional derivative of the data at x̄_i ⊞ εδ computed here, analytically:
+//! ```text
+//! dR = R[δθ]×        d(R_ω) = R_ω[J_r(φ) dφ]×  (φ = ωΔt, dφ = δω Δt)
+//! dq_e = q_e ⊗ [0, δθ/2]  ⇒  dΘ = sgn(w_e)(dw_e I + [dv_e]×)
+//! sphere: h = r + m − ‖p − c‖, n_h = ∇_p h, dσ = βσ(1 − σ)(n_h·δp), dn_h = −(I − ûûᵀ)δp/‖p − c‖
+//! ```
+//! Every formula is tested against central differences of the functions it differentiates.
+
+use nalgebra::{Matrix3, Vector3};
+
+use super::lq::{MatXX, VecX};
+use super::problem::{Reference, SoftConstraints, VecW, attitude_error_jacobian, decision, softplus};
+use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, Tangent, quat_exp, right_jacobian, skew};
+
+/// d J_r(φ)[dφ].
+fn d_right_jacobian(phi: &Vector3<f64>, dphi: &Vector3<f64>) -> Matrix3<f64> {
+    let a = phi.norm();
+    // c1 = (1 − cos a)/a², c2 = (a − sin a)/a³ and c'(a)/a (series near 0).
+    let (c1, c2, dc1_over_a, dc2_over_a) = if a > 1e-2 {
+        let (s, c) = a.sin_cos();
+        let c1 = (1.0 - c) / (a * a);
+        let c2 = (a - s) / (a * a * a);
+        let dc1 = (a * s - 2.0 * (1.0 - c)) / (a * a * a);
+        let dc2 = (a * (1.0 - c) - 3.0 * (a - s)) / (a * a * a * a);
+        (c1, c2, dc1 / a, dc2 / a)
+    } else {
+        let a2 = a * a;
+        (
+            0.5 - a2 / 24.0 + a2 * a2 / 720.0,
+            1.0 / 6.0 - a2 / 120.0 + a2 * a2 / 5040.0,
+            -1.0 / 12.0 + a2 / 180.0 - a2 * a2 / 6720.0,
+            -1.0 / 60.0 + a2 / 1260.0 - a2 * a2 / 60480.0,
+        )
+    };
+    let k = skew(phi);
+    let dk = skew(dphi);
+    let s = phi.dot(dphi);
+    -k * (dc1_over_a * s) - dk * c1 + k * k * (dc2_over_a * s) + (dk * k + k * dk) * c2
+}
+
+/// (dA, dB): the directional derivative of [`Quadrotor::jacobians`] at x ⊞ εδ (u fixed).
+pub fn d_jacobians(model: &Quadrotor, x: &State, u: &Input, delta: &Tangent) -> (MatA, MatB) {
+    let p = &model.params;
+    let dt = p.dt_s;
+    let dth = Vector3::new(delta[6], delta[7], delta[8]);
+    let dw = Vector3::new(delta[9], delta[10], delta[11]);
+    let r = x.q.to_rotation_matrix().into_inner();
+    let e3 = Vector3::z();
+    let dr = r * skew(&dth);
+    let d_da_dtheta = -(dr * skew(&e3)) * (u[0] / p.mass_kg);
+    let d_da_df = dr * e3 / p.mass_kg;
+    let phi = x.w * dt;
+    let dphi = dw * dt;
+    let r_w = quat_exp(&phi).to_rotation_matrix().into_inner();
+    let d_rwt = -skew(&(right_jacobian(&phi) * dphi)) * r_w.transpose();
+    let j = Matrix3::from_diagonal(&Vector3::from(p.inertia_kg_m2));
+    let j_inv = Matrix3::from_diagonal(&Vector3::from(p.inertia_kg_m2).map(|v| 1.0 / v));
+    let d_dwdw = j_inv * (skew(&(j * dw)) - skew(&dw) * j) * dt;
+    let mut a = MatA::zeros();
+    a.fixed_view_mut::<3, 3>(0, 6).copy_from(&(d_da_dtheta * (0.5 * dt * dt)));
+    a.fixed_view_mut::<3, 3>(3, 6).copy_from(&(d_da_dtheta * dt));
+    a.fixed_view_mut::<3, 3>(6, 6).copy_from(&d_rwt);
+    a.fixed_view_mut::<3, 3>(6, 9).copy_from(&(d_right_jacobian(&phi, &dphi) * dt));
+    a.fixed_view_mut::<3, 3>(9, 9).copy_from(&d_dwdw);
+    let mut b = MatB::zeros();
+    b.fixed_view_mut::<3, 1>(0, 0).copy_from(&(d_da_df * (0.5 * dt * dt)));
+    b.fixed_view_mut::<3, 1>(3, 0).copy_from(&(d_da_df * dt));
+    (a, b)
+}
+
+/// (dH_xx, dg_x): the directional derivative of [`super::problem::quadratise`] at x ⊞ εδ
+/// (u fixed; H_ux, H_uu and g_u do not depend on x).
+#[allow(clippy::too_many_arguments)]
+pub fn d_quadratise(
+    x: &State,
+    u: &Input,
+    q: &VecW,
+    p: &VecW,
+    r: &Reference,
+    soft: &SoftConstraints,
+    params: &crate::quadrotor::QuadrotorParams,
+    delta: &Tangent,
+) -> (MatXX, VecX) {
+    let w = decision(x, u, r, params);
+    let theta = attitude_error_jacobian(x, r);
+    let dth = Vector3::new(delta[6], delta[7], delta[8]);
+    let qe = (r.q_d.inverse() * x.q).into_inner();
+    let sgn = if qe.w >= 0.0 { 1.0 } else { -1.0 };
+    let ve = qe.vector().into_owned();
+    let dwe = -ve.dot(&dth) * 0.5;
+    let dve = (dth * qe.w + ve.cross(&dth)) * 0.5;
+    let dtheta = (Matrix3::identity() * dwe + skew(&dve)) * sgn;
+    // dω = W δ (x part), d(2 q ⊙ ω + P) = 2 q ⊙ dω.
+    let mut dwv = VecX::from_iterator(delta.iter().cloned());
+    let th_part = theta * dth;
+    dwv.fixed_rows_mut::<3>(6).copy_from(&th_part);
+    let dvec = VecX::from_fn(|k, _| 2.0 * q[k] * dwv[k]);
+    let vec = VecX::from_fn(|k, _| 2.0 * q[k] * w[k] + p[k]);
+    let mut dg = dvec;
+    let gth = dtheta.transpose() * vec.fixed_rows::<3>(6) + theta.transpose() * dvec.fixed_rows::<3>(6);
+    dg.fixed_rows_mut::<3>(6).copy_from(&gth);
+    let mut dh = MatXX::zeros();
+    let q_th = Matrix3::from_diagonal(&(q.fixed_rows::<3>(6) * 2.0));
+    let dhth = dtheta.transpose() * q_th * theta + theta.transpose() * q_th * dtheta;
+    dh.fixed_view_mut::<3, 3>(6, 6).copy_from(&dhth);
+    let dp = Vector3::new(delta[0], delta[1], delta[2]);
+    for s in &soft.spheres {
+        let d = x.p - s.centre;
+        let dist = d.norm().max(1e-9);
+        let uhat = d / dist;
+        let nh = -uhat;
+        let h = s.radius_m + soft.margin_m - dist;
+        let beta = soft.obstacle_sharpness;
+        let (_, sig) = softplus(h, beta);
+        let dhh = nh.dot(&dp);
+        let dsig = beta * sig * (1.0 - sig) * dhh;
+        let dnh = -(Matrix3::identity() - uhat * uhat.transpose()) * dp / dist;
+        let gp = (nh * dsig + dnh * sig) * soft.weight;
+        for k in 0..3 {
+            dg[k] += gp[k];
+        }
+        let curv = soft.weight * beta * sig * (1.0 - sig);
+        let dcurv = soft.weight * beta * (1.0 - 2.0 * sig) * dsig;
+        let dnn = nh * nh.transpose() * dcurv + (dnh * nh.transpose() + nh * dnh.transpose()) * curv;
+        let block = dh.fixed_view::<3, 3>(0, 0) + dnn;
+        dh.fixed_view_mut::<3, 3>(0, 0).copy_from(&block);
+    }
+    (dh, dg)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::env::Sphere;
+    use crate::mpc::problem::quadratise;
+    use crate::quadrotor::{QuadrotorParams, boxplus, yaw_quat};
+
+    fn state() -> State {
+        State {
+            p: Vector3::new(0.1, -0.12, 0.42),
+            v: Vector3::new(0.3, -0.2, 0.1),
+            q: quat_exp(&Vector3::new(0.3, -0.4, 1.2)),
+            w: Vector3::new(1.1, -0.6, 0.8),
+        }
+    }
+
+    fn delta() -> Tangent {
+        Tangent::from_fn(|i, _| 0.3 * ((i as f64) * 1.7 + 0.4).sin())
+    }
+
+    #[test]
+    fn d_jacobians_match_central_differences() {
+        let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
+        let u = Input::new(16.0, 0.3, -0.2, 0.1);
+        for x in [state(), State { w: Vector3::new(1e-5, 0.0, -2e-5), ..state() }] {
+            let d = delta();
+            let (da, db) = d_jacobians(&model, &x, &u, &d);
+            let h = 1e-6;
+            let (ap, bp) = model.jacobians(&boxplus(&x, &(d * h)), &u);
+            let (am, bm) = model.jacobians(&boxplus(&x, &(d * -h)), &u);
+            let (fa, fb) = ((ap - am) / (2.0 * h), (bp - bm) / (2.0 * h));
+            assert!((da - fa).norm() <= 1e-6 * fa.norm().max(1e-3), "dA: {:e}", (da - fa).norm());
+            assert!((db - fb).norm() <= 1e-6 * fb.norm().max(1e-3), "dB: {:e}", (db - fb).norm());
+        }
+    }
+
+    #[test]
+    fn d_right_jacobian_matches_central_differences_near_and_away_from_zero() {
+        for phi in [Vector3::new(0.3, -0.2, 0.5), Vector3::new(6e-3, 4e-3, -5e-3), Vector3::new(2e-4, 1e-4, -3e-4), Vector3::zeros()] {
+            let dphi = Vector3::new(0.7, 0.2, -0.4);
+            let h = 1e-6;
+            let fd = (right_jacobian(&(phi + dphi * h)) - right_jacobian(&(phi - dphi * h))) / (2.0 * h);
+            let an = d_right_jacobian(&phi, &dphi);
+            assert!((an - fd).norm() < 1e-7, "phi {phi:?}: {:e}", (an - fd).norm());
+        }
+    }
+
+    #[test]
+    fn d_quadratise_matches_central_differences_with_an_active_sphere() {
+        let params = QuadrotorParams::default();
+        let x = state();
+        let u = Input::new(14.0, 0.1, -0.1, 0.0);
+        let q = VecW::from_fn(|i, _| 0.5 + 0.3 * i as f64);
+        let p = VecW::from_fn(|i, _| 0.1 * (i as f64 - 6.0));
+        let r = Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.4) };
+        let soft = SoftConstraints {
+            weight: 50.0,
+            sharpness: 1.0,
+            obstacle_sharpness: 10.0,
+            u_min: params.input_min(),
+            u_max: params.input_max(),
+            spheres: vec![Sphere { centre: Vector3::new(0.0, 0.0, 0.5), radius_m: 0.15 }],
+            margin_m: 0.05,
+        };
+        let d = delta();
+        let (dh, dg) = d_quadratise(&x, &u, &q, &p, &r, &soft, &params, &d);
+        let h = 1e-6;
+        let cp = quadratise(&boxplus(&x, &(d * h)), &u, &q, &p, &r, &soft, &params);
+        let cm = quadratise(&boxplus(&x, &(d * -h)), &u, &q, &p, &r, &soft, &params);
+        let fh = (cp.h_xx - cm.h_xx) / (2.0 * h);
+        let fg = (cp.g_x - cm.g_x) / (2.0 * h);
+        assert!((dh - fh).norm() <= 1e-6 * fh.norm(), "dH: {:e} of {:e}", (dh - fh).norm(), fh.norm());
+        assert!((dg - fg).norm() <= 1e-6 * fg.norm(), "dg: {:e} of {:e}", (dg - fg).norm(), fg.norm());
+    }
+}
