@@ -132,8 +132,10 @@ pub struct MpcBench {
     pub host_forward_backward_per_s: f64,
     /// The op on the device: forward (untracked) per second.
     pub op_forward_per_s: f64,
-    /// The op on the device under autodiff: forward + backward per second.
+    /// The op on the device under autodiff: forward + backward (∂/∂Q, ∂/∂P) per second.
     pub op_forward_backward_per_s: f64,
+    /// The same with ∂/∂x̃ as well.
+    pub op_forward_backward_x0_per_s: f64,
     /// Mean PCG relative residual of the forward solves (NaN with Riccati).
     pub mean_pcg_residual: f64,
 }
@@ -228,22 +230,28 @@ pub fn bench_mpc(
     }
     let op_fwd = (n * reps) as f64 / t0.elapsed().as_secs_f64();
     let ad = device.clone().autodiff();
-    let t0 = Instant::now();
-    for _ in 0..reps {
-        let (tq, tp, tx) = make(&ad);
-        let tq = tq.require_grad();
-        let tp = tp.require_grad();
-        let (u, _) = mpc_first_input(tq.clone(), tp, tx, batch.clone())?;
-        let grads = u.powi_scalar(2).sum().backward();
-        let _ = tq.grad(&grads).map(|g| g.sum().into_scalar::<f32>());
-    }
-    let op_fwd_bwd = (n * reps) as f64 / t0.elapsed().as_secs_f64();
+    let timed_backward = |with_x0: bool| -> anyhow::Result<f64> {
+        let t0 = Instant::now();
+        for _ in 0..reps {
+            let (tq, tp, tx) = make(&ad);
+            let tq = tq.require_grad();
+            let tp = tp.require_grad();
+            let tx = if with_x0 { tx.require_grad() } else { tx };
+            let (u, _) = mpc_first_input(tq.clone(), tp, tx, batch.clone())?;
+            let grads = u.powi_scalar(2).sum().backward();
+            let _ = tq.grad(&grads).map(|g| g.sum().into_scalar::<f32>());
+        }
+        Ok((n * reps) as f64 / t0.elapsed().as_secs_f64())
+    };
+    let op_fwd_bwd = timed_backward(false)?;
+    let op_fwd_bwd_x0 = timed_backward(true)?;
     Ok(MpcBench {
         batch: n,
         host_forward_per_s: fwd,
         host_forward_backward_per_s: fwd_bwd,
         op_forward_per_s: op_fwd,
         op_forward_backward_per_s: op_fwd_bwd,
+        op_forward_backward_x0_per_s: op_fwd_bwd_x0,
         mean_pcg_residual: residual,
     })
 }

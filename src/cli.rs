@@ -196,7 +196,8 @@ pub fn run() -> anyhow::Result<()> {
             println!("  host forward              {:>10.0} solves/s", b.host_forward_per_s);
             println!("  host forward + backward   {:>10.0} solves/s", b.host_forward_backward_per_s);
             println!("  op forward ({:<7})      {:>10.0} solves/s", cli.device.name(), b.op_forward_per_s);
-            println!("  op forward + backward     {:>10.0} solves/s", b.op_forward_backward_per_s);
+            println!("  op forward + backward     {:>10.0} solves/s   (∂/∂Q, ∂/∂P)", b.op_forward_backward_per_s);
+            println!("  ... and ∂/∂x̃              {:>10.0} solves/s", b.op_forward_backward_x0_per_s);
             if b.mean_pcg_residual.is_finite() {
                 println!("  mean PCG relative residual {:.2e}", b.mean_pcg_residual);
             }
