@@ -38,6 +38,25 @@ fn to_device<B: Backend>(values: Vec<f64>, shape: Vec<usize>, dtype: DType, devi
     B::float_from_data(TensorData::new(values, shape).convert_dtype(dtype), device)
 }
 
+/// The host solve shared by every backend: reads the inputs, solves, leaves the solutions
+/// in `slot` and returns u*_0 on the inputs' device, with the host copies of Q and P.
+fn host_forward<B: Backend>(
+    q_diag: FloatTensor<B>,
+    p: FloatTensor<B>,
+    x0: FloatTensor<B>,
+    batch: &MpcBatch,
+    slot: &SolutionSlot,
+) -> (FloatTensor<B>, Arc<Vec<MpcSolution>>, Vec<f64>, Vec<f64>) {
+    let dtype = q_diag.dtype();
+    let device = q_diag.device();
+    let q_host = read_host::<B>(q_diag);
+    let p_host = read_host::<B>(p);
+    let solutions = Arc::new(solve_batch(batch, &q_host, &p_host, &read_host::<B>(x0)));
+    *slot.lock().expect("MPC solution slot poisoned") = solutions.clone();
+    let out = to_device::<B>(first_inputs(&solutions), vec![batch.len(), 4], dtype, &device);
+    (out, solutions, q_host, p_host)
+}
+
 /// Backends that can run the MPC op.
 #[backend_extension(NdArray, Flex, Cube, Autodiff)]
 pub trait MpcBackend: Backend {
@@ -49,13 +68,7 @@ pub trait MpcBackend: Backend {
         batch: Arc<MpcBatch>,
         slot: SolutionSlot,
     ) -> FloatTensor<Self> {
-        let dtype = q_diag.dtype();
-        let device = q_diag.device();
-        let n = batch.len();
-        let solutions = solve_batch(&batch, &read_host::<Self>(q_diag), &read_host::<Self>(p), &read_host::<Self>(x0));
-        let u0 = first_inputs(&solutions);
-        *slot.lock().expect("MPC solution slot poisoned") = Arc::new(solutions);
-        to_device::<Self>(u0, vec![n, 4], dtype, &device)
+        host_forward::<Self>(q_diag, p, x0, &batch, &slot).0
     }
 }
 
@@ -109,15 +122,9 @@ impl<B: Backend + MpcBackend, C: CheckpointStrategy> MpcBackend for Autodiff<B, 
     ) -> FloatTensor<Self> {
         let dtype = q_diag.dtype();
         let guards = [q_diag.node(), p.node(), x0.node()];
-        // The host solve, as in the inner backend's default body, keeping Q and P on the
-        // host for the backward.
-        let q_prim = q_diag.into_primitive();
-        let device = q_prim.device();
-        let q_host = read_host::<B>(q_prim);
-        let p_host = read_host::<B>(p.into_primitive());
-        let solutions = Arc::new(solve_batch(&batch, &q_host, &p_host, &read_host::<B>(x0.into_primitive())));
-        *slot.lock().expect("MPC solution slot poisoned") = solutions.clone();
-        let out = to_device::<B>(first_inputs(&solutions), vec![batch.len(), 4], dtype, &device);
+        // The same host solve as the inner backend's, keeping Q and P for the backward.
+        let (out, solutions, q_host, p_host) =
+            host_forward::<B>(q_diag.into_primitive(), p.into_primitive(), x0.into_primitive(), &batch, &slot);
         match MpcBackward.prepare::<C>(guards).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
                 prep.finish(MpcState { batch, solutions, q: Arc::new(q_host), p: Arc::new(p_host), dtype }, out)
