@@ -20,12 +20,12 @@
 //! The x̃ gradient costs 12 directional derivatives per stage; it is computed only when
 //! asked for.
 
-use nalgebra::{Quaternion, Vector3};
+use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;
 
 use super::lq::{MatXX, VecU, VecX, adjoint_problem, gradients_from_adjoint, solve_adjoint};
 use super::pcg::solve_pcg;
-use super::tangent::{d_jacobians, d_quadratise};
+use super::tangent::{d_data_du, d_jacobians, d_quadratise};
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
 use super::solver::{LqSolver, MpcInstance, MpcSolution, SqpOptions, solve};
 use crate::quadrotor::{Quadrotor, State, Tangent};
@@ -111,9 +111,109 @@ pub struct BatchGradients {
     pub x0: Vec<f64>,
 }
 
+/// One problem's vector-Jacobian product through the final LQ subproblem, for a cotangent
+/// `dl_du[i]` on every predicted input: ∂/∂Q, ∂/∂P (flat `[T+1, 16]`), and, when asked,
+/// ∂/∂x̃ in the chart (`want_x`) and the cotangent of the nominal inputs ū (`want_u`).
+struct Vjp {
+    q: Vec<f64>,
+    p: Vec<f64>,
+    x0: VecX,
+    u_nominal: Vec<VecU>,
+}
+
+#[allow(clippy::too_many_arguments)]
+fn problem_vjp(
+    batch: &MpcBatch,
+    b: usize,
+    s: &MpcSolution,
+    qb: &[VecW],
+    pb: &[VecW],
+    dl_du: &[VecU],
+    want_x: bool,
+    want_u: bool,
+) -> Option<Vjp> {
+    let t = batch.horizon;
+    let (Some(f), Some(sol)) = (&s.factor, &s.lq_solution) else { return None };
+    let dl_dx = vec![VecX::zeros(); t + 1];
+    // The adjoint solve uses the forward's solver: the Riccati factorisation again, or PCG
+    // on the adjoint system.
+    let adj = match batch.opts.solver {
+        LqSolver::Riccati => solve_adjoint(f, &s.lq, &dl_dx, dl_du),
+        LqSolver::Pcg => solve_pcg(&adjoint_problem(&s.lq, &dl_dx, dl_du), &batch.opts.pcg).ok()?.0,
+    };
+    let reference = &batch.references[b];
+    let params = &batch.model.params;
+    let mut gq = vec![0.0; (t + 1) * NW];
+    let mut gp = vec![0.0; (t + 1) * NW];
+    for i in 0..=t {
+        let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
+        let theta = attitude_error_jacobian(xn, reference);
+        let to_w = |dx: &VecX, du: &VecU| {
+            let mut w = VecW::zeros();
+            w.fixed_rows_mut::<12>(0).copy_from(dx);
+            let th = theta * dx.fixed_rows::<3>(6);
+            w.fixed_rows_mut::<3>(6).copy_from(&th);
+            w.fixed_rows_mut::<4>(12).copy_from(du);
+            w
+        };
+        let w_hat = to_w(&adj.x[i], &adj.u[i]);
+        let w_star = decision(xn, un, reference, params) + to_w(&sol.x[i], &sol.u[i]);
+        for k in 0..NW {
+            gq[i * NW + k] = -2.0 * w_hat[k] * w_star[k];
+            gp[i * NW + k] = -w_hat[k];
+        }
+    }
+    let mut out = Vjp { q: gq, p: gp, x0: VecX::zeros(), u_nominal: vec![VecU::zeros(); t + 1] };
+    if !(want_x || want_u) {
+        return Some(out);
+    }
+    // The data D_i move with the nominal x̄_i (and ū_i): contract their directional
+    // derivatives (`tangent`) with ∂ℓ/∂D_i and run the recursion back along the rollout,
+    // μ_i = c_i + A_iᵀ μ_{i+1}; the ū_i cotangent is c^u_i + B_iᵀ μ_{i+1}.
+    let lg = gradients_from_adjoint(&s.lq, sol, adj);
+    let inner = |a: &MatXX, b: &MatXX| a.component_mul(b).sum();
+    let soft = &batch.soft[b];
+    let mut mu = VecX::zeros();
+    for i in (0..=t).rev() {
+        let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
+        let mut c = VecX::zeros();
+        for k in 0..12 {
+            let mut e = Tangent::zeros();
+            e[k] = 1.0;
+            let (dh, dg) = d_quadratise(xn, un, &qb[i], &pb[i], reference, soft, params, &e);
+            let mut v = inner(&lg.h_xx[i], &dh) + lg.g_x[i].dot(&dg);
+            if i < t {
+                let (da, db) = d_jacobians(&batch.model, xn, un, &e);
+                v += inner(&lg.a[i], &da) + lg.b[i].component_mul(&db).sum();
+            }
+            c[k] = v;
+        }
+        if want_u {
+            let h_uu = &s.lq.costs[i].h_uu;
+            for k in 0..4 {
+                let (da, dhkk) = d_data_du(&batch.model, xn, un, soft, k);
+                let mut v = lg.h_uu[i][(k, k)] * dhkk + lg.g_u[i][k] * h_uu[(k, k)];
+                if i < t {
+                    v += inner(&lg.a[i], &da) + (s.lq.dynamics[i].b.transpose() * mu)[k];
+                }
+                out.u_nominal[i][k] = v;
+            }
+        }
+        mu = if i < t { c + s.lq.dynamics[i].a.transpose() * mu } else { c };
+    }
+    out.x0 = mu;
+    Some(out)
+}
+
 /// IFT backward of [`solve_batch`] for the incoming gradient `grad_u0` `[B, 4]`, given the
 /// forward's `q`, `p` `[B, T+1, 16]`. `want_x0` adds ∂ℓ/∂x̃ (otherwise zeros). A problem
 /// that fell back to hover gets zero gradients (its output does not depend on the inputs).
+///
+/// One SQP iteration: the VJP through the LQ subproblem at the hover rollout. More
+/// iterations: the IFT of the converged fixed point u* = G(u*; θ) of the SQP map
+/// G(ū) = ū + δu*(ū): the cotangent w solves (I − ∂G/∂ū)ᵀ w = ḡ (a dense
+/// (T+1)·4 system built from (T+1)·4 VJPs), then ∂ℓ/∂θ = (∂G/∂θ)ᵀ w. This is the exact
+/// derivative of a converged solve (it treats the last nominal as the fixed point).
 pub fn backward_batch(
     batch: &MpcBatch,
     solutions: &[MpcSolution],
@@ -125,80 +225,48 @@ pub fn backward_batch(
     let n = solutions.len();
     let t = batch.horizon;
     assert_eq!(grad_u0.len(), n * 4, "grad_u0: expected [{n}, 4]");
+    let nu = (t + 1) * 4;
     let per: Vec<(Vec<f64>, Vec<f64>, [f64; 13])> = solutions
         .par_iter()
         .enumerate()
         .with_min_len(8)
         .map(|(b, s)| {
-            let mut gq = vec![0.0; (t + 1) * NW];
-            let mut gp = vec![0.0; (t + 1) * NW];
-            let mut gx = [0.0; 13];
-            let (Some(f), Some(sol)) = (&s.factor, &s.lq_solution) else { return (gq, gp, gx) };
-            let mut dl_du = vec![VecU::zeros(); t + 1];
-            dl_du[0] = VecU::from_column_slice(&grad_u0[b * 4..b * 4 + 4]);
-            let dl_dx = vec![VecX::zeros(); t + 1];
-            // The adjoint solve uses the forward's solver: the Riccati factorisation again,
-            // or PCG on the adjoint system. Only η̂ is needed (not the ∂ℓ/∂A, B, H outer
-            // products of `lq::gradients_from_adjoint`).
-            let adj = match batch.opts.solver {
-                LqSolver::Riccati => solve_adjoint(f, &s.lq, &dl_dx, &dl_du),
-                LqSolver::Pcg => match solve_pcg(&adjoint_problem(&s.lq, &dl_dx, &dl_du), &batch.opts.pcg) {
-                    Ok((adj, _)) => adj,
-                    Err(_) => return (gq, gp, gx),
-                },
-            };
-            let reference = &batch.references[b];
-            let params = &batch.model.params;
-            for i in 0..=t {
-                let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
-                let theta = attitude_error_jacobian(xn, reference);
-                let to_w = |dx: &VecX, du: &VecU| {
-                    let mut w = VecW::zeros();
-                    w.fixed_rows_mut::<12>(0).copy_from(dx);
-                    let th = theta * dx.fixed_rows::<3>(6);
-                    w.fixed_rows_mut::<3>(6).copy_from(&th);
-                    w.fixed_rows_mut::<4>(12).copy_from(du);
-                    w
-                };
-                let w_hat = to_w(&adj.x[i], &adj.u[i]);
-                let w_star = decision(xn, un, reference, params) + to_w(&sol.x[i], &sol.u[i]);
-                for k in 0..NW {
-                    gq[i * NW + k] = -2.0 * w_hat[k] * w_star[k];
-                    gp[i * NW + k] = -w_hat[k];
-                }
-            }
-            if !want_x0 {
-                return (gq, gp, gx);
-            }
-            // x̃: μ_0 by the backward recursion of `tangent`, then [p, v, q, ω] coordinates.
+            let zeros = || (vec![0.0; (t + 1) * NW], vec![0.0; (t + 1) * NW], [0.0; 13]);
             let qb = stage_vectors(q, b, t);
             let pb = stage_vectors(p, b, t);
-            let lg = gradients_from_adjoint(&s.lq, sol, adj);
-            let inner = |a: &MatXX, b: &MatXX| a.component_mul(b).sum();
-            let mut mu = VecX::zeros();
-            for i in (0..=t).rev() {
-                let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
-                let mut c = VecX::zeros();
-                for k in 0..12 {
-                    let mut e = Tangent::zeros();
-                    e[k] = 1.0;
-                    let (dh, dg) = d_quadratise(xn, un, &qb[i], &pb[i], reference, &batch.soft[b], params, &e);
-                    let mut v = inner(&lg.h_xx[i], &dh) + lg.g_x[i].dot(&dg);
-                    if i < t {
-                        let (da, db) = d_jacobians(&batch.model, xn, un, &e);
-                        v += inner(&lg.a[i], &da) + lg.b[i].component_mul(&db).sum();
+            let mut dl_du = vec![VecU::zeros(); t + 1];
+            dl_du[0] = VecU::from_column_slice(&grad_u0[b * 4..b * 4 + 4]);
+            if batch.opts.iterations > 1 {
+                // (I − ∂G/∂ū)ᵀ = −(∂δu/∂ū)ᵀ, column j = −(VJP of δu in ū for e_j).
+                let mut m = DMatrix::<f64>::zeros(nu, nu);
+                for j in 0..nu {
+                    let mut e = vec![VecU::zeros(); t + 1];
+                    e[j / 4][j % 4] = 1.0;
+                    let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &e, false, true) else { return zeros() };
+                    for (i, r) in v.u_nominal.iter().enumerate() {
+                        for k in 0..4 {
+                            m[(i * 4 + k, j)] = -r[k];
+                        }
                     }
-                    c[k] = v;
                 }
-                mu = if i < t { c + s.lq.dynamics[i].a.transpose() * mu } else { c };
+                let gbar = DVector::from_iterator(nu, dl_du.iter().flat_map(|v| v.iter().cloned().collect::<Vec<_>>()));
+                // m = −(∂δu/∂ū)ᵀ = (I − ∂G/∂ū)ᵀ, so m w = ḡ.
+                let Some(w) = m.lu().solve(&gbar) else { return zeros() };
+                for i in 0..=t {
+                    dl_du[i] = VecU::from_fn(|k, _| w[i * 4 + k]);
+                }
             }
-            let gc = mu;
-            gx[..6].copy_from_slice(&gc.as_slice()[..6]);
-            let q0 = s.nominal_states[0].q.into_inner();
-            let gq4 = q0 * Quaternion::from_parts(0.0, Vector3::new(gc[6], gc[7], gc[8])) * 2.0;
-            gx[6..10].copy_from_slice(&[gq4.w, gq4.i, gq4.j, gq4.k]);
-            gx[10..13].copy_from_slice(&gc.as_slice()[9..12]);
-            (gq, gp, gx)
+            let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &dl_du, want_x0, false) else { return zeros() };
+            let mut gx = [0.0; 13];
+            if want_x0 {
+                let gc = v.x0;
+                gx[..6].copy_from_slice(&gc.as_slice()[..6]);
+                let q0 = s.nominal_states[0].q.into_inner();
+                let gq4 = q0 * Quaternion::from_parts(0.0, Vector3::new(gc[6], gc[7], gc[8])) * 2.0;
+                gx[6..10].copy_from_slice(&[gq4.w, gq4.i, gq4.j, gq4.k]);
+                gx[10..13].copy_from_slice(&gc.as_slice()[9..12]);
+            }
+            (v.q, v.p, gx)
         })
         .collect();
     let mut out = BatchGradients { q: Vec::with_capacity(n * (t + 1) * NW), p: Vec::new(), x0: Vec::new() };
@@ -210,7 +278,6 @@ pub fn backward_batch(
     out
 }
 
-/// A small batch for tests: targets around (0, 0, 0.5), optional obstacle.
 #[cfg(test)]
 pub(crate) fn test_batch(n: usize, iterations: usize, with_obstacle: bool) -> MpcBatch {
     use crate::env::Sphere;
@@ -320,6 +387,57 @@ mod tests {
         }
         // The gradients are not trivially zero.
         assert!(g.q.iter().any(|v| v.abs() > 1e-6) && g.p.iter().any(|v| v.abs() > 1e-6));
+    }
+
+    /// Relative error (norm-wise) and the per-entry check against FD of the whole forward.
+    fn assert_matches_fd(which: &str, ift: &[f64], fds: &[f64], tol: f64) {
+        let scale = fds.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+        let err = ift.iter().zip(fds).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt()
+            / fds.iter().map(|b| b * b).sum::<f64>().sqrt();
+        assert!(err <= tol, "{which}: relative error {err:e}");
+        for (k, (a, b)) in ift.iter().zip(fds).enumerate() {
+            assert!((a - b).abs() <= tol * scale, "{which} entry {k}: IFT {a} vs FD {b}");
+        }
+    }
+
+    fn check_converged(with_obstacle: bool) {
+        let batch = test_batch(1, 60, with_obstacle);
+        let (q, p, x0) = test_inputs(&batch, 21);
+        let w = [0.7, -0.4, 1.1, 0.3];
+        let sols = solve_batch(&batch, &q, &p, &x0);
+        let first = solve_batch(&MpcBatch { opts: SqpOptions { iterations: 1, ..batch.opts.clone() }, ..batch.clone() }, &q, &p, &x0);
+        assert!(
+            sols[0].stats.kkt_residual < 1e-11 * first[0].stats.kkt_residual,
+            "not converged: residual {:e} (first {:e})",
+            sols[0].stats.kkt_residual,
+            first[0].stats.kkt_residual
+        );
+        let g = backward_batch(&batch, &sols, &q, &p, &w, true);
+        let h = 1e-6;
+        let fd = |base: &[f64], k: usize, f: &dyn Fn(&[f64]) -> f64| {
+            let mut a = base.to_vec();
+            let mut b = base.to_vec();
+            a[k] += h;
+            b[k] -= h;
+            (f(&a) - f(&b)) / (2.0 * h)
+        };
+        let idx: Vec<usize> = (0..q.len()).step_by(5).collect();
+        let fq: Vec<f64> = idx.iter().map(|&k| fd(&q, k, &|v| loss(&batch, &w, v, &p, &x0))).collect();
+        let fp: Vec<f64> = idx.iter().map(|&k| fd(&p, k, &|v| loss(&batch, &w, &q, v, &x0))).collect();
+        let fx: Vec<f64> = (0..13).map(|k| fd(&x0, k, &|v| loss(&batch, &w, &q, &p, v))).collect();
+        assert_matches_fd("Q", &idx.iter().map(|&k| g.q[k]).collect::<Vec<_>>(), &fq, 1e-6);
+        assert_matches_fd("P", &idx.iter().map(|&k| g.p[k]).collect::<Vec<_>>(), &fp, 1e-6);
+        assert_matches_fd("x0", &g.x0, &fx, 1e-6);
+    }
+
+    #[test]
+    fn converged_solve_gradients_match_finite_differences_of_the_whole_forward() {
+        check_converged(false);
+    }
+
+    #[test]
+    fn converged_solve_gradients_match_finite_differences_with_active_soft_constraints() {
+        check_converged(true);
     }
 
     #[test]

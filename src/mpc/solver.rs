@@ -268,7 +268,9 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
                 }
             }
             let c = total_cost(model, inst, &new_x, &new_u);
-            if c.is_finite() && c < cost {
+            // Accept a step that does not raise the cost beyond rounding, so that the
+            // iteration keeps converging once the decrease is below the cost's precision.
+            if c.is_finite() && c <= cost + 1e-12 * cost.abs().max(1.0) {
                 xs = new_x;
                 us = new_u;
                 cost = c;

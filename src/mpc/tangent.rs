@@ -159,6 +159,43 @@ mod tests {
     }
 
     #[test]
+    fn d_data_du_matches_central_differences() {
+        let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
+        let params = &model.params;
+        let x = state();
+        let soft = SoftConstraints {
+            weight: 30.0,
+            sharpness: 1.5,
+            obstacle_sharpness: 10.0,
+            u_min: params.input_min(),
+            u_max: params.input_max(),
+            spheres: Vec::new(),
+            margin_m: 0.05,
+        };
+        let u = Input::new(23.5, 2.4, -2.7, 0.3);
+        let q = VecW::from_fn(|i, _| 0.5 + 0.1 * i as f64);
+        let p = VecW::zeros();
+        let r = Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.0) };
+        let h = 1e-6;
+        for k in 0..4 {
+            let (da, dhkk) = d_data_du(&model, &x, &u, &soft, k);
+            let mut e = Input::zeros();
+            e[k] = h;
+            let (ap, _) = model.jacobians(&x, &(u + e));
+            let (am, _) = model.jacobians(&x, &(u - e));
+            let fa = (ap - am) / (2.0 * h);
+            assert!((da - fa).norm() <= 1e-6 * (1.0 + fa.norm()), "dA/du{k}");
+            let cp = quadratise(&x, &(u + e), &q, &p, &r, &soft, params);
+            let cm = quadratise(&x, &(u - e), &q, &p, &r, &soft, params);
+            let fh = (cp.h_uu[(k, k)] - cm.h_uu[(k, k)]) / (2.0 * h);
+            assert!((dhkk - fh).abs() <= 1e-6 * (1.0 + fh.abs()), "dH_uu/du{k}: {dhkk} vs {fh}");
+            let c0 = quadratise(&x, &u, &q, &p, &r, &soft, params);
+            let fg = (cp.g_u - cm.g_u) / (2.0 * h);
+            assert!((fg - c0.h_uu.column(k)).norm() <= 1e-6 * (1.0 + fg.norm()), "dg_u/du{k} ≠ H_uu[:, k]");
+        }
+    }
+
+    #[test]
     fn d_jacobians_match_central_differences() {
         let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
         let u = Input::new(16.0, 0.3, -0.2, 0.1);
@@ -212,4 +249,27 @@ mod tests {
         assert!((dh - fh).norm() <= 1e-6 * fh.norm(), "dH: {:e} of {:e}", (dh - fh).norm(), fh.norm());
         assert!((dg - fg).norm() <= 1e-6 * fg.norm(), "dg: {:e} of {:e}", (dg - fg).norm(), fg.norm());
     }
+}
+
+/// Derivatives of the stage data with respect to the nominal input component u_k (x
+/// fixed): dA (only the thrust enters A, through a = (f/m) R e3) and the change of the
+/// diagonal input Hessian entry H_uu[k, k] (the softplus box curvature
+/// γβσ(1 − σ) for h = ±(u_k − bound)). B and the x-blocks do not depend on u, and
+/// ∂g_u/∂u_k = H_uu[:, k] (the box constraints are linear in u).
+pub fn d_data_du(model: &Quadrotor, x: &State, u: &Input, soft: &SoftConstraints, k: usize) -> (MatA, f64) {
+    let mut da = MatA::zeros();
+    if k == 0 {
+        let dt = model.params.dt_s;
+        let r = x.q.to_rotation_matrix().into_inner();
+        let d = -(r * skew(&Vector3::z())) / model.params.mass_kg;
+        da.fixed_view_mut::<3, 3>(0, 6).copy_from(&(d * (0.5 * dt * dt)));
+        da.fixed_view_mut::<3, 3>(3, 6).copy_from(&(d * dt));
+    }
+    let beta = soft.sharpness;
+    let mut dh = 0.0;
+    for (h, sign) in [(u[k] - soft.u_max[k], 1.0), (soft.u_min[k] - u[k], -1.0)] {
+        let (_, s) = softplus(h, beta);
+        dh += soft.weight * beta * beta * s * (1.0 - s) * (1.0 - 2.0 * s) * sign;
+    }
+    (da, dh)
 }
