@@ -128,6 +128,77 @@ impl Default for Regularisation {
     }
 }
 
+/// True when A has the block pattern of the plant's chart Jacobian (3×3 blocks over
+/// [p, v, θ, ω]): [[I, sI, X₁, 0], [0, I, X₂, 0], [0, 0, R, Y], [0, 0, 0, W]]. The Riccati
+/// products then skip the zero blocks (about a third of the dense work); any other A takes
+/// the dense path.
+fn has_plant_structure(a: &MatXX) -> bool {
+    let zero = |r: usize, c: usize| a.fixed_view::<3, 3>(3 * r, 3 * c).iter().all(|x| *x == 0.0);
+    let eye = |r: usize, c: usize| a.fixed_view::<3, 3>(3 * r, 3 * c) == nalgebra::Matrix3::identity();
+    let s = a[(0, 3)];
+    let scaled_eye = a.fixed_view::<3, 3>(0, 3) == nalgebra::Matrix3::identity() * s;
+    eye(0, 0)
+        && eye(1, 1)
+        && scaled_eye
+        && [(1, 0), (2, 0), (2, 1), (3, 0), (3, 1), (3, 2), (0, 3), (1, 3)].iter().all(|&(r, c)| zero(r, c))
+}
+
+/// V A for A with the plant's block pattern (see [`has_plant_structure`]).
+fn plant_mul_right(v: &MatXX, a: &MatXX) -> MatXX {
+    let vs = v.as_slice(); // column-major: V[r, c] = vs[12 c + r]
+    let col = |c: usize| &vs[NX * c..NX * (c + 1)];
+    let mut out = MatXX::zeros();
+    let os = out.as_mut_slice();
+    let s = a[(0, 3)];
+    for j in 0..3 {
+        // p and v columns.
+        os[NX * j..NX * (j + 1)].copy_from_slice(col(j));
+        let (pj, vj) = (col(j), col(3 + j));
+        for r in 0..NX {
+            os[NX * (3 + j) + r] = s * pj[r] + vj[r];
+        }
+        // θ columns: Σ_k V[:, k] A[k, 6+j] over k in p, v, θ.
+        for k in 0..9 {
+            let w = a[(k, 6 + j)];
+            if w != 0.0 {
+                let ck = col(k);
+                for r in 0..NX {
+                    os[NX * (6 + j) + r] += w * ck[r];
+                }
+            }
+        }
+        // ω columns: over k in θ, ω.
+        for k in 6..12 {
+            let w = a[(k, 9 + j)];
+            if w != 0.0 {
+                let ck = col(k);
+                for r in 0..NX {
+                    os[NX * (9 + j) + r] += w * ck[r];
+                }
+            }
+        }
+    }
+    out
+}
+
+/// Aᵀ M for A with the plant's block pattern: each column of M through the structured Aᵀ.
+fn plant_mul_left_t(a: &MatXX, m: &MatXX) -> MatXX {
+    let s = a[(0, 3)];
+    let mut out = MatXX::zeros();
+    for j in 0..NX {
+        let mc = m.column(j);
+        let mut oc = VecX::zeros();
+        for i in 0..3 {
+            oc[i] = mc[i];
+            oc[3 + i] = s * mc[i] + mc[3 + i];
+            oc[6 + i] = (0..9).map(|k| a[(k, 6 + i)] * mc[k]).sum();
+            oc[9 + i] = (6..12).map(|k| a[(k, 9 + i)] * mc[k]).sum();
+        }
+        out.set_column(j, &oc);
+    }
+    out
+}
+
 fn sym(m: &MatXX) -> MatXX {
     (m + m.transpose()) * 0.5
 }
@@ -148,8 +219,15 @@ pub fn factorize(p: &LqProblem, reg: Regularisation) -> Result<RiccatiFactor, Lq
         } else {
             let d = &p.dynamics[i];
             let v = &value[i + 1];
-            let va = v * d.a;
-            (c.h_xx + d.a.transpose() * va, c.h_ux + d.b.transpose() * va, c.h_uu + d.b.transpose() * v * d.b)
+            let (va, atva) = if has_plant_structure(&d.a) {
+                let va = plant_mul_right(v, &d.a);
+                let atva = plant_mul_left_t(&d.a, &va);
+                (va, atva)
+            } else {
+                let va = v * d.a;
+                (va, d.a.transpose() * va)
+            };
+            (c.h_xx + atva, c.h_ux + d.b.transpose() * va, c.h_uu + d.b.transpose() * v * d.b)
         };
         let q_uu = (q_uu + q_uu.transpose()) * 0.5;
         let (f, was_reg) = cholesky_regularised(&q_uu, reg).ok_or(LqError::NotPositiveDefinite { stage: i, mu: reg.mu_max })?;

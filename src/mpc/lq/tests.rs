@@ -71,6 +71,7 @@ fn riccati_matches_dense_kkt_on_the_plants_structured_jacobians() {
     let u = Input::new(15.0, 0.1, -0.2, 0.05);
     for d in p.dynamics.iter_mut() {
         let (a, b) = model.jacobians(&x, &u);
+        assert!(has_plant_structure(&a), "the plant's A should take the structured path");
         d.a = a;
         d.b = b;
         x = model.step(&x, &u);
@@ -78,6 +79,12 @@ fn riccati_matches_dense_kkt_on_the_plants_structured_jacobians() {
     let f = factorize(&p, Regularisation::default()).unwrap();
     let e = rel(&flat(&solve_with(&f, &p)), &flat(&dense_kkt_solve(&p)));
     assert!(e <= 1e-9, "rel err {e:e}");
+    // And the structured products equal the dense ones.
+    let v = MatXX::from_fn(|i, j| ((i * 5 + j * 3) % 7) as f64 - 3.0);
+    let a = p.dynamics[3].a;
+    assert!((plant_mul_right(&v, &a) - v * a).amax() < 1e-12);
+    assert!((plant_mul_left_t(&a, &v) - a.transpose() * v).amax() < 1e-12);
+    assert!(!has_plant_structure(&(a + MatXX::from_element(1e-3))));
 }
 
 /// ℓ(z*) = wᵀ u_0 + Σ_i w_iᵀ x_i: a loss that sees the first input (as the MPC op does)
