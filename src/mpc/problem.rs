@@ -145,7 +145,8 @@ pub fn quadratise(x: &State, u: &Input, q: &VecW, p: &VecW, r: &Reference, soft:
     h_xx.fixed_view_mut::<3, 3>(6, 6).copy_from(&(theta_jac.transpose() * q_th * theta_jac));
     let mut h_uu = MatUU::from_diagonal(&(q.fixed_rows::<4>(12) * 2.0));
     for (h, beta, grad) in soft_terms(x, u, soft) {
-        let (_, s) = softplus(h, beta);
+        // Only the derivative σ(βh) is needed here, not So_β itself.
+        let s = 1.0 / (1.0 + (-beta * h).exp());
         let curv = soft.weight * beta * s * (1.0 - s);
         match grad {
             SoftGrad::Input(k, sign) => {
