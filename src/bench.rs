@@ -168,6 +168,7 @@ pub fn mpc_bench_problem(
         horizon: cfg.horizon,
         references: vec![Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.5) }; n],
         soft: vec![soft; n],
+        warm_starts: None,
     };
     let flat = |v: &[crate::mpc::problem::VecW]| v.iter().flat_map(|w| w.iter().cloned().collect::<Vec<_>>()).collect::<Vec<f64>>();
     let (qf, pf) = (flat(&q), flat(&p));

@@ -43,6 +43,11 @@ pub struct MpcBatch {
     pub references: Vec<Reference>,
     /// Per environment: the soft constraints.
     pub soft: Vec<SoftConstraints>,
+    /// Optional per environment: a previous input sequence u_0..u_T, shifted by one step
+    /// as the initial guess (SPEC §5's warm start). Absent: the hover rollout from x̃,
+    /// which PPO needs so that the update recomputes the rollout's action exactly. The
+    /// gradients hold the supplied sequence fixed (it does not depend on Q, P or x̃).
+    pub warm_starts: Option<Vec<Vec<crate::quadrotor::Input>>>,
 }
 
 impl MpcBatch {
@@ -88,7 +93,7 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
                 q: &qb,
                 p: &pb,
                 soft: &batch.soft[b],
-                warm_start: None,
+                warm_start: batch.warm_starts.as_ref().map(|w| w[b].as_slice()),
             };
             solve(&batch.model, &batch.opts, &inst)
         })
@@ -301,6 +306,7 @@ pub(crate) fn test_batch(n: usize, iterations: usize, with_obstacle: bool) -> Mp
         horizon: 10,
         references: (0..n).map(|b| Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.1 * b as f64) }).collect(),
         soft: vec![soft; n],
+        warm_starts: None,
         model,
     }
 }
@@ -346,7 +352,24 @@ mod tests {
     }
 
     fn check_qp_gradients(with_obstacle: bool) {
-        let batch = test_batch(2, 1, with_obstacle);
+        check_qp_gradients_of(test_batch(2, 1, with_obstacle), with_obstacle);
+    }
+
+    #[test]
+    fn ift_gradients_match_finite_differences_with_a_shifted_warm_start() {
+        // Warm start from a previous plan (the predicted inputs of a solve): a different
+        // linearisation, the same exactness.
+        let mut batch = test_batch(2, 1, false);
+        let (q, p, x0) = test_inputs(&batch, 8);
+        let plans: Vec<Vec<crate::quadrotor::Input>> = solve_batch(&batch, &q, &p, &x0).iter().map(|s| s.inputs.clone()).collect();
+        let cold = first_inputs(&solve_batch(&batch, &q, &p, &x0));
+        batch.warm_starts = Some(plans);
+        let warm = first_inputs(&solve_batch(&batch, &q, &p, &x0));
+        assert!(cold.iter().zip(&warm).any(|(a, b)| (a - b).abs() > 1e-6), "the warm start changed nothing");
+        check_qp_gradients_of(batch, false);
+    }
+
+    fn check_qp_gradients_of(batch: MpcBatch, with_obstacle: bool) {
         let (q, p, x0) = test_inputs(&batch, 7);
         let w = [0.3, -1.2, 0.7, 2.0, -0.4, 0.9, 1.5, -0.8];
         let sols = solve_batch(&batch, &q, &p, &x0);
