@@ -147,21 +147,13 @@ pub fn mpc_bench_problem(
     n: usize,
     seed: u64,
 ) -> (crate::mpc::batch::MpcBatch, Vec<f64>, Vec<f64>, Vec<f64>) {
-    use crate::mpc::problem::{Reference, SoftConstraints};
+    use crate::mpc::problem::Reference;
     use crate::quadrotor::{State, yaw_quat};
     use nalgebra::Vector3;
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let (q, p) = cfg.fixed_weights();
-    let soft = SoftConstraints {
-        weight: cfg.soft_weight,
-        sharpness: cfg.input_sharpness,
-        obstacle_sharpness: cfg.obstacle_sharpness,
-        u_min: model.params.input_min(),
-        u_max: model.params.input_max(),
-        spheres: Vec::new(),
-        margin_m: cfg.safety_margin_m,
-    };
+    let soft = cfg.soft_constraints(&model.params, Vec::new());
     let batch = crate::mpc::batch::MpcBatch {
         model: model.clone(),
         opts: cfg.sqp_options(),

@@ -1,7 +1,7 @@
 //! The `stac` command line. Every option is documented here; these doc comments are
 //! the `--help` text.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -295,11 +295,7 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     );
     plot_episodes(&png, &title, &[PolicyTraces { label: &name, traces: &traces }], model.params.dt_s)?;
     for p in [&csv, &json, &png] {
-        println!("wrote {}", display(p));
+        println!("wrote {}", p.display());
     }
     Ok(())
-}
-
-fn display(p: &Path) -> String {
-    p.display().to_string()
 }

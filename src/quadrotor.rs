@@ -29,7 +29,6 @@
 //! ([`QuadrotorParams::clamp_input`]); the MPC sees the smooth model.
 
 use nalgebra::{Matrix3, SMatrix, SVector, UnitQuaternion, Quaternion, Vector3, Vector4};
-use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ConfigError, field_check};
@@ -43,8 +42,6 @@ pub type MatA = SMatrix<f64, 12, 12>;
 /// B = ∂x⁺/∂u in the tangent chart.
 pub type MatB = SMatrix<f64, 12, 4>;
 
-/// Batches below this size are stepped on the calling thread (rayon's overhead would dominate).
-const PAR_MIN_BATCH: usize = 256;
 
 /// Physical parameters of the quadrotor. Defaults are the authors' public code
 /// ("Mikrokopter" model) as fixed by SPEC §3.
@@ -316,20 +313,6 @@ impl Quadrotor {
             // Re-normalise: keeps |q| = 1 to machine precision over long rollouts.
             q: UnitQuaternion::new_normalize(q_next.into_inner()),
             w: x.w + w_dot * dt,
-        }
-    }
-
-    /// Steps a batch: `out[i] = Φ(xs[i], us[i])`, in parallel for large batches.
-    pub fn step_batch(&self, xs: &[State], us: &[Input], out: &mut [State]) {
-        assert!(xs.len() == us.len() && xs.len() == out.len(), "step_batch: batch lengths differ");
-        if xs.len() < PAR_MIN_BATCH {
-            for ((o, x), u) in out.iter_mut().zip(xs).zip(us) {
-                *o = self.step(x, u);
-            }
-        } else {
-            out.par_iter_mut().zip(xs.par_iter()).zip(us.par_iter()).with_min_len(64).for_each(|((o, x), u)| {
-                *o = self.step(x, u);
-            });
         }
     }
 

@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use super::Controller;
 use crate::env::BatchEnv;
 use crate::mpc::config::{InitialGuess, MpcConfig};
-use crate::mpc::problem::{Reference, SoftConstraints, VecW};
+use crate::mpc::problem::{Reference, VecW};
 use crate::mpc::solver::{MpcInstance, SolveStats, SqpOptions, solve};
 use crate::quadrotor::Input;
 
@@ -80,15 +80,7 @@ impl Controller for FixedMpcController {
         let previous = &self.previous;
         let solve_one = |i: usize| {
             let target = env.target(i);
-            let soft = SoftConstraints {
-                weight: self.cfg.soft_weight,
-                sharpness: self.cfg.input_sharpness,
-                obstacle_sharpness: self.cfg.obstacle_sharpness,
-                u_min: params.input_min(),
-                u_max: params.input_max(),
-                spheres: env.obstacle(i).into_iter().copied().collect(),
-                margin_m: self.cfg.safety_margin_m,
-            };
+            let soft = self.cfg.soft_constraints(params, env.obstacle(i).into_iter().copied().collect());
             let inst = MpcInstance {
                 x0: *env.observed(i),
                 reference: Reference { p: target.p, q_d: target.q_d },

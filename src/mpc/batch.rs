@@ -138,13 +138,14 @@ fn problem_vjp(
     want_u: bool,
 ) -> Option<Vjp> {
     let t = batch.horizon;
-    let (Some(f), Some(sol)) = (&s.factor, &s.lq_solution) else { return None };
+    let sol = s.lq_solution.as_ref()?;
     let dl_dx = vec![VecX::zeros(); t + 1];
     // The adjoint solve uses the forward's solver: the Riccati factorisation again, or PCG
     // on the adjoint system.
-    let adj = match batch.opts.solver {
-        LqSolver::Riccati => solve_adjoint(f, &s.lq, &dl_dx, dl_du),
-        LqSolver::Pcg => solve_pcg(&adjoint_problem(&s.lq, &dl_dx, dl_du), &batch.opts.pcg).ok()?.0,
+    let adj = match (batch.opts.solver, &s.factor) {
+        (LqSolver::Riccati, Some(f)) => solve_adjoint(f, &s.lq, &dl_dx, dl_du),
+        (LqSolver::Riccati, None) => return None,
+        (LqSolver::Pcg, _) => solve_pcg(&adjoint_problem(&s.lq, &dl_dx, dl_du), &batch.opts.pcg).ok()?.0,
     };
     let reference = &batch.references[b];
     let params = &batch.model.params;
@@ -237,8 +238,9 @@ pub fn backward_batch(
         .with_min_len(8)
         .map(|(b, s)| {
             let zeros = || (vec![0.0; (t + 1) * NW], vec![0.0; (t + 1) * NW], [0.0; 13]);
-            let qb = stage_vectors(q, b, t);
-            let pb = stage_vectors(p, b, t);
+            // Q and P per stage are only read by the directional derivatives (x̃, ū paths).
+            let needs_stages = want_x0 || batch.opts.iterations > 1;
+            let (qb, pb) = if needs_stages { (stage_vectors(q, b, t), stage_vectors(p, b, t)) } else { (Vec::new(), Vec::new()) };
             let mut dl_du = vec![VecU::zeros(); t + 1];
             dl_du[0] = VecU::from_column_slice(&grad_u0[b * 4..b * 4 + 4]);
             if batch.opts.iterations > 1 {
@@ -400,13 +402,7 @@ mod tests {
                 ift.push(grad[idx]);
                 fds.push((lp - lm) / (2.0 * h));
             }
-            let scale = fds.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-            let err = ift.iter().zip(&fds).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt()
-                / fds.iter().map(|b| b * b).sum::<f64>().sqrt();
-            assert!(err <= 1e-6, "{which}: relative error {err:e}");
-            for (k, (a, b)) in ift.iter().zip(&fds).enumerate() {
-                assert!((a - b).abs() <= 1e-6 * scale, "{which} entry {k}: IFT {a} vs FD {b}");
-            }
+            assert_matches_fd(which, &ift, &fds, 1e-6);
         }
         // The gradients are not trivially zero.
         assert!(g.q.iter().any(|v| v.abs() > 1e-6) && g.p.iter().any(|v| v.abs() > 1e-6));
@@ -490,13 +486,7 @@ mod tests {
             ift.push(g.x0[k]);
             fds.push((loss(&batch, &w, &q, &p, &plus) - loss(&batch, &w, &q, &p, &minus)) / (2.0 * h));
         }
-        let scale = fds.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let err = ift.iter().zip(&fds).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt()
-            / fds.iter().map(|b| b * b).sum::<f64>().sqrt();
-        assert!(err <= 1e-6, "x0: relative error {err:e}\nIFT {ift:?}\nFD  {fds:?}");
-        for (k, (a, b)) in ift.iter().zip(&fds).enumerate() {
-            assert!((a - b).abs() <= 1e-6 * scale, "x0[{k}]: IFT {a} vs FD {b}");
-        }
+        assert_matches_fd("x0", &ift, &fds, 1e-6);
     }
 
     #[test]

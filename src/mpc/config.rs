@@ -10,7 +10,9 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::problem::VecW;
+use super::problem::{SoftConstraints, VecW};
+use crate::env::Sphere;
+use crate::quadrotor::QuadrotorParams;
 use super::solver::{LqSolver, SqpOptions};
 use crate::error::{ConfigError, field_check};
 
@@ -21,10 +23,10 @@ pub type Weights = [f64; 16];
 /// Chosen by sweeps of `stac fly --controller fixed-mpc` without noise (`reach`: 100
 /// episodes, seeds 1–2; `obstacle`: the evaluation episode), together with
 /// `soft_weight` = 1000 and `input_sharpness` = 1: among the settings with no crash and no
-/// collision, the one with the smallest worst final error (0.037 m over 200 `reach`
+/// collision, the one with the smallest worst final error (0.037 m over 250 `reach`
 /// episodes, seeds 1–5). A stiffer terminal roll/pitch weight (80) is what settles it. With one Gauss-Newton iteration linearised at the hover input the
 /// softplus input box acts mostly through its curvature there (γβσ(1 − σ) ≈ 45 per
-/// N m² for the torques); with a weak box (γ = 20) stiffer weights ask for torques far
+/// N m² per bound for the torques, 90 for both); with a weak box (γ = 20) stiffer weights ask for torques far
 /// beyond ±3 N m and flip the vehicle from the 2 m start of the obstacle evaluation.
 const STAGE_Q: Weights = [75.0, 75.0, 90.0, 4.0, 4.0, 6.0, 4.0, 4.0, 1.0, 0.1, 0.1, 0.1, 0.01, 0.5, 0.5, 0.3];
 /// ... and for the terminal stage.
@@ -134,6 +136,20 @@ impl MpcConfig {
         field_check("mpc.input_sharpness", self.input_sharpness > 0.0, "must be > 0")?;
         field_check("mpc.obstacle_sharpness", self.obstacle_sharpness > 0.0, "must be > 0")?;
         field_check("mpc.reg_mu_max", self.reg_mu_max >= self.reg_mu0 && self.reg_mu0 > 0.0, "need 0 < reg_mu0 ≤ reg_mu_max")
+    }
+
+    /// The soft constraints of one problem: this configuration's weights with the
+    /// vehicle's input box and the given obstacle spheres.
+    pub fn soft_constraints(&self, params: &QuadrotorParams, spheres: Vec<Sphere>) -> SoftConstraints {
+        SoftConstraints {
+            weight: self.soft_weight,
+            sharpness: self.input_sharpness,
+            obstacle_sharpness: self.obstacle_sharpness,
+            u_min: params.input_min(),
+            u_max: params.input_max(),
+            spheres,
+            margin_m: self.safety_margin_m,
+        }
     }
 
     /// SQP options from this configuration.

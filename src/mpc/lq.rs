@@ -157,23 +157,15 @@ fn plant_mul_right(v: &MatXX, a: &MatXX) -> MatXX {
         for r in 0..NX {
             os[NX * (3 + j) + r] = s * pj[r] + vj[r];
         }
-        // θ columns: Σ_k V[:, k] A[k, 6+j] over k in p, v, θ.
-        for k in 0..9 {
-            let w = a[(k, 6 + j)];
-            if w != 0.0 {
-                let ck = col(k);
-                for r in 0..NX {
-                    os[NX * (6 + j) + r] += w * ck[r];
-                }
-            }
-        }
-        // ω columns: over k in θ, ω.
-        for k in 6..12 {
-            let w = a[(k, 9 + j)];
-            if w != 0.0 {
-                let ck = col(k);
-                for r in 0..NX {
-                    os[NX * (9 + j) + r] += w * ck[r];
+        // θ columns: Σ_k V[:, k] A[k, 6+j] over k in p, v, θ; ω columns over k in θ, ω.
+        for (out_col, rows) in [(6 + j, 0..9), (9 + j, 6..12)] {
+            for k in rows {
+                let w = a[(k, out_col)];
+                if w != 0.0 {
+                    let ck = col(k);
+                    for r in 0..NX {
+                        os[NX * out_col + r] += w * ck[r];
+                    }
                 }
             }
         }

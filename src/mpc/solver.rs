@@ -120,7 +120,8 @@ pub struct MpcSolution {
     pub nominal_inputs: Vec<Input>,
     /// The last LQ subproblem (A_i, B_i, H_i, g_i).
     pub lq: LqProblem,
-    /// Its factorisation (reused by the backward).
+    /// Its Riccati factorisation, reused by the backward (None with the PCG solver, whose
+    /// backward runs PCG on the adjoint problem, and after a fallback).
     pub factor: Option<RiccatiFactor>,
     /// Its solution (δx*, δu*, λ).
     pub lq_solution: Option<LqSolution>,
@@ -214,16 +215,23 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
     loop {
         let lq = build_lq(model, inst, &xs, &us);
         stats.kkt_residual = reduced_gradient_norm(&lq);
-        // The Riccati factorisation also gives the feedback gains of the line search, so
-        // it is computed with PCG too; PCG then provides the LQ solution itself.
-        let factor = match factorize(&lq, opts.regularisation) {
-            Ok(f) => f,
-            Err(_) => return fail(xs, us, lq, stats, Fallback::Indefinite),
+        let last = stats.iterations + 1 >= opts.iterations.max(1);
+        // Riccati needs its factorisation; with PCG it is only needed for the feedback
+        // gains of the line search between iterations, so the last PCG solve skips it.
+        let factor = if opts.solver == LqSolver::Riccati || !last {
+            match factorize(&lq, opts.regularisation) {
+                Ok(f) => {
+                    stats.regularised_stages += f.regularised_stages;
+                    Some(f)
+                }
+                Err(_) => return fail(xs, us, lq, stats, Fallback::Indefinite),
+            }
+        } else {
+            None
         };
-        stats.regularised_stages += factor.regularised_stages;
-        let sol = match opts.solver {
-            LqSolver::Riccati => solve_with(&factor, &lq),
-            LqSolver::Pcg => match solve_pcg(&lq, &opts.pcg) {
+        let sol = match (opts.solver, &factor) {
+            (LqSolver::Riccati, Some(f)) => solve_with(f, &lq),
+            _ => match solve_pcg(&lq, &opts.pcg) {
                 Ok((sol, pcg_stats)) => {
                     stats.pcg_residual = pcg_stats.relative_residual;
                     sol
@@ -232,7 +240,7 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
             },
         };
         stats.iterations += 1;
-        if stats.iterations >= opts.iterations.max(1) {
+        if last {
             let states: Vec<State> = (0..=t).map(|i| boxplus(&xs[i], &sol.x[i])).collect();
             let inputs: Vec<Input> = (0..=t).map(|i| us[i] + sol.u[i]).collect();
             let u0 = inputs[0];
@@ -246,12 +254,13 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
                 nominal_states: xs,
                 nominal_inputs: us,
                 lq,
-                factor: Some(factor),
+                factor,
                 lq_solution: Some(sol),
                 stats,
             };
         }
         // Line search on the rollout of the feedback update.
+        let factor = factor.expect("factorised whenever another iteration follows");
         let mut alpha = 1.0;
         let mut accepted = false;
         for _ in 0..=opts.line_search_steps {
