@@ -19,15 +19,18 @@ use crate::error::{ConfigError, field_check};
 /// Weights of one stage kind as [p(3), v(3), θ(3), ω(3), f, τx, τy, τz].
 pub type Weights = [f64; 16];
 
-/// Default weights at raw = 0 (Q_i = floor + ln 2 · scale) for the running stages...
-/// Chosen by sweeps of `stac fly --controller fixed-mpc` without noise (`reach`: 100
-/// episodes, seeds 1–2; `obstacle`: the evaluation episode), together with
-/// `soft_weight` = 1000 and `input_sharpness` = 1: among the settings with no crash and no
-/// collision, the one with the smallest worst final error (0.037 m over 250 `reach`
-/// episodes, seeds 1–5). A stiffer terminal roll/pitch weight (80) is what settles it. With one Gauss-Newton iteration linearised at the hover input the
-/// softplus input box acts mostly through its curvature there (γβσ(1 − σ) ≈ 45 per
-/// N m² per bound for the torques, 90 for both); with a weak box (γ = 20) stiffer weights ask for torques far
-/// beyond ±3 N m and flip the vehicle from the 2 m start of the obstacle evaluation.
+/// Default weights at raw = 0 for the running stages (and [`TERMINAL_Q`] for the last).
+///
+/// Chosen by sweeps of `stac fly --controller fixed-mpc` without noise (`reach`: 50
+/// episodes each for seeds 1–2; `obstacle`: the evaluation episode), with
+/// `soft_weight` = 1000 and `input_sharpness` = 1: among the settings with no crash and
+/// no collision, the one with the smallest worst final error (0.037 m over 250 `reach`
+/// episodes, seeds 1–5). The terminal roll/pitch weight of 80 is what settles it.
+///
+/// With one Gauss-Newton iteration linearised at the hover input, the softplus input box
+/// acts mostly through its curvature there: γβσ(1 − σ) ≈ 45 per N m² per torque bound,
+/// 90 for both. With a weak box (γ = 20) stiffer weights ask for torques far beyond
+/// ±3 N m and flip the vehicle from the 2 m start of the obstacle evaluation.
 const STAGE_Q: Weights = [75.0, 75.0, 90.0, 4.0, 4.0, 6.0, 4.0, 4.0, 1.0, 0.1, 0.1, 0.1, 0.01, 0.5, 0.5, 0.3];
 /// ... and for the terminal stage.
 const TERMINAL_Q: Weights =
