@@ -40,6 +40,44 @@ pub enum Command {
     /// Print throughput figures.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Evaluate the stability certificate (paper Theorems 1–2) of a model's network over
+    /// sampled states: every constant, its worst case, the small-gain verdict (with the
+    /// paper's and the sound block constants) and an empirical δISS check.
+    Certify(CertifyArgs),
+}
+
+/// Options of `stac certify`.
+#[derive(Debug, Args)]
+pub struct CertifyArgs {
+    /// Model preset (`model/stac.toml`, `model/vanilla.toml`, `model/acmpc.toml`, or a
+    /// file of your own); a shipped preset's name works from any directory.
+    #[arg(long, default_value = "model/stac.toml")]
+    pub model: PathBuf,
+    /// Network weights to certify (a checkpoint's model file, `.bpk`); default: the
+    /// preset's initial weights drawn from --seed.
+    #[arg(long)]
+    pub checkpoint: Option<PathBuf>,
+    /// Scenario to sample states from; default: the preset's.
+    #[arg(long, value_enum)]
+    pub scenario: Option<ScenarioKind>,
+    /// Environments flown to sample states (training resets, the scenario's noise).
+    #[arg(long, default_value_t = 32)]
+    pub samples: usize,
+    /// Steps each environment flies; states are taken at --snapshots evenly spaced steps.
+    #[arg(long, default_value_t = 100)]
+    pub steps: usize,
+    /// Sampling times per environment (the first is the reset).
+    #[arg(long, default_value_t = 5)]
+    pub snapshots: usize,
+    /// Random input pairs of the empirical block check.
+    #[arg(long, default_value_t = 2048)]
+    pub pairs: usize,
+    /// Seed of the initial weights, the starts, the noise and the pairs.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Also write the report as JSON to this file.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
 }
 
 /// Controllers `stac fly` can use.
@@ -158,6 +196,7 @@ pub fn run() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match &cli.command {
         Command::Fly(args) => fly(cli.device, args),
+        Command::Certify(args) => certify(cli.device, args),
         Command::Bench(BenchCommand::Env(args)) => {
             let preset = Preset::builtin(args.scenario);
             let model = Quadrotor::new(preset.quadrotor)?;
@@ -296,6 +335,45 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     plot_episodes(&png, &title, &[PolicyTraces { label: &name, traces: &traces }], model.params.dt_s)?;
     for p in [&csv, &json, &png] {
         println!("wrote {}", p.display());
+    }
+    Ok(())
+}
+
+fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
+    use crate::nets::policy::NetPolicy;
+    use crate::nets::{ActionScaling, ActorCriticConfig};
+    use crate::stability::certify::{CertifyOptions, certify, format_report};
+    let mut preset = Preset::load(&args.model)?;
+    let net_cfg = preset.net.clone().with_context(|| {
+        format!("{} has no [net] section: there is no network to certify (fixed-mpc has none)", args.model.display())
+    })?;
+    if let Some(kind) = args.scenario {
+        if kind != preset.scenario.kind {
+            let history = preset.scenario.history_len;
+            preset.scenario = crate::env::ScenarioConfig::for_kind(kind);
+            preset.scenario.history_len = history;
+        }
+    }
+    let device = init_device(device)?;
+    device.seed(args.seed);
+    let model = Quadrotor::new(preset.quadrotor.clone())?;
+    let shapes = ActorCriticConfig::from_net(&net_cfg, preset.scenario.history_len, preset.mpc.horizon);
+    let mut net = shapes.init(&device);
+    let weights = match &args.checkpoint {
+        Some(path) => {
+            net = crate::nets::load_weights(net, path)?;
+            path.display().to_string()
+        }
+        None => format!("initial weights, seed {}", args.seed),
+    };
+    let mut policy = NetPolicy::new(net, device, preset.mpc.clone(), ActionScaling::new(&model.params), "net");
+    let opts = CertifyOptions { samples: args.samples, steps: args.steps, snapshots: args.snapshots, pairs: args.pairs, seed: args.seed };
+    let name = format!("{} ({weights}; scenario {})", args.model.display(), preset.scenario.kind.name());
+    let report = certify(&name, &mut policy, &model, &preset.scenario, &preset.stability, &opts)?;
+    print!("{}", format_report(&report));
+    if let Some(path) = &args.json {
+        write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
+        println!("wrote {}", path.display());
     }
     Ok(())
 }

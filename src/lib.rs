@@ -5,6 +5,9 @@
 //! - [`quadrotor`]: the vehicle model Φ, the tangent chart and its Jacobians (SPEC §3);
 //! - [`env`]: batched `reach` / `obstacle` scenarios with the paper's reward (SPEC §4);
 //! - [`control`]: classical controllers (cascaded PD, hover);
+//! - [`mpc`]: the differentiable MPC (problem, batched solver, Burn op with IFT backward; SPEC §5);
+//! - [`nets`]: the δISS Transformer actor-critic and the memoryless variant (SPEC §6);
+//! - [`stability`]: network bounds, contraction metric, small-gain margin, regulariser (SPEC §7);
 //! - [`eval`]: evaluation episodes, metrics, CSV and PNG output (SPEC §9);
 //! - [`preset`]: the TOML presets under `model/`;
 //! - [`device`]: backend selection (`--device`);
@@ -21,6 +24,8 @@ pub mod error;
 pub mod eval;
 pub mod io;
 pub mod mpc;
+pub mod nets;
 pub mod preset;
 pub mod quadrotor;
 pub mod rng;
+pub mod stability;

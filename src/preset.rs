@@ -3,7 +3,12 @@
 //! values are errors that name the field and the file.
 //!
 //! The presets shipped in `model/` are also compiled into the binary, so `stac` works
-//! from any directory; `--preset FILE` reads a file instead.
+//! from any directory; `--preset FILE` reads a file instead (a path that does not exist
+//! but names a shipped preset, like `model/stac.toml`, gets the compiled-in copy).
+//!
+//! A preset may start with `extends = "reach.toml"`: the base preset (a file beside it,
+//! or a shipped one of that name) is read first and this file's tables are merged into
+//! it, key by key, so model presets (`stac.toml`, …) state only what they change.
 
 use std::path::{Path, PathBuf};
 
@@ -13,7 +18,9 @@ use crate::control::PdGains;
 use crate::env::{ScenarioConfig, ScenarioKind};
 use crate::error::ConfigError;
 use crate::mpc::config::MpcConfig;
+use crate::nets::NetConfig;
 use crate::quadrotor::QuadrotorParams;
+use crate::stability::StabilityConfig;
 
 /// One preset file.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -30,6 +37,12 @@ pub struct Preset {
     /// The MPC and its cost parameterisation (`[mpc]`, SPEC §5).
     #[serde(default)]
     pub mpc: MpcConfig,
+    /// The policy network (`[net]`, SPEC §6); absent in scenario presets and `fixed-mpc`.
+    #[serde(default)]
+    pub net: Option<NetConfig>,
+    /// The certificate and its regulariser (`[stability]`, SPEC §7).
+    #[serde(default)]
+    pub stability: StabilityConfig,
 }
 
 /// `model/reach.toml`, compiled in.
@@ -37,18 +50,74 @@ pub const REACH_TOML: &str = include_str!("../model/reach.toml");
 /// `model/obstacle.toml`, compiled in.
 pub const OBSTACLE_TOML: &str = include_str!("../model/obstacle.toml");
 
+/// Every shipped preset by file name.
+pub const SHIPPED: &[(&str, &str)] = &[
+    ("reach.toml", REACH_TOML),
+    ("obstacle.toml", OBSTACLE_TOML),
+    ("stac.toml", include_str!("../model/stac.toml")),
+    ("vanilla.toml", include_str!("../model/vanilla.toml")),
+    ("acmpc.toml", include_str!("../model/acmpc.toml")),
+    ("fixed-mpc.toml", include_str!("../model/fixed-mpc.toml")),
+];
+
+fn shipped(name: &str) -> Option<&'static str> {
+    SHIPPED.iter().find(|(n, _)| *n == name).map(|(_, t)| *t)
+}
+
+/// Merges `over` into `base`, table by table.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// The TOML table of `text` with its `extends` chain resolved (at most 8 deep).
+fn resolve(text: &str, origin: &Path, depth: usize) -> Result<toml::Table, ConfigError> {
+    let parse_err = |e: String| ConfigError::Parse { path: origin.to_path_buf(), message: e };
+    let mut table: toml::Table = toml::from_str(text).map_err(|e| parse_err(e.to_string()))?;
+    let Some(base) = table.remove("extends") else { return Ok(table) };
+    let base = base.as_str().ok_or_else(|| parse_err("`extends` must be a string (a preset file name)".into()))?.to_string();
+    if depth >= 8 {
+        return Err(parse_err(format!("`extends = \"{base}\"` nests more than 8 presets deep")));
+    }
+    let beside = origin.parent().map(|d| d.join(&base)).unwrap_or_else(|| PathBuf::from(&base));
+    let (base_text, base_origin) = match std::fs::read_to_string(&beside) {
+        Ok(t) => (t, beside),
+        Err(_) => match shipped(&base) {
+            Some(t) => (t.to_string(), PathBuf::from("model").join(&base)),
+            None => return Err(parse_err(format!("`extends = \"{base}\"`: no file {} and no shipped preset of that name", beside.display()))),
+        },
+    };
+    let mut merged = resolve(&base_text, &base_origin, depth + 1)?;
+    merge(&mut merged, table);
+    Ok(merged)
+}
+
 impl Preset {
     /// Parses preset text; `origin` names it in errors.
     pub fn from_toml(text: &str, origin: &Path) -> Result<Self, ConfigError> {
-        let preset: Preset = toml::from_str(text)
-            .map_err(|e| ConfigError::Parse { path: origin.to_path_buf(), message: e.to_string() })?;
+        let table = resolve(text, origin, 0)?;
+        let preset: Preset = table
+            .try_into()
+            .map_err(|e: toml::de::Error| ConfigError::Parse { path: origin.to_path_buf(), message: e.to_string() })?;
         preset.validate().map_err(|e| ConfigError::InFile { path: origin.to_path_buf(), inner: Box::new(e) })?;
         Ok(preset)
     }
 
     /// Reads and parses a preset file.
     pub fn load(path: &Path) -> Result<Self, ConfigError> {
-        let text = std::fs::read_to_string(path).map_err(|e| ConfigError::Read { path: path.to_path_buf(), source: e })?;
+        let text = match std::fs::read_to_string(path) {
+            Ok(t) => t,
+            Err(e) => match path.file_name().and_then(|n| n.to_str()).and_then(shipped) {
+                Some(t) if e.kind() == std::io::ErrorKind::NotFound => t.to_string(),
+                _ => return Err(ConfigError::Read { path: path.to_path_buf(), source: e }),
+            },
+        };
         Self::from_toml(&text, path)
     }
 
@@ -66,7 +135,11 @@ impl Preset {
         self.quadrotor.validate()?;
         self.scenario.validate()?;
         self.pd.validate()?;
-        self.mpc.validate()
+        self.mpc.validate()?;
+        if let Some(net) = &self.net {
+            net.validate()?;
+        }
+        self.stability.validate()
     }
 }
 

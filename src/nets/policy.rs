@@ -1,0 +1,169 @@
+//! The network policy on a batch of environments: histories → network → MPC → input.
+//! Used by `stac certify` (and evaluation): it only reads what a controller may see
+//! (the observation history, x̃, the target and the obstacle).
+
+use std::sync::Arc;
+
+use burn::tensor::{Device, Tensor, TensorData};
+
+use super::{ActionScaling, ActorCritic, CostParameterisation};
+use crate::control::Controller;
+use crate::env::{BatchEnv, OBS_DIM};
+use crate::mpc::batch::MpcBatch;
+use crate::mpc::config::MpcConfig;
+use crate::mpc::problem::Reference;
+use crate::mpc::solver::MpcSolution;
+use crate::quadrotor::Input;
+
+/// Observation normalisation (x − mean)/std clipped to ±clip; identity by default.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ObsScaling {
+    /// Per component mean.
+    pub mean: [f32; OBS_DIM],
+    /// Per component 1/std.
+    pub inv_std: [f32; OBS_DIM],
+    /// Clip bound.
+    pub clip: f32,
+}
+
+impl Default for ObsScaling {
+    fn default() -> Self {
+        Self { mean: [0.0; OBS_DIM], inv_std: [1.0; OBS_DIM], clip: f32::INFINITY }
+    }
+}
+
+impl ObsScaling {
+    /// Normalises rows of OBS_DIM in place.
+    pub fn apply(&self, obs: &mut [f32]) {
+        for row in obs.chunks_mut(OBS_DIM) {
+            for (k, v) in row.iter_mut().enumerate() {
+                *v = ((*v - self.mean[k]) * self.inv_std[k]).clamp(-self.clip, self.clip);
+            }
+        }
+    }
+
+    /// The largest gain max_k 1/std_k (enters L_Γ).
+    pub fn gain(&self) -> f64 {
+        self.inv_std.iter().fold(0.0f64, |m, v| m.max(*v as f64))
+    }
+}
+
+/// One evaluation of the policy on every environment.
+#[derive(Clone, Debug)]
+pub struct PolicyStep {
+    /// Mean action in [-1, 1]^4 per environment.
+    pub mean: Vec<[f32; 4]>,
+    /// diag Q `[B, T+1, 16]` (f32, as the op saw it).
+    pub q: Vec<f32>,
+    /// P `[B, T+1, 16]`.
+    pub p: Vec<f32>,
+    /// The MPC solutions.
+    pub solutions: Arc<Vec<MpcSolution>>,
+    /// The batch data (references, constraints).
+    pub batch: Arc<MpcBatch>,
+}
+
+/// The network as a controller (deterministic mean action).
+#[derive(Debug)]
+pub struct NetPolicy {
+    /// The network (on a non-autodiff device for rollouts).
+    pub net: ActorCritic,
+    /// Its device.
+    pub device: Device,
+    /// The MPC configuration.
+    pub mpc: MpcConfig,
+    /// Q, P from raw outputs.
+    pub cost: CostParameterisation,
+    /// u*_0 ↔ [-1, 1]^4.
+    pub scaling: ActionScaling,
+    /// Observation normalisation.
+    pub obs: ObsScaling,
+    name: String,
+    /// MPC solves that fell back to hover so far.
+    pub fallbacks: usize,
+    /// MPC solves so far.
+    pub solves: usize,
+}
+
+/// The host data of the MPC batch for the environments of `env`.
+pub fn mpc_batch(env: &BatchEnv, mpc: &MpcConfig) -> MpcBatch {
+    let params = &env.model().params;
+    let n = env.n_envs();
+    MpcBatch {
+        model: env.model().clone(),
+        opts: mpc.sqp_options(),
+        horizon: mpc.horizon,
+        references: (0..n)
+            .map(|i| {
+                let t = env.target(i);
+                Reference { p: t.p, q_d: t.q_d }
+            })
+            .collect(),
+        soft: (0..n).map(|i| mpc.soft_constraints(params, env.obstacle(i).into_iter().copied().collect())).collect(),
+        warm_starts: None,
+    }
+}
+
+/// x̃ of every environment as `[B, 13]`.
+pub fn observed_states(env: &BatchEnv, device: &Device) -> Tensor<2> {
+    let n = env.n_envs();
+    let data: Vec<f32> = (0..n).flat_map(|i| env.observed(i).to_array().map(|v| v as f32)).collect();
+    Tensor::from_data(TensorData::new(data, [n, 13]), device)
+}
+
+impl NetPolicy {
+    /// A policy named `name`.
+    pub fn new(net: ActorCritic, device: Device, mpc: MpcConfig, scaling: ActionScaling, name: &str) -> Self {
+        let cost = CostParameterisation::new(&mpc);
+        Self { net, device, mpc, cost, scaling, obs: ObsScaling::default(), name: name.to_string(), fallbacks: 0, solves: 0 }
+    }
+
+    /// The normalised observation histories `[B, L, 17]` of `env`.
+    pub fn histories(&self, env: &BatchEnv) -> Tensor<3> {
+        let (n, l) = (env.n_envs(), env.history_len());
+        let mut buf = vec![0f32; n * l * OBS_DIM];
+        env.write_history(&mut buf).expect("buffer sized for the history");
+        self.obs.apply(&mut buf);
+        Tensor::from_data(TensorData::new(buf, [n, l, OBS_DIM]), &self.device)
+    }
+
+    /// Evaluates the network and the MPC on every environment.
+    pub fn evaluate(&mut self, env: &BatchEnv) -> PolicyStep {
+        let heads = self.net.heads(self.histories(env));
+        let batch = Arc::new(mpc_batch(env, &self.mpc));
+        let x0 = observed_states(env, &self.device);
+        let out = self
+            .net
+            .action_mean(&heads, &self.cost, &self.scaling, x0, batch.clone())
+            .expect("shapes follow from the environment and the preset");
+        let (mean, q, p, solutions) = (out.mean, out.q, out.p, out.solutions);
+        let to_vec = |t: Tensor<3>| t.into_data().iter::<f32>().collect::<Vec<f32>>();
+        let m: Vec<f32> = mean.into_data().iter::<f32>().collect();
+        self.solves += solutions.len();
+        self.fallbacks += solutions.iter().filter(|s| s.stats.fallback.is_some()).count();
+        PolicyStep {
+            mean: m.chunks(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
+            q: to_vec(q),
+            p: to_vec(p),
+            solutions,
+            batch,
+        }
+    }
+}
+
+impl Controller for NetPolicy {
+    fn name(&self) -> &str {
+        &self.name
+    }
+
+    fn act(&mut self, env: &BatchEnv, out: &mut [Input]) {
+        let step = self.evaluate(env);
+        for (o, a) in out.iter_mut().zip(&step.mean) {
+            *o = self.scaling.denormalise(a);
+        }
+    }
+
+    fn summary(&self) -> Option<String> {
+        Some(format!("MPC: {} solves, {} hover fallbacks", self.solves, self.fallbacks))
+    }
+}

@@ -1,0 +1,502 @@
+//! `stac certify`: every constant of the certificate over a sampled set of states, the
+//! small-gain verdict and an empirical δISS check.
+//!
+//! Sampling: `samples` environments of the preset's scenario with training resets
+//! (seeded) fly the policy's deterministic mean under the scenario's noise and
+//! disturbance, with automatic resets, for `steps` steps; at `snapshots` evenly spaced
+//! steps (the first is the reset) every environment contributes its observation history,
+//! x̃, the network's Q and P and the MPC solve. The worst case of each constant is taken
+//! over these samples. Solves that fell back to hover carry no linearisation and are
+//! counted and left out.
+//!
+//! Empirical check: (1) the block f(z, p) on `pairs` random input pairs in [-1, 1]^{L×D}
+//! (z perturbed, p perturbed, both; perturbation sizes 10⁻³ to 1; half of them with
+//! nearly constant rows, where the LayerNorm is steepest) — the largest observed
+//! |δf|_max / (A_δ |δz|_max + B_δ |δp|_max), for the sound and the paper's constants;
+//! above 1 means the bound is violated. (2) the closed loop: two copies of `samples`
+//! evaluation-free training episodes with the same start and target and different noise
+//! and disturbance draws; the spread max_t |p¹_t − p²_t|∞ of the positions.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::Serialize;
+
+use burn::tensor::{Device, Tensor, TensorData};
+
+use super::bounds::{BlockBounds, BoundForm, network_bounds, scalar};
+use super::metric::{DareOptions, MpcBounds, mpc_bounds};
+use super::{Margin, NetScalars, StabilityConfig, margin, regulariser};
+use crate::control::Controller;
+use crate::env::{BatchEnv, ResetMode, ScenarioConfig, StepOutcome};
+use crate::mpc::problem::VecW;
+use crate::nets::DissBlock;
+use crate::nets::policy::NetPolicy;
+use crate::quadrotor::{Input, Quadrotor};
+use crate::rng::EnvRng;
+
+/// What `stac certify` samples.
+#[derive(Clone, Debug, PartialEq)]
+pub struct CertifyOptions {
+    /// Environments flown.
+    pub samples: usize,
+    /// Steps each flies.
+    pub steps: usize,
+    /// Evenly spaced sampling times (≥ 1; the first is the reset).
+    pub snapshots: usize,
+    /// Random input pairs of the block check.
+    pub pairs: usize,
+    /// Seed of starts, noise and pairs.
+    pub seed: u64,
+}
+
+impl Default for CertifyOptions {
+    fn default() -> Self {
+        Self { samples: 32, steps: 100, snapshots: 5, pairs: 2048, seed: 0 }
+    }
+}
+
+/// mean and worst case of one constant over the samples.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct Spread {
+    /// Mean.
+    pub mean: f64,
+    /// Smallest.
+    pub min: f64,
+    /// Largest.
+    pub max: f64,
+}
+
+impl Spread {
+    fn of(xs: impl Iterator<Item = f64>) -> Self {
+        let v: Vec<f64> = xs.collect();
+        let n = v.len().max(1) as f64;
+        Spread {
+            mean: v.iter().sum::<f64>() / n,
+            min: v.iter().copied().fold(f64::INFINITY, f64::min),
+            max: v.iter().copied().fold(f64::NEG_INFINITY, f64::max),
+        }
+    }
+}
+
+/// The block's constants as numbers (paper and sound).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct BlockReport {
+    /// ‖c‖∞.
+    pub ln_scale: f64,
+    /// L_g (paper, sound).
+    pub ln: [f64; 2],
+    /// α₂ + Π‖W_FFN‖∞.
+    pub ffn: f64,
+    /// L_MHA,z (paper, sound).
+    pub mha_z: [f64; 2],
+    /// L_MHA,p (paper, sound).
+    pub mha_p: [f64; 2],
+    /// A_δ (paper, sound).
+    pub a_delta: [f64; 2],
+    /// B_δ (paper, sound).
+    pub b_delta: [f64; 2],
+}
+
+impl BlockReport {
+    fn new(b: &BlockBounds) -> Self {
+        Self {
+            ln_scale: scalar(&b.ln_scale),
+            ln: [scalar(&b.ln_paper), scalar(&b.ln_sound)],
+            ffn: scalar(&b.ffn),
+            mha_z: [scalar(&b.mha_z_paper), scalar(&b.mha_z_sound)],
+            mha_p: [scalar(&b.mha_p_paper), scalar(&b.mha_p_sound)],
+            a_delta: [scalar(&b.a_paper), scalar(&b.a_sound)],
+            b_delta: [scalar(&b.b_paper), scalar(&b.b_sound)],
+        }
+    }
+}
+
+/// The empirical block check.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct BlockCheck {
+    /// Pairs evaluated.
+    pub pairs: usize,
+    /// Largest |δf| / (A|δz| + B|δp|), sound constants.
+    pub max_ratio_sound: f64,
+    /// ... paper's constants.
+    pub max_ratio_paper: f64,
+    /// Largest observed |δf|_max / |δz|_max with p fixed (an empirical A_δ).
+    pub empirical_a: f64,
+    /// Largest observed |δf|_max / |δp|_max with z fixed (an empirical B_δ).
+    pub empirical_b: f64,
+}
+
+/// The closed-loop spread of two noise draws from the same starts.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct LoopSpread {
+    /// Pairs of episodes.
+    pub episodes: usize,
+    /// max_t |p¹ − p²|∞ over time, over episodes [m].
+    pub max_spread_m: Spread,
+    /// |p¹ − p²|∞ at the last common step [m].
+    pub final_spread_m: Spread,
+}
+
+/// One margin form over the samples.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct MarginReport {
+    /// A_δ.
+    pub a_delta: f64,
+    /// B_δ.
+    pub b_delta: f64,
+    /// γ_z.
+    pub gamma_z: Spread,
+    /// γ_x.
+    pub gamma_x: Spread,
+    /// s.
+    pub s: Spread,
+    /// Samples with s > 0.
+    pub certified_samples: usize,
+    /// s > 0 on every sample.
+    pub holds: bool,
+    /// The term that blocks the condition, when it fails.
+    pub blocking: Option<String>,
+}
+
+/// Everything `stac certify` prints.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct CertifyReport {
+    /// The model preset's name or path.
+    pub model: String,
+    /// Network variant.
+    pub memoryless: bool,
+    /// The `[stability]` section used.
+    pub sigma_min: f64,
+    /// Regulariser coefficient and target.
+    pub coef: f64,
+    /// s_target.
+    pub s_target: f64,
+    /// The form the headline margin uses.
+    pub headline: BoundForm,
+    /// Block constants (None: memoryless).
+    pub block: Option<BlockReport>,
+    /// L_Γ.
+    pub l_gamma: f64,
+    /// L_Ψ.
+    pub l_psi: f64,
+    /// Samples evaluated / left out (fallbacks, DARE failures).
+    pub samples: usize,
+    /// Left out.
+    pub skipped: usize,
+    /// μ₂.
+    pub mu2: Spread,
+    /// μ_H.
+    pub mu_h: Spread,
+    /// λ_max(M_0).
+    pub m_max: Spread,
+    /// λ_min(M_0).
+    pub m_min: Spread,
+    /// κ(M_0).
+    pub kappa: Spread,
+    /// ρ_mpc.
+    pub rho: Spread,
+    /// λ_max(M_0^{-½} A_clᵀ M_1 A_cl M_0^{-½}) / ρ² (Lemma 3 needs ≤ 1).
+    pub lemma3_ratio: Spread,
+    /// ‖B_0‖₂.
+    pub b_norm: Spread,
+    /// ‖J‖_{∞→2}.
+    pub j_norm: Spread,
+    /// S_Y.
+    pub s_y: Spread,
+    /// DARE relative residual.
+    pub dare_residual: Spread,
+    /// The margin with the sound and the paper's block constants.
+    pub sound: MarginReport,
+    /// ...
+    pub paper: MarginReport,
+    /// The regulariser's value on the samples.
+    pub regulariser: f64,
+    /// Empirical block check (None: memoryless).
+    pub block_check: Option<BlockCheck>,
+    /// Closed-loop spread.
+    pub loop_spread: LoopSpread,
+}
+
+fn margin_report(net: &NetScalars, mpc: &[MpcBounds]) -> MarginReport {
+    let ms: Vec<Margin> = mpc.iter().map(|m| margin(net, m)).collect();
+    let s = Spread::of(ms.iter().map(|m| m.s));
+    let certified = ms.iter().filter(|m| m.s > 0.0).count();
+    let holds = !ms.is_empty() && certified == ms.len();
+    let blocking = (!holds).then(|| {
+        let worst = ms.iter().min_by(|a, b| a.s.total_cmp(&b.s)).copied();
+        match worst {
+            None => "no sample could be evaluated".to_string(),
+            Some(m) if !net.memoryless && m.a_delta >= 1.0 => {
+                format!("A_δ = {:.3e} ≥ 1: the block itself is not certified δISS (Theorem 1)", m.a_delta)
+            }
+            Some(m) => {
+                let rho = mpc.iter().map(|x| x.rho).fold(0.0, f64::max);
+                format!(
+                    "the cross gain γ_z γ_x = {:.3e} exceeds the slack (1 − ρ)(1 − A_δ) ≤ {:.3e} (1 − ρ_mpc = {:.3e} at worst)",
+                    m.gamma_z * m.gamma_x,
+                    (1.0 - rho) * (1.0 - m.a_delta),
+                    1.0 - rho
+                )
+            }
+        }
+    });
+    MarginReport {
+        a_delta: net.a_delta,
+        b_delta: net.b_delta,
+        gamma_z: Spread::of(ms.iter().map(|m| m.gamma_z)),
+        gamma_x: Spread::of(ms.iter().map(|m| m.gamma_x)),
+        s,
+        certified_samples: certified,
+        holds,
+        blocking,
+    }
+}
+
+/// Runs the empirical block check (see the module doc) with `a`, `b` in both forms.
+pub fn check_block(block: &DissBlock, seq_len: usize, bounds: [[f64; 2]; 2], pairs: usize, seed: u64, device: &Device) -> BlockCheck {
+    let d = block.d_model();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xB10C);
+    let n = pairs.max(1);
+    let per = seq_len * d;
+    let (mut z1, mut p1, mut z2, mut p2) = (vec![0f32; n * per], vec![0f32; n * per], vec![0f32; n * per], vec![0f32; n * per]);
+    let scales = [1e-3f32, 1e-2, 1e-1, 0.5, 1.0];
+    for k in 0..n {
+        let flat = k % 2 == 1; // nearly constant rows
+        let which = k % 3; // 0: z, 1: p, 2: both
+        let r = scales[(k / 6) % scales.len()];
+        let range = k * per..(k + 1) * per;
+        for row in 0..seq_len {
+            let (cz, cp) = (rng.random_range(-0.9f32..0.9), rng.random_range(-0.9f32..0.9));
+            for j in 0..d {
+                let idx = range.start + row * d + j;
+                let draw = |rng: &mut ChaCha8Rng, c: f32| if flat { c + rng.random_range(-0.01f32..0.01) } else { rng.random_range(-1f32..1.0) };
+                z1[idx] = draw(&mut rng, cz);
+                p1[idx] = draw(&mut rng, cp);
+                let sign = |rng: &mut ChaCha8Rng| if rng.random_bool(0.5) { r } else { -r };
+                let dz = if which != 1 { sign(&mut rng) * rng.random_range(0.5f32..1.0) } else { 0.0 };
+                let dp = if which != 0 { sign(&mut rng) * rng.random_range(0.5f32..1.0) } else { 0.0 };
+                z2[idx] = (z1[idx] + dz).clamp(-1.0, 1.0);
+                p2[idx] = (p1[idx] + dp).clamp(-1.0, 1.0);
+            }
+        }
+    }
+    let t = |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v.to_vec(), [n, seq_len, d]), device);
+    let f1: Vec<f32> = block.forward(t(&z1), t(&p1)).into_data().iter::<f32>().collect();
+    let f2: Vec<f32> = block.forward(t(&z2), t(&p2)).into_data().iter::<f32>().collect();
+    let maxdiff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).abs()).fold(0.0, f64::max);
+    let mut check = BlockCheck { pairs: n, max_ratio_sound: 0.0, max_ratio_paper: 0.0, empirical_a: 0.0, empirical_b: 0.0 };
+    for k in 0..n {
+        let r = k * per..(k + 1) * per;
+        let (dz, dp) = (maxdiff(&z1[r.clone()], &z2[r.clone()]), maxdiff(&p1[r.clone()], &p2[r.clone()]));
+        let df = maxdiff(&f1[r.clone()], &f2[r]);
+        if dz + dp == 0.0 {
+            continue;
+        }
+        let [[a_paper, a_sound], [b_paper, b_sound]] = bounds;
+        check.max_ratio_sound = check.max_ratio_sound.max(df / (a_sound * dz + b_sound * dp));
+        check.max_ratio_paper = check.max_ratio_paper.max(df / (a_paper * dz + b_paper * dp));
+        if dp == 0.0 {
+            check.empirical_a = check.empirical_a.max(df / dz);
+        }
+        if dz == 0.0 {
+            check.empirical_b = check.empirical_b.max(df / dp);
+        }
+    }
+    check
+}
+
+fn inputs_of(policy: &NetPolicy, means: &[[f32; 4]]) -> Vec<Input> {
+    means.iter().map(|a| policy.scaling.denormalise(a)).collect()
+}
+
+/// Two noise draws from the same starts; see the module doc.
+pub fn loop_spread(policy: &mut NetPolicy, model: &Quadrotor, scenario: &ScenarioConfig, episodes: usize, steps: usize, seed: u64) -> anyhow::Result<LoopSpread> {
+    let make = || BatchEnv::new(model.clone(), scenario.clone(), ResetMode::Train, episodes, false, &mut EnvRng::new(seed, episodes));
+    let (mut e1, mut e2) = (make()?, make()?);
+    let (mut r1, mut r2) = (EnvRng::new(seed.wrapping_add(1), episodes), EnvRng::new(seed.wrapping_add(2), episodes));
+    let mut out = vec![StepOutcome::default(); episodes];
+    let mut max_spread = vec![0.0f64; episodes];
+    let mut last = vec![0.0f64; episodes];
+    let (mut u1, mut u2) = (vec![Input::zeros(); episodes], vec![Input::zeros(); episodes]);
+    for _ in 0..steps {
+        policy.act(&e1, &mut u1);
+        policy.act(&e2, &mut u2);
+        let alive: Vec<bool> = (0..episodes).map(|i| !e1.is_done(i) && !e2.is_done(i)).collect();
+        e1.step(&u1, &mut r1, &mut out)?;
+        e2.step(&u2, &mut r2, &mut out)?;
+        for i in (0..episodes).filter(|i| alive[*i]) {
+            let d = (e1.state(i).p - e2.state(i).p).abs().max();
+            max_spread[i] = max_spread[i].max(d);
+            last[i] = d;
+        }
+    }
+    Ok(LoopSpread {
+        episodes,
+        max_spread_m: Spread::of(max_spread.into_iter()),
+        final_spread_m: Spread::of(last.into_iter()),
+    })
+}
+
+/// Evaluates the certificate of `policy`'s network (see the module doc).
+pub fn certify(
+    name: &str,
+    policy: &mut NetPolicy,
+    model: &Quadrotor,
+    scenario: &ScenarioConfig,
+    stability: &StabilityConfig,
+    opts: &CertifyOptions,
+) -> anyhow::Result<CertifyReport> {
+    anyhow::ensure!(opts.samples >= 1 && opts.snapshots >= 1, "--samples and --snapshots must be at least 1");
+    let device = policy.device.clone();
+    let bounds = network_bounds(&policy.net, policy.obs.gain(), &policy.cost.output_lipschitz(), stability.sigma_min);
+    let block = bounds.block.as_ref().map(BlockReport::new);
+    // Sampling.
+    let n = opts.samples;
+    let mut rng = EnvRng::new(opts.seed, n);
+    let mut env = BatchEnv::new(model.clone(), scenario.clone(), ResetMode::Train, n, true, &mut rng)?;
+    let every = if opts.snapshots > 1 { (opts.steps / (opts.snapshots - 1)).max(1) } else { usize::MAX };
+    let mut mpc: Vec<MpcBounds> = Vec::new();
+    let mut q_rows: Vec<f32> = Vec::new();
+    let mut skipped = 0;
+    let stages = policy.mpc.horizon + 1;
+    let mut out = vec![StepOutcome::default(); n];
+    let dare = DareOptions::default();
+    for step in 0..=opts.steps {
+        let eval = policy.evaluate(&env);
+        if step % every == 0 && mpc.len() + skipped < n * opts.snapshots {
+            for i in 0..n {
+                let stage = |v: &[f32], s: usize| VecW::from_fn(|k, _| v[(i * stages + s) * 16 + k] as f64);
+                let q: Vec<VecW> = (0..stages).map(|s| stage(&eval.q, s)).collect();
+                let p: Vec<VecW> = (0..stages).map(|s| stage(&eval.p, s)).collect();
+                match mpc_bounds(model, &eval.solutions[i], &q, &p, &eval.batch.references[i], &dare) {
+                    Ok(m) => {
+                        mpc.push(m);
+                        q_rows.extend_from_slice(&eval.q[i * stages * 16..(i + 1) * stages * 16]);
+                    }
+                    Err(_) => skipped += 1,
+                }
+            }
+        }
+        if step < opts.steps {
+            let u = inputs_of(policy, &eval.mean);
+            env.step(&u, &mut rng, &mut out)?;
+        }
+    }
+    let spread = |f: &dyn Fn(&MpcBounds) -> f64| Spread::of(mpc.iter().map(f));
+    let sound_scalars = NetScalars::from_bounds(&bounds, BoundForm::Sound);
+    let paper_scalars = NetScalars::from_bounds(&bounds, BoundForm::Paper);
+    let regulariser_value = if mpc.is_empty() {
+        f64::NAN
+    } else {
+        let q = Tensor::<3>::from_data(TensorData::new(q_rows, [mpc.len(), stages, 16]), &device);
+        scalar(&regulariser(&bounds, q, &mpc, stability).0)
+    };
+    let block_check = policy.net.block.as_ref().zip(block.as_ref()).map(|(b, r)| {
+        check_block(b, policy.net.history_len().unwrap_or(1), [r.a_delta, r.b_delta], opts.pairs, opts.seed, &device)
+    });
+    let loop_spread = loop_spread(policy, model, scenario, n, opts.steps, opts.seed)?;
+    Ok(CertifyReport {
+        model: name.to_string(),
+        memoryless: bounds.block.is_none(),
+        sigma_min: stability.sigma_min,
+        coef: stability.coef,
+        s_target: stability.s_target,
+        headline: stability.bounds,
+        block,
+        l_gamma: sound_scalars.l_gamma,
+        l_psi: sound_scalars.l_psi,
+        samples: mpc.len(),
+        skipped,
+        mu2: spread(&|m| m.mu2),
+        mu_h: spread(&|m| m.mu_h),
+        m_max: spread(&|m| m.m_max),
+        m_min: spread(&|m| m.m_min),
+        kappa: spread(&|m| m.kappa),
+        rho: spread(&|m| m.rho),
+        lemma3_ratio: spread(&|m| m.lemma3 / (m.rho * m.rho)),
+        b_norm: spread(&|m| m.b_norm),
+        j_norm: spread(&|m| m.j_norm),
+        s_y: spread(&|m| m.s_y),
+        dare_residual: spread(&|m| m.dare_residual),
+        sound: margin_report(&sound_scalars, &mpc),
+        paper: margin_report(&paper_scalars, &mpc),
+        regulariser: regulariser_value,
+        block_check,
+        loop_spread,
+    })
+}
+
+/// The report as a table.
+pub fn format_report(r: &CertifyReport) -> String {
+    use std::fmt::Write;
+    let mut s = String::new();
+    let e = |x: f64| format!("{x:.4e}");
+    let _ = writeln!(s, "stability certificate of {} ({})", r.model, if r.memoryless { "memoryless network" } else { "δISS Transformer" });
+    let _ = writeln!(s, "norms: signals |·|_max, weights ‖W‖∞ = max column abs sum of W [d_in, d_out] (y = x W)");
+    let _ = writeln!(s, "\nnetwork (weights only)                     paper          sound");
+    if let Some(b) = &r.block {
+        let _ = writeln!(s, "  ‖c‖∞  LayerNorm scale                    {:>12}", e(b.ln_scale));
+        let _ = writeln!(s, "  L_g   LayerNorm (σ_min = {:<6})         {:>12}   {:>12}", r.sigma_min, e(b.ln[0]), e(b.ln[1]));
+        let _ = writeln!(s, "  α₂ + Π‖W_FFN‖∞                           {:>12}   {:>12}", e(b.ffn), e(b.ffn));
+        let _ = writeln!(s, "  L_MHA,z                                  {:>12}   {:>12}", e(b.mha_z[0]), e(b.mha_z[1]));
+        let _ = writeln!(s, "  L_MHA,p                                  {:>12}   {:>12}", e(b.mha_p[0]), e(b.mha_p[1]));
+        let _ = writeln!(s, "  A_δ   (Theorem 1 needs < 1)              {:>12}   {:>12}", e(b.a_delta[0]), e(b.a_delta[1]));
+        let _ = writeln!(s, "  B_δ                                      {:>12}   {:>12}", e(b.b_delta[0]), e(b.b_delta[1]));
+    }
+    let _ = writeln!(s, "  L_Γ   features (× observation gain)      {:>12}", e(r.l_gamma));
+    let _ = writeln!(s, "  L_Ψ   actor head and parameterisation    {:>12}", e(r.l_psi));
+    let _ = writeln!(s, "\nMPC side over {} samples ({} left out)       mean           worst", r.samples, r.skipped);
+    let row = |s: &mut String, name: &str, sp: &Spread, worst_is_max: bool| {
+        let _ = writeln!(s, "  {name:<40} {:>12}   {:>12}", e(sp.mean), e(if worst_is_max { sp.max } else { sp.min }));
+    };
+    row(&mut s, "μ₂ = λ_min(Q_x,0)", &r.mu2, false);
+    row(&mut s, "μ_H = min_i λ_min(Q_i)", &r.mu_h, false);
+    row(&mut s, "m̄ = λ_max(M_0)", &r.m_max, true);
+    row(&mut s, "λ_min(M_0)", &r.m_min, false);
+    row(&mut s, "κ(M_0)", &r.kappa, true);
+    row(&mut s, "ρ_mpc = √(1 − μ₂/m̄)", &r.rho, true);
+    row(&mut s, "Lemma 3: λ_max(A_clᵀM_1A_cl, M_0)/ρ² ≤ 1", &r.lemma3_ratio, true);
+    row(&mut s, "‖B_0‖₂", &r.b_norm, true);
+    row(&mut s, "‖J‖_{∞→2} = ‖2|ω*| + 1‖₂", &r.j_norm, true);
+    row(&mut s, "S_Y ≤ √m̄ ‖B_0‖₂ ‖J‖_{∞→2} / (2 μ_H)", &r.s_y, true);
+    row(&mut s, "DARE relative residual (SDA)", &r.dare_residual, true);
+    for (label, m) in [("sound", &r.sound), ("paper", &r.paper)] {
+        let _ = writeln!(s, "\nsmall gain, {label} block constants (A_δ = {}, B_δ = {})", e(m.a_delta), e(m.b_delta));
+        row(&mut s, "γ_z = S_Y L_Ψ A_δ", &m.gamma_z, true);
+        row(&mut s, "γ_x = B_δ L_Γ / √λ_min(M_0)", &m.gamma_x, true);
+        row(&mut s, "s = (1 − ρ)(1 − A_δ) − γ_z γ_x", &m.s, false);
+        let _ = writeln!(
+            s,
+            "  condition s > 0: {} ({} of {} samples)",
+            if m.holds { "HOLDS" } else { "FAILS" },
+            m.certified_samples,
+            r.samples
+        );
+        if let Some(b) = &m.blocking {
+            let _ = writeln!(s, "  blocked by: {b}");
+        }
+    }
+    let _ = writeln!(
+        s,
+        "\nregulariser coef · mean max(0, s_target − s) = {} · mean max(0, {} − s) = {}  ({} form)",
+        r.coef,
+        r.s_target,
+        e(r.regulariser),
+        match r.headline {
+            BoundForm::Sound => "sound",
+            BoundForm::Paper => "paper",
+        }
+    );
+    if let Some(c) = &r.block_check {
+        let _ = writeln!(s, "\nempirical δISS check of the block, {} random input pairs", c.pairs);
+        let _ = writeln!(s, "  max |δf| / (A_δ|δz| + B_δ|δp|), sound     {:>12}   (≤ 1: bound holds)", e(c.max_ratio_sound));
+        let _ = writeln!(s, "  max |δf| / (A_δ|δz| + B_δ|δp|), paper     {:>12}", e(c.max_ratio_paper));
+        let _ = writeln!(s, "  largest observed |δf|/|δz| (p fixed)      {:>12}   vs A_δ", e(c.empirical_a));
+        let _ = writeln!(s, "  largest observed |δf|/|δp| (z fixed)      {:>12}   vs B_δ", e(c.empirical_b));
+    }
+    let l = &r.loop_spread;
+    let _ = writeln!(s, "\nclosed loop: {} episode pairs, same start, different noise draws", l.episodes);
+    let _ = writeln!(s, "  max_t |p¹ − p²|∞ [m]   mean {:.4}  max {:.4}", l.max_spread_m.mean, l.max_spread_m.max);
+    let _ = writeln!(s, "  final |p¹ − p²|∞ [m]   mean {:.4}  max {:.4}", l.final_spread_m.mean, l.final_spread_m.max);
+    s
+}
