@@ -5,6 +5,7 @@
 //! - [`quadrotor`]: the vehicle model Φ, the tangent chart and its Jacobians (SPEC §3);
 //! - [`env`]: batched `reach` / `obstacle` scenarios with the paper's reward (SPEC §4);
 //! - [`control`]: classical controllers (cascaded PD, hover);
+//! - [`ppo`]: PPO building blocks: GAE, running normalisers, global gradient clipping, losses;
 //! - [`eval`]: evaluation episodes, metrics, CSV and PNG output (SPEC §9);
 //! - [`preset`]: the TOML presets under `model/`;
 //! - [`device`]: backend selection (`--device`);
@@ -21,6 +22,7 @@ pub mod error;
 pub mod eval;
 pub mod io;
 pub mod mpc;
+pub mod ppo;
 pub mod preset;
 pub mod quadrotor;
 pub mod rng;

@@ -1,0 +1,47 @@
+//! The building blocks of PPO (Schulman et al. 2017) that do not depend on the networks:
+//! advantage estimation, observation and reward normalisation, global gradient-norm
+//! clipping and the loss terms. The training loop composes them; each piece is generic and
+//! tested on its own.
+//!
+//! - [`gae`]: Generalised Advantage Estimation (Schulman et al. 2016) over a time-major
+//!   `[T, N]` rollout, with true terminations (no bootstrap) and truncations (bootstrap
+//!   from V(s_final) of the episode that ended), as Gymnasium's terminated/truncated split
+//!   asks for; returns = advantages + values, as in CleanRL's `ppo_continuous_action.py`.
+//! - [`normalize`]: running mean/variance of observations and the reward scaling by the
+//!   standard deviation of the discounted return, following Stable-Baselines3's
+//!   `RunningMeanStd` and `VecNormalize` (f64 accumulators, initial count 1e-4,
+//!   `(x − μ)/√(σ² + 1e-8)` clipped to ±10); both serialise into checkpoints.
+//! - [`clip`]: PyTorch's `clip_grad_norm_` for a Burn module: one L2 norm over *all*
+//!   parameter gradients and one common scale factor (Burn's own `GradientClipping::Norm`
+//!   clips each tensor separately).
+//! - [`loss`]: diagonal-Gaussian log-probability and entropy with a state-independent
+//!   log σ, the clipped surrogate, the clipped value loss, approx-KL and clip fraction as
+//!   CleanRL computes them, advantage normalisation, and explained variance (SB3).
+//!
+//! Shapes and lengths a caller gets wrong are reported as [`ShapeError`]s.
+
+pub mod clip;
+pub mod gae;
+pub mod loss;
+pub mod normalize;
+
+/// A flat batch argument whose length does not fit the shape it should have.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum ShapeError {
+    /// A slice has the wrong number of entries.
+    #[error("{what}: expected {expected} values ({shape}), got {got}")]
+    Length { what: &'static str, shape: String, expected: usize, got: usize },
+    /// A flat `[n, width]` batch whose length is not a multiple of the width.
+    #[error("{what}: {got} values are not whole rows of width {width}")]
+    Rows { what: &'static str, width: usize, got: usize },
+}
+
+/// `Ok(())` when `got == expected`, else [`ShapeError::Length`].
+pub(crate) fn check_len(what: &'static str, shape: impl FnOnce() -> String, expected: usize, got: usize) -> Result<(), ShapeError> {
+    if got == expected { Ok(()) } else { Err(ShapeError::Length { what, shape: shape(), expected, got }) }
+}
+
+/// Number of rows of a flat `[n, width]` batch, or [`ShapeError::Rows`].
+pub(crate) fn rows(what: &'static str, len: usize, width: usize) -> Result<usize, ShapeError> {
+    if width > 0 && len % width == 0 { Ok(len / width) } else { Err(ShapeError::Rows { what, width, got: len }) }
+}
