@@ -43,5 +43,5 @@ pub(crate) fn check_len(what: &'static str, shape: impl FnOnce() -> String, expe
 
 /// Number of rows of a flat `[n, width]` batch, or [`ShapeError::Rows`].
 pub(crate) fn rows(what: &'static str, len: usize, width: usize) -> Result<usize, ShapeError> {
-    if width > 0 && len % width == 0 { Ok(len / width) } else { Err(ShapeError::Rows { what, width, got: len }) }
+    if width > 0 && len.is_multiple_of(width) { Ok(len / width) } else { Err(ShapeError::Rows { what, width, got: len }) }
 }

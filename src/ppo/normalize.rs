@@ -219,7 +219,8 @@ impl ReturnNormalizer {
 
     /// One environment step: G ← γG + r for every environment, adds the N new returns
     /// to the statistics, then resets G to 0 where `dones` (terminated or truncated).
-    /// `rewards` and `dones` are `[N]` (the raw rewards of this step).
+    /// `rewards` and `dones` are `[N]` (the raw rewards of this step). As in SB3, call it
+    /// before [`normalize`](Self::normalize) on the same step's rewards.
     pub fn update(&mut self, rewards: &[f32], dones: &[bool]) -> Result<(), NormalizeError> {
         let envs = self.envs();
         check_len("rewards", || format!("[N] = [{envs}]"), envs, rewards.len())?;
