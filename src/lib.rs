@@ -8,6 +8,7 @@
 //! - [`mpc`]: the differentiable MPC (problem, batched solver, Burn op with IFT backward; SPEC §5);
 //! - [`nets`]: the δISS Transformer actor-critic and the memoryless variant (SPEC §6);
 //! - [`stability`]: network bounds, contraction metric, small-gain margin, regulariser (SPEC §7);
+//! - [`ppo`]: PPO building blocks: GAE, running normalisers, global gradient clipping, losses;
 //! - [`eval`]: evaluation episodes, metrics, CSV and PNG output (SPEC §9);
 //! - [`preset`]: the TOML presets under `model/`;
 //! - [`device`]: backend selection (`--device`);
@@ -25,6 +26,7 @@ pub mod eval;
 pub mod io;
 pub mod mpc;
 pub mod nets;
+pub mod ppo;
 pub mod preset;
 pub mod quadrotor;
 pub mod rng;
