@@ -40,10 +40,72 @@ pub enum Command {
     /// Print throughput figures.
     #[command(subcommand)]
     Bench(BenchCommand),
+    /// Train a model preset with PPO through the differentiable MPC: a progress line per
+    /// iteration, metrics.jsonl, learning.png, the resolved preset and atomic checkpoints
+    /// in the output directory.
+    Train(TrainArgs),
+    /// Evaluate trained checkpoints and baselines side by side (deterministic mean
+    /// actions): metrics table, metrics.json and plots.
+    Eval(EvalArgs),
     /// Evaluate the stability certificate (paper Theorems 1–2) of a model's network over
     /// sampled states: every constant, its worst case, the small-gain verdict (with the
     /// paper's and the sound block constants) and an empirical δISS check.
     Certify(CertifyArgs),
+}
+
+/// Options of `stac train`.
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// Model preset: model/stac.toml (default), model/vanilla.toml, model/acmpc.toml,
+    /// their `paper-` variants, the `-obstacle` variants, or a file of your own.
+    #[arg(long, default_value = "model/stac.toml")]
+    pub model: PathBuf,
+    /// Output directory; default runs/train-<preset>-seed<S>. An existing run there is
+    /// never overwritten: continue it with --resume.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// Total iterations of the run (rollout + update each); default: the preset's
+    /// `ppo.iterations`. With --resume, the run continues up to this many.
+    #[arg(long)]
+    pub iterations: Option<usize>,
+    /// Seed of the initial weights, the environments, the action noise and the shuffling.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Continue the run in this directory from its last checkpoint (its preset and seed
+    /// streams are restored; on a CPU device the metrics continue exactly as an
+    /// uninterrupted run would have printed them).
+    #[arg(long)]
+    pub resume: Option<PathBuf>,
+}
+
+/// Options of `stac eval`.
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Checkpoints to evaluate (a run directory, its checkpoint/ directory or model.bpk);
+    /// give several to compare them.
+    #[arg(long, num_args = 1..)]
+    pub checkpoint: Vec<PathBuf>,
+    /// Baselines to fly alongside: fixed-mpc, pd, hover (repeatable).
+    #[arg(long, value_enum, num_args = 1..)]
+    pub controller: Vec<FlyController>,
+    /// Scenario; default: the first checkpoint's (reach without checkpoints).
+    #[arg(long, value_enum)]
+    pub scenario: Option<ScenarioKind>,
+    /// Evaluation episodes per policy (the same starts and noise for every policy).
+    #[arg(long, default_value_t = 10)]
+    pub episodes: usize,
+    /// Observation noise bound X for every component; default: the preset's (paper: 0.4).
+    #[arg(long)]
+    pub noise: Option<f64>,
+    /// Disturbance bound X for every component; default: the preset's (paper: 0.5).
+    #[arg(long)]
+    pub disturbance: Option<f64>,
+    /// Seed of the starts and the noise.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Output directory for metrics.json, eval.png and trajectories; default runs/eval-<scenario>.
+    #[arg(long)]
+    pub out: Option<PathBuf>,
 }
 
 /// Options of `stac certify`.
@@ -197,6 +259,8 @@ pub fn run() -> anyhow::Result<()> {
     match &cli.command {
         Command::Fly(args) => fly(cli.device, args),
         Command::Certify(args) => certify(cli.device, args),
+        Command::Train(args) => train(cli.device, args),
+        Command::Eval(args) => eval(cli.device, args),
         Command::Bench(BenchCommand::Env(args)) => {
             let preset = Preset::builtin(args.scenario);
             let model = Quadrotor::new(preset.quadrotor)?;
@@ -355,18 +419,25 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
         }
     }
     let device = init_device(device)?;
-    device.seed(args.seed);
     let model = Quadrotor::new(preset.quadrotor.clone())?;
     let shapes = ActorCriticConfig::from_net(&net_cfg, preset.scenario.history_len, preset.mpc.horizon);
-    let mut net = shapes.init(&device);
-    let weights = match &args.checkpoint {
+    let (mut policy, weights) = match &args.checkpoint {
         Some(path) => {
-            net = crate::nets::load_weights(net, path)?;
-            path.display().to_string()
+            let (mut policy, ck_preset, _) = crate::ppo::checkpoint::load_policy(path, &device, "net")?;
+            anyhow::ensure!(
+                ck_preset.net == preset.net,
+                "{} was trained with another [net] than {}: certify it with --model set to the checkpoint's preset.toml",
+                path.display(),
+                args.model.display()
+            );
+            policy.mpc = preset.mpc.clone();
+            (policy, path.display().to_string())
         }
-        None => format!("initial weights, seed {}", args.seed),
+        None => {
+            let net = shapes.init_seeded(&device, args.seed);
+            (NetPolicy::new(net, device, preset.mpc.clone(), ActionScaling::new(&model.params), "net"), format!("initial weights, seed {}", args.seed))
+        }
     };
-    let mut policy = NetPolicy::new(net, device, preset.mpc.clone(), ActionScaling::new(&model.params), "net");
     let opts = CertifyOptions { samples: args.samples, steps: args.steps, snapshots: args.snapshots, pairs: args.pairs, seed: args.seed };
     let name = format!("{} ({weights}; scenario {})", args.model.display(), preset.scenario.kind.name());
     let report = certify(&name, &mut policy, &model, &preset.scenario, &preset.stability, &opts)?;
@@ -375,5 +446,240 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
         write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
         println!("wrote {}", path.display());
     }
+    Ok(())
+}
+
+/// A one-line progress display on stderr when it is a terminal.
+struct Progress {
+    tty: bool,
+}
+
+impl Progress {
+    fn new() -> Self {
+        use std::io::IsTerminal;
+        Self { tty: std::io::stderr().is_terminal() }
+    }
+
+    fn show(&self, iter: usize, total_iters: usize, phase: usize, done: usize, total: usize, started: std::time::Instant) {
+        if !self.tty {
+            return;
+        }
+        let width = 24;
+        let filled = done * width / total.max(1);
+        let bar: String = "█".repeat(filled) + &"░".repeat(width - filled);
+        let rate = done as f64 / started.elapsed().as_secs_f64().max(1e-9);
+        let what = if phase == 0 { "rollout" } else { "update " };
+        let unit = if phase == 0 { "steps/s" } else { "minibatches/s" };
+        eprint!("\r  iter {iter}/{total_iters} {what} {bar} {done}/{total} ({rate:.1} {unit})   ");
+        if done == total {
+            eprint!("\r{:100}\r", "");
+        }
+    }
+}
+
+fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
+    use crate::ppo::checkpoint;
+    use crate::ppo::train::{IterationMetrics, Trainer};
+    let plain = init_device(device)?;
+    let (mut trainer, out, origin) = match &args.resume {
+        Some(dir) => {
+            let t = checkpoint::load_trainer(dir, plain)?;
+            println!("stac train: resuming {} at iteration {}", dir.display(), t.iteration);
+            (t, dir.clone(), format!("{}/config.toml", dir.display()))
+        }
+        None => {
+            let preset = Preset::load(&args.model)?;
+            let stem = args.model.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "model".into());
+            let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/train-{stem}-seed{}", args.seed)));
+            anyhow::ensure!(
+                !out.join("checkpoint").exists() && !out.join("metrics.jsonl").exists(),
+                "{} already holds a run: continue it with `stac train --resume {}` or choose another --out",
+                out.display(),
+                out.display()
+            );
+            std::fs::create_dir_all(&out).with_context(|| format!("cannot create output directory {}", out.display()))?;
+            let t = Trainer::new(preset, plain, args.seed)?;
+            write_atomic(&out.join("config.toml"), toml::to_string(&t.preset)?.as_bytes())?;
+            let run = serde_json::json!({
+                "command": std::env::args().collect::<Vec<_>>(),
+                "model": args.model.display().to_string(),
+                "seed": args.seed,
+                "device": format!("{device:?}"),
+                "stac_version": env!("CARGO_PKG_VERSION"),
+            });
+            write_atomic(&out.join("run.json"), serde_json::to_string_pretty(&run)?.as_bytes())?;
+            (t, out, args.model.display().to_string())
+        }
+    };
+    let total = args.iterations.unwrap_or(trainer.cfg.iterations);
+    let metrics_path = out.join("metrics.jsonl");
+    // Keep the lines up to the checkpoint's iteration (a resumed run rewrites the rest).
+    let mut history: Vec<IterationMetrics> = std::fs::read_to_string(&metrics_path)
+        .unwrap_or_default()
+        .lines()
+        .filter_map(|l| serde_json::from_str::<IterationMetrics>(l).ok())
+        .filter(|m| m.iteration <= trainer.iteration)
+        .collect();
+    let cfg = trainer.cfg.clone();
+    println!(
+        "stac train: {} ({} parameters), scenario {}, {} envs × {} steps, {} epochs × {} minibatches, regulariser coef {}, device {device:?}, output {}",
+        origin,
+        burn::module::Module::num_params(&trainer.net),
+        trainer.preset.scenario.kind.name(),
+        cfg.n_envs,
+        cfg.rollout_steps,
+        cfg.epochs,
+        cfg.minibatches,
+        trainer.preset.stability.coef,
+        out.display()
+    );
+    let progress = Progress::new();
+    while trainer.iteration < total {
+        let it = trainer.iteration + 1;
+        let mut started = std::time::Instant::now();
+        let mut last_phase = 0;
+        let m = trainer.iterate(&mut |phase, done, n| {
+            if phase != last_phase {
+                started = std::time::Instant::now();
+                last_phase = phase;
+            }
+            progress.show(it, total, phase, done, n, started);
+        });
+        let m = match m {
+            Ok(m) => m,
+            Err(e) => {
+                eprintln!();
+                let ck = out.join("checkpoint");
+                let kept = if ck.exists() { format!("the checkpoint in {} is the last good one", ck.display()) } else { "no checkpoint was written yet".to_string() };
+                return Err(e.context(format!("training stopped; {kept}")));
+            }
+        };
+        let samples = (cfg.n_envs * cfg.rollout_steps) as f64;
+        println!(
+            "iter {:>4}/{total}  return {:>8.2} ({} ep, success {:.2}, crash {:.2})  reward/step {:.3}  pl {:+.4} vl {:.4} kl {:.4} clip {:.3} ev {:+.2}  reg {:.3e} s_min {:.3e}  σ {:.3}  rollout {:.1}s ({:.0} steps/s) update {:.1}s ({:.0} samples/s)",
+            m.iteration,
+            m.episode_return,
+            m.episodes,
+            m.success_rate,
+            m.crash_rate,
+            m.reward_per_step,
+            m.policy_loss,
+            m.value_loss,
+            m.approx_kl,
+            m.clip_fraction,
+            m.explained_variance,
+            m.regulariser,
+            m.margin_min,
+            m.action_std,
+            m.rollout_s,
+            samples / m.rollout_s,
+            m.update_s,
+            samples * cfg.epochs as f64 / m.update_s,
+        );
+        history.push(m);
+        let lines: String = history.iter().map(|m| serde_json::to_string(m).unwrap_or_default() + "\n").collect();
+        write_atomic(&metrics_path, lines.as_bytes())?;
+        if trainer.iteration % cfg.checkpoint_every == 0 || trainer.iteration == total {
+            checkpoint::save(&trainer, &out.join("checkpoint"), &origin)?;
+        }
+    }
+    let curve = |f: &dyn Fn(&IterationMetrics) -> f64| history.iter().map(|m| (m.iteration as f64, f(m))).collect::<Vec<_>>();
+    crate::eval::plot::plot_curves(
+        &out.join("learning.png"),
+        &format!("{} — learning curve", origin),
+        "undiscounted reward per step",
+        &[("reward per step (rollout)", curve(&|m| m.reward_per_step))],
+    )?;
+    println!("wrote {}, {}, {}", metrics_path.display(), out.join("learning.png").display(), out.join("checkpoint").display());
+    Ok(())
+}
+
+fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
+    use crate::ppo::checkpoint::load_policy;
+    anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
+    anyhow::ensure!(!args.checkpoint.is_empty() || !args.controller.is_empty(), "nothing to evaluate: give --checkpoint and/or --controller");
+    let device = init_device(device)?;
+    let mut policies: Vec<(String, Box<dyn Controller>)> = Vec::new();
+    let mut base: Option<Preset> = None;
+    for (k, path) in args.checkpoint.iter().enumerate() {
+        let dir = crate::ppo::checkpoint::resolve(path)?;
+        let run = if dir.file_name().is_some_and(|n| n == "checkpoint") { dir.parent().unwrap_or(&dir) } else { dir.as_path() };
+        let mut label = run.file_name().map(|n| n.to_string_lossy().to_string()).unwrap_or_else(|| format!("ckpt{k}"));
+        if policies.iter().any(|(l, _)| *l == label) {
+            label = format!("{label}#{k}");
+        }
+        let (policy, preset, meta) = load_policy(path, &device, &label)?;
+        println!("checkpoint {}: {} network, iteration {}, {} parameters", dir.display(), meta.variant, meta.iteration, meta.parameters);
+        base.get_or_insert(preset);
+        policies.push((label, Box::new(policy)));
+    }
+    let kind = args.scenario.or(base.as_ref().map(|p| p.scenario.kind)).unwrap_or(ScenarioKind::Reach);
+    let base = base.unwrap_or_else(|| Preset::builtin(kind));
+    let mut cfg = if base.scenario.kind == kind {
+        base.scenario.clone()
+    } else {
+        let mut c = crate::env::ScenarioConfig::for_kind(kind);
+        c.history_len = base.scenario.history_len;
+        c
+    };
+    for (name, v) in [("--noise", args.noise), ("--disturbance", args.disturbance)] {
+        if let Some(x) = v {
+            anyhow::ensure!(x >= 0.0 && x.is_finite(), "{name} must be a finite number ≥ 0, got {x}");
+        }
+    }
+    if let Some(x) = args.noise {
+        cfg.set_noise(x);
+    }
+    if let Some(x) = args.disturbance {
+        cfg.set_disturbance(x);
+    }
+    for c in &args.controller {
+        let ctrl: Box<dyn Controller> = match c {
+            FlyController::Pd => Box::new(PdController { gains: base.pd.clone() }),
+            FlyController::Hover => Box::new(HoverController),
+            FlyController::FixedMpc => Box::new(FixedMpcController::new(base.mpc.clone())),
+        };
+        policies.push((ctrl.name().to_string(), ctrl));
+    }
+    let model = Quadrotor::new(base.quadrotor.clone())?;
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/eval-{}", kind.name())));
+    std::fs::create_dir_all(&out).with_context(|| format!("cannot create output directory {}", out.display()))?;
+    let noise_max = cfg.noise.iter().cloned().fold(0.0, f64::max);
+    let dist_max = cfg.disturbance.iter().cloned().fold(0.0, f64::max);
+    println!(
+        "stac eval: scenario {}, {} episodes per policy, seed {}, noise ≤ {noise_max}, disturbance ≤ {dist_max}",
+        kind.name(),
+        args.episodes,
+        args.seed
+    );
+    let mut rows = Vec::new();
+    let mut all_traces = Vec::new();
+    for (label, ctrl) in policies.iter_mut() {
+        let traces = run_episodes(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed)?;
+        rows.push(metrics(label, &traces, cfg.success_radius_m));
+        if let Some(line) = ctrl.summary() {
+            println!("{label}: {line}");
+        }
+        let csv = out.join(format!("trajectories-{label}.csv"));
+        write_trajectories_csv(&csv, &traces, model.params.dt_s)?;
+        all_traces.push((label.clone(), traces));
+    }
+    print!("{}", metrics_table(&rows));
+    let json = out.join("metrics.json");
+    let record = serde_json::json!({
+        "scenario": kind.name(),
+        "episodes": args.episodes,
+        "seed": args.seed,
+        "noise": cfg.noise,
+        "disturbance": cfg.disturbance,
+        "checkpoints": args.checkpoint.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
+        "metrics": rows,
+    });
+    write_atomic(&json, serde_json::to_string_pretty(&record)?.as_bytes())?;
+    let png = out.join("eval.png");
+    let title = format!("{} — noise {noise_max}, disturbance {dist_max}, {} episodes per policy", kind.name(), args.episodes);
+    let panels: Vec<PolicyTraces> = all_traces.iter().map(|(l, t)| PolicyTraces { label: l, traces: t }).collect();
+    plot_episodes(&png, &title, &panels, model.params.dt_s)?;
+    println!("wrote {}, {}", json.display(), png.display());
     Ok(())
 }

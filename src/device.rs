@@ -73,9 +73,26 @@ fn wgpu_device() -> Result<Device, DeviceError> {
     .map_err(|reason| DeviceError::NoAdapter { reason })
 }
 
+/// For tests: the wgpu device, or None (with the reason printed past the test harness's
+/// capture) when no adapter exists. With STAC_REQUIRE_WGPU=1 (set by `.ci/run`) a missing
+/// adapter is a failure, so CI cannot skip the wgpu tests silently.
+#[cfg(test)]
+pub(crate) fn wgpu_for_test(what: &str) -> Option<Device> {
+    use std::io::Write;
+    match init_device(DeviceChoice::Wgpu) {
+        Ok(d) => Some(d),
+        Err(e) => {
+            if std::env::var("STAC_REQUIRE_WGPU").as_deref() == Ok("1") {
+                panic!("STAC_REQUIRE_WGPU=1 but wgpu is unavailable: {e}");
+            }
+            let _ = writeln!(std::io::stderr(), "SKIPPED wgpu {what}: {e}");
+            None
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
-    use std::io::Write;
 
     use burn::tensor::{Tensor, TensorData};
 
@@ -107,15 +124,8 @@ mod tests {
     /// why it is skipped. With STAC_REQUIRE_WGPU=1 (set by .ci/run) a missing adapter fails.
     #[test]
     fn wgpu_backend_computes_correctly_when_an_adapter_exists() {
-        match init_device(DeviceChoice::Wgpu) {
-            Ok(device) => check_device(&device),
-            Err(e) => {
-                if std::env::var("STAC_REQUIRE_WGPU").as_deref() == Ok("1") {
-                    panic!("STAC_REQUIRE_WGPU=1 but wgpu is unavailable: {e}");
-                }
-                // Written past the test harness's capture so the reason is always shown.
-                let _ = writeln!(std::io::stderr(), "SKIPPED wgpu test: {e}");
-            }
+        if let Some(device) = wgpu_for_test("test") {
+            check_device(&device);
         }
     }
 }

@@ -35,6 +35,65 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     atomic_with(path, |tmp| std::fs::write(tmp, bytes).with_context(|| format!("cannot write {}", tmp.display())))
 }
 
+/// Serde helpers that store f64 values bit for bit (as their u64 bit patterns), for the
+/// checkpoint state a resumed run must reproduce exactly: serde_json's default float
+/// parser may miss the last bit, and its exact mode is a feature of a crate Burn builds.
+pub mod exact {
+    use serde::{Deserialize, Deserializer, Serialize, Serializer};
+
+    /// `#[serde(with = "crate::io::exact::f64")]`.
+    pub mod f64 {
+        use super::*;
+        /// Writes the bits.
+        pub fn serialize<S: Serializer>(v: &::core::primitive::f64, s: S) -> Result<S::Ok, S::Error> {
+            v.to_bits().serialize(s)
+        }
+        /// Reads the bits.
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<::core::primitive::f64, D::Error> {
+            Ok(::core::primitive::f64::from_bits(u64::deserialize(d)?))
+        }
+    }
+
+    /// `#[serde(with = "crate::io::exact::vec")]` for `Vec<f64>`.
+    pub mod vec {
+        use super::*;
+        /// Writes the bits.
+        pub fn serialize<S: Serializer>(v: &[f64], s: S) -> Result<S::Ok, S::Error> {
+            v.iter().map(|x| x.to_bits()).collect::<Vec<u64>>().serialize(s)
+        }
+        /// Reads the bits.
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Vec<f64>, D::Error> {
+            Ok(Vec::<u64>::deserialize(d)?.into_iter().map(f64::from_bits).collect())
+        }
+    }
+
+    /// `#[serde(with = "crate::io::exact::arr4")]` for `[f64; 4]`.
+    pub mod arr4 {
+        use super::*;
+        /// Writes the bits.
+        pub fn serialize<S: Serializer>(v: &[f64; 4], s: S) -> Result<S::Ok, S::Error> {
+            v.map(|x| x.to_bits()).serialize(s)
+        }
+        /// Reads the bits.
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<[f64; 4], D::Error> {
+            Ok(<[u64; 4]>::deserialize(d)?.map(f64::from_bits))
+        }
+    }
+
+    /// `#[serde(with = "crate::io::exact::opt_arr4")]` for `Option<[f64; 4]>`.
+    pub mod opt_arr4 {
+        use super::*;
+        /// Writes the bits.
+        pub fn serialize<S: Serializer>(v: &Option<[f64; 4]>, s: S) -> Result<S::Ok, S::Error> {
+            v.map(|a| a.map(|x| x.to_bits())).serialize(s)
+        }
+        /// Reads the bits.
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<[f64; 4]>, D::Error> {
+            Ok(Option::<[u64; 4]>::deserialize(d)?.map(|a| a.map(f64::from_bits)))
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -19,6 +19,7 @@ use crate::env::{ScenarioConfig, ScenarioKind};
 use crate::error::ConfigError;
 use crate::mpc::config::MpcConfig;
 use crate::nets::NetConfig;
+use crate::ppo::config::PpoConfig;
 use crate::quadrotor::QuadrotorParams;
 use crate::stability::StabilityConfig;
 
@@ -43,6 +44,9 @@ pub struct Preset {
     /// The certificate and its regulariser (`[stability]`, SPEC §7).
     #[serde(default)]
     pub stability: StabilityConfig,
+    /// PPO (`[ppo]`, SPEC §8).
+    #[serde(default)]
+    pub ppo: PpoConfig,
 }
 
 /// `model/reach.toml`, compiled in.
@@ -58,7 +62,22 @@ pub const SHIPPED: &[(&str, &str)] = &[
     ("vanilla.toml", include_str!("../model/vanilla.toml")),
     ("acmpc.toml", include_str!("../model/acmpc.toml")),
     ("fixed-mpc.toml", include_str!("../model/fixed-mpc.toml")),
+    ("stac-net.toml", include_str!("../model/stac-net.toml")),
+    ("stac-obstacle.toml", include_str!("../model/stac-obstacle.toml")),
+    ("vanilla-obstacle.toml", include_str!("../model/vanilla-obstacle.toml")),
+    ("acmpc-obstacle.toml", include_str!("../model/acmpc-obstacle.toml")),
+    ("fixed-mpc-obstacle.toml", include_str!("../model/fixed-mpc-obstacle.toml")),
+    ("paper-stac.toml", include_str!("../model/paper-stac.toml")),
+    ("paper-vanilla.toml", include_str!("../model/paper-vanilla.toml")),
+    ("paper-acmpc.toml", include_str!("../model/paper-acmpc.toml")),
+    ("paper-stac-obstacle.toml", include_str!("../model/paper-stac-obstacle.toml")),
+    ("paper-vanilla-obstacle.toml", include_str!("../model/paper-vanilla-obstacle.toml")),
+    ("paper-acmpc-obstacle.toml", include_str!("../model/paper-acmpc-obstacle.toml")),
+    ("paper-size.toml", include_str!("../model/paper-size.toml")),
 ];
+
+/// Shipped files that are only bases for others (no `[scenario]` of their own).
+pub const PARTIAL: &[&str] = &["stac-net.toml", "paper-size.toml"];
 
 fn shipped(name: &str) -> Option<&'static str> {
     SHIPPED.iter().find(|(n, _)| *n == name).map(|(_, t)| *t)
@@ -77,23 +96,32 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
 }
 
 /// The TOML table of `text` with its `extends` chain resolved (at most 8 deep).
+/// `extends` is a preset file name or a list of them, merged in order (later wins), and
+/// the file's own tables last.
 fn resolve(text: &str, origin: &Path, depth: usize) -> Result<toml::Table, ConfigError> {
     let parse_err = |e: String| ConfigError::Parse { path: origin.to_path_buf(), message: e };
     let mut table: toml::Table = toml::from_str(text).map_err(|e| parse_err(e.to_string()))?;
-    let Some(base) = table.remove("extends") else { return Ok(table) };
-    let base = base.as_str().ok_or_else(|| parse_err("`extends` must be a string (a preset file name)".into()))?.to_string();
-    if depth >= 8 {
-        return Err(parse_err(format!("`extends = \"{base}\"` nests more than 8 presets deep")));
-    }
-    let beside = origin.parent().map(|d| d.join(&base)).unwrap_or_else(|| PathBuf::from(&base));
-    let (base_text, base_origin) = match std::fs::read_to_string(&beside) {
-        Ok(t) => (t, beside),
-        Err(_) => match shipped(&base) {
-            Some(t) => (t.to_string(), PathBuf::from("model").join(&base)),
-            None => return Err(parse_err(format!("`extends = \"{base}\"`: no file {} and no shipped preset of that name", beside.display()))),
-        },
+    let Some(bases) = table.remove("extends") else { return Ok(table) };
+    let bases: Vec<String> = match bases {
+        toml::Value::String(s) => vec![s],
+        toml::Value::Array(a) => a.into_iter().map(|v| v.as_str().map(str::to_string)).collect::<Option<_>>().ok_or_else(|| parse_err("`extends` must list preset file names".into()))?,
+        _ => return Err(parse_err("`extends` must be a preset file name or a list of them".into())),
     };
-    let mut merged = resolve(&base_text, &base_origin, depth + 1)?;
+    if depth >= 8 {
+        return Err(parse_err(format!("`extends = {bases:?}` nests more than 8 presets deep")));
+    }
+    let mut merged = toml::Table::new();
+    for base in bases {
+        let beside = origin.parent().map(|d| d.join(&base)).unwrap_or_else(|| PathBuf::from(&base));
+        let (base_text, base_origin) = match std::fs::read_to_string(&beside) {
+            Ok(t) => (t, beside),
+            Err(_) => match shipped(&base) {
+                Some(t) => (t.to_string(), PathBuf::from("model").join(&base)),
+                None => return Err(parse_err(format!("`extends = \"{base}\"`: no file {} and no shipped preset of that name", beside.display()))),
+            },
+        };
+        merge(&mut merged, resolve(&base_text, &base_origin, depth + 1)?);
+    }
     merge(&mut merged, table);
     Ok(merged)
 }
@@ -139,7 +167,8 @@ impl Preset {
         if let Some(net) = &self.net {
             net.validate()?;
         }
-        self.stability.validate()
+        self.stability.validate()?;
+        self.ppo.validate()
     }
 }
 
@@ -157,6 +186,33 @@ mod tests {
         assert_eq!(obstacle.pd, PdGains::default());
         assert_eq!(reach.mpc, MpcConfig::default());
         assert_eq!(obstacle.mpc, MpcConfig::default());
+    }
+
+    #[test]
+    fn every_shipped_model_preset_resolves_and_validates() {
+        for (name, text) in SHIPPED.iter().filter(|(n, _)| !PARTIAL.contains(n)) {
+            let p = Preset::from_toml(text, &Path::new("model").join(name)).unwrap_or_else(|e| panic!("{name}: {e}"));
+            let wants_net = !name.contains("fixed-mpc") && !matches!(*name, "reach.toml" | "obstacle.toml");
+            assert_eq!(p.net.is_some(), wants_net, "{name}");
+            assert_eq!(p.scenario.kind == ScenarioKind::Obstacle, name.contains("obstacle"), "{name}");
+            if name.starts_with("paper-") {
+                assert_eq!((p.ppo.n_envs, p.ppo.minibatches, p.ppo.learning_rate), (2048, 25, 1e-3), "{name}");
+            }
+            if name.contains("vanilla") || name.contains("acmpc") {
+                assert_eq!(p.stability.coef, 0.0, "{name}");
+            } else if wants_net {
+                assert_eq!(p.stability.coef, 1e-3, "{name}");
+            }
+        }
+        // The obstacle model presets keep the obstacle scenario's own fields.
+        let stac_obstacle = Preset::from_toml(shipped("stac-obstacle.toml").unwrap(), Path::new("model/stac-obstacle.toml")).unwrap();
+        assert_eq!(stac_obstacle.scenario, ScenarioConfig::for_kind(ScenarioKind::Obstacle));
+    }
+
+    #[test]
+    fn extends_of_a_missing_base_is_a_clear_error() {
+        let err = Preset::from_toml("extends = \"nope.toml\"\n", Path::new("/tmp/x.toml")).unwrap_err().to_string();
+        assert!(err.contains("nope.toml") && err.contains("no shipped preset"), "{err}");
     }
 
     #[test]

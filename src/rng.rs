@@ -45,6 +45,43 @@ impl EnvRng {
     pub fn streams_mut(&mut self) -> &mut [ChaCha8Rng] {
         &mut self.streams
     }
+
+    /// The exact position of every stream (for checkpoints).
+    pub fn snapshot(&self) -> Vec<RngState> {
+        self.streams.iter().map(RngState::of).collect()
+    }
+
+    /// Streams at saved positions.
+    pub fn restore(states: &[RngState]) -> Self {
+        Self { streams: states.iter().map(RngState::rng).collect() }
+    }
+}
+
+/// The exact state of one ChaCha8 stream: key, stream id and word position (what
+/// `rand_chacha` exposes; restoring them reproduces every later draw).
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct RngState {
+    /// The 32-byte key.
+    pub seed: [u8; 32],
+    /// The stream id.
+    pub stream: u64,
+    /// The word position (a u128, as a decimal string for JSON).
+    pub word_pos: String,
+}
+
+impl RngState {
+    /// The state of `r`.
+    pub fn of(r: &ChaCha8Rng) -> Self {
+        Self { seed: r.get_seed(), stream: r.get_stream(), word_pos: r.get_word_pos().to_string() }
+    }
+
+    /// A stream at this state (an unparsable position restarts the stream at 0).
+    pub fn rng(&self) -> ChaCha8Rng {
+        let mut r = ChaCha8Rng::from_seed(self.seed);
+        r.set_stream(self.stream);
+        r.set_word_pos(self.word_pos.parse().unwrap_or(0));
+        r
+    }
 }
 
 /// A uniform draw in [−b, b] (exactly 0 when b = 0, without consuming less randomness,

@@ -95,6 +95,8 @@ pub struct StepOutcome {
     pub terminated: Option<Termination>,
     /// The episode ended by time-out (bootstrap from the final history).
     pub truncated: bool,
+    /// ‖p − p_d‖ after the step [m] (before any automatic reset; 0 for a frozen env).
+    pub position_error_m: f64,
 }
 
 impl StepOutcome {
@@ -281,7 +283,8 @@ impl Ctx<'_> {
             slot.push_obs(o);
         }
         let truncated = terminated.is_none() && slot.steps >= self.cfg.episode_steps;
-        let outcome = StepOutcome { reward, terminated, truncated };
+        let position_error_m = (slot.x.p - slot.target.p).norm();
+        let outcome = StepOutcome { reward, terminated, truncated, position_error_m };
         if outcome.done() {
             slot.done = true;
             if self.auto_reset {
@@ -451,6 +454,105 @@ impl BatchEnv {
     pub fn set_state(&mut self, i: usize, x: State) {
         self.slots[i].x = x;
     }
+
+    /// Every environment's mutable state, bit for bit (for checkpoints).
+    pub fn snapshot(&self) -> EnvSnapshot {
+        let state = |x: &State| [x.p.x, x.p.y, x.p.z, x.v.x, x.v.y, x.v.z, x.q.w, x.q.i, x.q.j, x.q.k, x.w.x, x.w.y, x.w.z];
+        EnvSnapshot {
+            slots: self
+                .slots
+                .iter()
+                .map(|s| SlotSnapshot {
+                    x: state(&s.x).to_vec(),
+                    observed: state(&s.observed).to_vec(),
+                    target: [s.target.p.x, s.target.p.y, s.target.p.z, s.target.yaw_rad],
+                    obstacle: s.obstacle.map(|o| [o.centre.x, o.centre.y, o.centre.z, o.radius_m]),
+                    u_last: [s.u_last[0], s.u_last[1], s.u_last[2], s.u_last[3]],
+                    steps: s.steps,
+                    done: s.done,
+                    history: s.history.iter().map(|o| o.to_vec()).collect(),
+                    head: s.head,
+                    final_history: s.final_history.iter().map(|o| o.to_vec()).collect(),
+                })
+                .collect(),
+        }
+    }
+
+    /// Restores a [`BatchEnv::snapshot`] taken from an environment of the same
+    /// configuration; a snapshot of another size or history length is an error.
+    pub fn restore(&mut self, snap: &EnvSnapshot) -> Result<(), InputError> {
+        let l = self.cfg.history_len;
+        let bad = |what: &'static str, expected: usize, got: usize| Err(InputError::Shape { what, expected, got });
+        if snap.slots.len() != self.slots.len() {
+            return bad("snapshot environments", self.slots.len(), snap.slots.len());
+        }
+        let state = |a: &[f64]| State {
+            p: Vector3::new(a[0], a[1], a[2]),
+            v: Vector3::new(a[3], a[4], a[5]),
+            q: UnitQuaternion::new_unchecked(nalgebra::Quaternion::new(a[6], a[7], a[8], a[9])),
+            w: Vector3::new(a[10], a[11], a[12]),
+        };
+        let obs = |v: &Vec<f32>| -> Option<[f32; OBS_DIM]> { v.as_slice().try_into().ok() };
+        for (slot, s) in self.slots.iter_mut().zip(&snap.slots) {
+            if s.x.len() != 13 || s.observed.len() != 13 {
+                return bad("snapshot state", 13, s.x.len().min(s.observed.len()));
+            }
+            if s.history.len() != l || s.final_history.len() != l || s.head >= l {
+                return bad("snapshot history", l, s.history.len());
+            }
+            let hist: Option<Vec<_>> = s.history.iter().map(obs).collect();
+            let fin: Option<Vec<_>> = s.final_history.iter().map(obs).collect();
+            let (Some(hist), Some(fin)) = (hist, fin) else { return bad("snapshot observation width", OBS_DIM, 0) };
+            slot.x = state(&s.x);
+            slot.observed = state(&s.observed);
+            slot.target = Target::new(Vector3::new(s.target[0], s.target[1], s.target[2]), s.target[3]);
+            slot.obstacle = s.obstacle.map(|o| Sphere { centre: Vector3::new(o[0], o[1], o[2]), radius_m: o[3] });
+            slot.u_last = Input::new(s.u_last[0], s.u_last[1], s.u_last[2], s.u_last[3]);
+            slot.steps = s.steps;
+            slot.done = s.done;
+            slot.history = hist;
+            slot.head = s.head;
+            slot.final_history = fin;
+        }
+        Ok(())
+    }
+}
+
+/// A serialisable copy of a [`BatchEnv`]'s mutable state.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EnvSnapshot {
+    /// Per environment.
+    pub slots: Vec<SlotSnapshot>,
+}
+
+/// One environment in an [`EnvSnapshot`].
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SlotSnapshot {
+    /// x as [p, v, q_w, q_x, q_y, q_z, ω] (all floats stored bit for bit).
+    #[serde(with = "crate::io::exact::vec")]
+    pub x: Vec<f64>,
+    /// x̃, same layout.
+    #[serde(with = "crate::io::exact::vec")]
+    pub observed: Vec<f64>,
+    /// Target [p, ψ].
+    #[serde(with = "crate::io::exact::arr4")]
+    pub target: [f64; 4],
+    /// Obstacle [c, r].
+    #[serde(with = "crate::io::exact::opt_arr4")]
+    pub obstacle: Option<[f64; 4]>,
+    /// Last applied input.
+    #[serde(with = "crate::io::exact::arr4")]
+    pub u_last: [f64; 4],
+    /// Steps into the episode.
+    pub steps: usize,
+    /// Finished and frozen.
+    pub done: bool,
+    /// Observation ring buffer.
+    pub history: Vec<Vec<f32>>,
+    /// Its oldest entry.
+    pub head: usize,
+    /// History at the end of the last episode.
+    pub final_history: Vec<Vec<f32>>,
 }
 
 #[cfg(test)]

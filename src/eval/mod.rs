@@ -122,6 +122,8 @@ pub struct Metrics {
     pub collisions: usize,
     /// Undiscounted return, mean over episodes.
     pub return_mean: f64,
+    /// Standard deviation of the attitude error |θ(q; q_d)| over all recorded steps [rad].
+    pub attitude_err_std_rad: f64,
 }
 
 /// Reduces traces to [`Metrics`].
@@ -151,6 +153,13 @@ pub fn metrics(controller: &str, traces: &[EpisodeTrace], success_radius_m: f64)
         )),
         collisions: count(&|t| t.termination == Some(Termination::Collision)),
         return_mean: mean_std(&returns).0,
+        attitude_err_std_rad: mean_std(
+            &traces
+                .iter()
+                .flat_map(|t| t.states.iter().map(|x| crate::quadrotor::attitude_error(&x.q, &t.target.q_d).norm()))
+                .collect::<Vec<f64>>(),
+        )
+        .1,
     }
 }
 
@@ -173,6 +182,7 @@ pub fn metrics_table(rows: &[Metrics]) -> String {
     s += &line("final pos err max [m]", &|m| format!("{:.3}", m.final_pos_err_max_m));
     s += &line("mean tracking err [m]", &|m| format!("{:.3}", m.mean_tracking_err_m));
     s += &line("final yaw err [rad]", &|m| format!("{:.3}", m.final_yaw_err_mean_rad));
+    s += &line("attitude err std [rad]", &|m| format!("{:.3}", m.attitude_err_std_rad));
     s += &line("successes", &|m| format!("{}/{}", m.successes, m.episodes));
     s += &line("crashes", &|m| format!("{}/{}", m.crashes, m.episodes));
     s += &line("collisions", &|m| format!("{}/{}", m.collisions, m.episodes));

@@ -177,7 +177,6 @@ pub fn mpc_first_input(
 
 #[cfg(test)]
 mod tests {
-    use std::io::Write;
 
     use burn::nn::LinearConfig;
     use burn::tensor::Device;
@@ -241,14 +240,8 @@ mod tests {
 
     #[test]
     fn op_gradient_equals_host_gradient_on_wgpu_when_an_adapter_exists() {
-        match init_device(DeviceChoice::Wgpu) {
-            Ok(d) => check_backend(d),
-            Err(e) => {
-                if std::env::var("STAC_REQUIRE_WGPU").as_deref() == Ok("1") {
-                    panic!("STAC_REQUIRE_WGPU=1 but wgpu is unavailable: {e}");
-                }
-                let _ = writeln!(std::io::stderr(), "SKIPPED wgpu MPC op test: {e}");
-            }
+        if let Some(d) = crate::device::wgpu_for_test("MPC op test") {
+            check_backend(d);
         }
     }
 

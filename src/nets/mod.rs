@@ -287,18 +287,28 @@ impl DissBlock {
         self.query.weight.dims()[0]
     }
 
-    /// A(z, p) for z, p `[B, L, D]`.
+    /// A(z, p) for queries z `[B, L_q, D]` and keys/values p `[B, L, D]`.
     pub fn attention(&self, z: Tensor<3>, p: Tensor<3>) -> Tensor<3> {
-        let [b, l, d] = z.dims();
+        let [b, lq, d] = z.dims();
+        let lk = p.dims()[1];
         let h = self.heads;
         let dh = d / h;
-        let split = |x: Tensor<3>| x.reshape([b, l, h, dh]).swap_dims(1, 2); // [B, H, L, Dh]
-        let q = split(self.query.forward(z));
-        let k = split(self.key.forward(p.clone()));
-        let v = split(self.value.forward(p));
+        let split = |x: Tensor<3>, l: usize| x.reshape([b, l, h, dh]).swap_dims(1, 2); // [B, H, L, Dh]
+        let q = split(self.query.forward(z), lq);
+        let k = split(self.key.forward(p.clone()), lk);
+        let v = split(self.value.forward(p), lk);
         let scores = q.matmul(k.swap_dims(2, 3)) / (dh as f64).sqrt();
-        let heads = softmax(scores, 3).matmul(v); // [B, H, L, Dh]
-        self.output.forward(heads.swap_dims(1, 2).reshape([b, l, d]))
+        let heads = softmax(scores, 3).matmul(v); // [B, H, L_q, Dh]
+        self.output.forward(heads.swap_dims(1, 2).reshape([b, lq, d]))
+    }
+
+    /// The last token of f(z, p), `[B, D]`, computing only what it depends on: its own
+    /// query and the keys and values of every token (exactly the last row of
+    /// [`DissBlock::forward`], at about a third of the cost).
+    pub fn forward_last(&self, z: Tensor<3>, p: Tensor<3>) -> Tensor<2> {
+        let [b, l, d] = z.dims();
+        let z_last = z.slice([0..b, l - 1..l, 0..d]);
+        self.forward(z_last, p).reshape([b, d])
     }
 
     /// f(z, p), the block as a map of the layer state z and the input p.
@@ -437,7 +447,26 @@ impl ActorCriticConfig {
         }
     }
 
-    /// Builds the network on `device` (seed the device first for a reproducible draw).
+    /// Builds the network with weights drawn from `seed`, reproducibly: Burn's CPU
+    /// backends keep one global RNG and draw parameters lazily, so the seeding and every
+    /// draw happen under one process-wide lock, before the module is returned.
+    pub fn init_seeded(&self, device: &Device, seed: u64) -> ActorCritic {
+        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());
+        device.seed(seed);
+        let net = self.init(device);
+        struct Materialise;
+        impl burn::module::ModuleVisitor for Materialise {
+            fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+                let _ = param.val();
+            }
+        }
+        net.visit(&mut Materialise);
+        net
+    }
+
+    /// Builds the network on `device` (parameters are drawn lazily from the device's
+    /// RNG; use [`ActorCriticConfig::init_seeded`] for a reproducible draw).
     pub fn init(&self, device: &Device) -> ActorCritic {
         let d = *self.features.widths.last().expect("feature widths");
         let mut features = self.features.init(device);
@@ -525,7 +554,8 @@ impl ActorCritic {
                 }
                 let p = self.features(obs);
                 let d = block.d_model();
-                block.forward(p.clone(), p).slice([0..b, l - 1..l, 0..d]).reshape([b, d])
+                let _ = d;
+                block.forward_last(p.clone(), p)
             }
             None => {
                 let last = obs.slice([0..b, l - 1..l, 0..w]);

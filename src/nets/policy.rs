@@ -13,40 +13,8 @@ use crate::mpc::batch::MpcBatch;
 use crate::mpc::config::MpcConfig;
 use crate::mpc::problem::Reference;
 use crate::mpc::solver::MpcSolution;
+use crate::ppo::normalize::ObsNormalizer;
 use crate::quadrotor::Input;
-
-/// Observation normalisation (x − mean)/std clipped to ±clip; identity by default.
-#[derive(Clone, Debug, PartialEq)]
-pub struct ObsScaling {
-    /// Per component mean.
-    pub mean: [f32; OBS_DIM],
-    /// Per component 1/std.
-    pub inv_std: [f32; OBS_DIM],
-    /// Clip bound.
-    pub clip: f32,
-}
-
-impl Default for ObsScaling {
-    fn default() -> Self {
-        Self { mean: [0.0; OBS_DIM], inv_std: [1.0; OBS_DIM], clip: f32::INFINITY }
-    }
-}
-
-impl ObsScaling {
-    /// Normalises rows of OBS_DIM in place.
-    pub fn apply(&self, obs: &mut [f32]) {
-        for row in obs.chunks_mut(OBS_DIM) {
-            for (k, v) in row.iter_mut().enumerate() {
-                *v = ((*v - self.mean[k]) * self.inv_std[k]).clamp(-self.clip, self.clip);
-            }
-        }
-    }
-
-    /// The largest gain max_k 1/std_k (enters L_Γ).
-    pub fn gain(&self) -> f64 {
-        self.inv_std.iter().fold(0.0f64, |m, v| m.max(*v as f64))
-    }
-}
 
 /// One evaluation of the policy on every environment.
 #[derive(Clone, Debug)]
@@ -76,8 +44,8 @@ pub struct NetPolicy {
     pub cost: CostParameterisation,
     /// u*_0 ↔ [-1, 1]^4.
     pub scaling: ActionScaling,
-    /// Observation normalisation.
-    pub obs: ObsScaling,
+    /// Observation normalisation (the training run's statistics); None: raw observations.
+    pub obs: Option<ObsNormalizer>,
     name: String,
     /// MPC solves that fell back to hover so far.
     pub fallbacks: usize,
@@ -112,10 +80,18 @@ pub fn observed_states(env: &BatchEnv, device: &Device) -> Tensor<2> {
 }
 
 impl NetPolicy {
+    /// The largest gain of the observation normalisation, max_k 1/√(σ_k² + ε) (enters L_Γ).
+    pub fn obs_gain(&self) -> f64 {
+        match &self.obs {
+            Some(n) => n.stats.var.iter().map(|v| 1.0 / (v + n.config.epsilon).sqrt()).fold(0.0, f64::max),
+            None => 1.0,
+        }
+    }
+
     /// A policy named `name`.
     pub fn new(net: ActorCritic, device: Device, mpc: MpcConfig, scaling: ActionScaling, name: &str) -> Self {
         let cost = CostParameterisation::new(&mpc);
-        Self { net, device, mpc, cost, scaling, obs: ObsScaling::default(), name: name.to_string(), fallbacks: 0, solves: 0 }
+        Self { net, device, mpc, cost, scaling, obs: None, name: name.to_string(), fallbacks: 0, solves: 0 }
     }
 
     /// The normalised observation histories `[B, L, 17]` of `env`.
@@ -123,7 +99,9 @@ impl NetPolicy {
         let (n, l) = (env.n_envs(), env.history_len());
         let mut buf = vec![0f32; n * l * OBS_DIM];
         env.write_history(&mut buf).expect("buffer sized for the history");
-        self.obs.apply(&mut buf);
+        if let Some(norm) = &self.obs {
+            norm.normalize_in_place(&mut buf).expect("rows of OBS_DIM");
+        }
         Tensor::from_data(TensorData::new(buf, [n, l, OBS_DIM]), &self.device)
     }
 

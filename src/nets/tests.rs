@@ -19,3 +19,16 @@ fn builds_and_runs_both_variants() {
         assert_eq!(h.token.dims(), [3, 128]);
     }
 }
+
+#[test]
+fn last_token_shortcut_equals_the_full_block() {
+    let d = device();
+    d.seed(2);
+    let block = DissBlockConfig::new(16, 2, 16, 0.1, 0.5, 0.5).init(&d);
+    let z = Tensor::<3>::random([3, 5, 16], burn::tensor::Distribution::Uniform(-1.0, 1.0), &d);
+    let p = Tensor::<3>::random([3, 5, 16], burn::tensor::Distribution::Uniform(-1.0, 1.0), &d);
+    let full: Vec<f32> = block.forward(z.clone(), p.clone()).slice([0..3, 4..5, 0..16]).into_data().iter::<f32>().collect();
+    let last: Vec<f32> = block.forward_last(z, p).into_data().iter::<f32>().collect();
+    let diff = full.iter().zip(&last).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
+    assert!(diff < 1e-5, "max difference {diff}");
+}

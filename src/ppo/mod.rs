@@ -18,12 +18,18 @@
 //!   log σ, the clipped surrogate, the clipped value loss, approx-KL and clip fraction as
 //!   CleanRL computes them, advantage normalisation, and explained variance (SB3).
 //!
+//! - [`config`]: `[ppo]` of a preset; [`train`]: the training loop through the MPC;
+//!   [`checkpoint`]: atomic checkpoints, resume and loading for evaluation.
+//!
 //! Shapes and lengths a caller gets wrong are reported as [`ShapeError`]s.
 
+pub mod checkpoint;
 pub mod clip;
+pub mod config;
 pub mod gae;
 pub mod loss;
 pub mod normalize;
+pub mod train;
 
 /// A flat batch argument whose length does not fit the shape it should have.
 #[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
@@ -45,3 +51,6 @@ pub(crate) fn check_len(what: &'static str, shape: impl FnOnce() -> String, expe
 pub(crate) fn rows(what: &'static str, len: usize, width: usize) -> Result<usize, ShapeError> {
     if width > 0 && len.is_multiple_of(width) { Ok(len / width) } else { Err(ShapeError::Rows { what, width, got: len }) }
 }
+
+#[cfg(test)]
+mod tests;

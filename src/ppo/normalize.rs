@@ -48,10 +48,13 @@ fn check_finite(what: &'static str, batch: &[f32]) -> Result<(), NormalizeError>
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct RunningMeanStd {
     /// μ per feature `[width]`.
+    #[serde(with = "crate::io::exact::vec")]
     pub mean: Vec<f64>,
     /// σ² per feature (population variance) `[width]`.
+    #[serde(with = "crate::io::exact::vec")]
     pub var: Vec<f64>,
     /// Rows seen plus [`INITIAL_COUNT`].
+    #[serde(with = "crate::io::exact::f64")]
     pub count: f64,
 }
 
@@ -201,6 +204,7 @@ pub struct ReturnNormalizer {
     /// Running statistics of the discounted returns G (width 1).
     pub stats: RunningMeanStd,
     /// G per environment `[N]`.
+    #[serde(with = "crate::io::exact::vec")]
     pub returns: Vec<f64>,
     /// γ, clip and ε.
     pub config: ReturnNormConfig,

@@ -150,6 +150,8 @@ pub struct MarginReport {
     pub gamma_x: Spread,
     /// s.
     pub s: Spread,
+    /// λ(M_sg).
+    pub spectral: Spread,
     /// Samples with s > 0.
     pub certified_samples: usize,
     /// s > 0 on every sample.
@@ -173,6 +175,8 @@ pub struct CertifyReport {
     pub s_target: f64,
     /// The form the headline margin uses.
     pub headline: BoundForm,
+    /// The regulariser's form.
+    pub form: super::RegulariserForm,
     /// Block constants (None: memoryless).
     pub block: Option<BlockReport>,
     /// L_Γ.
@@ -246,6 +250,7 @@ fn margin_report(net: &NetScalars, mpc: &[MpcBounds]) -> MarginReport {
         gamma_z: Spread::of(ms.iter().map(|m| m.gamma_z)),
         gamma_x: Spread::of(ms.iter().map(|m| m.gamma_x)),
         s,
+        spectral: Spread::of(ms.iter().map(|m| m.spectral)),
         certified_samples: certified,
         holds,
         blocking,
@@ -348,7 +353,7 @@ pub fn certify(
 ) -> anyhow::Result<CertifyReport> {
     anyhow::ensure!(opts.samples >= 1 && opts.snapshots >= 1, "--samples and --snapshots must be at least 1");
     let device = policy.device.clone();
-    let bounds = network_bounds(&policy.net, policy.obs.gain(), &policy.cost.output_lipschitz(), stability.sigma_min);
+    let bounds = network_bounds(&policy.net, policy.obs_gain(), &policy.cost.output_lipschitz(), stability.sigma_min);
     let block = bounds.block.as_ref().map(BlockReport::new);
     // Sampling.
     let n = opts.samples;
@@ -402,6 +407,7 @@ pub fn certify(
         coef: stability.coef,
         s_target: stability.s_target,
         headline: stability.bounds,
+        form: stability.form,
         block,
         l_gamma: sound_scalars.l_gamma,
         l_psi: sound_scalars.l_psi,
@@ -455,6 +461,8 @@ pub fn format_report(r: &CertifyReport) -> String {
     row(&mut s, "λ_min(M_0)", &r.m_min, false);
     row(&mut s, "κ(M_0)", &r.kappa, true);
     row(&mut s, "ρ_mpc = √(1 − μ₂/m̄)", &r.rho, true);
+    let slack = Spread { mean: 1.0 - r.rho.mean, min: 1.0 - r.rho.max, max: 1.0 - r.rho.min };
+    row(&mut s, "1 − ρ_mpc", &slack, false);
     row(&mut s, "Lemma 3: λ_max(A_clᵀM_1A_cl, M_0)/ρ² ≤ 1", &r.lemma3_ratio, true);
     row(&mut s, "‖B_0‖₂", &r.b_norm, true);
     row(&mut s, "‖J‖_{∞→2} = ‖2|ω*| + 1‖₂", &r.j_norm, true);
@@ -465,6 +473,7 @@ pub fn format_report(r: &CertifyReport) -> String {
         row(&mut s, "γ_z = S_Y L_Ψ A_δ", &m.gamma_z, true);
         row(&mut s, "γ_x = B_δ L_Γ / √λ_min(M_0)", &m.gamma_x, true);
         row(&mut s, "s = (1 − ρ)(1 − A_δ) − γ_z γ_x", &m.s, false);
+        row(&mut s, "λ(M_sg) = spectral radius (< 1 ⟺ s > 0)", &m.spectral, true);
         let _ = writeln!(
             s,
             "  condition s > 0: {} ({} of {} samples)",
@@ -475,17 +484,33 @@ pub fn format_report(r: &CertifyReport) -> String {
         if let Some(b) = &m.blocking {
             let _ = writeln!(s, "  blocked by: {b}");
         }
+        if !r.memoryless && !m.holds {
+            // s > 0 needs A_δ < 1 and A_δ B_δ L_Ψ L_Γ < (1 − ρ)(1 − A_δ) √λ_min(M_0) / S_Y.
+            let need = (1.0 - r.rho.max) * r.m_min.min.sqrt() / r.s_y.max;
+            let _ = writeln!(
+                s,
+                "  needed (A_δ ≪ 1): A_δ B_δ L_Ψ L_Γ < (1 − ρ) √λ_min(M_0) / S_Y = {}; now {}",
+                e(need),
+                e(m.a_delta * m.b_delta * r.l_psi * r.l_gamma)
+            );
+        }
     }
     let _ = writeln!(
         s,
-        "\nregulariser coef · mean max(0, s_target − s) = {} · mean max(0, {} − s) = {}  ({} form)",
-        r.coef,
-        r.s_target,
-        e(r.regulariser),
+        "\nregulariser ({}, {} block constants): {} = {}",
+        match r.form {
+            super::RegulariserForm::Margin => "form margin",
+            super::RegulariserForm::LogSpectral => "form log-spectral",
+        },
         match r.headline {
             BoundForm::Sound => "sound",
             BoundForm::Paper => "paper",
-        }
+        },
+        match r.form {
+            super::RegulariserForm::Margin => format!("{} · mean max(0, {} − s)", r.coef, r.s_target),
+            super::RegulariserForm::LogSpectral => format!("{} · mean max(0, log λ(M_sg))", r.coef),
+        },
+        e(r.regulariser),
     );
     if let Some(c) = &r.block_check {
         let _ = writeln!(s, "\nempirical δISS check of the block, {} random input pairs", c.pairs);

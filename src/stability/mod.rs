@@ -16,9 +16,18 @@
 //! so its margin is s = 1 − ρ − S_Y L_Ψ L_Γ/√λ_min(M) (the paper's formula with A_δ = 0
 //! would drop the network altogether).
 //!
-//! Regulariser: coef · mean_b max(0, s_target − s_b) over a batch, with gradients through
+//! Equivalently (Perron–Frobenius), s > 0 ⟺ the spectral radius of the non-negative gain
+//! matrix M_sg = [ρ γ_z; γ_x A_δ] is below 1:
+//! λ(M_sg) = (ρ + A_δ)/2 + √(((ρ − A_δ)/2)² + γ_z γ_x) (memoryless: λ = ρ + γ_z γ_x).
+//!
+//! Regulariser (`form = "margin"`, the paper's): coef · mean_b max(0, s_target − s_b) over a batch, with gradients through
 //! the network norms and through Q (μ₂ and μ_H are minima of Q's entries); the metric
-//! M_0 (m̄, λ_min), ‖B_0‖₂ and ‖J‖_{∞→2} are held constant (SPEC §7 allows it). No other
+//! M_0 (m̄, λ_min), ‖B_0‖₂ and ‖J‖_{∞→2} are held constant (SPEC §7 allows it). With the
+//! honest constants s is of order −10²⁵ at initialisation, so the paper's form gives
+//! gradients beyond f32 (the authors' code folds unexplained scale factors into it).
+//! `form = "log-spectral"` penalises the same condition scale-free:
+//! coef · mean_b max(0, log λ_b(M_sg)) — zero exactly where the certificate holds.
+//! No other
 //! constant enters: the coefficient, the target, σ_min and the bound form are config
 //! fields of `[stability]` and every one is printed by `stac certify`.
 
@@ -35,13 +44,25 @@ use metric::MpcBounds;
 
 use crate::error::{ConfigError, field_check};
 
+/// The regulariser's form.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RegulariserForm {
+    /// coef · mean max(0, s_target − s) (paper).
+    Margin,
+    /// coef · mean max(0, log λ(M_sg)) (scale-free, same zero set for s_target = 0).
+    LogSpectral,
+}
+
 /// `[stability]` of a model preset.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct StabilityConfig {
     /// Regulariser coefficient (paper: 1e-3 for `stac`; 0 for `vanilla`).
     pub coef: f64,
-    /// Margin the regulariser asks for.
+    /// Regulariser form: `margin` (paper) or `log-spectral`.
+    pub form: RegulariserForm,
+    /// Margin the `margin` form asks for.
     pub s_target: f64,
     /// Block constants in the regulariser and the headline margin: `sound` or `paper`.
     pub bounds: BoundForm,
@@ -51,7 +72,7 @@ pub struct StabilityConfig {
 
 impl Default for StabilityConfig {
     fn default() -> Self {
-        Self { coef: 1e-3, s_target: 0.0, bounds: BoundForm::Sound, sigma_min: 0.0 }
+        Self { coef: 1e-3, form: RegulariserForm::LogSpectral, s_target: 0.0, bounds: BoundForm::Sound, sigma_min: 0.0 }
     }
 }
 
@@ -77,6 +98,8 @@ pub struct Margin {
     pub gamma_x: f64,
     /// s of Theorem 2.
     pub s: f64,
+    /// Spectral radius of M_sg (< 1 ⟺ s > 0).
+    pub spectral: f64,
 }
 
 /// Network constants as host numbers.
@@ -107,7 +130,8 @@ pub fn margin(net: &NetScalars, mpc: &MpcBounds) -> Margin {
     let gamma_x = net.b_delta * net.l_gamma / mpc.m_min.sqrt();
     if net.memoryless {
         let gamma_z = mpc.s_y * net.l_psi;
-        return Margin { a_delta: 0.0, b_delta: 1.0, gamma_z, gamma_x, s: 1.0 - mpc.rho - gamma_z * gamma_x };
+        let s = 1.0 - mpc.rho - gamma_z * gamma_x;
+        return Margin { a_delta: 0.0, b_delta: 1.0, gamma_z, gamma_x, s, spectral: 1.0 - s };
     }
     let gamma_z = mpc.s_y * net.l_psi * net.a_delta;
     Margin {
@@ -116,6 +140,7 @@ pub fn margin(net: &NetScalars, mpc: &MpcBounds) -> Margin {
         gamma_z,
         gamma_x,
         s: (1.0 - mpc.rho) * (1.0 - net.a_delta) - gamma_z * gamma_x,
+        spectral: 0.5 * (mpc.rho + net.a_delta) + (0.25 * (mpc.rho - net.a_delta).powi(2) + gamma_z * gamma_x).sqrt(),
     }
 }
 
@@ -133,13 +158,20 @@ pub fn regulariser(bounds: &NetworkBounds, q: Tensor<3>, mpc: &[MpcBounds], cfg:
     let s_y = (m_max.sqrt() * col(&|m| m.b_norm * m.j_norm)) / (mu_h * 2.0);
     let (a, bd) = bounds.a_b(cfg.bounds);
     let gamma_x = (bd * bounds.l_gamma.clone()).reshape([1]) / col(&|m| m.m_min.sqrt());
-    let margin = if bounds.block.is_none() {
-        rho.neg().add_scalar(1.0) - s_y * bounds.l_psi.clone() * gamma_x
+    let (margin, spectral) = if bounds.block.is_none() {
+        let cross = s_y * bounds.l_psi.clone() * gamma_x;
+        (rho.clone().neg().add_scalar(1.0) - cross.clone(), rho + cross)
     } else {
-        let gamma_z = s_y * (bounds.l_psi.clone() * a.clone());
-        rho.neg().add_scalar(1.0) * a.neg().add_scalar(1.0) - gamma_z * gamma_x
+        let cross = s_y * (bounds.l_psi.clone() * a.clone()) * gamma_x;
+        let margin = rho.clone().neg().add_scalar(1.0) * a.clone().neg().add_scalar(1.0) - cross.clone();
+        let half_diff = (rho.clone() - a.clone()) * 0.5;
+        let spectral = (rho + a) * 0.5 + (half_diff.clone() * half_diff + cross).sqrt();
+        (margin, spectral)
     };
-    let loss = relu(margin.clone().neg().add_scalar(cfg.s_target)).mean() * cfg.coef;
+    let loss = match cfg.form {
+        RegulariserForm::Margin => relu(margin.clone().neg().add_scalar(cfg.s_target)).mean() * cfg.coef,
+        RegulariserForm::LogSpectral => relu(spectral.log()).mean() * cfg.coef,
+    };
     (loss, margin)
 }
 

@@ -279,6 +279,12 @@ fn lemma3_contraction_holds_along_sampled_trajectories() {
 
 #[test]
 fn adam_on_the_regulariser_alone_raises_the_margin() {
+    for form in [RegulariserForm::Margin, RegulariserForm::LogSpectral] {
+        adam_raises_the_margin(form);
+    }
+}
+
+fn adam_raises_the_margin(form: RegulariserForm) {
     let d = device().autodiff();
     d.seed(5);
     let net_cfg = NetConfig { d_model: 8, ffn_dim: 8, actor_hidden: vec![16], critic_hidden: vec![16], ..NetConfig::default() };
@@ -297,7 +303,7 @@ fn adam_on_the_regulariser_alone_raises_the_margin() {
     let mpc: Vec<_> = (0..6)
         .map(|b| mpc_bounds(&batch.model, &sols[b], &stage(&qh, b), &stage(&ph, b), &batch.references[b], &DareOptions::default()).unwrap())
         .collect();
-    let cfg = StabilityConfig { coef: 1.0, ..StabilityConfig::default() };
+    let cfg = StabilityConfig { coef: 1.0, form, ..StabilityConfig::default() };
     let margin_of = |net: &crate::nets::ActorCritic| {
         let bounds = network_bounds(net, 1.0, &cost.output_lipschitz(), 0.0);
         let (q, _) = cost.apply(net.heads(obs.clone()).raw);
@@ -312,7 +318,7 @@ fn adam_on_the_regulariser_alone_raises_the_margin() {
         net = optim.step(1e-2, net, grads);
     }
     let s_after: f64 = margin_of(&net).1.into_data().iter::<f64>().fold(f64::INFINITY, f64::min);
-    assert!(s_after > s_before && s_after.is_finite(), "margin {s_before} -> {s_after}");
+    assert!(s_after > s_before && s_after.is_finite(), "{form:?}: margin {s_before} -> {s_after}");
     // It moved by more than rounding: the regulariser actually changed the weights.
     assert!((s_after - s_before).abs() > 1e-3 * s_before.abs(), "margin {s_before} -> {s_after}");
 }

@@ -1,0 +1,179 @@
+//! Checkpoints: one directory per checkpoint, written atomically (a temporary directory,
+//! then renames), holding
+//! - `model.bpk` — the network, Burn's module record (burnpack); loads on any device;
+//! - `optim.bpk` — Adam's state (burnpack);
+//! - `preset.toml` — the resolved preset the run used (every section);
+//! - `state.json` — iteration, normalisers, environment state and every random stream,
+//!   so that `--resume` continues bit for bit on a CPU device;
+//! - `meta.json` — format version, crate and Burn versions, iteration, variant.
+//!
+//! A missing directory or file, a truncated record or a record of another architecture
+//! is an error that names the file and says what to do, never a panic.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use burn::module::Module;
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+
+use super::normalize::{ObsNormalizer, ReturnNormalizer};
+use super::train::{EpisodeAccumulators, Trainer};
+use crate::env::EnvSnapshot;
+use crate::io::write_atomic;
+use crate::nets::policy::NetPolicy;
+use crate::nets::{ActionScaling, ActorCritic, ActorCriticConfig};
+use crate::preset::Preset;
+use crate::quadrotor::Quadrotor;
+use crate::rng::{EnvRng, RngState};
+
+/// Checkpoint format version.
+pub const FORMAT: u32 = 1;
+
+/// `meta.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Meta {
+    /// [`FORMAT`].
+    pub format: u32,
+    /// stac-mpc version that wrote it.
+    pub stac_version: String,
+    /// Burn version.
+    pub burn_version: String,
+    /// Completed iterations.
+    pub iteration: usize,
+    /// Network variant (`transformer` or `memoryless`).
+    pub variant: String,
+    /// Parameter count.
+    pub parameters: usize,
+    /// Where the preset came from.
+    pub preset_origin: String,
+}
+
+/// `state.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainState {
+    /// Completed iterations.
+    pub iteration: usize,
+    /// Observation statistics.
+    pub obs_norm: ObsNormalizer,
+    /// Return statistics.
+    pub ret_norm: ReturnNormalizer,
+    /// Environments.
+    pub env: EnvSnapshot,
+    /// Their streams.
+    pub env_rng: Vec<RngState>,
+    /// Action noise and shuffling stream.
+    pub rng: RngState,
+    /// Episode accumulators.
+    pub episodes: EpisodeAccumulators,
+}
+
+fn read(path: &Path) -> anyhow::Result<String> {
+    std::fs::read_to_string(path).with_context(|| format!("cannot read {} (is this a stac checkpoint directory?)", path.display()))
+}
+
+/// Writes `trainer`'s checkpoint to `dir` atomically (replacing an older one).
+pub fn save(trainer: &Trainer, dir: &Path, preset_origin: &str) -> anyhow::Result<()> {
+    let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."));
+    std::fs::create_dir_all(&parent).with_context(|| format!("cannot create {}", parent.display()))?;
+    let name = dir.file_name().context("checkpoint path has no name")?.to_string_lossy().to_string();
+    let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    std::fs::create_dir_all(&tmp)?;
+    trainer.net.clone().save_file(tmp.join("model.bpk")).map_err(|e| anyhow::anyhow!("cannot write model.bpk: {e}"))?;
+    trainer.optim.save(tmp.join("optim.bpk")).map_err(|e| anyhow::anyhow!("cannot write optim.bpk: {e}"))?;
+    write_atomic(&tmp.join("preset.toml"), toml::to_string(&trainer.preset)?.as_bytes())?;
+    let state = TrainState {
+        iteration: trainer.iteration,
+        obs_norm: trainer.obs_norm.clone(),
+        ret_norm: trainer.ret_norm.clone(),
+        env: trainer.env.snapshot(),
+        env_rng: trainer.env_rng.snapshot(),
+        rng: RngState::of(&trainer.rng),
+        episodes: trainer.episodes.clone(),
+    };
+    write_atomic(&tmp.join("state.json"), serde_json::to_string(&state)?.as_bytes())?;
+    let meta = Meta {
+        format: FORMAT,
+        stac_version: env!("CARGO_PKG_VERSION").to_string(),
+        burn_version: "0.22.1".to_string(),
+        iteration: trainer.iteration,
+        variant: trainer.net.block.as_ref().map_or("memoryless", |_| "transformer").to_string(),
+        parameters: trainer.net.num_params(),
+        preset_origin: preset_origin.to_string(),
+    };
+    write_atomic(&tmp.join("meta.json"), serde_json::to_string_pretty(&meta)?.as_bytes())?;
+    let old = parent.join(format!(".{name}.old-{}", std::process::id()));
+    if dir.exists() {
+        std::fs::rename(dir, &old).with_context(|| format!("cannot move the old checkpoint {} aside", dir.display()))?;
+    }
+    std::fs::rename(&tmp, dir).with_context(|| format!("cannot move the new checkpoint into {}", dir.display()))?;
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
+
+/// The checkpoint directory of `path`: the directory itself, or `path/checkpoint` for a
+/// run directory, or the directory holding a `model.bpk` given as the path.
+pub fn resolve(path: &Path) -> anyhow::Result<PathBuf> {
+    if path.is_file() && path.file_name().is_some_and(|n| n == "model.bpk") {
+        return Ok(path.parent().unwrap_or(Path::new(".")).to_path_buf());
+    }
+    if path.join("meta.json").is_file() {
+        return Ok(path.to_path_buf());
+    }
+    if path.join("checkpoint").join("meta.json").is_file() {
+        return Ok(path.join("checkpoint"));
+    }
+    anyhow::bail!("{} is not a stac checkpoint (no meta.json in it or in its checkpoint/ subdirectory)", path.display())
+}
+
+/// Reads `meta.json` and `preset.toml` of a checkpoint directory.
+pub fn read_meta(dir: &Path) -> anyhow::Result<(Meta, Preset)> {
+    let meta: Meta = serde_json::from_str(&read(&dir.join("meta.json"))?).with_context(|| format!("{}/meta.json is corrupt", dir.display()))?;
+    anyhow::ensure!(meta.format == FORMAT, "{}: checkpoint format {} is not supported (this build reads {FORMAT})", dir.display(), meta.format);
+    let preset = Preset::from_toml(&read(&dir.join("preset.toml"))?, &dir.join("preset.toml"))?;
+    Ok((meta, preset))
+}
+
+/// Loads the network of a checkpoint into a fresh module of the preset's architecture on
+/// `device`.
+pub fn load_net(dir: &Path, preset: &Preset, device: &Device) -> anyhow::Result<ActorCritic> {
+    let net_cfg = preset.net.clone().context("the checkpoint's preset has no [net] section")?;
+    let net = ActorCriticConfig::from_net(&net_cfg, preset.scenario.history_len, preset.mpc.horizon).init(device);
+    crate::nets::load_weights(net, &dir.join("model.bpk"))
+}
+
+/// The deterministic policy of a checkpoint (for `stac eval` and `stac certify`), with
+/// its observation normaliser.
+pub fn load_policy(path: &Path, device: &Device, name: &str) -> anyhow::Result<(NetPolicy, Preset, Meta)> {
+    let dir = resolve(path)?;
+    let (meta, preset) = read_meta(&dir)?;
+    let net = load_net(&dir, &preset, device)?;
+    let state: TrainState = serde_json::from_str(&read(&dir.join("state.json"))?).with_context(|| format!("{}/state.json is corrupt", dir.display()))?;
+    let model = Quadrotor::new(preset.quadrotor.clone())?;
+    let mut policy = NetPolicy::new(net, device.clone(), preset.mpc.clone(), ActionScaling::new(&model.params), name);
+    if preset.ppo.normalize_obs {
+        policy.obs = Some(state.obs_norm);
+    }
+    Ok((policy, preset, meta))
+}
+
+/// A trainer resumed from a checkpoint (on `device`, plain; updates use its autodiff twin).
+pub fn load_trainer(path: &Path, device: Device) -> anyhow::Result<Trainer> {
+    let dir = resolve(path)?;
+    let (_, preset) = read_meta(&dir)?;
+    let state: TrainState = serde_json::from_str(&read(&dir.join("state.json"))?).with_context(|| format!("{}/state.json is corrupt", dir.display()))?;
+    let mut trainer = Trainer::new(preset, device, 0)?;
+    trainer.net = load_net(&dir, &trainer.preset, &trainer.ad_device)?;
+    let optim = burn::optim::AdamConfig::new().init();
+    trainer.optim = optim.load(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("cannot load {}/optim.bpk: {e}", dir.display()))?;
+    trainer.env.restore(&state.env)?;
+    anyhow::ensure!(state.env_rng.len() == trainer.cfg.n_envs, "state.json holds {} RNG streams for {} environments", state.env_rng.len(), trainer.cfg.n_envs);
+    trainer.env_rng = EnvRng::restore(&state.env_rng);
+    trainer.rng = state.rng.rng();
+    trainer.obs_norm = state.obs_norm;
+    trainer.ret_norm = state.ret_norm;
+    trainer.episodes = state.episodes;
+    trainer.iteration = state.iteration;
+    Ok(trainer)
+}

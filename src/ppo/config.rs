@@ -1,0 +1,103 @@
+//! `[ppo]` of a model preset: the paper's supplementary table (SPEC §8) plus what the
+//! table leaves open.
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{ConfigError, field_check};
+
+/// PPO settings.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct PpoConfig {
+    /// Parallel environments N (paper: 2048).
+    pub n_envs: usize,
+    /// Rollout length per iteration (paper: 200).
+    pub rollout_steps: usize,
+    /// Update epochs per iteration (paper: 4).
+    pub epochs: usize,
+    /// Minibatches per epoch (paper: 25).
+    pub minibatches: usize,
+    /// Iterations of a run unless `--iterations` says otherwise.
+    pub iterations: usize,
+    /// Discount γ (paper: 0.99).
+    pub gamma: f64,
+    /// GAE λ (paper: 0.95).
+    pub gae_lambda: f64,
+    /// Ratio clip ε, also the value clip range (paper: 0.1).
+    pub clip_range: f64,
+    /// Entropy coefficient (paper: 1e-3).
+    pub ent_coef: f64,
+    /// Value-loss coefficient (paper: 0.5).
+    pub vf_coef: f64,
+    /// Adam learning rate, constant (paper: 1e-3).
+    pub learning_rate: f64,
+    /// Global gradient-norm bound (paper: 0.5).
+    pub max_grad_norm: f64,
+    /// Normalise observations by running mean/std (paper: yes).
+    pub normalize_obs: bool,
+    /// Normalise rewards by the running std of the discounted return (paper: yes).
+    pub normalize_reward: bool,
+    /// Clip of normalised observations.
+    pub clip_obs: f64,
+    /// Clip of normalised rewards.
+    pub clip_reward: f64,
+    /// Clamp of the log-ratio before exp.
+    pub log_ratio_clamp: f64,
+    /// Clip the value loss (CleanRL style).
+    pub clip_value_loss: bool,
+    /// Samples per minibatch whose MPC constants (DARE, DRE) enter the regulariser; the
+    /// metric costs a DARE per sample, so the regulariser is estimated on this many.
+    pub reg_samples: usize,
+    /// Write a checkpoint every this many iterations (and at the end).
+    pub checkpoint_every: usize,
+}
+
+impl Default for PpoConfig {
+    fn default() -> Self {
+        Self {
+            n_envs: 16,
+            rollout_steps: 200,
+            epochs: 4,
+            minibatches: 25,
+            iterations: 20,
+            gamma: 0.99,
+            gae_lambda: 0.95,
+            clip_range: 0.1,
+            ent_coef: 1e-3,
+            vf_coef: 0.5,
+            learning_rate: 1e-3,
+            max_grad_norm: 0.5,
+            normalize_obs: true,
+            normalize_reward: true,
+            clip_obs: 10.0,
+            clip_reward: 10.0,
+            log_ratio_clamp: 20.0,
+            clip_value_loss: true,
+            reg_samples: 32,
+            checkpoint_every: 5,
+        }
+    }
+}
+
+impl PpoConfig {
+    /// Checks ranges; the error names the field.
+    pub fn validate(&self) -> Result<(), ConfigError> {
+        field_check("ppo.n_envs", self.n_envs >= 1, "must be at least 1")?;
+        field_check("ppo.rollout_steps", self.rollout_steps >= 1, "must be at least 1")?;
+        field_check("ppo.epochs", self.epochs >= 1, "must be at least 1")?;
+        field_check(
+            "ppo.minibatches",
+            self.minibatches >= 1 && self.minibatches <= self.n_envs * self.rollout_steps,
+            "must be at least 1 and at most n_envs × rollout_steps",
+        )?;
+        field_check("ppo.gamma", (0.0..=1.0).contains(&self.gamma), "must lie in [0, 1]")?;
+        field_check("ppo.gae_lambda", (0.0..=1.0).contains(&self.gae_lambda), "must lie in [0, 1]")?;
+        field_check("ppo.clip_range", self.clip_range > 0.0, "must be > 0")?;
+        field_check("ppo.learning_rate", self.learning_rate > 0.0 && self.learning_rate.is_finite(), "must be > 0")?;
+        field_check("ppo.max_grad_norm", self.max_grad_norm > 0.0, "must be > 0")?;
+        field_check("ppo.clip_obs", self.clip_obs > 0.0, "must be > 0")?;
+        field_check("ppo.clip_reward", self.clip_reward > 0.0, "must be > 0")?;
+        field_check("ppo.log_ratio_clamp", self.log_ratio_clamp > 0.0, "must be > 0")?;
+        field_check("ppo.checkpoint_every", self.checkpoint_every >= 1, "must be at least 1")
+    }
+}

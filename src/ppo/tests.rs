@@ -1,0 +1,152 @@
+//! Tests of the training loop and the checkpoints (the building blocks are tested in
+//! their own modules).
+
+use std::path::Path;
+
+use super::checkpoint::{load_policy, load_trainer, save};
+use super::train::{IterationMetrics, Trainer};
+use crate::control::Controller;
+use crate::device::{DeviceChoice, init_device};
+use crate::env::{BatchEnv, ResetMode};
+use crate::nets::{NetConfig, Variant};
+use crate::preset::Preset;
+use crate::quadrotor::{Input, Quadrotor};
+use crate::rng::EnvRng;
+
+/// A small, fast configuration: D = 16, 8 environments, 40-step episodes.
+fn tiny(variant: Variant, coef: f64) -> Preset {
+    let mut p = Preset::load(Path::new("model/stac.toml")).unwrap();
+    p.net = Some(NetConfig { variant, d_model: 16, ffn_dim: 16, actor_hidden: vec![32], critic_hidden: vec![32], ..p.net.unwrap() });
+    p.scenario.episode_steps = 40;
+    p.stability.coef = coef;
+    p.ppo.n_envs = 8;
+    p.ppo.rollout_steps = 40;
+    p.ppo.minibatches = 4;
+    p.ppo.epochs = 2;
+    p.ppo.reg_samples = 4;
+    p
+}
+
+fn run(trainer: &mut Trainer, iterations: usize) -> Vec<IterationMetrics> {
+    (0..iterations).map(|_| trainer.iterate(&mut |_, _, _| {}).unwrap()).collect()
+}
+
+fn cpu() -> burn::tensor::Device {
+    init_device(DeviceChoice::Ndarray).unwrap()
+}
+
+#[test]
+fn ratio_starts_at_one_and_the_same_seed_gives_identical_metrics() {
+    let a = run(&mut Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 7).unwrap(), 2);
+    let b = run(&mut Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 7).unwrap(), 2);
+    for m in &a {
+        assert!(m.ratio_dev <= 1e-5, "iteration {}: max |ratio − 1| = {}", m.iteration, m.ratio_dev);
+        assert!(m.regulariser > 0.0 && m.margin_min.is_finite(), "the regulariser ran: {m:?}");
+    }
+    let strip = |v: &[IterationMetrics]| v.iter().map(IterationMetrics::without_timings).collect::<Vec<_>>();
+    assert_eq!(strip(&a), strip(&b));
+    let c = run(&mut Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 8).unwrap(), 1);
+    assert_ne!(strip(&a[..1]), strip(&c), "another seed must give another run");
+}
+
+#[test]
+fn a_tiny_run_improves_its_return() {
+    // Easy configuration: exploration noise σ = 0.37 crashes most episodes at first; PPO
+    // learns to fly more carefully (and to shrink σ) within a few iterations.
+    let mut p = tiny(Variant::Memoryless, 0.0);
+    p.net.as_mut().unwrap().log_std_init = -1.0;
+    p.ppo.learning_rate = 3e-3;
+    p.scenario.set_noise(0.0);
+    p.scenario.set_disturbance(0.0);
+    let mut t = Trainer::new(p, cpu(), 1).unwrap();
+    let m = run(&mut t, 12);
+    let first = (m[0].reward_per_step + m[1].reward_per_step) / 2.0;
+    let last = (m[10].reward_per_step + m[11].reward_per_step) / 2.0;
+    assert!(last > first * 1.1, "reward per step {first:.3} -> {last:.3}: {:?}", m.iter().map(|x| x.reward_per_step).collect::<Vec<_>>());
+}
+
+#[test]
+fn resume_after_an_interruption_matches_the_uninterrupted_run() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("checkpoint");
+    let straight = run(&mut Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 3).unwrap(), 3);
+    let mut first = Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 3).unwrap();
+    let mut resumed = run(&mut first, 2);
+    save(&first, &ck, "test").unwrap();
+    drop(first);
+    let mut second = load_trainer(&ck, cpu()).unwrap();
+    assert_eq!(second.iteration, 2);
+    resumed.extend(run(&mut second, 1));
+    let strip = |v: &[IterationMetrics]| v.iter().map(IterationMetrics::without_timings).collect::<Vec<_>>();
+    assert_eq!(strip(&straight), strip(&resumed));
+}
+
+fn actions_on(policy: &mut crate::nets::policy::NetPolicy, preset: &Preset) -> Vec<Input> {
+    let model = Quadrotor::new(preset.quadrotor.clone()).unwrap();
+    let env = BatchEnv::new(model, preset.scenario.clone(), ResetMode::Eval, 4, false, &mut EnvRng::new(11, 4)).unwrap();
+    let mut u = vec![Input::zeros(); 4];
+    policy.act(&env, &mut u);
+    u
+}
+
+#[test]
+fn save_then_load_gives_the_same_actions_on_every_backend() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("checkpoint");
+    let mut t = Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 5).unwrap();
+    run(&mut t, 1);
+    save(&t, &ck, "test").unwrap();
+    // The trained network itself, as a policy on the CPU device.
+    let preset = t.preset.clone();
+    let model = Quadrotor::new(preset.quadrotor.clone()).unwrap();
+    let mut original = crate::nets::policy::NetPolicy::new(
+        burn::module::Module::valid(&t.net),
+        cpu(),
+        preset.mpc.clone(),
+        crate::nets::ActionScaling::new(&model.params),
+        "original",
+    );
+    original.obs = Some(t.obs_norm.clone());
+    let reference = actions_on(&mut original, &preset);
+    let (mut same, _, meta) = load_policy(&ck, &cpu(), "loaded").unwrap();
+    assert_eq!(meta.iteration, 1);
+    assert_eq!(actions_on(&mut same, &preset), reference, "ndarray save → load must be bit-identical");
+    let mut devices = vec![("flex", init_device(DeviceChoice::Flex).unwrap())];
+    if let Some(d) = crate::device::wgpu_for_test("checkpoint test") {
+        devices.push(("wgpu", d));
+    }
+    for (name, device) in devices {
+        let (mut p, _, _) = load_policy(&ck, &device, name).unwrap();
+        let u = actions_on(&mut p, &preset);
+        // Other backends round differently (f32 matmul order): equal to 1e-3 of the box.
+        for (a, b) in u.iter().zip(&reference) {
+            assert!((a - b).abs().max() < 1e-3 * 25.0, "{name}: {a:?} vs {b:?}");
+        }
+    }
+}
+
+#[test]
+fn bad_checkpoints_are_clear_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    let missing = load_policy(&dir.path().join("nope"), &cpu(), "x").unwrap_err().to_string();
+    assert!(missing.contains("is not a stac checkpoint"), "{missing}");
+    let ck = dir.path().join("checkpoint");
+    let t = Trainer::new(tiny(Variant::Memoryless, 0.0), cpu(), 1).unwrap();
+    save(&t, &ck, "test").unwrap();
+    // Another architecture: the memoryless weights under a transformer preset.
+    let stac_preset = toml::to_string(&tiny(Variant::Transformer, 0.0)).unwrap();
+    std::fs::write(ck.join("preset.toml"), &stac_preset).unwrap();
+    let other = load_policy(&ck, &cpu(), "x").unwrap_err().to_string();
+    assert!(other.contains("cannot load network weights"), "{other}");
+    // A truncated record.
+    save(&t, &ck, "test").unwrap();
+    let bytes = std::fs::read(ck.join("model.bpk")).unwrap();
+    std::fs::write(ck.join("model.bpk"), &bytes[..bytes.len() / 2]).unwrap();
+    let truncated = load_policy(&ck, &cpu(), "x").unwrap_err().to_string();
+    assert!(truncated.contains("cannot load network weights"), "{truncated}");
+    // A corrupt state file.
+    save(&t, &ck, "test").unwrap();
+    std::fs::write(ck.join("state.json"), "{").unwrap();
+    let corrupt = load_trainer(&ck, cpu()).err().unwrap().to_string();
+    assert!(corrupt.contains("state.json is corrupt"), "{corrupt}");
+}

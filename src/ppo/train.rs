@@ -1,0 +1,521 @@
+//! The PPO training loop through the differentiable MPC (SPEC §8; paper's supplementary
+//! table): rollouts of N environments for `rollout_steps` steps with the non-autodiff
+//! network, GAE, then `epochs` × `minibatches` Adam steps on
+//! ```text
+//! L = L_clip + c_v L_V − c_e H + coef · mean max(0, s_target − s)
+//! ```
+//! where the action mean is recomputed through the MPC op exactly as in the rollout (the
+//! same normalised histories, the same x̃, the hover initial guess), so the probability
+//! ratio starts at 1 (reported as `ratio_dev` in the metrics and tested).
+//!
+//! - Actions: a = μ + σ ε in the normalised input space [-1, 1]^4 (ε ~ N(0, I) from the
+//!   run's seeded stream, Box–Muller), applied as u = mid + half · a (the simulator
+//!   saturates to the input box); the log-probability is of the unclipped a.
+//! - Observations are normalised by running statistics updated with every observation
+//!   when it is produced (SB3's `VecNormalize`); the stored histories are the normalised
+//!   ones, so rollout and update see the same inputs. Rewards are scaled by the running
+//!   std of the discounted return. Truncated episodes bootstrap from V(final history).
+//! - Gradients: one global L2 norm over all parameters, clipped to `max_grad_norm`.
+//! - The regulariser's MPC constants (DARE, DRE: [`crate::stability::metric`]) are
+//!   computed for the first `reg_samples` samples of each (shuffled) minibatch.
+//! - A non-finite loss or gradient stops the run with [`TrainError::NonFinite`]; the last
+//!   checkpoint on disk is untouched.
+
+use std::sync::Arc;
+use std::time::Instant;
+
+use burn::module::Module;
+use burn::optim::{AdamConfig, GradientsParams};
+use burn::tensor::{Device, Int, Tensor, TensorData};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use rayon::prelude::*;
+use serde::{Deserialize, Serialize};
+
+use super::clip::clip_grad_norm;
+use super::config::PpoConfig;
+use super::gae::{GaeConfig, Rollout, gae};
+use super::loss::{PpoLossConfig, explained_variance, gaussian_entropy, gaussian_log_prob, normalize_advantages, policy_loss, value_loss};
+use super::normalize::{ObsNormConfig, ObsNormalizer, ReturnNormConfig, ReturnNormalizer};
+use crate::env::{BatchEnv, OBS_DIM, ResetMode, Sphere, StepOutcome, Target, Termination};
+use crate::mpc::batch::MpcBatch;
+use crate::mpc::problem::{Reference, VecW};
+use crate::nets::{ActionScaling, ActorCritic, ActorCriticConfig, CostParameterisation};
+use crate::preset::Preset;
+use crate::quadrotor::{Input, Quadrotor};
+use crate::rng::EnvRng;
+use crate::stability::bounds::network_bounds;
+use crate::stability::metric::{DareOptions, mpc_bounds};
+use crate::stability::regulariser;
+
+/// Why training stopped early.
+#[derive(Debug, thiserror::Error)]
+pub enum TrainError {
+    /// A loss or gradient norm was not finite.
+    #[error(
+        "iteration {iteration}: the {what} is not finite ({value}); stopping. Checkpoints already on disk are kept: \
+         resume from one with a smaller learning rate or regulariser coefficient, or use [stability] form = \"log-spectral\""
+    )]
+    NonFinite { iteration: usize, what: &'static str, value: f64 },
+}
+
+/// One iteration's figures (a line of `metrics.jsonl`).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct IterationMetrics {
+    /// 1-based iteration.
+    pub iteration: usize,
+    /// Environment steps so far.
+    pub env_steps: usize,
+    /// Episodes that ended in this iteration's rollout.
+    pub episodes: usize,
+    /// Their mean undiscounted (raw) return (NaN if none ended).
+    pub episode_return: f64,
+    /// Mean undiscounted reward per environment step of the rollout (always defined).
+    pub reward_per_step: f64,
+    /// Their mean length [steps].
+    pub episode_length: f64,
+    /// Fraction that timed out within the success radius.
+    pub success_rate: f64,
+    /// Fraction that terminated (crash, collision, safety box, tilt).
+    pub crash_rate: f64,
+    /// Fraction that collided with the obstacle.
+    pub collision_rate: f64,
+    /// Mean clipped-surrogate loss.
+    pub policy_loss: f64,
+    /// Mean value loss.
+    pub value_loss: f64,
+    /// Entropy of the policy.
+    pub entropy: f64,
+    /// Mean approx-KL.
+    pub approx_kl: f64,
+    /// Mean clip fraction.
+    pub clip_fraction: f64,
+    /// Explained variance of the values on the rollout.
+    pub explained_variance: f64,
+    /// Mean regulariser value (0 with coef 0).
+    pub regulariser: f64,
+    /// Smallest margin s seen in the regularised samples (NaN with coef 0).
+    pub margin_min: f64,
+    /// Mean global gradient norm before clipping.
+    pub grad_norm: f64,
+    /// max |ratio − 1| on the first minibatch before any step (should be ≈ 0).
+    pub ratio_dev: f64,
+    /// MPC solves that fell back to hover in the rollout.
+    pub mpc_fallbacks: usize,
+    /// Policy σ (mean over the 4 inputs).
+    pub action_std: f64,
+    /// Rollout wall time [s].
+    pub rollout_s: f64,
+    /// Update wall time [s].
+    pub update_s: f64,
+}
+
+impl IterationMetrics {
+    /// The line without the wall-clock fields (what a resumed run must reproduce).
+    pub fn without_timings(&self) -> Self {
+        Self { rollout_s: 0.0, update_s: 0.0, ..self.clone() }
+    }
+}
+
+/// Per-environment episode accumulators (raw reward).
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct EpisodeAccumulators {
+    /// Running return per environment (stored bit for bit).
+    #[serde(with = "crate::io::exact::vec")]
+    pub ret: Vec<f64>,
+    /// Running length per environment.
+    pub len: Vec<usize>,
+}
+
+/// The training state.
+pub struct Trainer {
+    /// The resolved preset.
+    pub preset: Preset,
+    /// `preset.ppo`.
+    pub cfg: PpoConfig,
+    /// The plain device (rollouts).
+    pub device: Device,
+    /// Its autodiff twin (updates).
+    pub ad_device: Device,
+    /// The network (on `ad_device`).
+    pub net: ActorCritic,
+    /// Adam.
+    pub optim: burn::optim::ModuleOptimizer,
+    /// Observation statistics.
+    pub obs_norm: ObsNormalizer,
+    /// Return statistics.
+    pub ret_norm: ReturnNormalizer,
+    /// The environments.
+    pub env: BatchEnv,
+    /// Their random streams.
+    pub env_rng: EnvRng,
+    /// Action noise and minibatch shuffling.
+    pub rng: ChaCha8Rng,
+    /// Completed iterations.
+    pub iteration: usize,
+    /// Episode accumulators.
+    pub episodes: EpisodeAccumulators,
+    model: Quadrotor,
+    cost: CostParameterisation,
+    scaling: ActionScaling,
+}
+
+/// Standard normal draws by Box–Muller.
+fn normal(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+fn host(t: Tensor<1>) -> Vec<f32> {
+    t.into_data().iter::<f32>().collect()
+}
+
+fn host2(t: Tensor<2>) -> Vec<f32> {
+    t.into_data().iter::<f32>().collect()
+}
+
+/// One rollout's buffers, time-major `[T, N, ...]`.
+struct Buffers {
+    hist: Vec<f32>,
+    x0: Vec<f32>,
+    goals: Vec<(Target, Option<Sphere>)>,
+    actions: Vec<f32>,
+    logp: Vec<f32>,
+    values: Vec<f32>,
+    rewards: Vec<f32>,
+    terminated: Vec<bool>,
+    truncated: Vec<bool>,
+    final_values: Vec<f32>,
+}
+
+/// What the rollout measured.
+struct RolloutStats {
+    returns: Vec<f64>,
+    lengths: Vec<usize>,
+    successes: usize,
+    crashes: usize,
+    collisions: usize,
+    reward_sum: f64,
+    fallbacks: usize,
+}
+
+impl Trainer {
+    /// A fresh run of `preset` on `device` (a plain device; updates use its autodiff twin).
+    pub fn new(preset: Preset, device: Device, seed: u64) -> anyhow::Result<Self> {
+        preset.validate()?;
+        let net_cfg = preset.net.clone().ok_or_else(|| {
+            anyhow::anyhow!("the preset has no [net] section: there is no network to train (fixed-mpc has none; evaluate it with `stac eval --controller fixed-mpc`)")
+        })?;
+        let cfg = preset.ppo.clone();
+        let model = Quadrotor::new(preset.quadrotor.clone())?;
+        let ad_device = device.clone().autodiff();
+        let net = ActorCriticConfig::from_net(&net_cfg, preset.scenario.history_len, preset.mpc.horizon).init_seeded(&ad_device, seed);
+        let mut env_rng = EnvRng::new(seed, cfg.n_envs);
+        let env = BatchEnv::new(model.clone(), preset.scenario.clone(), ResetMode::Train, cfg.n_envs, true, &mut env_rng)?;
+        let mut obs_norm = ObsNormalizer::new(OBS_DIM, ObsNormConfig { clip: cfg.clip_obs, ..ObsNormConfig::default() });
+        let ret_norm = ReturnNormalizer::new(cfg.n_envs, ReturnNormConfig { gamma: cfg.gamma, clip: cfg.clip_reward, ..ReturnNormConfig::default() });
+        if cfg.normalize_obs {
+            obs_norm.update(&Self::newest_obs(&env))?;
+        }
+        let cost = CostParameterisation::new(&preset.mpc);
+        let scaling = ActionScaling::new(&model.params);
+        Ok(Self {
+            optim: AdamConfig::new().init(),
+            obs_norm,
+            ret_norm,
+            env,
+            env_rng,
+            rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F_AC71_0E5),
+            iteration: 0,
+            episodes: EpisodeAccumulators { ret: vec![0.0; cfg.n_envs], len: vec![0; cfg.n_envs] },
+            cfg,
+            preset,
+            device,
+            ad_device,
+            net,
+            model,
+            cost,
+            scaling,
+        })
+    }
+
+    /// The newest observation of every environment `[N, 17]`.
+    fn newest_obs(env: &BatchEnv) -> Vec<f32> {
+        let (n, l) = (env.n_envs(), env.history_len());
+        let mut buf = vec![0f32; n * l * OBS_DIM];
+        env.write_history(&mut buf).expect("buffer sized for the history");
+        (0..n).flat_map(|i| buf[(i * l + l - 1) * OBS_DIM..(i * l + l) * OBS_DIM].to_vec()).collect()
+    }
+
+    fn normalise(&self, hist: &mut [f32]) {
+        if self.cfg.normalize_obs {
+            self.obs_norm.normalize_in_place(hist).expect("rows of OBS_DIM");
+        }
+    }
+
+    /// The MPC batch data of a list of goals.
+    fn mpc_batch(&self, goals: &[(Target, Option<Sphere>)]) -> MpcBatch {
+        let mpc = &self.preset.mpc;
+        MpcBatch {
+            model: self.model.clone(),
+            opts: mpc.sqp_options(),
+            horizon: mpc.horizon,
+            references: goals.iter().map(|(t, _)| Reference { p: t.p, q_d: t.q_d }).collect(),
+            soft: goals.iter().map(|(_, o)| mpc.soft_constraints(&self.model.params, o.iter().copied().collect())).collect(),
+            warm_starts: None,
+        }
+    }
+
+    /// The largest gain of the observation normaliser (enters L_Γ).
+    pub fn obs_gain(&self) -> f64 {
+        if !self.cfg.normalize_obs {
+            return 1.0;
+        }
+        let eps = self.obs_norm.config.epsilon;
+        self.obs_norm.stats.var.iter().map(|v| 1.0 / (v + eps).sqrt()).fold(0.0, f64::max)
+    }
+
+    fn values_of(&self, net: &ActorCritic, hist: Vec<f32>, rows: usize) -> Vec<f32> {
+        let l = self.env.history_len();
+        let t = Tensor::<3>::from_data(TensorData::new(hist, [rows, l, OBS_DIM]), &self.device);
+        host(net.heads(t).value)
+    }
+
+    fn rollout(&mut self, progress: &mut dyn FnMut(usize)) -> anyhow::Result<(Buffers, Vec<f32>, RolloutStats)> {
+        let (n, l, t_max) = (self.cfg.n_envs, self.env.history_len(), self.cfg.rollout_steps);
+        let per = l * OBS_DIM;
+        let net = self.net.valid();
+        let log_std = host(net.log_std.val());
+        let std: Vec<f64> = log_std.iter().map(|v| (*v as f64).exp()).collect();
+        let mut b = Buffers {
+            hist: Vec::with_capacity(t_max * n * per),
+            x0: Vec::with_capacity(t_max * n * 13),
+            goals: Vec::with_capacity(t_max * n),
+            actions: Vec::with_capacity(t_max * n * 4),
+            logp: Vec::with_capacity(t_max * n),
+            values: Vec::with_capacity(t_max * n),
+            rewards: Vec::with_capacity(t_max * n),
+            terminated: Vec::with_capacity(t_max * n),
+            truncated: Vec::with_capacity(t_max * n),
+            final_values: vec![0.0; t_max * n],
+        };
+        let mut stats = RolloutStats { returns: vec![], lengths: vec![], successes: 0, crashes: 0, collisions: 0, reward_sum: 0.0, fallbacks: 0 };
+        let mut out = vec![StepOutcome::default(); n];
+        for step in 0..t_max {
+            let mut hist = vec![0f32; n * per];
+            self.env.write_history(&mut hist)?;
+            self.normalise(&mut hist);
+            let x0: Vec<f32> = (0..n).flat_map(|i| self.env.observed(i).to_array().map(|v| v as f32)).collect();
+            let goals: Vec<(Target, Option<Sphere>)> = (0..n).map(|i| (*self.env.target(i), self.env.obstacle(i).copied())).collect();
+            let heads = net.heads(Tensor::from_data(TensorData::new(hist.clone(), [n, l, OBS_DIM]), &self.device));
+            let batch = Arc::new(self.mpc_batch(&goals));
+            let x0_t = Tensor::<2>::from_data(TensorData::new(x0.clone(), [n, 13]), &self.device);
+            let pm = net.action_mean(&heads, &self.cost, &self.scaling, x0_t, batch)?;
+            stats.fallbacks += pm.solutions.iter().filter(|s| s.stats.fallback.is_some()).count();
+            let mean = host2(pm.mean.clone());
+            let actions: Vec<f32> = mean.iter().enumerate().map(|(k, m)| (*m as f64 + std[k % 4] * normal(&mut self.rng)) as f32).collect();
+            let a_t = Tensor::<2>::from_data(TensorData::new(actions.clone(), [n, 4]), &self.device);
+            let logp = host(gaussian_log_prob(a_t, pm.mean, net.log_std.val()));
+            let inputs: Vec<Input> = actions.chunks(4).map(|a| self.scaling.denormalise(&[a[0], a[1], a[2], a[3]])).collect();
+            b.values.extend(host(heads.value));
+            self.env.step(&inputs, &mut self.env_rng, &mut out)?;
+            let raw: Vec<f32> = out.iter().map(|o| o.reward as f32).collect();
+            let dones: Vec<bool> = out.iter().map(|o| o.done()).collect();
+            let mut trunc_rows = Vec::new();
+            for (i, o) in out.iter().enumerate() {
+                self.episodes.ret[i] += o.reward;
+                self.episodes.len[i] += 1;
+                stats.reward_sum += o.reward;
+                if o.done() {
+                    stats.returns.push(self.episodes.ret[i]);
+                    stats.lengths.push(self.episodes.len[i]);
+                    stats.successes += (o.truncated && o.position_error_m < self.preset.scenario.success_radius_m) as usize;
+                    stats.crashes += o.terminated.is_some() as usize;
+                    stats.collisions += (o.terminated == Some(Termination::Collision)) as usize;
+                    self.episodes.ret[i] = 0.0;
+                    self.episodes.len[i] = 0;
+                }
+                if o.truncated && o.terminated.is_none() {
+                    trunc_rows.push(i);
+                }
+            }
+            if !trunc_rows.is_empty() {
+                let mut fin = vec![0f32; trunc_rows.len() * per];
+                for (k, i) in trunc_rows.iter().enumerate() {
+                    self.env.write_final_history(*i, &mut fin[k * per..(k + 1) * per]);
+                }
+                self.normalise(&mut fin);
+                for (k, v) in self.values_of(&net, fin, trunc_rows.len()).into_iter().enumerate() {
+                    b.final_values[step * n + trunc_rows[k]] = v;
+                }
+            }
+            let rewards = if self.cfg.normalize_reward {
+                self.ret_norm.update(&raw, &dones)?;
+                self.ret_norm.normalize(&raw)
+            } else {
+                raw
+            };
+            if self.cfg.normalize_obs {
+                self.obs_norm.update(&Self::newest_obs(&self.env))?;
+            }
+            b.hist.extend(hist);
+            b.x0.extend(x0);
+            b.goals.extend(goals);
+            b.actions.extend(actions);
+            b.logp.extend(logp);
+            b.rewards.extend(rewards);
+            b.terminated.extend(out.iter().map(|o| o.terminated.is_some()));
+            b.truncated.extend(out.iter().map(|o| o.truncated));
+            progress(step + 1);
+        }
+        let mut hist = vec![0f32; n * per];
+        self.env.write_history(&mut hist)?;
+        self.normalise(&mut hist);
+        let last = self.values_of(&net, hist, n);
+        Ok((b, last, stats))
+    }
+
+    /// Runs one iteration (rollout + update); `progress(phase, done, total)` is called as
+    /// the work advances (phase 0: rollout steps, 1: minibatches).
+    pub fn iterate(&mut self, progress: &mut dyn FnMut(usize, usize, usize)) -> anyhow::Result<IterationMetrics> {
+        let (n, l, t_max) = (self.cfg.n_envs, self.env.history_len(), self.cfg.rollout_steps);
+        let per = l * OBS_DIM;
+        let t0 = Instant::now();
+        let (b, last, stats) = self.rollout(&mut |s| progress(0, s, t_max))?;
+        let rollout_s = t0.elapsed().as_secs_f64();
+        let adv = gae(
+            &GaeConfig { gamma: self.cfg.gamma, lambda: self.cfg.gae_lambda },
+            &Rollout {
+                steps: t_max,
+                envs: n,
+                rewards: &b.rewards,
+                values: &b.values,
+                terminated: &b.terminated,
+                truncated: &b.truncated,
+                final_values: &b.final_values,
+                last_values: &last,
+            },
+        )?;
+        let ev = explained_variance(&b.values, &adv.returns);
+        // Update.
+        let t1 = Instant::now();
+        let total = n * t_max;
+        let loss_cfg = PpoLossConfig { clip_range: self.cfg.clip_range, log_ratio_clamp: self.cfg.log_ratio_clamp, clip_value_loss: self.cfg.clip_value_loss };
+        let stab = self.preset.stability.clone();
+        let mut acc = [0f64; 8]; // pl, vl, ent, kl, clip, reg, grad, count
+        let mut margin_min = f64::NAN;
+        let mut ratio_dev = f64::NAN;
+        let mut reg_count = 0usize;
+        let steps_total = self.cfg.epochs * self.cfg.minibatches;
+        let mut done_steps = 0;
+        for epoch in 0..self.cfg.epochs {
+            let mut perm: Vec<usize> = (0..total).collect();
+            for i in (1..total).rev() {
+                let j = self.rng.random_range(0..=i);
+                perm.swap(i, j);
+            }
+            for mb in 0..self.cfg.minibatches {
+                let idx = &perm[mb * total / self.cfg.minibatches..(mb + 1) * total / self.cfg.minibatches];
+                let m = idx.len();
+                let gather = |src: &[f32], w: usize| idx.iter().flat_map(|&i| src[i * w..(i + 1) * w].iter().copied()).collect::<Vec<f32>>();
+                let dev = &self.ad_device;
+                let t1d = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [m]), dev);
+                let hist = Tensor::<3>::from_data(TensorData::new(gather(&b.hist, per), [m, l, OBS_DIM]), dev);
+                let x0 = Tensor::<2>::from_data(TensorData::new(gather(&b.x0, 13), [m, 13]), dev);
+                let actions = Tensor::<2>::from_data(TensorData::new(gather(&b.actions, 4), [m, 4]), dev);
+                let goals: Vec<(Target, Option<Sphere>)> = idx.iter().map(|&i| b.goals[i]).collect();
+                let batch = Arc::new(self.mpc_batch(&goals));
+                let heads = self.net.heads(hist);
+                let pm = self.net.action_mean(&heads, &self.cost, &self.scaling, x0, batch.clone())?;
+                let new_logp = gaussian_log_prob(actions, pm.mean, self.net.log_std.val());
+                let old_logp = t1d(gather(&b.logp, 1));
+                if epoch == 0 && mb == 0 {
+                    let d = (new_logp.clone().detach() - old_logp.clone()).exp().sub_scalar(1.0).abs().max();
+                    ratio_dev = host(d)[0] as f64;
+                }
+                let advantages = normalize_advantages(t1d(gather(&adv.advantages, 1)), 1e-8);
+                let pl = policy_loss(new_logp, old_logp, advantages, &loss_cfg);
+                let vl = value_loss(heads.value, t1d(gather(&b.values, 1)), t1d(gather(&adv.returns, 1)), &loss_cfg);
+                let ent = gaussian_entropy(self.net.log_std.val());
+                let mut loss = pl.loss.clone() + vl.clone() * self.cfg.vf_coef - ent.clone() * self.cfg.ent_coef;
+                if stab.coef > 0.0 {
+                    let k = self.cfg.reg_samples.min(m);
+                    let stages = self.preset.mpc.horizon + 1;
+                    let q_host = host(pm.q.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
+                    let p_host = host(pm.p.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
+                    let stage = |v: &[f32], r: usize| (0..stages).map(|s| VecW::from_fn(|c, _| v[(r * stages + s) * 16 + c] as f64)).collect::<Vec<_>>();
+                    let dare = DareOptions::default();
+                    let consts: Vec<(usize, _)> = (0..k)
+                        .into_par_iter()
+                        .filter_map(|r| {
+                            mpc_bounds(&self.model, &pm.solutions[r], &stage(&q_host, r), &stage(&p_host, r), &batch.references[r], &dare).ok().map(|c| (r, c))
+                        })
+                        .collect();
+                    if !consts.is_empty() {
+                        let rows: Vec<i64> = consts.iter().map(|(r, _)| *r as i64).collect();
+                        let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [consts.len()]), dev);
+                        let q_sel = pm.q.clone().select(0, rows);
+                        let mpc: Vec<_> = consts.into_iter().map(|(_, c)| c).collect();
+                        let bounds = network_bounds(&self.net, self.obs_gain(), &self.cost.output_lipschitz(), stab.sigma_min);
+                        let (reg, s) = regulariser(&bounds, q_sel, &mpc, &stab);
+                        let s_min = host(s.detach().min())[0] as f64;
+                        margin_min = if margin_min.is_nan() { s_min } else { margin_min.min(s_min) };
+                        acc[5] += host(reg.clone().detach())[0] as f64;
+                        reg_count += 1;
+                        loss = loss + reg;
+                    }
+                }
+                let loss_value = host(loss.clone().detach())[0] as f64;
+                if !loss_value.is_finite() {
+                    return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "loss", value: loss_value }.into());
+                }
+                let mut grads = GradientsParams::from_grads(loss.backward(), &self.net);
+                let gnorm = clip_grad_norm(&self.net, &mut grads, self.cfg.max_grad_norm as f32) as f64;
+                if !gnorm.is_finite() {
+                    return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "gradient norm", value: gnorm }.into());
+                }
+                self.net = self.optim.step(self.cfg.learning_rate, self.net.clone(), grads);
+                acc[0] += host(pl.loss.detach())[0] as f64;
+                acc[1] += host(vl.detach())[0] as f64;
+                acc[2] += host(ent.detach())[0] as f64;
+                acc[3] += host(pl.approx_kl)[0] as f64;
+                acc[4] += host(pl.clip_fraction)[0] as f64;
+                acc[6] += gnorm;
+                acc[7] += 1.0;
+                done_steps += 1;
+                progress(1, done_steps, steps_total);
+            }
+        }
+        self.iteration += 1;
+        let update_s = t1.elapsed().as_secs_f64();
+        let c = acc[7].max(1.0);
+        let ne = stats.returns.len();
+        let frac = |k: usize| if ne == 0 { f64::NAN } else { k as f64 / ne as f64 };
+        Ok(IterationMetrics {
+            iteration: self.iteration,
+            env_steps: self.iteration * total,
+            episodes: ne,
+            episode_return: if ne == 0 { f64::NAN } else { stats.returns.iter().sum::<f64>() / ne as f64 },
+            reward_per_step: stats.reward_sum / total as f64,
+            episode_length: if ne == 0 { f64::NAN } else { stats.lengths.iter().sum::<usize>() as f64 / ne as f64 },
+            success_rate: frac(stats.successes),
+            crash_rate: frac(stats.crashes),
+            collision_rate: frac(stats.collisions),
+            policy_loss: acc[0] / c,
+            value_loss: acc[1] / c,
+            entropy: acc[2] / c,
+            approx_kl: acc[3] / c,
+            clip_fraction: acc[4] / c,
+            explained_variance: ev,
+            regulariser: if reg_count == 0 { 0.0 } else { acc[5] / reg_count as f64 },
+            margin_min,
+            grad_norm: acc[6] / c,
+            ratio_dev,
+            mpc_fallbacks: stats.fallbacks,
+            action_std: host(self.net.log_std.val().exp().mean())[0] as f64,
+            rollout_s,
+            update_s,
+        })
+    }
+}
