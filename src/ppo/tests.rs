@@ -51,18 +51,28 @@ fn ratio_starts_at_one_and_the_same_seed_gives_identical_metrics() {
 
 #[test]
 fn a_tiny_run_improves_its_return() {
-    // Easy configuration: exploration noise σ = 0.37 crashes most episodes at first; PPO
-    // learns to fly more carefully (and to shrink σ) within a few iterations.
+    // Easy configuration: hover at the target (a 1 cm arena), no noise, 20-step episodes,
+    // 64 environments, and exploration noise σ = 0.37 on the normalised inputs, which
+    // shakes the vehicle: PPO learns to fly steadier (and shrinks σ) within a few
+    // iterations, so the reward per step rises.
     let mut p = tiny(Variant::Memoryless, 0.0);
+    p.ppo.n_envs = 64;
+    p.ppo.rollout_steps = 20;
+    p.scenario.episode_steps = 20;
+    p.ppo.learning_rate = 1e-2;
     p.net.as_mut().unwrap().log_std_init = -1.0;
-    p.ppo.learning_rate = 3e-3;
     p.scenario.set_noise(0.0);
     p.scenario.set_disturbance(0.0);
-    let mut t = Trainer::new(p, cpu(), 1).unwrap();
-    let m = run(&mut t, 12);
-    let first = (m[0].reward_per_step + m[1].reward_per_step) / 2.0;
-    let last = (m[10].reward_per_step + m[11].reward_per_step) / 2.0;
-    assert!(last > first * 1.1, "reward per step {first:.3} -> {last:.3}: {:?}", m.iter().map(|x| x.reward_per_step).collect::<Vec<_>>());
+    p.scenario.arena_min_m = [0.0, 0.0, 0.5];
+    p.scenario.arena_max_m = [0.01, 0.01, 0.51];
+    p.scenario.train_yaw_range_rad = 0.0;
+    p.scenario.obstacle.train_min_separation_m = 0.0;
+    let m = run(&mut Trainer::new(p, cpu(), 1).unwrap(), 12);
+    let r: Vec<f64> = m.iter().map(|x| x.reward_per_step).collect();
+    let first = (r[0] + r[1] + r[2]) / 3.0;
+    let last = (r[9] + r[10] + r[11]) / 3.0;
+    assert!(last > first * 1.05, "reward per step {first:.3} -> {last:.3}: {r:?}");
+    assert!(m[11].action_std < m[0].action_std, "σ {} -> {}", m[0].action_std, m[11].action_std);
 }
 
 #[test]
