@@ -197,6 +197,9 @@ pub enum BenchCommand {
     /// on --device (forward untracked, forward + backward under autodiff). Fixed-mpc
     /// weights, reach problems from random starts.
     Mpc(BenchMpcArgs),
+    /// Rollout and update throughput of a model preset at its own size (e.g. the paper
+    /// size, model/paper-stac.toml) without running whole iterations.
+    Train(BenchTrainArgs),
 }
 
 /// Options of `stac bench mpc`.
@@ -217,6 +220,23 @@ pub struct BenchMpcArgs {
     /// Timed batches per figure.
     #[arg(long, default_value_t = 5)]
     pub reps: usize,
+}
+
+/// Options of `stac bench train`.
+#[derive(Debug, Args)]
+pub struct BenchTrainArgs {
+    /// Model preset whose [ppo] size (n_envs, minibatch size) is measured.
+    #[arg(long, default_value = "model/stac.toml")]
+    pub model: PathBuf,
+    /// Rollout steps timed (of every environment); the update draws its minibatches from them.
+    #[arg(long, default_value_t = 10)]
+    pub steps: usize,
+    /// Minibatch updates timed (each of the preset's minibatch size, capped by the samples).
+    #[arg(long, default_value_t = 2)]
+    pub minibatches: usize,
+    /// Seed.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
 }
 
 /// Options of `stac bench env`.
@@ -304,6 +324,34 @@ pub fn run() -> anyhow::Result<()> {
             if b.mean_pcg_residual.is_finite() {
                 println!("  mean PCG relative residual {:.2e}", b.mean_pcg_residual);
             }
+            Ok(())
+        }
+        Command::Bench(BenchCommand::Train(args)) => {
+            anyhow::ensure!(args.steps > 0 && args.minibatches > 0, "--steps and --minibatches must be at least 1");
+            let preset = Preset::load(&args.model)?;
+            let device = init_device(cli.device)?;
+            let mut trainer = crate::ppo::train::Trainer::new(preset, device, args.seed)?;
+            // One untimed step warms the allocator and the backend.
+            trainer.bench(1, 1)?;
+            let b = trainer.bench(args.steps, args.minibatches)?;
+            println!(
+                "bench train: {} on {:?}, {} envs, {} rayon threads",
+                args.model.display(),
+                cli.device,
+                trainer.cfg.n_envs,
+                rayon::current_num_threads()
+            );
+            println!("  rollout  {:>10.0} env-steps/s  ({} steps of {} envs)", b.rollout_steps_per_s, b.steps, trainer.cfg.n_envs);
+            println!("  update   {:>10.0} samples/s    ({} minibatches of {} samples: forward, MPC, IFT backward, Adam)", b.update_samples_per_s, b.minibatches, b.minibatch);
+            let c = &trainer.cfg;
+            let samples = (c.n_envs * c.rollout_steps) as f64;
+            println!(
+                "  ⇒ one iteration ≈ {:.1} s rollout + {:.1} s update ({} epochs × {} samples)",
+                samples / b.rollout_steps_per_s,
+                samples * c.epochs as f64 / b.update_samples_per_s,
+                c.epochs,
+                samples
+            );
             Ok(())
         }
         Command::Bench(BenchCommand::Backends(args)) => {

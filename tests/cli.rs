@@ -100,3 +100,75 @@ fn wgpu_without_an_adapter_is_a_clear_error() {
     assert!(err.contains("no usable adapter") && err.contains("--device flex"), "{err}");
     assert!(!dir.path().join("metrics.json").exists());
 }
+
+/// A tiny model preset (a user's own file extending a shipped one) for end-to-end runs.
+fn tiny_model(dir: &Path) -> std::path::PathBuf {
+    let path = dir.join("tiny.toml");
+    std::fs::write(
+        &path,
+        "extends = \"stac.toml\"\n[scenario]\nepisode_steps = 20\n[net]\nd_model = 16\nffn_dim = 16\nactor_hidden = [32]\ncritic_hidden = [32]\n\
+         [ppo]\nn_envs = 4\nrollout_steps = 20\nepochs = 1\nminibatches = 2\niterations = 2\ncheckpoint_every = 1\nreg_samples = 2\n",
+    )
+    .unwrap();
+    path
+}
+
+#[test]
+fn train_then_resume_then_eval_and_certify_the_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let run = dir.path().join("run");
+    let (m, r) = (model.to_str().unwrap(), run.to_str().unwrap());
+    let o = stac(&["train", "--model", m, "--out", r, "--iterations", "1"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert!(text(&o.stdout).contains("iter    1/1"), "{}", text(&o.stdout));
+    for f in ["config.toml", "run.json", "metrics.jsonl", "learning.png", "checkpoint/model.bpk", "checkpoint/meta.json"] {
+        assert!(run.join(f).is_file(), "{f} missing");
+    }
+    // A second fresh run into the same directory is refused: nothing saved is lost.
+    let again = stac(&["train", "--model", m, "--out", r]);
+    assert!(!again.status.success() && text(&again.stderr).contains("--resume"), "{}", text(&again.stderr));
+    // Resume to two iterations.
+    let o = stac(&["train", "--resume", r, "--iterations", "2"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
+    assert_eq!(lines.lines().count(), 2, "{lines}");
+    // Evaluate against the baselines.
+    let ev = dir.path().join("eval");
+    let o = stac(&[
+        "eval", "--checkpoint", r, "--controller", "fixed-mpc", "pd", "--episodes", "2", "--out", ev.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let table = text(&o.stdout);
+    assert!(table.contains("run") && table.contains("fixed-mpc") && table.contains("pd") && table.contains("attitude err std"), "{table}");
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(ev.join("metrics.json")).unwrap()).unwrap();
+    assert_eq!(m["metrics"].as_array().unwrap().len(), 3);
+    assert!(ev.join("eval.png").is_file());
+    // Certify the trained weights.
+    // The run's resolved preset (config.toml) is a complete preset of its own.
+    let config = run.join("config.toml");
+    let o = stac(&["certify", "--model", config.to_str().unwrap(), "--checkpoint", r, "--samples", "2", "--steps", "4", "--pairs", "64"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let cert = text(&o.stdout);
+    assert!(cert.contains("A_δ") && cert.contains("ρ_mpc") && cert.contains("condition s > 0"), "{cert}");
+}
+
+#[test]
+fn eval_of_a_missing_or_corrupt_checkpoint_is_a_clear_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = stac(&["eval", "--checkpoint", dir.path().join("nothing").to_str().unwrap()]);
+    assert!(!o.status.success());
+    assert!(text(&o.stderr).contains("is not a stac checkpoint"), "{}", text(&o.stderr));
+}
+
+#[test]
+fn certify_prints_the_table_on_initial_weights() {
+    let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--pairs", "64"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let s = text(&o.stdout);
+    for key in ["L_MHA,z", "A_δ", "B_δ", "L_Γ", "L_Ψ", "m̄ = λ_max(M_0)", "κ(M_0)", "S_Y", "γ_z", "γ_x", "λ(M_sg)", "empirical δISS", "closed loop"] {
+        assert!(s.contains(key), "{key} missing:\n{s}");
+    }
+    let o = stac(&["certify", "--model", "model/fixed-mpc.toml"]);
+    assert!(!o.status.success() && text(&o.stderr).contains("no [net] section"), "{}", text(&o.stderr));
+}

@@ -379,8 +379,7 @@ impl Trainer {
     /// Runs one iteration (rollout + update); `progress(phase, done, total)` is called as
     /// the work advances (phase 0: rollout steps, 1: minibatches).
     pub fn iterate(&mut self, progress: &mut dyn FnMut(usize, usize, usize)) -> anyhow::Result<IterationMetrics> {
-        let (n, l, t_max) = (self.cfg.n_envs, self.env.history_len(), self.cfg.rollout_steps);
-        let per = l * OBS_DIM;
+        let (n, t_max) = (self.cfg.n_envs, self.cfg.rollout_steps);
         let t0 = Instant::now();
         let (b, last, stats) = self.rollout(&mut |s| progress(0, s, t_max))?;
         let rollout_s = t0.elapsed().as_secs_f64();
@@ -401,92 +400,22 @@ impl Trainer {
         // Update.
         let t1 = Instant::now();
         let total = n * t_max;
-        let loss_cfg = PpoLossConfig { clip_range: self.cfg.clip_range, log_ratio_clamp: self.cfg.log_ratio_clamp, clip_value_loss: self.cfg.clip_value_loss };
-        let stab = self.preset.stability.clone();
-        let mut acc = [0f64; 8]; // pl, vl, ent, kl, clip, reg, grad, count
-        let mut margin_min = f64::NAN;
-        let mut ratio_dev = f64::NAN;
-        let mut reg_count = 0usize;
+        let mut acc = UpdateAcc::default();
         let steps_total = self.cfg.epochs * self.cfg.minibatches;
         let mut done_steps = 0;
         for epoch in 0..self.cfg.epochs {
-            let mut perm: Vec<usize> = (0..total).collect();
-            for i in (1..total).rev() {
-                let j = self.rng.random_range(0..=i);
-                perm.swap(i, j);
-            }
+            let perm = self.permutation(total);
             for mb in 0..self.cfg.minibatches {
                 let idx = &perm[mb * total / self.cfg.minibatches..(mb + 1) * total / self.cfg.minibatches];
-                let m = idx.len();
-                let gather = |src: &[f32], w: usize| idx.iter().flat_map(|&i| src[i * w..(i + 1) * w].iter().copied()).collect::<Vec<f32>>();
-                let dev = &self.ad_device;
-                let t1d = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [m]), dev);
-                let hist = Tensor::<3>::from_data(TensorData::new(gather(&b.hist, per), [m, l, OBS_DIM]), dev);
-                let x0 = Tensor::<2>::from_data(TensorData::new(gather(&b.x0, 13), [m, 13]), dev);
-                let actions = Tensor::<2>::from_data(TensorData::new(gather(&b.actions, 4), [m, 4]), dev);
-                let goals: Vec<(Target, Option<Sphere>)> = idx.iter().map(|&i| b.goals[i]).collect();
-                let batch = Arc::new(self.mpc_batch(&goals));
-                let heads = self.net.heads(hist);
-                let pm = self.net.action_mean(&heads, &self.cost, &self.scaling, x0, batch.clone())?;
-                let new_logp = gaussian_log_prob(actions, pm.mean, self.net.log_std.val());
-                let old_logp = t1d(gather(&b.logp, 1));
-                if epoch == 0 && mb == 0 {
-                    let d = (new_logp.clone().detach() - old_logp.clone()).exp().sub_scalar(1.0).abs().max();
-                    ratio_dev = host(d)[0] as f64;
-                }
-                let advantages = normalize_advantages(t1d(gather(&adv.advantages, 1)), 1e-8);
-                let pl = policy_loss(new_logp, old_logp, advantages, &loss_cfg);
-                let vl = value_loss(heads.value, t1d(gather(&b.values, 1)), t1d(gather(&adv.returns, 1)), &loss_cfg);
-                let ent = gaussian_entropy(self.net.log_std.val());
-                let mut loss = pl.loss.clone() + vl.clone() * self.cfg.vf_coef - ent.clone() * self.cfg.ent_coef;
-                if stab.coef > 0.0 {
-                    let k = self.cfg.reg_samples.min(m);
-                    let stages = self.preset.mpc.horizon + 1;
-                    let q_host = host(pm.q.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
-                    let p_host = host(pm.p.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
-                    let stage = |v: &[f32], r: usize| (0..stages).map(|s| VecW::from_fn(|c, _| v[(r * stages + s) * 16 + c] as f64)).collect::<Vec<_>>();
-                    let dare = DareOptions::default();
-                    let consts: Vec<(usize, _)> = (0..k)
-                        .into_par_iter()
-                        .filter_map(|r| {
-                            mpc_bounds(&self.model, &pm.solutions[r], &stage(&q_host, r), &stage(&p_host, r), &batch.references[r], &dare).ok().map(|c| (r, c))
-                        })
-                        .collect();
-                    if !consts.is_empty() {
-                        let rows: Vec<i64> = consts.iter().map(|(r, _)| *r as i64).collect();
-                        let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [consts.len()]), dev);
-                        let q_sel = pm.q.clone().select(0, rows);
-                        let mpc: Vec<_> = consts.into_iter().map(|(_, c)| c).collect();
-                        let bounds = network_bounds(&self.net, self.obs_gain(), &self.cost.output_lipschitz(), stab.sigma_min);
-                        let (reg, s) = regulariser(&bounds, q_sel, &mpc, &stab);
-                        let s_min = host(s.detach().min())[0] as f64;
-                        margin_min = if margin_min.is_nan() { s_min } else { margin_min.min(s_min) };
-                        acc[5] += host(reg.clone().detach())[0] as f64;
-                        reg_count += 1;
-                        loss = loss + reg;
-                    }
-                }
-                let loss_value = host(loss.clone().detach())[0] as f64;
-                if !loss_value.is_finite() {
-                    return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "loss", value: loss_value }.into());
-                }
-                let mut grads = GradientsParams::from_grads(loss.backward(), &self.net);
-                let gnorm = clip_grad_norm(&self.net, &mut grads, self.cfg.max_grad_norm as f32) as f64;
-                if !gnorm.is_finite() {
-                    return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "gradient norm", value: gnorm }.into());
-                }
-                self.net = self.optim.step(self.cfg.learning_rate, self.net.clone(), grads);
-                acc[0] += host(pl.loss.detach())[0] as f64;
-                acc[1] += host(vl.detach())[0] as f64;
-                acc[2] += host(ent.detach())[0] as f64;
-                acc[3] += host(pl.approx_kl)[0] as f64;
-                acc[4] += host(pl.clip_fraction)[0] as f64;
-                acc[6] += gnorm;
-                acc[7] += 1.0;
+                self.update_minibatch(&b, &adv, idx, epoch == 0 && mb == 0, &mut acc)?;
                 done_steps += 1;
                 progress(1, done_steps, steps_total);
             }
         }
+        let acc_c = acc.count.max(1) as f64;
+        let (ratio_dev, reg_count) = (acc.ratio_dev, acc.reg_count);
+        let margin_min = if reg_count == 0 { f64::NAN } else { acc.margin_min };
+        let acc = [acc.policy_loss, acc.value_loss, acc.entropy, acc.approx_kl, acc.clip_fraction, acc.regulariser, acc.grad_norm, acc_c];
         self.iteration += 1;
         let update_s = t1.elapsed().as_secs_f64();
         let c = acc[7].max(1.0);
@@ -516,6 +445,156 @@ impl Trainer {
             action_std: host(self.net.log_std.val().exp().mean())[0] as f64,
             rollout_s,
             update_s,
+        })
+    }
+}
+
+/// Sums over the minibatches of one update.
+#[derive(Default)]
+struct UpdateAcc {
+    policy_loss: f64,
+    value_loss: f64,
+    entropy: f64,
+    approx_kl: f64,
+    clip_fraction: f64,
+    regulariser: f64,
+    grad_norm: f64,
+    count: usize,
+    reg_count: usize,
+    margin_min: f64,
+    ratio_dev: f64,
+}
+
+/// Throughput of the two phases (`stac bench train`).
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainBench {
+    /// Environment steps per second in the rollout (network + MPC + simulator).
+    pub rollout_steps_per_s: f64,
+    /// Samples per second through one minibatch update (forward, MPC, backward, Adam).
+    pub update_samples_per_s: f64,
+    /// Samples per minibatch (the preset's n_envs · rollout_steps / minibatches).
+    pub minibatch: usize,
+    /// Minibatches timed.
+    pub minibatches: usize,
+    /// Rollout steps timed.
+    pub steps: usize,
+}
+
+impl Trainer {
+    /// A random permutation of 0..n from the run's stream (Fisher–Yates).
+    fn permutation(&mut self, n: usize) -> Vec<usize> {
+        let mut perm: Vec<usize> = (0..n).collect();
+        for i in (1..n).rev() {
+            let j = self.rng.random_range(0..=i);
+            perm.swap(i, j);
+        }
+        perm
+    }
+
+    /// One Adam step on the samples `idx` of a rollout.
+    fn update_minibatch(&mut self, b: &Buffers, adv: &super::gae::Advantages, idx: &[usize], first: bool, acc: &mut UpdateAcc) -> anyhow::Result<()> {
+        let l = self.env.history_len();
+        let per = l * OBS_DIM;
+        let m = idx.len();
+        let loss_cfg = PpoLossConfig { clip_range: self.cfg.clip_range, log_ratio_clamp: self.cfg.log_ratio_clamp, clip_value_loss: self.cfg.clip_value_loss };
+        let stab = self.preset.stability.clone();
+        let gather = |src: &[f32], w: usize| idx.iter().flat_map(|&i| src[i * w..(i + 1) * w].iter().copied()).collect::<Vec<f32>>();
+        let dev = &self.ad_device;
+        let t1d = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [m]), dev);
+        let hist = Tensor::<3>::from_data(TensorData::new(gather(&b.hist, per), [m, l, OBS_DIM]), dev);
+        let x0 = Tensor::<2>::from_data(TensorData::new(gather(&b.x0, 13), [m, 13]), dev);
+        let actions = Tensor::<2>::from_data(TensorData::new(gather(&b.actions, 4), [m, 4]), dev);
+        let goals: Vec<(Target, Option<Sphere>)> = idx.iter().map(|&i| b.goals[i]).collect();
+        let batch = Arc::new(self.mpc_batch(&goals));
+        let heads = self.net.heads(hist);
+        let pm = self.net.action_mean(&heads, &self.cost, &self.scaling, x0, batch.clone())?;
+        let new_logp = gaussian_log_prob(actions, pm.mean, self.net.log_std.val());
+        let old_logp = t1d(gather(&b.logp, 1));
+        if first {
+            let d = (new_logp.clone().detach() - old_logp.clone()).exp().sub_scalar(1.0).abs().max();
+            acc.ratio_dev = host(d)[0] as f64;
+        }
+        let advantages = normalize_advantages(t1d(gather(&adv.advantages, 1)), 1e-8);
+        let pl = policy_loss(new_logp, old_logp, advantages, &loss_cfg);
+        let vl = value_loss(heads.value, t1d(gather(&b.values, 1)), t1d(gather(&adv.returns, 1)), &loss_cfg);
+        let ent = gaussian_entropy(self.net.log_std.val());
+        let mut loss = pl.loss.clone() + vl.clone() * self.cfg.vf_coef - ent.clone() * self.cfg.ent_coef;
+        if stab.coef > 0.0 {
+            let k = self.cfg.reg_samples.min(m);
+            let stages = self.preset.mpc.horizon + 1;
+            let q_host = host(pm.q.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
+            let p_host = host(pm.p.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
+            let stage = |v: &[f32], r: usize| (0..stages).map(|s| VecW::from_fn(|c, _| v[(r * stages + s) * 16 + c] as f64)).collect::<Vec<_>>();
+            let dare = DareOptions::default();
+            let consts: Vec<(usize, _)> = (0..k)
+                .into_par_iter()
+                .filter_map(|r| mpc_bounds(&self.model, &pm.solutions[r], &stage(&q_host, r), &stage(&p_host, r), &batch.references[r], &dare).ok().map(|c| (r, c)))
+                .collect();
+            if !consts.is_empty() {
+                let rows: Vec<i64> = consts.iter().map(|(r, _)| *r as i64).collect();
+                let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [consts.len()]), dev);
+                let q_sel = pm.q.clone().select(0, rows);
+                let mpc: Vec<_> = consts.into_iter().map(|(_, c)| c).collect();
+                let bounds = network_bounds(&self.net, self.obs_gain(), &self.cost.output_lipschitz(), stab.sigma_min);
+                let (reg, s) = regulariser(&bounds, q_sel, &mpc, &stab);
+                let s_min = host(s.detach().min())[0] as f64;
+                acc.margin_min = if acc.reg_count == 0 { s_min } else { acc.margin_min.min(s_min) };
+                acc.regulariser += host(reg.clone().detach())[0] as f64;
+                acc.reg_count += 1;
+                loss = loss + reg;
+            }
+        }
+        let loss_value = host(loss.clone().detach())[0] as f64;
+        if !loss_value.is_finite() {
+            return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "loss", value: loss_value }.into());
+        }
+        let mut grads = GradientsParams::from_grads(loss.backward(), &self.net);
+        let gnorm = clip_grad_norm(&self.net, &mut grads, self.cfg.max_grad_norm as f32) as f64;
+        if !gnorm.is_finite() {
+            return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "gradient norm", value: gnorm }.into());
+        }
+        self.net = self.optim.step(self.cfg.learning_rate, self.net.clone(), grads);
+        acc.policy_loss += host(pl.loss.detach())[0] as f64;
+        acc.value_loss += host(vl.detach())[0] as f64;
+        acc.entropy += host(ent.detach())[0] as f64;
+        acc.approx_kl += host(pl.approx_kl)[0] as f64;
+        acc.clip_fraction += host(pl.clip_fraction)[0] as f64;
+        acc.grad_norm += gnorm;
+        acc.count += 1;
+        Ok(())
+    }
+
+    /// Times `steps` rollout steps and `minibatches` minibatch updates of the preset's
+    /// minibatch size (for `stac bench train`; the run's state advances as in training).
+    pub fn bench(&mut self, steps: usize, minibatches: usize) -> anyhow::Result<TrainBench> {
+        let full = self.cfg.n_envs * self.cfg.rollout_steps / self.cfg.minibatches;
+        let saved = self.cfg.rollout_steps;
+        self.cfg.rollout_steps = steps.max(1);
+        let t0 = Instant::now();
+        let out = self.rollout(&mut |_| {});
+        self.cfg.rollout_steps = saved;
+        let (b, last, _) = out?;
+        let rollout_s = t0.elapsed().as_secs_f64();
+        let (n, t) = (self.cfg.n_envs, steps.max(1));
+        let adv = gae(
+            &GaeConfig { gamma: self.cfg.gamma, lambda: self.cfg.gae_lambda },
+            &Rollout { steps: t, envs: n, rewards: &b.rewards, values: &b.values, terminated: &b.terminated, truncated: &b.truncated, final_values: &b.final_values, last_values: &last },
+        )?;
+        let size = full.min(n * t);
+        let perm = self.permutation(n * t);
+        let mut acc = UpdateAcc::default();
+        let t1 = Instant::now();
+        for k in 0..minibatches {
+            let start = (k * size) % (n * t - size + 1);
+            self.update_minibatch(&b, &adv, &perm[start..start + size], k == 0, &mut acc)?;
+        }
+        let update_s = t1.elapsed().as_secs_f64();
+        Ok(TrainBench {
+            rollout_steps_per_s: (n * t) as f64 / rollout_s,
+            update_samples_per_s: (size * minibatches) as f64 / update_s,
+            minibatch: size,
+            minibatches,
+            steps: t,
         })
     }
 }
