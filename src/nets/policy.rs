@@ -79,15 +79,28 @@ pub fn observed_states(env: &BatchEnv, device: &Device) -> Tensor<2> {
     Tensor::from_data(TensorData::new(data, [n, 13]), device)
 }
 
-impl NetPolicy {
-    /// The largest gain of the observation normalisation, max_k 1/√(σ_k² + ε) (enters L_Γ).
-    pub fn obs_gain(&self) -> f64 {
-        match &self.obs {
-            Some(n) => n.stats.var.iter().map(|v| 1.0 / (v + n.config.epsilon).sqrt()).fold(0.0, f64::max),
-            None => 1.0,
-        }
-    }
+/// Per observation component j, a bound on |δo_j| / |δx| after normalisation (the input
+/// gains of L_Γ): the sensitivity s_j of the raw component to the state in the ∞-norm
+/// times the normaliser's 1/√(σ_j² + ε). s_j = 1 for the 13 state-error components (the
+/// chart components of x̃ − x_d; the attitude entries exactly at the reference, to first
+/// order elsewhere) and for the obstacle offset c − p when the scenario has obstacles;
+/// s_j = 0 for the obstacle radius and, without obstacles, for the (constant zero)
+/// obstacle fields — which a normaliser would otherwise blow up by 1/√ε.
+pub fn observation_gains(norm: Option<&ObsNormalizer>, has_obstacle: bool) -> Vec<f32> {
+    (0..OBS_DIM)
+        .map(|j| {
+            let s = match j {
+                0..=12 => 1.0,
+                13..=15 if has_obstacle => 1.0,
+                _ => 0.0,
+            };
+            let g = norm.map_or(1.0, |n| 1.0 / (n.stats.var[j] + n.config.epsilon).sqrt());
+            (s * g) as f32
+        })
+        .collect()
+}
 
+impl NetPolicy {
     /// A policy named `name`.
     pub fn new(net: ActorCritic, device: Device, mpc: MpcConfig, scaling: ActionScaling, name: &str) -> Self {
         let cost = CostParameterisation::new(&mpc);

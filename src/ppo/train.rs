@@ -267,13 +267,10 @@ impl Trainer {
         }
     }
 
-    /// The largest gain of the observation normaliser (enters L_Γ).
-    pub fn obs_gain(&self) -> f64 {
-        if !self.cfg.normalize_obs {
-            return 1.0;
-        }
-        let eps = self.obs_norm.config.epsilon;
-        self.obs_norm.stats.var.iter().map(|v| 1.0 / (v + eps).sqrt()).fold(0.0, f64::max)
+    /// The input gains of L_Γ ([`crate::nets::policy::observation_gains`]).
+    pub fn observation_gains(&self) -> Vec<f32> {
+        let norm = self.cfg.normalize_obs.then_some(&self.obs_norm);
+        crate::nets::policy::observation_gains(norm, self.preset.scenario.kind == crate::env::ScenarioKind::Obstacle)
     }
 
     fn values_of(&self, net: &ActorCritic, hist: Vec<f32>, rows: usize) -> Vec<f32> {
@@ -535,7 +532,7 @@ impl Trainer {
                 let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [consts.len()]), dev);
                 let q_sel = pm.q.clone().select(0, rows);
                 let mpc: Vec<_> = consts.into_iter().map(|(_, c)| c).collect();
-                let bounds = network_bounds(&self.net, self.obs_gain(), &self.cost.output_lipschitz(), stab.sigma_min);
+                let bounds = network_bounds(&self.net, &self.observation_gains(), &self.cost.output_lipschitz(), stab.sigma_min);
                 let (reg, s) = regulariser(&bounds, q_sel, &mpc, &stab);
                 let s_min = host(s.detach().min())[0] as f64;
                 acc.margin_min = if acc.reg_count == 0 { s_min } else { acc.margin_min.min(s_min) };

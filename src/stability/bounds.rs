@@ -46,7 +46,8 @@
 //! (default 0, sound only for its own LayerNorm convention).
 //!
 //! The FFN bound α₂ + ‖W₁‖∞‖W₂‖∞ (1-Lipschitz activation) and the feature and head bounds
-//! L_Γ = Π‖W‖∞ and L_Ψ = Π_hidden ‖W‖∞ · ‖W_out diag(c)‖∞ (c: the Lipschitz constants of
+//! L_Γ = ‖diag(g) W_1‖∞ Π_{i>1}‖W_i‖∞ (g: per observation component, its sensitivity to
+//! the state times the normaliser's 1/σ) and L_Ψ = Π_hidden ‖W‖∞ · ‖W_out diag(c)‖∞ (c: the Lipschitz constants of
 //! the parameterisation, [`crate::nets::CostParameterisation::output_lipschitz`]) are
 //! products of the same norm and need no correction.
 
@@ -206,14 +207,25 @@ impl NetworkBounds {
     }
 }
 
-/// The network bounds of `net`; `obs_gain` is the largest gain of the observation
-/// normaliser (max 1/σ; 1 without normalisation), `param_lipschitz` the
-/// parameterisation's per-output constants, `sigma_min` the paper's LayerNorm σ_min.
-pub fn network_bounds(net: &ActorCritic, obs_gain: f64, param_lipschitz: &[f32], sigma_min: f64) -> NetworkBounds {
+/// ‖diag(g) W_1‖∞ · Π_{i>1} ‖W_i‖∞: an MLP whose j-th input is scaled by g_j first (the
+/// observation normaliser and the sensitivity of each observation to the state).
+pub fn mlp_lipschitz_input_scaled(mlp: &Mlp, g: &[f32]) -> Tensor<1> {
+    let first = mlp.layers[0].weight.val();
+    let [d_in, _] = first.dims();
+    assert_eq!(g.len(), d_in, "one gain per input");
+    let gw = Tensor::<2>::from_data(TensorData::new(g.to_vec(), [d_in, 1]), &first.device());
+    mlp.layers[1..].iter().fold(linf(first * gw), |acc, l| acc * linf(l.weight.val()))
+}
+
+/// The network bounds of `net`; `input_gain[j]` bounds |δo_j| / |δx| for observation
+/// component j after normalisation ([`crate::nets::policy::observation_gains`]),
+/// `param_lipschitz` the parameterisation's per-output constants, `sigma_min` the paper's
+/// LayerNorm σ_min.
+pub fn network_bounds(net: &ActorCritic, input_gain: &[f32], param_lipschitz: &[f32], sigma_min: f64) -> NetworkBounds {
     let seq_len = net.history_len().unwrap_or(1);
     NetworkBounds {
         block: net.block.as_ref().map(|b| block_bounds(b, seq_len, sigma_min, 1.0)),
-        l_gamma: mlp_lipschitz(&net.features) * obs_gain,
+        l_gamma: mlp_lipschitz_input_scaled(&net.features, input_gain),
         l_psi: mlp_lipschitz_scaled(&net.actor, param_lipschitz),
     }
 }

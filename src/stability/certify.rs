@@ -353,7 +353,8 @@ pub fn certify(
 ) -> anyhow::Result<CertifyReport> {
     anyhow::ensure!(opts.samples >= 1 && opts.snapshots >= 1, "--samples and --snapshots must be at least 1");
     let device = policy.device.clone();
-    let bounds = network_bounds(&policy.net, policy.obs_gain(), &policy.cost.output_lipschitz(), stability.sigma_min);
+    let gains = crate::nets::policy::observation_gains(policy.obs.as_ref(), scenario.kind == crate::env::ScenarioKind::Obstacle);
+    let bounds = network_bounds(&policy.net, &gains, &policy.cost.output_lipschitz(), stability.sigma_min);
     let block = bounds.block.as_ref().map(BlockReport::new);
     // Sampling.
     let n = opts.samples;
@@ -468,11 +469,19 @@ pub fn format_report(r: &CertifyReport) -> String {
     row(&mut s, "‖J‖_{∞→2} = ‖2|ω*| + 1‖₂", &r.j_norm, true);
     row(&mut s, "S_Y ≤ √m̄ ‖B_0‖₂ ‖J‖_{∞→2} / (2 μ_H)", &r.s_y, true);
     row(&mut s, "DARE relative residual (SDA)", &r.dare_residual, true);
-    for (label, m) in [("sound", &r.sound), ("paper", &r.paper)] {
-        let _ = writeln!(s, "\nsmall gain, {label} block constants (A_δ = {}, B_δ = {})", e(m.a_delta), e(m.b_delta));
-        row(&mut s, "γ_z = S_Y L_Ψ A_δ", &m.gamma_z, true);
-        row(&mut s, "γ_x = B_δ L_Γ / √λ_min(M_0)", &m.gamma_x, true);
-        row(&mut s, "s = (1 − ρ)(1 − A_δ) − γ_z γ_x", &m.s, false);
+    let forms: &[(&str, &MarginReport)] = if r.memoryless { &[("memoryless", &r.sound)] } else { &[("sound", &r.sound), ("paper", &r.paper)] };
+    for (label, m) in forms {
+        if r.memoryless {
+            let _ = writeln!(s, "\nsmall gain, memoryless network (no block: d_M⁺ ≤ (ρ + γ_z γ_x) d_M)");
+            row(&mut s, "γ_z = S_Y L_Ψ", &m.gamma_z, true);
+            row(&mut s, "γ_x = L_Γ / √λ_min(M_0)", &m.gamma_x, true);
+            row(&mut s, "s = 1 − ρ − γ_z γ_x", &m.s, false);
+        } else {
+            let _ = writeln!(s, "\nsmall gain, {label} block constants (A_δ = {}, B_δ = {})", e(m.a_delta), e(m.b_delta));
+            row(&mut s, "γ_z = S_Y L_Ψ A_δ", &m.gamma_z, true);
+            row(&mut s, "γ_x = B_δ L_Γ / √λ_min(M_0)", &m.gamma_x, true);
+            row(&mut s, "s = (1 − ρ)(1 − A_δ) − γ_z γ_x", &m.s, false);
+        }
         row(&mut s, "λ(M_sg) = spectral radius (< 1 ⟺ s > 0)", &m.spectral, true);
         let _ = writeln!(
             s,

@@ -305,7 +305,7 @@ fn adam_raises_the_margin(form: RegulariserForm) {
         .collect();
     let cfg = StabilityConfig { coef: 1.0, form, ..StabilityConfig::default() };
     let margin_of = |net: &crate::nets::ActorCritic| {
-        let bounds = network_bounds(net, 1.0, &cost.output_lipschitz(), 0.0);
+        let bounds = network_bounds(net, &[1.0; crate::env::OBS_DIM], &cost.output_lipschitz(), 0.0);
         let (q, _) = cost.apply(net.heads(obs.clone()).raw);
         regulariser(&bounds, q, &mpc, &cfg)
     };
@@ -340,4 +340,19 @@ fn parameter_counts_are_pinned() {
     assert_eq!(stac.num_params(), 391_013);
     assert_eq!(acmpc.num_params(), gamma + actor + critic + 4);
     assert_eq!(acmpc.num_params(), 290_661);
+}
+
+#[test]
+fn feature_bound_scales_each_input_by_its_gain() {
+    let d = device();
+    let mut mlp = crate::nets::MlpConfig::new(vec![2, 2, 1]).init(&d);
+    mlp.layers[0].weight = mat(2, 2, &[1.0, 2.0, 3.0, 4.0], &d);
+    mlp.layers[1].weight = mat(2, 1, &[0.5, -1.0], &d);
+    // diag(2, 0) W₁ = [[2, 4], [0, 0]]: ∞-norm 4; ‖W₂‖∞ = 1.5.
+    assert_eq!(scalar(&super::bounds::mlp_lipschitz_input_scaled(&mlp, &[2.0, 0.0])), 6.0);
+    // Without obstacles the obstacle fields and the radius carry no state dependence.
+    let g = crate::nets::policy::observation_gains(None, false);
+    assert_eq!(&g[..13], &[1.0; 13]);
+    assert_eq!(&g[13..], &[0.0; 4]);
+    assert_eq!(&crate::nets::policy::observation_gains(None, true)[13..], &[1.0, 1.0, 1.0, 0.0]);
 }
