@@ -160,3 +160,20 @@ fn bad_checkpoints_are_clear_errors() {
     let corrupt = load_trainer(&ck, cpu()).err().unwrap().to_string();
     assert!(corrupt.contains("state.json is corrupt"), "{corrupt}");
 }
+
+#[test]
+fn a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("checkpoint");
+    let mut t = Trainer::new(tiny(Variant::Transformer, 0.0), cpu(), 2).unwrap();
+    run(&mut t, 1);
+    save(&t, &ck, "test").unwrap();
+    let before = std::fs::read(ck.join("model.bpk")).unwrap();
+    // The paper's margin form with honest constants (s ≈ −1e21 here) overflows f32.
+    t.preset.stability.coef = 1.0;
+    t.preset.stability.form = crate::stability::RegulariserForm::Margin;
+    let err = t.iterate(&mut |_, _, _| {}).err().expect("the step must fail").to_string();
+    assert!(err.contains("not finite") && err.contains("Checkpoints already on disk are kept"), "{err}");
+    assert_eq!(std::fs::read(ck.join("model.bpk")).unwrap(), before);
+    assert_eq!(load_trainer(&ck, cpu()).unwrap().iteration, 1);
+}
