@@ -32,7 +32,7 @@
 //! ```
 //! (signs fixed by the test against finite differences).
 
-use nalgebra::{Cholesky, SMatrix, SVector};
+use nalgebra::{SMatrix, SVector};
 
 /// State (tangent) dimension.
 pub const NX: usize = 12;
@@ -90,20 +90,39 @@ pub struct LqSolution {
     pub lambda: Vec<VecX>,
 }
 
+/// One stage of a [`RiccatiFactor`].
+#[derive(Clone, Copy, Debug)]
+pub struct RiccatiStage {
+    /// Feedback gain K_i.
+    pub gain: MatUX,
+    /// Value Hessian V_i.
+    pub value: MatXX,
+    /// Cholesky factor of Q_uu.
+    chol: Chol4,
+    /// Q_ux (needed to propagate v in a re-solve).
+    q_ux: MatUX,
+}
+
 /// The Riccati factorisation of an LQ problem's KKT matrix: everything that does not
 /// depend on g, c or x_init.
 #[derive(Clone, Debug)]
 pub struct RiccatiFactor {
-    /// Feedback gains K_0..K_T.
-    pub gain: Vec<MatUX>,
-    /// Value Hessians V_0..V_T.
-    pub value: Vec<MatXX>,
-    /// Cholesky factors of Q_uu per stage.
-    chol: Vec<Cholesky<f64, nalgebra::Const<NU>>>,
-    /// Q_ux per stage (needed to propagate v in a re-solve).
-    q_ux: Vec<MatUX>,
+    /// Stages 0..=T (one allocation for the whole factorisation).
+    pub stages: Vec<RiccatiStage>,
     /// Stages whose Q_uu needed the regularisation μI to be positive definite.
     pub regularised_stages: usize,
+}
+
+impl RiccatiFactor {
+    /// The feedback gain K_i.
+    pub fn gain(&self, i: usize) -> &MatUX {
+        &self.stages[i].gain
+    }
+
+    /// The value Hessian V_i.
+    pub fn value(&self, i: usize) -> &MatXX {
+        &self.stages[i].value
+    }
 }
 
 /// Failure of the factorisation.
@@ -128,122 +147,208 @@ impl Default for Regularisation {
     }
 }
 
-/// True when A has the block pattern of the plant's chart Jacobian (3×3 blocks over
-/// [p, v, θ, ω]): [[I, sI, X₁, 0], [0, I, X₂, 0], [0, 0, R, Y], [0, 0, 0, W]]. The Riccati
-/// products then skip the zero blocks (about a third of the dense work); any other A takes
-/// the dense path.
-fn has_plant_structure(a: &MatXX) -> bool {
-    let zero = |r: usize, c: usize| a.fixed_view::<3, 3>(3 * r, 3 * c).iter().all(|x| *x == 0.0);
-    let eye = |r: usize, c: usize| a.fixed_view::<3, 3>(3 * r, 3 * c) == nalgebra::Matrix3::identity();
-    let s = a[(0, 3)];
-    let scaled_eye = a.fixed_view::<3, 3>(0, 3) == nalgebra::Matrix3::identity() * s;
-    eye(0, 0)
-        && eye(1, 1)
-        && scaled_eye
-        && [(1, 0), (2, 0), (2, 1), (3, 0), (3, 1), (3, 2), (0, 3), (1, 3)].iter().all(|&(r, c)| zero(r, c))
+/// The Cholesky factor L (lower triangular, Q_uu = L Lᵀ) of a 4×4 Q_uu, with the
+/// reciprocals of its diagonal so that the triangular solves multiply instead of divide.
+#[derive(Clone, Copy, Debug)]
+struct Chol4 {
+    l: [[f64; NU]; NU], // l[r][c], r ≥ c
+    inv_diag: [f64; NU],
 }
 
-/// V A for A with the plant's block pattern (see [`has_plant_structure`]).
-fn plant_mul_right(v: &MatXX, a: &MatXX) -> MatXX {
-    let vs = v.as_slice(); // column-major: V[r, c] = vs[12 c + r]
-    let col = |c: usize| &vs[NX * c..NX * (c + 1)];
-    let mut out = MatXX::zeros();
-    let os = out.as_mut_slice();
-    let s = a[(0, 3)];
-    for j in 0..3 {
-        // p and v columns.
-        os[NX * j..NX * (j + 1)].copy_from_slice(col(j));
-        let (pj, vj) = (col(j), col(3 + j));
-        for r in 0..NX {
-            os[NX * (3 + j) + r] = s * pj[r] + vj[r];
+impl Chol4 {
+    /// The factor of `m` (its lower triangle is read), or None if a pivot is not positive
+    /// (or not a number).
+    fn new(m: &MatUU) -> Option<Self> {
+        let mut l = [[0.0; NU]; NU];
+        let mut inv_diag = [0.0; NU];
+        for j in 0..NU {
+            let mut d = m[(j, j)];
+            for k in 0..j {
+                d -= l[j][k] * l[j][k];
+            }
+            if !(d > 0.0) {
+                return None;
+            }
+            let d = d.sqrt();
+            l[j][j] = d;
+            inv_diag[j] = 1.0 / d;
+            for i in j + 1..NU {
+                let mut s = m[(i, j)];
+                for k in 0..j {
+                    s -= l[i][k] * l[j][k];
+                }
+                l[i][j] = s * inv_diag[j];
+            }
         }
-        // θ columns: Σ_k V[:, k] A[k, 6+j] over k in p, v, θ; ω columns over k in θ, ω.
-        for (out_col, rows) in [(6 + j, 0..9), (9 + j, 6..12)] {
-            for k in rows {
-                let w = a[(k, out_col)];
-                if w != 0.0 {
-                    let ck = col(k);
-                    for r in 0..NX {
-                        os[NX * out_col + r] += w * ck[r];
-                    }
+        Some(Self { l, inv_diag })
+    }
+
+    /// L⁻¹ b (forward substitution).
+    fn solve_lower(&self, b: &[f64; NU]) -> [f64; NU] {
+        let mut y = [0.0; NU];
+        for i in 0..NU {
+            let mut s = b[i];
+            for k in 0..i {
+                s -= self.l[i][k] * y[k];
+            }
+            y[i] = s * self.inv_diag[i];
+        }
+        y
+    }
+
+    /// L⁻ᵀ y (back substitution).
+    fn solve_upper(&self, y: &[f64; NU]) -> [f64; NU] {
+        let mut x = [0.0; NU];
+        for i in (0..NU).rev() {
+            let mut s = y[i];
+            for k in i + 1..NU {
+                s -= self.l[k][i] * x[k];
+            }
+            x[i] = s * self.inv_diag[i];
+        }
+        x
+    }
+
+    /// Q_uu⁻¹ b.
+    fn solve(&self, b: &VecU) -> VecU {
+        VecU::from(self.solve_upper(&self.solve_lower(&b.data.0[0])))
+    }
+}
+
+/// The exact nonzeros of a 12×N matrix S, column by column. The plant's chart Jacobians
+/// are block-sparse (A: 54 of 144 entries nonzero, B: 9 of 48, see [`crate::quadrotor`]),
+/// so the Riccati products that skip the zeros save most of the dense work; any other
+/// matrix goes through the same code (a dense one keeps all its entries).
+struct SparseCols<const N: usize> {
+    len: [u8; N],
+    rows: [[u8; NX]; N],
+    vals: [[f64; NX]; N],
+}
+
+impl<const N: usize> SparseCols<N> {
+    fn new(m: &SMatrix<f64, NX, N>) -> Self {
+        let mut out = Self { len: [0; N], rows: [[0; NX]; N], vals: [[0.0; NX]; N] };
+        for (c, col) in m.data.0.iter().enumerate() {
+            let mut n = 0;
+            for (r, &v) in col.iter().enumerate() {
+                if v != 0.0 {
+                    out.rows[c][n] = r as u8;
+                    out.vals[c][n] = v;
+                    n += 1;
+                }
+            }
+            out.len[c] = n as u8;
+        }
+        out
+    }
+
+    /// The nonzeros (row, value) of column c.
+    fn col(&self, c: usize) -> impl Iterator<Item = (usize, f64)> + '_ {
+        let n = self.len[c] as usize;
+        self.rows[c][..n].iter().zip(&self.vals[c][..n]).map(|(&r, &v)| (r as usize, v))
+    }
+
+    /// M S for a 12×12 M: column c is Σ_k S[k, c] M[:, k].
+    fn right_mul(&self, m: &MatXX) -> SMatrix<f64, NX, N> {
+        let mc = &m.data.0;
+        let mut out = SMatrix::<f64, NX, N>::zeros();
+        for (c, oc) in out.data.0.iter_mut().enumerate() {
+            for (k, s) in self.col(c) {
+                for (o, v) in oc.iter_mut().zip(&mc[k]) {
+                    *o += s * v;
                 }
             }
         }
+        out
     }
-    out
-}
 
-/// Aᵀ M for A with the plant's block pattern: each column of M through the structured Aᵀ.
-fn plant_mul_left_t(a: &MatXX, m: &MatXX) -> MatXX {
-    let s = a[(0, 3)];
-    let mut out = MatXX::zeros();
-    for j in 0..NX {
-        let mc = m.column(j);
-        let mut oc = VecX::zeros();
-        for i in 0..3 {
-            oc[i] = mc[i];
-            oc[3 + i] = s * mc[i] + mc[3 + i];
-            oc[6 + i] = (0..9).map(|k| a[(k, 6 + i)] * mc[k]).sum();
-            oc[9 + i] = (6..12).map(|k| a[(k, 9 + i)] * mc[k]).sum();
+    /// Sᵀ M for a 12×K M: entry (r, c) is Σ_k S[k, r] M[k, c].
+    fn tr_mul<const K: usize>(&self, m: &SMatrix<f64, NX, K>) -> SMatrix<f64, N, K> {
+        let mut out = SMatrix::<f64, N, K>::zeros();
+        for (oc, mc) in out.data.0.iter_mut().zip(&m.data.0) {
+            for (r, o) in oc.iter_mut().enumerate() {
+                *o = self.col(r).map(|(k, s)| s * mc[k]).sum();
+            }
         }
-        out.set_column(j, &oc);
+        out
     }
-    out
-}
 
-fn sym(m: &MatXX) -> MatXX {
-    (m + m.transpose()) * 0.5
+    /// Sᵀ M for a 12×12 M with Sᵀ M symmetric (M = V S, V symmetric): the upper triangle,
+    /// mirrored.
+    fn tr_mul_symmetric(&self, m: &SMatrix<f64, NX, N>) -> SMatrix<f64, N, N> {
+        let mut out = SMatrix::<f64, N, N>::zeros();
+        for c in 0..N {
+            let mc = &m.data.0[c];
+            for r in 0..=c {
+                let v: f64 = self.col(r).map(|(k, s)| s * mc[k]).sum();
+                out.data.0[c][r] = v;
+                out.data.0[r][c] = v;
+            }
+        }
+        out
+    }
 }
 
 /// Backward Riccati pass: the factorisation of the KKT matrix.
+///
+/// Per stage, with Q_uu = L Lᵀ and Y = L⁻¹ Q_ux: K = −L⁻ᵀ Y and Q_uxᵀ K = −Yᵀ Y, so
+/// V_i = Q_xx − YᵀY is symmetric by construction (only Q_xx is symmetrised).
 pub fn factorize(p: &LqProblem, reg: Regularisation) -> Result<RiccatiFactor, LqError> {
     let t = p.dynamics.len();
     assert_eq!(p.costs.len(), t + 1, "LqProblem: costs must have one more stage than dynamics");
-    let mut gain = vec![MatUX::zeros(); t + 1];
-    let mut value = vec![MatXX::zeros(); t + 1];
-    let mut q_ux_all = vec![MatUX::zeros(); t + 1];
-    let mut chol = Vec::with_capacity(t + 1);
+    let zero_stage =
+        RiccatiStage { gain: MatUX::zeros(), value: MatXX::zeros(), chol: Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] }, q_ux: MatUX::zeros() };
+    let mut stages = vec![zero_stage; t + 1];
     let mut regularised = 0;
     for i in (0..=t).rev() {
         let c = &p.costs[i];
-        let (q_xx, q_ux, q_uu) = if i == t {
-            (c.h_xx, c.h_ux, c.h_uu)
-        } else {
-            let d = &p.dynamics[i];
-            let v = &value[i + 1];
-            let (va, atva) = if has_plant_structure(&d.a) {
-                let va = plant_mul_right(v, &d.a);
-                let atva = plant_mul_left_t(&d.a, &va);
-                (va, atva)
-            } else {
-                let va = v * d.a;
-                (va, d.a.transpose() * va)
-            };
-            (c.h_xx + atva, c.h_ux + d.b.transpose() * va, c.h_uu + d.b.transpose() * v * d.b)
+        let (head, tail) = stages.split_at_mut(i + 1);
+        let (q_xx, q_ux, q_uu) = match tail.first() {
+            None => (c.h_xx, c.h_ux, c.h_uu),
+            Some(next) => {
+                let d = &p.dynamics[i];
+                let (a, b) = (SparseCols::new(&d.a), SparseCols::new(&d.b));
+                let va = a.right_mul(&next.value);
+                let vb = b.right_mul(&next.value);
+                (c.h_xx + a.tr_mul_symmetric(&va), c.h_ux + b.tr_mul(&va), c.h_uu + b.tr_mul(&vb))
+            }
         };
         let q_uu = (q_uu + q_uu.transpose()) * 0.5;
-        let (f, was_reg) = cholesky_regularised(&q_uu, reg).ok_or(LqError::NotPositiveDefinite { stage: i, mu: reg.mu_max })?;
+        let (chol, was_reg) = cholesky_regularised(&q_uu, reg).ok_or(LqError::NotPositiveDefinite { stage: i, mu: reg.mu_max })?;
         regularised += was_reg as usize;
-        let k = -f.solve(&q_ux);
-        value[i] = sym(&(q_xx + q_ux.transpose() * k));
-        gain[i] = k;
-        q_ux_all[i] = q_ux;
-        chol.push(f);
+        let stage = &mut head[i];
+        // Y = L⁻¹ Q_ux and K = −L⁻ᵀ Y, column by column.
+        let mut y = MatUX::zeros();
+        for ((yc, kc), qc) in y.data.0.iter_mut().zip(stage.gain.data.0.iter_mut()).zip(&q_ux.data.0) {
+            *yc = chol.solve_lower(qc);
+            *kc = chol.solve_upper(yc).map(|v| -v);
+        }
+        // V = sym(Q_xx) − YᵀY (upper triangle, mirrored).
+        let (qx, ys, vs) = (&q_xx.data.0, &y.data.0, &mut stage.value.data.0);
+        for col in 0..NX {
+            for row in 0..=col {
+                let yty: f64 = (0..NU).map(|k| ys[row][k] * ys[col][k]).sum();
+                let v = 0.5 * (qx[col][row] + qx[row][col]) - yty;
+                vs[col][row] = v;
+                vs[row][col] = v;
+            }
+        }
+        stage.chol = chol;
+        stage.q_ux = q_ux;
     }
-    chol.reverse();
-    Ok(RiccatiFactor { gain, value, chol, q_ux: q_ux_all, regularised_stages: regularised })
+    Ok(RiccatiFactor { stages, regularised_stages: regularised })
 }
 
-fn cholesky_regularised(m: &MatUU, reg: Regularisation) -> Option<(Cholesky<f64, nalgebra::Const<NU>>, bool)> {
+fn cholesky_regularised(m: &MatUU, reg: Regularisation) -> Option<(Chol4, bool)> {
     if m.iter().any(|v| !v.is_finite()) {
         return None;
     }
-    if let Some(c) = Cholesky::new(*m) {
+    if let Some(c) = Chol4::new(m) {
         return Some((c, false));
     }
     let mut mu = reg.mu0;
     while mu <= reg.mu_max {
-        if let Some(c) = Cholesky::new(m + MatUU::identity() * mu) {
+        if let Some(c) = Chol4::new(&(m + MatUU::identity() * mu)) {
             return Some((c, true));
         }
         mu *= 10.0;
@@ -273,34 +378,43 @@ fn solve_rhs(
     x_init: &VecX,
 ) -> LqSolution {
     let t = dynamics.len();
-    let defect = |i: usize| if with_defects { dynamics[i].c } else { VecX::zeros() };
-    // Backward: affine terms k_i, v_i.
-    let mut k_ff = vec![VecU::zeros(); t + 1];
-    let mut v = vec![VecX::zeros(); t + 1];
+    let st = &f.stages;
+    // A zero defect (the SQP's nominal is a rollout) skips the product V c.
+    let defect = |i: usize| Some(&dynamics[i].c).filter(|c| with_defects && c.iter().any(|v| *v != 0.0));
+    // Backward: the affine terms k_i, v_i, kept in `u` and `lambda` until the forward pass
+    // turns them into u_i = K_i x_i + k_i and λ_i = V_i x_i + v_i.
+    let mut u = vec![VecU::zeros(); t + 1];
+    let mut lambda = vec![VecX::zeros(); t + 1];
     for i in (0..=t).rev() {
         let (g_x, g_u) = g(i);
         let (q_x, q_u) = if i == t {
             (g_x, g_u)
         } else {
             let d = &dynamics[i];
-            let w = f.value[i + 1] * defect(i) + v[i + 1];
-            (g_x + d.a.transpose() * w, g_u + d.b.transpose() * w)
+            let mut w = lambda[i + 1];
+            if let Some(c) = defect(i) {
+                w += st[i + 1].value * c;
+            }
+            (g_x + d.a.tr_mul(&w), g_u + d.b.tr_mul(&w))
         };
-        let k = -f.chol[i].solve(&q_u);
-        v[i] = q_x + f.q_ux[i].transpose() * k;
-        k_ff[i] = k;
+        let k = -st[i].chol.solve(&q_u);
+        lambda[i] = q_x + st[i].q_ux.tr_mul(&k);
+        u[i] = k;
     }
     // Forward.
-    let mut x = vec![VecX::zeros(); t + 1];
-    let mut u = vec![VecU::zeros(); t + 1];
-    let mut lambda = vec![VecX::zeros(); t + 1];
-    x[0] = *x_init;
+    let mut x = Vec::with_capacity(t + 1);
+    x.push(*x_init);
     for i in 0..=t {
-        u[i] = f.gain[i] * x[i] + k_ff[i];
-        lambda[i] = f.value[i] * x[i] + v[i];
+        let xi = x[i];
+        u[i] += st[i].gain * xi;
+        lambda[i] += st[i].value * xi;
         if i < t {
             let d = &dynamics[i];
-            x[i + 1] = d.a * x[i] + d.b * u[i] + defect(i);
+            let mut next = d.a * xi + d.b * u[i];
+            if let Some(c) = defect(i) {
+                next += c;
+            }
+            x.push(next);
         }
     }
     LqSolution { x, u, lambda }

@@ -269,8 +269,8 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
             new_x.push(inst.x0);
             for i in 0..=t {
                 let dx = boxminus(&new_x[i], &xs[i]);
-                let k_ff = sol.u[i] - factor.gain[i] * sol.x[i];
-                let u = us[i] + k_ff * alpha + factor.gain[i] * dx;
+                let k_ff = sol.u[i] - factor.gain(i) * sol.x[i];
+                let u = us[i] + k_ff * alpha + factor.gain(i) * dx;
                 new_u.push(u);
                 if i < t {
                     new_x.push(model.step(&new_x[i], &u));

@@ -71,7 +71,8 @@ fn riccati_matches_dense_kkt_on_the_plants_structured_jacobians() {
     let u = Input::new(15.0, 0.1, -0.2, 0.05);
     for d in p.dynamics.iter_mut() {
         let (a, b) = model.jacobians(&x, &u);
-        assert!(has_plant_structure(&a), "the plant's A should take the structured path");
+        assert!(a.iter().filter(|v| **v != 0.0).count() <= 54, "the plant's A should be block-sparse");
+        assert!(b.iter().filter(|v| **v != 0.0).count() <= 9, "the plant's B should be block-sparse");
         d.a = a;
         d.b = b;
         x = model.step(&x, &u);
@@ -79,12 +80,34 @@ fn riccati_matches_dense_kkt_on_the_plants_structured_jacobians() {
     let f = factorize(&p, Regularisation::default()).unwrap();
     let e = rel(&flat(&solve_with(&f, &p)), &flat(&dense_kkt_solve(&p)));
     assert!(e <= 1e-9, "rel err {e:e}");
-    // And the structured products equal the dense ones.
+    // And the sparse products equal the dense ones (on the sparse and on a dense A).
     let v = MatXX::from_fn(|i, j| ((i * 5 + j * 3) % 7) as f64 - 3.0);
-    let a = p.dynamics[3].a;
-    assert!((plant_mul_right(&v, &a) - v * a).amax() < 1e-12);
-    assert!((plant_mul_left_t(&a, &v) - a.transpose() * v).amax() < 1e-12);
-    assert!(!has_plant_structure(&(a + MatXX::from_element(1e-3))));
+    let v = v + v.transpose();
+    let (a, b) = (p.dynamics[3].a, p.dynamics[3].b);
+    for a in [a, a + MatXX::from_element(1e-3)] {
+        let sa = SparseCols::new(&a);
+        assert!((sa.right_mul(&v) - v * a).amax() < 1e-12);
+        assert!((sa.tr_mul(&v) - a.transpose() * v).amax() < 1e-12);
+        assert!((sa.tr_mul_symmetric(&(v * a)) - a.transpose() * v * a).amax() < 1e-10);
+    }
+    let sb = SparseCols::new(&b);
+    assert!((sb.right_mul(&v) - v * b).amax() < 1e-12);
+    assert!((sb.tr_mul(&(v * a)) - b.transpose() * v * a).amax() < 1e-10);
+}
+
+#[test]
+fn small_cholesky_matches_nalgebra() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    for _ in 0..20 {
+        let m: MatUU = rand_mat(&mut rng, 1.0);
+        let m = m * m.transpose() + MatUU::identity() * 0.01;
+        let b: VecU = rand_mat(&mut rng, 1.0);
+        let ours = Chol4::new(&m).unwrap().solve(&b);
+        let theirs = nalgebra::Cholesky::new(m).unwrap().solve(&b);
+        assert!((ours - theirs).amax() <= 1e-9 * theirs.amax(), "{ours} vs {theirs}");
+    }
+    assert!(Chol4::new(&MatUU::from_diagonal(&VecU::new(1.0, 1.0, 0.0, 1.0))).is_none());
+    assert!(Chol4::new(&(MatUU::identity() * f64::NAN)).is_none());
 }
 
 /// ℓ(z*) = wᵀ u_0 + Σ_i w_iᵀ x_i: a loss that sees the first input (as the MPC op does)
