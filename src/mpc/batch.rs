@@ -23,7 +23,7 @@
 use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;
 
-use super::lq::{MatXX, VecU, VecX, adjoint_problem, gradients_from_adjoint, solve_adjoint};
+use super::lq::{MatXX, VecU, VecX, adjoint_problem, gradients_from_adjoint, solve_adjoint_inputs};
 use super::pcg::solve_pcg;
 use super::tangent::{d_data_du, d_jacobians, d_quadratise};
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
@@ -117,11 +117,10 @@ pub struct BatchGradients {
 }
 
 /// One problem's vector-Jacobian product through the final LQ subproblem, for a cotangent
-/// `dl_du[i]` on every predicted input: ∂/∂Q, ∂/∂P (flat `[T+1, 16]`), and, when asked,
-/// ∂/∂x̃ in the chart (`want_x`) and the cotangent of the nominal inputs ū (`want_u`).
+/// `dl_du[i]` on every predicted input: ∂/∂Q, ∂/∂P are written to the flat `[T+1, 16]`
+/// slices `gq`, `gp`; when asked, ∂/∂x̃ in the chart (`want_x`) and the cotangent of the
+/// nominal inputs ū (`want_u`, otherwise empty) are returned.
 struct Vjp {
-    q: Vec<f64>,
-    p: Vec<f64>,
     x0: VecX,
     u_nominal: Vec<VecU>,
 }
@@ -136,21 +135,23 @@ fn problem_vjp(
     dl_du: &[VecU],
     want_x: bool,
     want_u: bool,
+    gq: &mut [f64],
+    gp: &mut [f64],
 ) -> Option<Vjp> {
     let t = batch.horizon;
     let sol = s.lq_solution.as_ref()?;
-    let dl_dx = vec![VecX::zeros(); t + 1];
     // The adjoint solve uses the forward's solver: the Riccati factorisation again, or PCG
-    // on the adjoint system.
+    // on the adjoint system. Its costates λ̂ are only read by the x̃ and ū paths.
     let adj = match (batch.opts.solver, &s.factor) {
-        (LqSolver::Riccati, Some(f)) => solve_adjoint(f, &s.lq, &dl_dx, dl_du),
+        (LqSolver::Riccati, Some(f)) => solve_adjoint_inputs(f, &s.lq, dl_du, want_x || want_u),
         (LqSolver::Riccati, None) => return None,
-        (LqSolver::Pcg, _) => solve_pcg(&adjoint_problem(&s.lq, &dl_dx, dl_du), &batch.opts.pcg).ok()?.0,
+        (LqSolver::Pcg, _) => {
+            let dl_dx = vec![VecX::zeros(); t + 1];
+            solve_pcg(&adjoint_problem(&s.lq, &dl_dx, dl_du), &batch.opts.pcg).ok()?.0
+        }
     };
     let reference = &batch.references[b];
     let params = &batch.model.params;
-    let mut gq = vec![0.0; (t + 1) * NW];
-    let mut gp = vec![0.0; (t + 1) * NW];
     for i in 0..=t {
         let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
         let theta = attitude_error_jacobian(xn, reference);
@@ -169,7 +170,7 @@ fn problem_vjp(
             gp[i * NW + k] = -w_hat[k];
         }
     }
-    let mut out = Vjp { q: gq, p: gp, x0: VecX::zeros(), u_nominal: vec![VecU::zeros(); t + 1] };
+    let mut out = Vjp { x0: VecX::zeros(), u_nominal: if want_u { vec![VecU::zeros(); t + 1] } else { Vec::new() } };
     if !(want_x || want_u) {
         return Some(out);
     }
@@ -232,12 +233,17 @@ pub fn backward_batch(
     let t = batch.horizon;
     assert_eq!(grad_u0.len(), n * 4, "grad_u0: expected [{n}, 4]");
     let nu = (t + 1) * 4;
-    let per: Vec<(Vec<f64>, Vec<f64>, [f64; 13])> = solutions
-        .par_iter()
+    let per = (t + 1) * NW;
+    // Each problem writes its rows of the outputs in place (zeros where it fell back).
+    let mut out = BatchGradients { q: vec![0.0; n * per], p: vec![0.0; n * per], x0: vec![0.0; n * 13] };
+    out.q
+        .par_chunks_mut(per)
+        .zip(out.p.par_chunks_mut(per))
+        .zip(out.x0.par_chunks_mut(13))
+        .zip(solutions.par_iter())
         .enumerate()
         .with_min_len(8)
-        .map(|(b, s)| {
-            let zeros = || (vec![0.0; (t + 1) * NW], vec![0.0; (t + 1) * NW], [0.0; 13]);
+        .for_each(|(b, (((gq, gp), gx), s))| {
             // Q and P per stage are only read by the directional derivatives (x̃, ū paths).
             let needs_stages = want_x0 || batch.opts.iterations > 1;
             let (qb, pb) = if needs_stages { (stage_vectors(q, b, t), stage_vectors(p, b, t)) } else { (Vec::new(), Vec::new()) };
@@ -249,7 +255,7 @@ pub fn backward_batch(
                 for j in 0..nu {
                     let mut e = vec![VecU::zeros(); t + 1];
                     e[j / 4][j % 4] = 1.0;
-                    let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &e, false, true) else { return zeros() };
+                    let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &e, false, true, gq, gp) else { return zero(gq, gp) };
                     for (i, r) in v.u_nominal.iter().enumerate() {
                         for k in 0..4 {
                             m[(i * 4 + k, j)] = -r[k];
@@ -258,13 +264,12 @@ pub fn backward_batch(
                 }
                 let gbar = DVector::from_iterator(nu, dl_du.iter().flat_map(|v| v.iter().cloned().collect::<Vec<_>>()));
                 // m = −(∂δu/∂ū)ᵀ = (I − ∂G/∂ū)ᵀ, so m w = ḡ.
-                let Some(w) = m.lu().solve(&gbar) else { return zeros() };
+                let Some(w) = m.lu().solve(&gbar) else { return zero(gq, gp) };
                 for i in 0..=t {
                     dl_du[i] = VecU::from_fn(|k, _| w[i * 4 + k]);
                 }
             }
-            let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &dl_du, want_x0, false) else { return zeros() };
-            let mut gx = [0.0; 13];
+            let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &dl_du, want_x0, false, gq, gp) else { return zero(gq, gp) };
             if want_x0 {
                 let gc = v.x0;
                 gx[..6].copy_from_slice(&gc.as_slice()[..6]);
@@ -273,16 +278,14 @@ pub fn backward_batch(
                 gx[6..10].copy_from_slice(&[gq4.w, gq4.i, gq4.j, gq4.k]);
                 gx[10..13].copy_from_slice(&gc.as_slice()[9..12]);
             }
-            (v.q, v.p, gx)
-        })
-        .collect();
-    let mut out = BatchGradients { q: Vec::with_capacity(n * (t + 1) * NW), p: Vec::new(), x0: Vec::new() };
-    for (gq, gp, gx) in per {
-        out.q.extend(gq);
-        out.p.extend(gp);
-        out.x0.extend(gx);
-    }
+        });
     out
+}
+
+/// Zeros the ∂/∂Q, ∂/∂P rows of a problem without a usable solution.
+fn zero(gq: &mut [f64], gp: &mut [f64]) {
+    gq.fill(0.0);
+    gp.fill(0.0);
 }
 
 #[cfg(test)]

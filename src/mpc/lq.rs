@@ -14,8 +14,10 @@
 //! ```text
 //! Q_xx = H_xx + AᵀVA   Q_ux = H_ux + BᵀVA   Q_uu = H_uu + BᵀVB
 //! q_x  = g_x + Aᵀ(Vc + v)                   q_u  = g_u + Bᵀ(Vc + v)
-//! K = −Q_uu⁻¹Q_ux   k = −Q_uu⁻¹q_u   V_i = Q_xx + Q_uxᵀK   v_i = q_x + Q_uxᵀk
+//! K = −Q_uu⁻¹Q_ux   k = −Q_uu⁻¹q_u   V_i = Q_xx + Q_uxᵀK   v_i = q_x + Q_uxᵀk = q_x + Kᵀq_u
 //! ```
+//! (computed with Q_uu = LLᵀ, Y = L⁻¹Q_ux: K = −L⁻ᵀY, Q_uxᵀK = −YᵀY; the factorisation
+//! keeps K_i, V_i and L_i per stage).
 //! and forward u_i = K_i x_i + k_i, x_{i+1} = A x + B u + c. The costate of the dynamics
 //! constraint into stage i is λ_i = V_i x_i + v_i (λ_0: the multiplier of x_0 = x_init).
 //!
@@ -99,8 +101,6 @@ pub struct RiccatiStage {
     pub value: MatXX,
     /// Cholesky factor of Q_uu.
     chol: Chol4,
-    /// Q_ux (needed to propagate v in a re-solve).
-    q_ux: MatUX,
 }
 
 /// The Riccati factorisation of an LQ problem's KKT matrix: everything that does not
@@ -229,13 +229,13 @@ impl<const N: usize> SparseCols<N> {
     fn new(m: &SMatrix<f64, NX, N>) -> Self {
         let mut out = Self { len: [0; N], rows: [[0; NX]; N], vals: [[0.0; NX]; N] };
         for (c, col) in m.data.0.iter().enumerate() {
+            // Branch-free compaction: every entry is written at the next free slot, which
+            // only advances past a nonzero.
             let mut n = 0;
             for (r, &v) in col.iter().enumerate() {
-                if v != 0.0 {
-                    out.rows[c][n] = r as u8;
-                    out.vals[c][n] = v;
-                    n += 1;
-                }
+                out.rows[c][n] = r as u8;
+                out.vals[c][n] = v;
+                n += (v != 0.0) as usize;
             }
             out.len[c] = n as u8;
         }
@@ -297,7 +297,7 @@ pub fn factorize(p: &LqProblem, reg: Regularisation) -> Result<RiccatiFactor, Lq
     let t = p.dynamics.len();
     assert_eq!(p.costs.len(), t + 1, "LqProblem: costs must have one more stage than dynamics");
     let zero_stage =
-        RiccatiStage { gain: MatUX::zeros(), value: MatXX::zeros(), chol: Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] }, q_ux: MatUX::zeros() };
+        RiccatiStage { gain: MatUX::zeros(), value: MatXX::zeros(), chol: Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] } };
     let mut stages = vec![zero_stage; t + 1];
     let mut regularised = 0;
     for i in (0..=t).rev() {
@@ -334,7 +334,6 @@ pub fn factorize(p: &LqProblem, reg: Regularisation) -> Result<RiccatiFactor, Lq
             }
         }
         stage.chol = chol;
-        stage.q_ux = q_ux;
     }
     Ok(RiccatiFactor { stages, regularised_stages: regularised })
 }
@@ -359,23 +358,31 @@ fn cholesky_regularised(m: &MatUU, reg: Regularisation) -> Option<(Chol4, bool)>
 /// Solves the LQ problem with a factorisation of its KKT matrix (from [`factorize`] on
 /// the same H, A, B; g, c and x_init may differ from the factorised problem's).
 pub fn solve_with(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
-    solve_rhs(f, &p.dynamics, |i| (p.costs[i].g_x, p.costs[i].g_u), true, &p.x_init)
+    solve_rhs(f, &p.dynamics, |i| (p.costs[i].g_x, p.costs[i].g_u), true, &p.x_init, true)
 }
 
 /// The adjoint solution η̂ = K⁻¹ ∂ℓ/∂η of `p` (the solution of [`adjoint_problem`]) from
 /// the factorisation `f`, without building the adjoint problem.
 pub fn solve_adjoint(f: &RiccatiFactor, p: &LqProblem, dl_dx: &[VecX], dl_du: &[VecU]) -> LqSolution {
-    solve_rhs(f, &p.dynamics, |i| (-dl_dx[i], -dl_du[i]), false, &VecX::zeros())
+    solve_rhs(f, &p.dynamics, |i| (-dl_dx[i], -dl_du[i]), false, &VecX::zeros(), true)
+}
+
+/// [`solve_adjoint`] for a loss on the inputs only (∂ℓ/∂x = 0). Without `costates` the
+/// returned `lambda` is empty (saves the products V_i x̂_i when only x̂, û are needed).
+pub fn solve_adjoint_inputs(f: &RiccatiFactor, p: &LqProblem, dl_du: &[VecU], costates: bool) -> LqSolution {
+    solve_rhs(f, &p.dynamics, |i| (VecX::zeros(), -dl_du[i]), false, &VecX::zeros(), costates)
 }
 
 /// Backward affine pass and forward rollout for linear terms `g(i)`, the defects c_i of
-/// `dynamics` (or zero when `with_defects` is false) and the initial state `x_init`.
+/// `dynamics` (or zero when `with_defects` is false) and the initial state `x_init`; the
+/// costates only with `costates` (otherwise `lambda` is empty).
 fn solve_rhs(
     f: &RiccatiFactor,
     dynamics: &[StageDynamics],
     g: impl Fn(usize) -> (VecX, VecU),
     with_defects: bool,
     x_init: &VecX,
+    costates: bool,
 ) -> LqSolution {
     let t = dynamics.len();
     let st = &f.stages;
@@ -385,8 +392,16 @@ fn solve_rhs(
     // turns them into u_i = K_i x_i + k_i and λ_i = V_i x_i + v_i.
     let mut u = vec![VecU::zeros(); t + 1];
     let mut lambda = vec![VecX::zeros(); t + 1];
+    // While everything from stage i on has zero data, k_i = 0 and v_i = 0 (an adjoint for a
+    // loss on u_0 only has a single nonzero right-hand side).
+    let mut zero_tail = true;
     for i in (0..=t).rev() {
         let (g_x, g_u) = g(i);
+        let zero = |v: &[f64]| v.iter().all(|x| *x == 0.0);
+        zero_tail = zero_tail && zero(g_x.as_slice()) && zero(g_u.as_slice()) && (i == t || defect(i).is_none());
+        if zero_tail {
+            continue;
+        }
         let (q_x, q_u) = if i == t {
             (g_x, g_u)
         } else {
@@ -397,9 +412,9 @@ fn solve_rhs(
             }
             (g_x + d.a.tr_mul(&w), g_u + d.b.tr_mul(&w))
         };
-        let k = -st[i].chol.solve(&q_u);
-        lambda[i] = q_x + st[i].q_ux.tr_mul(&k);
-        u[i] = k;
+        // v = q_x + Q_uxᵀ k = q_x + Kᵀ q_u (K = −Q_uu⁻¹Q_ux, k = −Q_uu⁻¹q_u).
+        lambda[i] = q_x + st[i].gain.tr_mul(&q_u);
+        u[i] = -st[i].chol.solve(&q_u);
     }
     // Forward.
     let mut x = Vec::with_capacity(t + 1);
@@ -407,7 +422,9 @@ fn solve_rhs(
     for i in 0..=t {
         let xi = x[i];
         u[i] += st[i].gain * xi;
-        lambda[i] += st[i].value * xi;
+        if costates {
+            lambda[i] += st[i].value * xi;
+        }
         if i < t {
             let d = &dynamics[i];
             let mut next = d.a * xi + d.b * u[i];
@@ -416,6 +433,9 @@ fn solve_rhs(
             }
             x.push(next);
         }
+    }
+    if !costates {
+        lambda = Vec::new();
     }
     LqSolution { x, u, lambda }
 }

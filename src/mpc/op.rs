@@ -31,11 +31,23 @@ fn read_host<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
     let data = try_read_sync(B::float_into_data(t))
         .expect("the MPC op needs synchronous reads from the device")
         .expect("reading an MPC op input from the device failed");
+    // A typed slice converts in one tight loop; `iter` goes through a boxed iterator per
+    // element (several times slower on a batch of 2048 × 11 × 16 weights).
+    if let Ok(v) = data.as_slice::<f32>() {
+        return v.iter().map(|x| *x as f64).collect();
+    }
+    if let Ok(v) = data.as_slice::<f64>() {
+        return v.to_vec();
+    }
     data.iter::<f64>().collect()
 }
 
 fn to_device<B: Backend>(values: Vec<f64>, shape: Vec<usize>, dtype: DType, device: &B::Device) -> FloatTensor<B> {
-    B::float_from_data(TensorData::new(values, shape).convert_dtype(dtype), device)
+    let data = match dtype {
+        DType::F32 => TensorData::new(values.iter().map(|x| *x as f32).collect::<Vec<f32>>(), shape),
+        _ => TensorData::new(values, shape).convert_dtype(dtype),
+    };
+    B::float_from_data(data, device)
 }
 
 /// The host solve shared by every backend: reads the inputs, solves, leaves the solutions

@@ -99,32 +99,19 @@ pub fn decision(x: &State, u: &Input, r: &Reference, params: &QuadrotorParams) -
 pub fn stage_cost(x: &State, u: &Input, q: &VecW, p: &VecW, r: &Reference, soft: &SoftConstraints, params: &QuadrotorParams) -> f64 {
     let w = decision(x, u, r, params);
     let mut c = w.dot(&q.component_mul(&w)) + p.dot(&w);
-    for (h, beta, _) in soft_terms(x, u, soft) {
+    for (h, beta) in soft_terms(x, u, soft) {
         c += soft.weight * softplus(h, beta).0;
     }
     c
 }
 
-/// Gradient of a soft constraint in the chart: which block it touches.
-enum SoftGrad {
-    /// ∂h/∂u: ±e_k.
-    Input(usize, f64),
-    /// ∂h/∂δp.
-    Position(Vector3<f64>),
-}
-
-/// (h, β, ∂h) of every soft constraint at (x, u).
-fn soft_terms<'a>(x: &'a State, u: &'a Input, soft: &'a SoftConstraints) -> impl Iterator<Item = (f64, f64, SoftGrad)> + 'a {
-    let box_terms = (0..4).flat_map(move |k| {
-        [
-            (u[k] - soft.u_max[k], soft.sharpness, SoftGrad::Input(k, 1.0)),
-            (soft.u_min[k] - u[k], soft.sharpness, SoftGrad::Input(k, -1.0)),
-        ]
-    });
+/// (h, β) of every soft constraint at (x, u): the input box, then the spheres (the
+/// same terms, in the same order, as the loops of [`quadratise`]).
+fn soft_terms<'a>(x: &'a State, u: &'a Input, soft: &'a SoftConstraints) -> impl Iterator<Item = (f64, f64)> + 'a {
+    let box_terms = (0..4).flat_map(move |k| [(u[k] - soft.u_max[k], soft.sharpness), (soft.u_min[k] - u[k], soft.sharpness)]);
     let sphere_terms = soft.spheres.iter().map(move |s| {
-        let d = x.p - s.centre;
-        let dist = d.norm().max(1e-9);
-        (s.radius_m + soft.margin_m - dist, soft.obstacle_sharpness, SoftGrad::Position(-d / dist))
+        let dist = (x.p - s.centre).norm().max(1e-9);
+        (s.radius_m + soft.margin_m - dist, soft.obstacle_sharpness)
     });
     box_terms.chain(sphere_terms)
 }
@@ -144,25 +131,29 @@ pub fn quadratise(x: &State, u: &Input, q: &VecW, p: &VecW, r: &Reference, soft:
     let q_th = Matrix3::from_diagonal(&(q.fixed_rows::<3>(6) * 2.0));
     h_xx.fixed_view_mut::<3, 3>(6, 6).copy_from(&(theta_jac.transpose() * q_th * theta_jac));
     let mut h_uu = MatUU::from_diagonal(&(q.fixed_rows::<4>(12) * 2.0));
-    for (h, beta, grad) in soft_terms(x, u, soft) {
-        // Only the derivative σ(βh) is needed here, not So_β itself.
-        let s = 1.0 / (1.0 + (-beta * h).exp());
-        let curv = soft.weight * beta * s * (1.0 - s);
-        match grad {
-            SoftGrad::Input(k, sign) => {
-                g_u[k] += soft.weight * s * sign;
-                h_uu[(k, k)] += curv;
-            }
-            SoftGrad::Position(n) => {
-                let gp = n * (soft.weight * s);
-                for j in 0..3 {
-                    g_x[j] += gp[j];
-                }
-                let nn = n * n.transpose() * curv;
-                let block = h_xx.fixed_view::<3, 3>(0, 0) + nn;
-                h_xx.fixed_view_mut::<3, 3>(0, 0).copy_from(&block);
-            }
+    // The soft terms of `soft_terms`, as plain loops (this is the SQP's hot path). Only
+    // the derivative σ(βh) is needed here, not So_β itself.
+    let sigma = |h: f64, beta: f64| 1.0 / (1.0 + (-beta * h).exp());
+    for k in 0..4 {
+        for (h, sign) in [(u[k] - soft.u_max[k], 1.0), (soft.u_min[k] - u[k], -1.0)] {
+            let s = sigma(h, soft.sharpness);
+            g_u[k] += soft.weight * s * sign;
+            h_uu[(k, k)] += soft.weight * soft.sharpness * s * (1.0 - s);
         }
+    }
+    for sphere in &soft.spheres {
+        let dp = x.p - sphere.centre;
+        let dist = dp.norm().max(1e-9);
+        let (h, beta, n) = (sphere.radius_m + soft.margin_m - dist, soft.obstacle_sharpness, -dp / dist);
+        let s = sigma(h, beta);
+        let curv = soft.weight * beta * s * (1.0 - s);
+        let gp = n * (soft.weight * s);
+        for j in 0..3 {
+            g_x[j] += gp[j];
+        }
+        let nn = n * n.transpose() * curv;
+        let block = h_xx.fixed_view::<3, 3>(0, 0) + nn;
+        h_xx.fixed_view_mut::<3, 3>(0, 0).copy_from(&block);
     }
     StageCost { h_xx, h_ux: MatUX::zeros(), h_uu, g_x, g_u: VecU::from(g_u) }
 }
