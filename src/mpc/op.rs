@@ -28,6 +28,11 @@ use super::solver::MpcSolution;
 pub type SolutionSlot = Arc<Mutex<Arc<Vec<MpcSolution>>>>;
 
 fn read_host<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
+    // A tensor whose buffer is shared (a leaf the caller keeps to read its gradient) is
+    // copied out by NdArray element by element through a dynamic-rank iterator, ~10× slower
+    // than one vectorised pass; x·1 (exact) is such a pass and leaves a tensor the read can
+    // take without copying.
+    let t = B::float_mul_scalar(t, 1.0f64.into());
     let data = try_read_sync(B::float_into_data(t))
         .expect("the MPC op needs synchronous reads from the device")
         .expect("reading an MPC op input from the device failed");
