@@ -17,7 +17,7 @@
 //! K = −Q_uu⁻¹Q_ux   k = −Q_uu⁻¹q_u   V_i = Q_xx + Q_uxᵀK   v_i = q_x + Q_uxᵀk = q_x + Kᵀq_u
 //! ```
 //! (computed with Q_uu = LLᵀ, Y = L⁻¹Q_ux: K = −L⁻ᵀY, Q_uxᵀK = −YᵀY; the factorisation
-//! keeps K_i, V_i and L_i per stage).
+//! keeps K_i and L_i per stage).
 //! and forward u_i = K_i x_i + k_i, x_{i+1} = A x + B u + c. The costate of the dynamics
 //! constraint into stage i is λ_i = V_i x_i + v_i (λ_0: the multiplier of x_0 = x_init).
 //!
@@ -26,7 +26,7 @@
 //! constraint sign convention of [`dense_kkt_solve`]. For a loss ℓ(z*), the IFT gives
 //! dℓ = η̂ᵀ(dr − dK η*) with η̂ = K⁻¹ ∂ℓ/∂η. η̂ is the solution of the same LQ with
 //! g := −∂ℓ/∂z, c := 0, x_init := 0, i.e. one more pass of the *same* factorisation
-//! (K_i, V_i, the Cholesky factors of Q_uu are reused; only k, v change). Hence
+//! (K_i and the Cholesky factors of Q_uu are reused; only k, v change). Hence
 //! ```text
 //! ∂ℓ/∂g_i = −ẑ_i,   ∂ℓ/∂H_i = −ẑ_i z_iᵀ (use its symmetric part),
 //! ∂ℓ/∂x_init = −λ̂_0,   ∂ℓ/∂c_i = −λ̂_{i+1},
@@ -97,14 +97,15 @@ pub struct LqSolution {
 pub struct RiccatiStage {
     /// Feedback gain K_i.
     pub gain: MatUX,
-    /// Value Hessian V_i.
-    pub value: MatXX,
     /// Cholesky factor of Q_uu.
     chol: Chol4,
 }
 
 /// The Riccati factorisation of an LQ problem's KKT matrix: everything that does not
-/// depend on g, c or x_init.
+/// depend on g, c or x_init. The value Hessians V_i are not kept (they are a third of the
+/// memory of a batch of solutions): a re-solve needs only K_i and Q_uu per stage, its
+/// costates come from the stationarity in x and its defects from a shift of the state
+/// (see [`solve_with`]).
 #[derive(Clone, Debug)]
 pub struct RiccatiFactor {
     /// Stages 0..=T (one allocation for the whole factorisation).
@@ -117,11 +118,6 @@ impl RiccatiFactor {
     /// The feedback gain K_i.
     pub fn gain(&self, i: usize) -> &MatUX {
         &self.stages[i].gain
-    }
-
-    /// The value Hessian V_i.
-    pub fn value(&self, i: usize) -> &MatXX {
-        &self.stages[i].value
     }
 }
 
@@ -296,35 +292,35 @@ impl<const N: usize> SparseCols<N> {
 pub fn factorize(p: &LqProblem, reg: Regularisation) -> Result<RiccatiFactor, LqError> {
     let t = p.dynamics.len();
     assert_eq!(p.costs.len(), t + 1, "LqProblem: costs must have one more stage than dynamics");
-    let zero_stage =
-        RiccatiStage { gain: MatUX::zeros(), value: MatXX::zeros(), chol: Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] } };
+    let zero_stage = RiccatiStage { gain: MatUX::zeros(), chol: Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] } };
     let mut stages = vec![zero_stage; t + 1];
     let mut regularised = 0;
+    // V_{i+1} while stage i is factorised (V_T comes from stage T alone).
+    let mut value = MatXX::zeros();
     for i in (0..=t).rev() {
         let c = &p.costs[i];
-        let (head, tail) = stages.split_at_mut(i + 1);
-        let (q_xx, q_ux, q_uu) = match tail.first() {
-            None => (c.h_xx, c.h_ux, c.h_uu),
-            Some(next) => {
-                let d = &p.dynamics[i];
-                let (a, b) = (SparseCols::new(&d.a), SparseCols::new(&d.b));
-                let va = a.right_mul(&next.value);
-                let vb = b.right_mul(&next.value);
-                (c.h_xx + a.tr_mul_symmetric(&va), c.h_ux + b.tr_mul(&va), c.h_uu + b.tr_mul(&vb))
-            }
+        let (q_xx, q_ux, q_uu) = if i == t {
+            (c.h_xx, c.h_ux, c.h_uu)
+        } else {
+            let d = &p.dynamics[i];
+            let (a, b) = (SparseCols::new(&d.a), SparseCols::new(&d.b));
+            let va = a.right_mul(&value);
+            let vb = b.right_mul(&value);
+            (c.h_xx + a.tr_mul_symmetric(&va), c.h_ux + b.tr_mul(&va), c.h_uu + b.tr_mul(&vb))
         };
         let q_uu = (q_uu + q_uu.transpose()) * 0.5;
         let (chol, was_reg) = cholesky_regularised(&q_uu, reg).ok_or(LqError::NotPositiveDefinite { stage: i, mu: reg.mu_max })?;
         regularised += was_reg as usize;
-        let stage = &mut head[i];
+        let stage = &mut stages[i];
         // Y = L⁻¹ Q_ux and K = −L⁻ᵀ Y, column by column.
         let mut y = MatUX::zeros();
         for ((yc, kc), qc) in y.data.0.iter_mut().zip(stage.gain.data.0.iter_mut()).zip(&q_ux.data.0) {
             *yc = chol.solve_lower(qc);
             *kc = chol.solve_upper(yc).map(|v| -v);
         }
-        // V = sym(Q_xx) − YᵀY (upper triangle, mirrored).
-        let (qx, ys, vs) = (&q_xx.data.0, &y.data.0, &mut stage.value.data.0);
+        stage.chol = chol;
+        // V_i = sym(Q_xx) − YᵀY (upper triangle, mirrored).
+        let (qx, ys, vs) = (&q_xx.data.0, &y.data.0, &mut value.data.0);
         for col in 0..NX {
             for row in 0..=col {
                 let yty: f64 = (0..NU).map(|k| ys[row][k] * ys[col][k]).sum();
@@ -333,7 +329,6 @@ pub fn factorize(p: &LqProblem, reg: Regularisation) -> Result<RiccatiFactor, Lq
                 vs[row][col] = v;
             }
         }
-        stage.chol = chol;
     }
     Ok(RiccatiFactor { stages, regularised_stages: regularised })
 }
@@ -357,48 +352,79 @@ fn cholesky_regularised(m: &MatUU, reg: Regularisation) -> Option<(Chol4, bool)>
 
 /// Solves the LQ problem with a factorisation of its KKT matrix (from [`factorize`] on
 /// the same H, A, B; g, c and x_init may differ from the factorised problem's).
+///
+/// Defects are removed by a shift of the state: with d_0 = 0, d_{i+1} = A_i d_i + c_i and
+/// x = x̃ + d, x̃ follows x̃_{i+1} = A x̃ + B u (x̃_0 = x_init) and meets the gradients
+/// g_x + H_xx d, g_u + H_ux d. The costates follow from the stationarity in x,
+/// λ_T = H_xx x_T + H_uxᵀu_T + g_x,T, λ_i = H_xx x_i + H_uxᵀu_i + g_x,i + A_iᵀλ_{i+1}
+/// (equal to V_i x_i + v_i).
 pub fn solve_with(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
-    solve_rhs(f, &p.dynamics, |i| (p.costs[i].g_x, p.costs[i].g_u), true, &p.x_init, true)
+    if p.dynamics.iter().all(|d| d.c.iter().all(|v| *v == 0.0)) {
+        return solve_rhs(f, p, |i| (p.costs[i].g_x, p.costs[i].g_u), &p.x_init, true);
+    }
+    let t = p.dynamics.len();
+    let mut shift = Vec::with_capacity(t + 1);
+    shift.push(VecX::zeros());
+    for (i, d) in p.dynamics.iter().enumerate() {
+        shift.push(d.a * shift[i] + d.c);
+    }
+    let g_shifted = |i: usize| {
+        let c = &p.costs[i];
+        (c.g_x + c.h_xx * shift[i], c.g_u + c.h_ux * shift[i])
+    };
+    let mut sol = solve_rhs(f, p, g_shifted, &p.x_init, false);
+    for (x, d) in sol.x.iter_mut().zip(&shift) {
+        *x += d;
+    }
+    sol.lambda = costates(p, &sol.x, &sol.u, |i| p.costs[i].g_x);
+    sol
 }
 
 /// The adjoint solution η̂ = K⁻¹ ∂ℓ/∂η of `p` (the solution of [`adjoint_problem`]) from
 /// the factorisation `f`, without building the adjoint problem.
 pub fn solve_adjoint(f: &RiccatiFactor, p: &LqProblem, dl_dx: &[VecX], dl_du: &[VecU]) -> LqSolution {
-    solve_rhs(f, &p.dynamics, |i| (-dl_dx[i], -dl_du[i]), false, &VecX::zeros(), true)
+    solve_rhs(f, p, |i| (-dl_dx[i], -dl_du[i]), &VecX::zeros(), true)
 }
 
 /// [`solve_adjoint`] for a loss on the inputs only (∂ℓ/∂x = 0). Without `costates` the
-/// returned `lambda` is empty (saves the products V_i x̂_i when only x̂, û are needed).
+/// returned `lambda` is empty (saves a pass when only x̂, û are needed).
 pub fn solve_adjoint_inputs(f: &RiccatiFactor, p: &LqProblem, dl_du: &[VecU], costates: bool) -> LqSolution {
-    solve_rhs(f, &p.dynamics, |i| (VecX::zeros(), -dl_du[i]), false, &VecX::zeros(), costates)
+    solve_rhs(f, p, |i| (VecX::zeros(), -dl_du[i]), &VecX::zeros(), costates)
 }
 
-/// Backward affine pass and forward rollout for linear terms `g(i)`, the defects c_i of
-/// `dynamics` (or zero when `with_defects` is false) and the initial state `x_init`; the
-/// costates only with `costates` (otherwise `lambda` is empty).
-fn solve_rhs(
-    f: &RiccatiFactor,
-    dynamics: &[StageDynamics],
-    g: impl Fn(usize) -> (VecX, VecU),
-    with_defects: bool,
-    x_init: &VecX,
-    costates: bool,
-) -> LqSolution {
+/// λ from the stationarity in x of `p` at (x, u) with the linear terms `g_x(i)`.
+fn costates(p: &LqProblem, x: &[VecX], u: &[VecU], g_x: impl Fn(usize) -> VecX) -> Vec<VecX> {
+    let t = p.dynamics.len();
+    let mut lambda = vec![VecX::zeros(); t + 1];
+    for i in (0..=t).rev() {
+        let c = &p.costs[i];
+        let mut l = c.h_xx * x[i] + c.h_ux.tr_mul(&u[i]) + g_x(i);
+        if i < t {
+            l += p.dynamics[i].a.tr_mul(&lambda[i + 1]);
+        }
+        lambda[i] = l;
+    }
+    lambda
+}
+
+/// Backward affine pass and forward rollout of the defect-free LQ problem with the H, A, B
+/// of `p`, linear terms `g(i)` and the initial state `x_init`; the costates only with
+/// `costates` (otherwise `lambda` is empty).
+fn solve_rhs(f: &RiccatiFactor, p: &LqProblem, g: impl Fn(usize) -> (VecX, VecU), x_init: &VecX, costates_too: bool) -> LqSolution {
+    let dynamics = &p.dynamics;
     let t = dynamics.len();
     let st = &f.stages;
-    // A zero defect (the SQP's nominal is a rollout) skips the product V c.
-    let defect = |i: usize| Some(&dynamics[i].c).filter(|c| with_defects && c.iter().any(|v| *v != 0.0));
-    // Backward: the affine terms k_i, v_i, kept in `u` and `lambda` until the forward pass
-    // turns them into u_i = K_i x_i + k_i and λ_i = V_i x_i + v_i.
+    // Backward: the affine terms k_i (kept in `u` until the forward pass turns them into
+    // u_i = K_i x_i + k_i) and v_i.
     let mut u = vec![VecU::zeros(); t + 1];
-    let mut lambda = vec![VecX::zeros(); t + 1];
+    let mut v_next = VecX::zeros();
     // While everything from stage i on has zero data, k_i = 0 and v_i = 0 (an adjoint for a
     // loss on u_0 only has a single nonzero right-hand side).
     let mut zero_tail = true;
     for i in (0..=t).rev() {
         let (g_x, g_u) = g(i);
         let zero = |v: &[f64]| v.iter().all(|x| *x == 0.0);
-        zero_tail = zero_tail && zero(g_x.as_slice()) && zero(g_u.as_slice()) && (i == t || defect(i).is_none());
+        zero_tail = zero_tail && zero(g_x.as_slice()) && zero(g_u.as_slice());
         if zero_tail {
             continue;
         }
@@ -406,14 +432,10 @@ fn solve_rhs(
             (g_x, g_u)
         } else {
             let d = &dynamics[i];
-            let mut w = lambda[i + 1];
-            if let Some(c) = defect(i) {
-                w += st[i + 1].value * c;
-            }
-            (g_x + d.a.tr_mul(&w), g_u + d.b.tr_mul(&w))
+            (g_x + d.a.tr_mul(&v_next), g_u + d.b.tr_mul(&v_next))
         };
         // v = q_x + Q_uxᵀ k = q_x + Kᵀ q_u (K = −Q_uu⁻¹Q_ux, k = −Q_uu⁻¹q_u).
-        lambda[i] = q_x + st[i].gain.tr_mul(&q_u);
+        v_next = q_x + st[i].gain.tr_mul(&q_u);
         u[i] = -st[i].chol.solve(&q_u);
     }
     // Forward.
@@ -422,21 +444,12 @@ fn solve_rhs(
     for i in 0..=t {
         let xi = x[i];
         u[i] += st[i].gain * xi;
-        if costates {
-            lambda[i] += st[i].value * xi;
-        }
         if i < t {
             let d = &dynamics[i];
-            let mut next = d.a * xi + d.b * u[i];
-            if let Some(c) = defect(i) {
-                next += c;
-            }
-            x.push(next);
+            x.push(d.a * xi + d.b * u[i]);
         }
     }
-    if !costates {
-        lambda = Vec::new();
-    }
+    let lambda = if costates_too { costates(p, &x, &u, |i| g(i).0) } else { Vec::new() };
     LqSolution { x, u, lambda }
 }
 
