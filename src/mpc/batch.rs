@@ -23,7 +23,7 @@
 use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;
 
-use super::lq::{MatXX, VecU, VecX, adjoint_problem, gradients_from_adjoint, solve_adjoint_inputs};
+use super::lq::{LqSolution, MatXX, VecU, VecX, adjoint_problem, costates, gradients_from_adjoint, solve_adjoint_inputs};
 use super::pcg::solve_pcg;
 use super::tangent::{d_data_du, d_jacobians, d_quadratise};
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
@@ -78,26 +78,36 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
     (0..n)
         .into_par_iter()
         .with_min_len(8)
-        .map(|b| {
-            let qb = stage_vectors(q, b, t);
-            let pb = stage_vectors(p, b, t);
-            let a: [f64; 13] = x0[b * 13..(b + 1) * 13].try_into().unwrap();
-            let state = State::from_array(&a).unwrap_or_else(|| {
-                let mut s = State::at_rest(Vector3::zeros(), 0.0);
-                s.p.x = f64::NAN;
-                s
-            });
-            let inst = MpcInstance {
-                x0: state,
-                reference: batch.references[b],
-                q: &qb,
-                p: &pb,
-                soft: &batch.soft[b],
-                warm_start: batch.warm_starts.as_ref().map(|w| w[b].as_slice()),
-            };
-            solve(&batch.model, &batch.opts, &inst)
-        })
+        // Q and P of one problem as per-stage vectors, in buffers reused across the problems
+        // of a rayon job.
+        .map_init(
+            || (Vec::with_capacity(t + 1), Vec::with_capacity(t + 1)),
+            |(qb, pb): &mut (Vec<VecW>, Vec<VecW>), b| {
+                fill_stage_vectors(qb, q, b, t);
+                fill_stage_vectors(pb, p, b, t);
+                let a: [f64; 13] = x0[b * 13..(b + 1) * 13].try_into().unwrap();
+                let state = State::from_array(&a).unwrap_or_else(|| {
+                    let mut s = State::at_rest(Vector3::zeros(), 0.0);
+                    s.p.x = f64::NAN;
+                    s
+                });
+                let inst = MpcInstance {
+                    x0: state,
+                    reference: batch.references[b],
+                    q: qb,
+                    p: pb,
+                    soft: &batch.soft[b],
+                    warm_start: batch.warm_starts.as_ref().map(|w| w[b].as_slice()),
+                };
+                solve(&batch.model, &batch.opts, &inst)
+            },
+        )
         .collect()
+}
+
+fn fill_stage_vectors(out: &mut Vec<VecW>, flat: &[f64], b: usize, t: usize) {
+    out.clear();
+    out.extend(flat[b * (t + 1) * NW..(b + 1) * (t + 1) * NW].chunks_exact(NW).map(VecW::from_column_slice));
 }
 
 /// The first inputs u*_0 of solved problems, `[B, 4]`.
@@ -177,6 +187,14 @@ fn problem_vjp(
     // The data D_i move with the nominal x̄_i (and ū_i): contract their directional
     // derivatives (`tangent`) with ∂ℓ/∂D_i and run the recursion back along the rollout,
     // μ_i = c_i + A_iᵀ μ_{i+1}; the ū_i cotangent is c^u_i + B_iᵀ μ_{i+1}.
+    let with_costates;
+    let sol = if sol.lambda.is_empty() {
+        let lambda = costates(&s.lq, &sol.x, &sol.u, |i| s.lq.costs[i].g_x);
+        with_costates = LqSolution { x: sol.x.clone(), u: sol.u.clone(), lambda };
+        &with_costates
+    } else {
+        sol
+    };
     let lg = gradients_from_adjoint(&s.lq, sol, adj);
     let inner = |a: &MatXX, b: &MatXX| a.component_mul(b).sum();
     let soft = &batch.soft[b];

@@ -269,20 +269,6 @@ impl<const N: usize> SparseCols<N> {
         out
     }
 
-    /// Sᵀ M for a 12×12 M with Sᵀ M symmetric (M = V S, V symmetric): the upper triangle,
-    /// mirrored.
-    fn tr_mul_symmetric(&self, m: &SMatrix<f64, NX, N>) -> SMatrix<f64, N, N> {
-        let mut out = SMatrix::<f64, N, N>::zeros();
-        for c in 0..N {
-            let mc = &m.data.0[c];
-            for r in 0..=c {
-                let v: f64 = self.col(r).map(|(k, s)| s * mc[k]).sum();
-                out.data.0[c][r] = v;
-                out.data.0[r][c] = v;
-            }
-        }
-        out
-    }
 }
 
 /// Backward Riccati pass: the factorisation of the KKT matrix.
@@ -306,7 +292,8 @@ pub fn factorize(p: &LqProblem, reg: Regularisation) -> Result<RiccatiFactor, Lq
             let (a, b) = (SparseCols::new(&d.a), SparseCols::new(&d.b));
             let va = a.right_mul(&value);
             let vb = b.right_mul(&value);
-            (c.h_xx + a.tr_mul_symmetric(&va), c.h_ux + b.tr_mul(&va), c.h_uu + b.tr_mul(&vb))
+            // AᵀVA = (VA)ᵀA (V symmetric): a right product again, on contiguous columns.
+            (c.h_xx + a.right_mul(&va.transpose()), c.h_ux + b.tr_mul(&va), c.h_uu + b.tr_mul(&vb))
         };
         let q_uu = (q_uu + q_uu.transpose()) * 0.5;
         let (chol, was_reg) = cholesky_regularised(&q_uu, reg).ok_or(LqError::NotPositiveDefinite { stage: i, mu: reg.mu_max })?;
@@ -352,15 +339,21 @@ fn cholesky_regularised(m: &MatUU, reg: Regularisation) -> Option<(Chol4, bool)>
 
 /// Solves the LQ problem with a factorisation of its KKT matrix (from [`factorize`] on
 /// the same H, A, B; g, c and x_init may differ from the factorised problem's).
+pub fn solve_with(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
+    let mut sol = solve_states(f, p);
+    sol.lambda = costates(p, &sol.x, &sol.u, |i| p.costs[i].g_x);
+    sol
+}
+
+/// [`solve_with`] without the costates: x and u only, `lambda` empty ([`costates`] forms
+/// it later if needed).
 ///
 /// Defects are removed by a shift of the state: with d_0 = 0, d_{i+1} = A_i d_i + c_i and
 /// x = x̃ + d, x̃ follows x̃_{i+1} = A x̃ + B u (x̃_0 = x_init) and meets the gradients
-/// g_x + H_xx d, g_u + H_ux d. The costates follow from the stationarity in x,
-/// λ_T = H_xx x_T + H_uxᵀu_T + g_x,T, λ_i = H_xx x_i + H_uxᵀu_i + g_x,i + A_iᵀλ_{i+1}
-/// (equal to V_i x_i + v_i).
-pub fn solve_with(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
+/// g_x + H_xx d, g_u + H_ux d.
+pub fn solve_states(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
     if p.dynamics.iter().all(|d| d.c.iter().all(|v| *v == 0.0)) {
-        return solve_rhs(f, p, |i| (p.costs[i].g_x, p.costs[i].g_u), &p.x_init, true);
+        return solve_rhs(f, p, |i| (p.costs[i].g_x, p.costs[i].g_u), &p.x_init, false);
     }
     let t = p.dynamics.len();
     let mut shift = Vec::with_capacity(t + 1);
@@ -376,7 +369,6 @@ pub fn solve_with(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
     for (x, d) in sol.x.iter_mut().zip(&shift) {
         *x += d;
     }
-    sol.lambda = costates(p, &sol.x, &sol.u, |i| p.costs[i].g_x);
     sol
 }
 
@@ -392,8 +384,10 @@ pub fn solve_adjoint_inputs(f: &RiccatiFactor, p: &LqProblem, dl_du: &[VecU], co
     solve_rhs(f, p, |i| (VecX::zeros(), -dl_du[i]), &VecX::zeros(), costates)
 }
 
-/// λ from the stationarity in x of `p` at (x, u) with the linear terms `g_x(i)`.
-fn costates(p: &LqProblem, x: &[VecX], u: &[VecU], g_x: impl Fn(usize) -> VecX) -> Vec<VecX> {
+/// The costates λ_0..λ_T of `p` at its solution (x, u) (with the linear terms `g_x(i)`),
+/// from the stationarity in x: λ_T = H_xx x_T + H_uxᵀu_T + g_x,T and
+/// λ_i = H_xx x_i + H_uxᵀu_i + g_x,i + A_iᵀλ_{i+1} (equal to V_i x_i + v_i).
+pub fn costates(p: &LqProblem, x: &[VecX], u: &[VecU], g_x: impl Fn(usize) -> VecX) -> Vec<VecX> {
     let t = p.dynamics.len();
     let mut lambda = vec![VecX::zeros(); t + 1];
     for i in (0..=t).rev() {

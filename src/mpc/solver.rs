@@ -16,7 +16,7 @@
 //! non-finite result → the output is the hover input and `fallback` says why.
 //! Q_uu made positive definite by μI is counted in `regularised_stages`.
 
-use super::lq::{LqProblem, LqSolution, Regularisation, RiccatiFactor, StageDynamics, VecX, factorize, solve_with};
+use super::lq::{LqProblem, LqSolution, Regularisation, RiccatiFactor, StageDynamics, VecX, factorize, solve_states};
 use super::pcg::{PcgOptions, solve_pcg};
 use super::problem::{Reference, SoftConstraints, VecW, quadratise, stage_cost};
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, boxminus, boxplus};
@@ -123,7 +123,8 @@ pub struct MpcSolution {
     /// Its Riccati factorisation, reused by the backward (None with the PCG solver, whose
     /// backward runs PCG on the adjoint problem, and after a fallback).
     pub factor: Option<RiccatiFactor>,
-    /// Its solution (δx*, δu*, λ).
+    /// Its solution (δx*, δu*, λ). With the Riccati solver `lambda` is left empty (only the
+    /// x̃ and multi-iteration gradients read it; [`super::lq::costates`] forms it).
     pub lq_solution: Option<LqSolution>,
     /// Solver statistics.
     pub stats: SolveStats,
@@ -230,7 +231,7 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
             None
         };
         let sol = match (opts.solver, &factor) {
-            (LqSolver::Riccati, Some(f)) => solve_with(f, &lq),
+            (LqSolver::Riccati, Some(f)) => solve_states(f, &lq),
             _ => match solve_pcg(&lq, &opts.pcg) {
                 Ok((sol, pcg_stats)) => {
                     stats.pcg_residual = pcg_stats.relative_residual;

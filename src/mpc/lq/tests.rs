@@ -88,7 +88,7 @@ fn riccati_matches_dense_kkt_on_the_plants_structured_jacobians() {
         let sa = SparseCols::new(&a);
         assert!((sa.right_mul(&v) - v * a).amax() < 1e-12);
         assert!((sa.tr_mul(&v) - a.transpose() * v).amax() < 1e-12);
-        assert!((sa.tr_mul_symmetric(&(v * a)) - a.transpose() * v * a).amax() < 1e-10);
+        assert!((sa.right_mul(&(v * a).transpose()) - a.transpose() * v * a).amax() < 1e-10);
     }
     let sb = SparseCols::new(&b);
     assert!((sb.right_mul(&v) - v * b).amax() < 1e-12);
