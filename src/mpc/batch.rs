@@ -112,7 +112,7 @@ fn fill_stage_vectors(out: &mut Vec<VecW>, flat: &[f64], b: usize, t: usize) {
 
 /// The first inputs u*_0 of solved problems, `[B, 4]`.
 pub fn first_inputs(solutions: &[MpcSolution]) -> Vec<f64> {
-    solutions.iter().flat_map(|s| s.u0.iter().cloned().collect::<Vec<_>>()).collect()
+    solutions.iter().flat_map(|s| s.u0.iter().copied()).collect()
 }
 
 /// Gradients of ℓ with respect to the op's inputs.
@@ -215,16 +215,17 @@ fn problem_vjp(
         }
         if want_u {
             let h_uu = &s.lq.costs[i].h_uu;
+            let bt_mu = if i < t { s.lq.dynamics[i].b.tr_mul(&mu) } else { VecU::zeros() };
             for k in 0..4 {
                 let (da, dhkk) = d_data_du(&batch.model, xn, un, soft, k);
                 let mut v = lg.h_uu[i][(k, k)] * dhkk + lg.g_u[i][k] * h_uu[(k, k)];
                 if i < t {
-                    v += inner(&lg.a[i], &da) + (s.lq.dynamics[i].b.transpose() * mu)[k];
+                    v += inner(&lg.a[i], &da) + bt_mu[k];
                 }
                 out.u_nominal[i][k] = v;
             }
         }
-        mu = if i < t { c + s.lq.dynamics[i].a.transpose() * mu } else { c };
+        mu = if i < t { c + s.lq.dynamics[i].a.tr_mul(&mu) } else { c };
     }
     out.x0 = mu;
     Some(out)

@@ -164,9 +164,9 @@ fn reduced_gradient_norm(lq: &LqProblem) -> f64 {
     let mut worst = lq.costs[t].g_u.amax();
     for i in (0..t).rev() {
         let d = &lq.dynamics[i];
-        let gu = lq.costs[i].g_u + d.b.transpose() * lambda;
+        let gu = lq.costs[i].g_u + d.b.tr_mul(&lambda);
         worst = worst.max(gu.amax());
-        lambda = lq.costs[i].g_x + d.a.transpose() * lambda;
+        lambda = lq.costs[i].g_x + d.a.tr_mul(&lambda);
     }
     worst
 }
