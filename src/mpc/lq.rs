@@ -151,6 +151,8 @@ struct Chol4 {
     inv_diag: [f64; NU],
 }
 
+// The triangular recursions read clearest with explicit indices.
+#[allow(clippy::needless_range_loop)]
 impl Chol4 {
     /// The factor of `m` (its lower triangle is read), or None if a pivot is not positive
     /// (or not a number).
@@ -162,7 +164,7 @@ impl Chol4 {
             for k in 0..j {
                 d -= l[j][k] * l[j][k];
             }
-            if !(d > 0.0) {
+            if d.is_nan() || d <= 0.0 {
                 return None;
             }
             let d = d.sqrt();
