@@ -16,7 +16,7 @@
 //! non-finite result → the output is the hover input and `fallback` says why.
 //! Q_uu made positive definite by μI is counted in `regularised_stages`.
 
-use super::lq::{LqProblem, LqSolution, Regularisation, RiccatiFactor, StageDynamics, VecX, factorize, solve_with};
+use super::lq::{LqProblem, LqSolution, Regularisation, RiccatiFactor, StageDynamics, VecX, factorize, solve_states};
 use super::pcg::{PcgOptions, solve_pcg};
 use super::problem::{Reference, SoftConstraints, VecW, quadratise, stage_cost};
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, boxminus, boxplus};
@@ -123,7 +123,8 @@ pub struct MpcSolution {
     /// Its Riccati factorisation, reused by the backward (None with the PCG solver, whose
     /// backward runs PCG on the adjoint problem, and after a fallback).
     pub factor: Option<RiccatiFactor>,
-    /// Its solution (δx*, δu*, λ).
+    /// Its solution (δx*, δu*, λ). With the Riccati solver `lambda` is left empty (only the
+    /// x̃ and multi-iteration gradients read it; [`super::lq::costates`] forms it).
     pub lq_solution: Option<LqSolution>,
     /// Solver statistics.
     pub stats: SolveStats,
@@ -163,9 +164,9 @@ fn reduced_gradient_norm(lq: &LqProblem) -> f64 {
     let mut worst = lq.costs[t].g_u.amax();
     for i in (0..t).rev() {
         let d = &lq.dynamics[i];
-        let gu = lq.costs[i].g_u + d.b.transpose() * lambda;
+        let gu = lq.costs[i].g_u + d.b.tr_mul(&lambda);
         worst = worst.max(gu.amax());
-        lambda = lq.costs[i].g_x + d.a.transpose() * lambda;
+        lambda = lq.costs[i].g_x + d.a.tr_mul(&lambda);
     }
     worst
 }
@@ -230,7 +231,7 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
             None
         };
         let sol = match (opts.solver, &factor) {
-            (LqSolver::Riccati, Some(f)) => solve_with(f, &lq),
+            (LqSolver::Riccati, Some(f)) => solve_states(f, &lq),
             _ => match solve_pcg(&lq, &opts.pcg) {
                 Ok((sol, pcg_stats)) => {
                     stats.pcg_residual = pcg_stats.relative_residual;
@@ -269,8 +270,8 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
             new_x.push(inst.x0);
             for i in 0..=t {
                 let dx = boxminus(&new_x[i], &xs[i]);
-                let k_ff = sol.u[i] - factor.gain[i] * sol.x[i];
-                let u = us[i] + k_ff * alpha + factor.gain[i] * dx;
+                let k_ff = sol.u[i] - factor.gain(i) * sol.x[i];
+                let u = us[i] + k_ff * alpha + factor.gain(i) * dx;
                 new_u.push(u);
                 if i < t {
                     new_x.push(model.step(&new_x[i], &u));
