@@ -553,8 +553,6 @@ impl ActorCritic {
                     assert_eq!(l, expected, "the network was built for a history of {expected}");
                 }
                 let p = self.features(obs);
-                let d = block.d_model();
-                let _ = d;
                 block.forward_last(p.clone(), p)
             }
             None => {
