@@ -24,7 +24,7 @@ pub struct Cli {
     /// Backend for tensor work: `ndarray` (default: the faster CPU backend as measured by
     /// `stac bench backends`), `flex`, or `wgpu` (GPU; fails with a clear message when no
     /// adapter is usable). Simulation, controllers and MPC solves run on the host in f64;
-    /// the device carries the tensor work (the MPC op in `bench mpc`, later the networks).
+    /// the device carries the tensor work (the networks and the MPC op's tensors).
     #[arg(long, global = true, value_enum, default_value_t = DEFAULT_DEVICE)]
     pub device: DeviceChoice,
     #[command(subcommand)]
@@ -658,6 +658,15 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
         }
         let (policy, preset, meta) = load_policy(path, &device, &label)?;
         println!("checkpoint {}: {} network, iteration {}, {} parameters", dir.display(), meta.variant, meta.iteration, meta.parameters);
+        if let Some(b) = &base {
+            anyhow::ensure!(
+                b.scenario.history_len == preset.scenario.history_len,
+                "{} reads histories of {} observations, the first checkpoint {}: evaluate them separately",
+                path.display(),
+                preset.scenario.history_len,
+                b.scenario.history_len
+            );
+        }
         base.get_or_insert(preset);
         policies.push((label, Box::new(policy)));
     }

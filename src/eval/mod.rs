@@ -165,15 +165,17 @@ pub fn metrics(controller: &str, traces: &[EpisodeTrace], success_radius_m: f64)
 
 /// The metrics as an aligned text table (one row per metric, one column per controller).
 pub fn metrics_table(rows: &[Metrics]) -> String {
+    // Columns as wide as the longest label (at least 16), with two spaces between.
+    let w = rows.iter().map(|m| m.controller.chars().count() + 2).max().unwrap_or(0).max(16);
     let mut s = format!("{:<28}", "metric");
     for m in rows {
-        s += &format!("{:>16}", m.controller);
+        s += &format!("{:>w$}", m.controller);
     }
     s.push('\n');
     let line = |name: &str, f: &dyn Fn(&Metrics) -> String| {
         let mut l = format!("{name:<28}");
         for m in rows {
-            l += &format!("{:>16}", f(m));
+            l += &format!("{:>w$}", f(m));
         }
         l + "\n"
     };
