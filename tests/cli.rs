@@ -172,3 +172,23 @@ fn certify_prints_the_table_on_initial_weights() {
     let o = stac(&["certify", "--model", "model/fixed-mpc.toml"]);
     assert!(!o.status.success() && text(&o.stderr).contains("no [net] section"), "{}", text(&o.stderr));
 }
+
+#[test]
+fn the_shipped_checkpoints_load_and_fly() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let dir = tempfile::tempdir().unwrap();
+    let ck: Vec<String> = ["stac-reach-cpu", "vanilla-reach-cpu", "acmpc-reach-cpu"]
+        .iter()
+        .map(|n| root.join("checkpoints").join(n).to_string_lossy().into_owned())
+        .collect();
+    let mut args = vec!["eval", "--episodes", "2", "--noise", "0", "--disturbance", "0", "--out", dir.path().to_str().unwrap(), "--checkpoint"];
+    args.extend(ck.iter().map(String::as_str));
+    let o = stac(&args);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("metrics.json")).unwrap()).unwrap();
+    for row in m["metrics"].as_array().unwrap() {
+        // Without noise every trained policy ends near the target and never crashes.
+        assert_eq!(row["crashes"], 0, "{row}");
+        assert!(row["final_pos_err_max_m"].as_f64().unwrap() < 0.1, "{row}");
+    }
+}
