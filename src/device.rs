@@ -61,6 +61,12 @@ fn wgpu_device() -> Result<Device, DeviceError> {
         // that into the same clear error as a missing adapter.
         match std::panic::catch_unwind(|| Device::wgpu_options().init()) {
             Ok(Ok(device)) => Ok(device),
+            // Something in the process already registered the default wgpu runtime
+            // lazily (Burn's lazy `Device::wgpu`, seen after an aborted training step in
+            // the tests): attach to it instead of failing.
+            Ok(Err(e)) if e.to_string().contains("already initialized") => {
+                Ok(Device::wgpu(burn::tensor::DeviceKind::DefaultDevice))
+            }
             Ok(Err(e)) => Err(e.to_string()),
             Err(panic) => Err(panic
                 .downcast_ref::<String>()

@@ -586,11 +586,27 @@ impl ActorCritic {
 
 /// Loads network weights (a burnpack file written by `save_file`) into `net`, whose
 /// architecture must match; a missing, truncated or foreign file is an error that says so.
+///
+/// The weights are copied into memory right away: Burn's file records read tensor data
+/// lazily from the path, so a checkpoint replaced or deleted later (the next atomic save,
+/// a removed temporary directory) would otherwise fail at the first use of the weights.
 pub fn load_weights(net: ActorCritic, path: &std::path::Path) -> anyhow::Result<ActorCritic> {
     anyhow::ensure!(path.exists(), "no weights file {}: pass a checkpoint's model file", path.display());
-    net.try_load_file(path).map_err(|e| {
+    let net = net.try_load_file(path).map_err(|e| {
         anyhow::anyhow!("cannot load network weights from {}: {e} (is it a checkpoint of this preset's architecture?)", path.display())
-    })
+    })?;
+    struct InMemory;
+    impl burn::module::ModuleMapper for InMemory {
+        fn map_float<const D: usize>(&mut self, param: Param<Tensor<D>>) -> Param<Tensor<D>> {
+            param.map(|t| {
+                let device = t.device();
+                let tracked = t.is_require_grad();
+                let fresh = Tensor::from_data(t.into_data(), &device);
+                if tracked { fresh.require_grad() } else { fresh }
+            })
+        }
+    }
+    Ok(net.map(&mut InMemory))
 }
 
 pub mod policy;

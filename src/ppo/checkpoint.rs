@@ -166,7 +166,11 @@ pub fn load_trainer(path: &Path, device: Device) -> anyhow::Result<Trainer> {
     let mut trainer = Trainer::new(preset, device, 0)?;
     trainer.net = load_net(&dir, &trainer.preset, &trainer.ad_device)?;
     let optim = burn::optim::AdamConfig::new().init();
-    trainer.optim = optim.load(dir.join("optim.bpk")).map_err(|e| anyhow::anyhow!("cannot load {}/optim.bpk: {e}", dir.display()))?;
+    // In memory, not lazily from the path (see `nets::load_weights`).
+    let bytes = std::fs::read(dir.join("optim.bpk")).with_context(|| format!("cannot read {}/optim.bpk", dir.display()))?;
+    trainer.optim = optim
+        .from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
+        .map_err(|e| anyhow::anyhow!("cannot load {}/optim.bpk: {e}", dir.display()))?;
     trainer.env.restore(&state.env)?;
     anyhow::ensure!(state.env_rng.len() == trainer.cfg.n_envs, "state.json holds {} RNG streams for {} environments", state.env_rng.len(), trainer.cfg.n_envs);
     trainer.env_rng = EnvRng::restore(&state.env_rng);
