@@ -375,6 +375,33 @@ pub fn run() -> anyhow::Result<()> {
     }
 }
 
+/// `--noise X` / `--disturbance X`: every component's bound set to X (finite, ≥ 0).
+fn override_noise(cfg: &mut crate::env::ScenarioConfig, noise: Option<f64>, disturbance: Option<f64>) -> anyhow::Result<()> {
+    for (name, v) in [("--noise", noise), ("--disturbance", disturbance)] {
+        if let Some(x) = v {
+            anyhow::ensure!(x >= 0.0 && x.is_finite(), "{name} must be a finite number ≥ 0, got {x}");
+        }
+    }
+    if let Some(x) = noise {
+        cfg.set_noise(x);
+    }
+    if let Some(x) = disturbance {
+        cfg.set_disturbance(x);
+    }
+    Ok(())
+}
+
+/// The preset's scenario, or the default one of `kind` with the preset's history length
+/// (the network's input length) when `--scenario` asks for another kind.
+fn scenario_of_kind(preset: &Preset, kind: ScenarioKind) -> crate::env::ScenarioConfig {
+    if preset.scenario.kind == kind {
+        return preset.scenario.clone();
+    }
+    let mut c = crate::env::ScenarioConfig::for_kind(kind);
+    c.history_len = preset.scenario.history_len;
+    c
+}
+
 fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
     // Validate the device choice even though the classical controllers do not use it,
@@ -385,17 +412,7 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
         None => (Preset::builtin(args.scenario), format!("model/{}.toml (built in)", args.scenario.name())),
     };
     let mut cfg = preset.scenario.clone();
-    for (name, v) in [("--noise", args.noise), ("--disturbance", args.disturbance)] {
-        if let Some(x) = v {
-            anyhow::ensure!(x >= 0.0 && x.is_finite(), "{name} must be a finite number ≥ 0, got {x}");
-        }
-    }
-    if let Some(x) = args.noise {
-        cfg.set_noise(x);
-    }
-    if let Some(x) = args.disturbance {
-        cfg.set_disturbance(x);
-    }
+    override_noise(&mut cfg, args.noise, args.disturbance)?;
     let model = Quadrotor::new(preset.quadrotor.clone())?;
     let mut controller: Box<dyn Controller> = match args.controller {
         FlyController::Pd => Box::new(PdController { gains: preset.pd.clone() }),
@@ -460,11 +477,7 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
         format!("{} has no [net] section: there is no network to certify (fixed-mpc has none)", args.model.display())
     })?;
     if let Some(kind) = args.scenario {
-        if kind != preset.scenario.kind {
-            let history = preset.scenario.history_len;
-            preset.scenario = crate::env::ScenarioConfig::for_kind(kind);
-            preset.scenario.history_len = history;
-        }
+        preset.scenario = scenario_of_kind(&preset, kind);
     }
     let device = init_device(device)?;
     let model = Quadrotor::new(preset.quadrotor.clone())?;
@@ -672,24 +685,8 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     }
     let kind = args.scenario.or(base.as_ref().map(|p| p.scenario.kind)).unwrap_or(ScenarioKind::Reach);
     let base = base.unwrap_or_else(|| Preset::builtin(kind));
-    let mut cfg = if base.scenario.kind == kind {
-        base.scenario.clone()
-    } else {
-        let mut c = crate::env::ScenarioConfig::for_kind(kind);
-        c.history_len = base.scenario.history_len;
-        c
-    };
-    for (name, v) in [("--noise", args.noise), ("--disturbance", args.disturbance)] {
-        if let Some(x) = v {
-            anyhow::ensure!(x >= 0.0 && x.is_finite(), "{name} must be a finite number ≥ 0, got {x}");
-        }
-    }
-    if let Some(x) = args.noise {
-        cfg.set_noise(x);
-    }
-    if let Some(x) = args.disturbance {
-        cfg.set_disturbance(x);
-    }
+    let mut cfg = scenario_of_kind(&base, kind);
+    override_noise(&mut cfg, args.noise, args.disturbance)?;
     for c in &args.controller {
         let ctrl: Box<dyn Controller> = match c {
             FlyController::Pd => Box::new(PdController { gains: base.pd.clone() }),

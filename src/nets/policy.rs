@@ -8,13 +8,13 @@ use burn::tensor::{Device, Tensor, TensorData};
 
 use super::{ActionScaling, ActorCritic, CostParameterisation};
 use crate::control::Controller;
-use crate::env::{BatchEnv, OBS_DIM};
+use crate::env::{BatchEnv, OBS_DIM, Sphere, Target};
 use crate::mpc::batch::MpcBatch;
 use crate::mpc::config::MpcConfig;
 use crate::mpc::problem::Reference;
 use crate::mpc::solver::MpcSolution;
 use crate::ppo::normalize::ObsNormalizer;
-use crate::quadrotor::Input;
+use crate::quadrotor::{Input, Quadrotor};
 
 /// One evaluation of the policy on every environment.
 #[derive(Clone, Debug)]
@@ -53,30 +53,29 @@ pub struct NetPolicy {
     pub solves: usize,
 }
 
-/// The host data of the MPC batch for the environments of `env`.
-pub fn mpc_batch(env: &BatchEnv, mpc: &MpcConfig) -> MpcBatch {
-    let params = &env.model().params;
-    let n = env.n_envs();
+/// The goal of one environment: its target and obstacle (what the MPC batch needs).
+pub type Goal = (Target, Option<Sphere>);
+
+/// The goals of every environment of `env`.
+pub fn goals(env: &BatchEnv) -> Vec<Goal> {
+    (0..env.n_envs()).map(|i| (*env.target(i), env.obstacle(i).copied())).collect()
+}
+
+/// The host data of an MPC batch for `goals` (one problem each).
+pub fn mpc_batch(model: &Quadrotor, mpc: &MpcConfig, goals: &[Goal]) -> MpcBatch {
     MpcBatch {
-        model: env.model().clone(),
+        model: model.clone(),
         opts: mpc.sqp_options(),
         horizon: mpc.horizon,
-        references: (0..n)
-            .map(|i| {
-                let t = env.target(i);
-                Reference { p: t.p, q_d: t.q_d }
-            })
-            .collect(),
-        soft: (0..n).map(|i| mpc.soft_constraints(params, env.obstacle(i).into_iter().copied().collect())).collect(),
+        references: goals.iter().map(|(t, _)| Reference { p: t.p, q_d: t.q_d }).collect(),
+        soft: goals.iter().map(|(_, o)| mpc.soft_constraints(&model.params, o.iter().copied().collect())).collect(),
         warm_starts: None,
     }
 }
 
-/// x̃ of every environment as `[B, 13]`.
-pub fn observed_states(env: &BatchEnv, device: &Device) -> Tensor<2> {
-    let n = env.n_envs();
-    let data: Vec<f32> = (0..n).flat_map(|i| env.observed(i).to_array().map(|v| v as f32)).collect();
-    Tensor::from_data(TensorData::new(data, [n, 13]), device)
+/// x̃ of every environment, `[B, 13]` row-major in f32 (the op's input layout).
+pub fn observed_rows(env: &BatchEnv) -> Vec<f32> {
+    (0..env.n_envs()).flat_map(|i| env.observed(i).to_array().map(|v| v as f32)).collect()
 }
 
 /// Per observation component j, a bound on |δo_j| / |δx| after normalisation (the input
@@ -121,8 +120,8 @@ impl NetPolicy {
     /// Evaluates the network and the MPC on every environment.
     pub fn evaluate(&mut self, env: &BatchEnv) -> PolicyStep {
         let heads = self.net.heads(self.histories(env));
-        let batch = Arc::new(mpc_batch(env, &self.mpc));
-        let x0 = observed_states(env, &self.device);
+        let batch = Arc::new(mpc_batch(env.model(), &self.mpc, &goals(env)));
+        let x0 = Tensor::<2>::from_data(TensorData::new(observed_rows(env), [env.n_envs(), 13]), &self.device);
         let out = self
             .net
             .action_mean(&heads, &self.cost, &self.scaling, x0, batch.clone())

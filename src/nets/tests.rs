@@ -32,3 +32,24 @@ fn last_token_shortcut_equals_the_full_block() {
     let diff = full.iter().zip(&last).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     assert!(diff < 1e-5, "max difference {diff}");
 }
+
+#[test]
+fn tensor_parameterisation_equals_the_host_one() {
+    use crate::mpc::problem::VecW;
+    let d = device();
+    let cfg = MpcConfig::default();
+    let cost = CostParameterisation::new(&cfg);
+    let s = cfg.horizon + 1;
+    let raw: Vec<f32> = (0..s * 32).map(|k| ((k * 37 % 101) as f32 / 25.0) - 2.0).collect();
+    let (q, p) = cost.apply(Tensor::<3>::from_data(TensorData::new(raw.clone(), [1, s, 32]), &d));
+    let (q, p): (Vec<f32>, Vec<f32>) = (q.into_data().iter::<f32>().collect(), p.into_data().iter::<f32>().collect());
+    let stage = |off: usize| (0..s).map(|i| VecW::from_fn(|k, _| raw[i * 32 + off + k] as f64)).collect::<Vec<_>>();
+    let (hq, hp) = cfg.parameterise(&stage(0), &stage(16));
+    for i in 0..s {
+        for k in 0..16 {
+            let (a, b) = (q[i * 16 + k] as f64, hq[i][k]);
+            assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "Q[{i}][{k}]: {a} vs {b}");
+            assert!((p[i * 16 + k] as f64 - hp[i][k]).abs() <= 1e-5, "P[{i}][{k}]");
+        }
+    }
+}

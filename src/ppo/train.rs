@@ -37,9 +37,10 @@ use super::config::PpoConfig;
 use super::gae::{GaeConfig, Rollout, gae};
 use super::loss::{PpoLossConfig, explained_variance, gaussian_entropy, gaussian_log_prob, normalize_advantages, policy_loss, value_loss};
 use super::normalize::{ObsNormConfig, ObsNormalizer, ReturnNormConfig, ReturnNormalizer};
-use crate::env::{BatchEnv, OBS_DIM, ResetMode, Sphere, StepOutcome, Target, Termination};
+use crate::env::{BatchEnv, OBS_DIM, ResetMode, StepOutcome, Termination};
 use crate::mpc::batch::MpcBatch;
-use crate::mpc::problem::{Reference, VecW};
+use crate::mpc::problem::VecW;
+use crate::nets::policy::{Goal, goals, mpc_batch, observed_rows};
 use crate::nets::{ActionScaling, ActorCritic, ActorCriticConfig, CostParameterisation};
 use crate::preset::Preset;
 use crate::quadrotor::{Input, Quadrotor};
@@ -179,7 +180,7 @@ fn host2(t: Tensor<2>) -> Vec<f32> {
 struct Buffers {
     hist: Vec<f32>,
     x0: Vec<f32>,
-    goals: Vec<(Target, Option<Sphere>)>,
+    goals: Vec<Goal>,
     actions: Vec<f32>,
     logp: Vec<f32>,
     values: Vec<f32>,
@@ -255,16 +256,8 @@ impl Trainer {
     }
 
     /// The MPC batch data of a list of goals.
-    fn mpc_batch(&self, goals: &[(Target, Option<Sphere>)]) -> MpcBatch {
-        let mpc = &self.preset.mpc;
-        MpcBatch {
-            model: self.model.clone(),
-            opts: mpc.sqp_options(),
-            horizon: mpc.horizon,
-            references: goals.iter().map(|(t, _)| Reference { p: t.p, q_d: t.q_d }).collect(),
-            soft: goals.iter().map(|(_, o)| mpc.soft_constraints(&self.model.params, o.iter().copied().collect())).collect(),
-            warm_starts: None,
-        }
+    fn mpc_batch(&self, goals: &[Goal]) -> MpcBatch {
+        mpc_batch(&self.model, &self.preset.mpc, goals)
     }
 
     /// The input gains of L_Γ ([`crate::nets::policy::observation_gains`]).
@@ -303,8 +296,8 @@ impl Trainer {
             let mut hist = vec![0f32; n * per];
             self.env.write_history(&mut hist)?;
             self.normalise(&mut hist);
-            let x0: Vec<f32> = (0..n).flat_map(|i| self.env.observed(i).to_array().map(|v| v as f32)).collect();
-            let goals: Vec<(Target, Option<Sphere>)> = (0..n).map(|i| (*self.env.target(i), self.env.obstacle(i).copied())).collect();
+            let x0 = observed_rows(&self.env);
+            let goals = goals(&self.env);
             let heads = net.heads(Tensor::from_data(TensorData::new(hist.clone(), [n, l, OBS_DIM]), &self.device));
             let batch = Arc::new(self.mpc_batch(&goals));
             let x0_t = Tensor::<2>::from_data(TensorData::new(x0.clone(), [n, 13]), &self.device);
@@ -409,13 +402,9 @@ impl Trainer {
                 progress(1, done_steps, steps_total);
             }
         }
-        let acc_c = acc.count.max(1) as f64;
-        let (ratio_dev, reg_count) = (acc.ratio_dev, acc.reg_count);
-        let margin_min = if reg_count == 0 { f64::NAN } else { acc.margin_min };
-        let acc = [acc.policy_loss, acc.value_loss, acc.entropy, acc.approx_kl, acc.clip_fraction, acc.regulariser, acc.grad_norm, acc_c];
         self.iteration += 1;
         let update_s = t1.elapsed().as_secs_f64();
-        let c = acc[7].max(1.0);
+        let c = acc.count.max(1) as f64;
         let ne = stats.returns.len();
         let frac = |k: usize| if ne == 0 { f64::NAN } else { k as f64 / ne as f64 };
         Ok(IterationMetrics {
@@ -428,16 +417,16 @@ impl Trainer {
             success_rate: frac(stats.successes),
             crash_rate: frac(stats.crashes),
             collision_rate: frac(stats.collisions),
-            policy_loss: acc[0] / c,
-            value_loss: acc[1] / c,
-            entropy: acc[2] / c,
-            approx_kl: acc[3] / c,
-            clip_fraction: acc[4] / c,
+            policy_loss: acc.policy_loss / c,
+            value_loss: acc.value_loss / c,
+            entropy: acc.entropy / c,
+            approx_kl: acc.approx_kl / c,
+            clip_fraction: acc.clip_fraction / c,
             explained_variance: ev,
-            regulariser: if reg_count == 0 { 0.0 } else { acc[5] / reg_count as f64 },
-            margin_min,
-            grad_norm: acc[6] / c,
-            ratio_dev,
+            regulariser: if acc.reg_count == 0 { 0.0 } else { acc.regulariser / acc.reg_count as f64 },
+            margin_min: if acc.reg_count == 0 { f64::NAN } else { acc.margin_min },
+            grad_norm: acc.grad_norm / c,
+            ratio_dev: acc.ratio_dev,
             mpc_fallbacks: stats.fallbacks,
             action_std: host(self.net.log_std.val().exp().mean())[0] as f64,
             rollout_s,
@@ -501,7 +490,7 @@ impl Trainer {
         let hist = Tensor::<3>::from_data(TensorData::new(gather(&b.hist, per), [m, l, OBS_DIM]), dev);
         let x0 = Tensor::<2>::from_data(TensorData::new(gather(&b.x0, 13), [m, 13]), dev);
         let actions = Tensor::<2>::from_data(TensorData::new(gather(&b.actions, 4), [m, 4]), dev);
-        let goals: Vec<(Target, Option<Sphere>)> = idx.iter().map(|&i| b.goals[i]).collect();
+        let goals: Vec<Goal> = idx.iter().map(|&i| b.goals[i]).collect();
         let batch = Arc::new(self.mpc_batch(&goals));
         let heads = self.net.heads(hist);
         let pm = self.net.action_mean(&heads, &self.cost, &self.scaling, x0, batch.clone())?;
