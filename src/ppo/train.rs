@@ -272,8 +272,8 @@ impl Trainer {
         host(net.heads(t).value)
     }
 
-    fn rollout(&mut self, progress: &mut dyn FnMut(usize)) -> anyhow::Result<(Buffers, Vec<f32>, RolloutStats)> {
-        let (n, l, t_max) = (self.cfg.n_envs, self.env.history_len(), self.cfg.rollout_steps);
+    fn rollout(&mut self, t_max: usize, progress: &mut dyn FnMut(usize)) -> anyhow::Result<(Buffers, Vec<f32>, RolloutStats)> {
+        let (n, l) = (self.cfg.n_envs, self.env.history_len());
         let per = l * OBS_DIM;
         let net = self.net.valid();
         let log_std = host(net.log_std.val());
@@ -371,7 +371,7 @@ impl Trainer {
     pub fn iterate(&mut self, progress: &mut dyn FnMut(usize, usize, usize)) -> anyhow::Result<IterationMetrics> {
         let (n, t_max) = (self.cfg.n_envs, self.cfg.rollout_steps);
         let t0 = Instant::now();
-        let (b, last, stats) = self.rollout(&mut |s| progress(0, s, t_max))?;
+        let (b, last, stats) = self.rollout(t_max, &mut |s| progress(0, s, t_max))?;
         let rollout_s = t0.elapsed().as_secs_f64();
         let adv = gae(
             &GaeConfig { gamma: self.cfg.gamma, lambda: self.cfg.gae_lambda },
@@ -521,7 +521,7 @@ impl Trainer {
                 let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [consts.len()]), dev);
                 let q_sel = pm.q.clone().select(0, rows);
                 let mpc: Vec<_> = consts.into_iter().map(|(_, c)| c).collect();
-                let bounds = network_bounds(&self.net, &self.observation_gains(), &self.cost.output_lipschitz(), stab.sigma_min);
+                let bounds = network_bounds(&self.net, &self.observation_gains(), &self.cost.output_lipschitz(), l, stab.sigma_min);
                 let (reg, s) = regulariser(&bounds, q_sel, &mpc, &stab);
                 let s_min = host(s.detach().min())[0] as f64;
                 acc.margin_min = if acc.reg_count == 0 { s_min } else { acc.margin_min.min(s_min) };
@@ -554,12 +554,8 @@ impl Trainer {
     /// minibatch size (for `stac bench train`; the run's state advances as in training).
     pub fn bench(&mut self, steps: usize, minibatches: usize) -> anyhow::Result<TrainBench> {
         let full = self.cfg.n_envs * self.cfg.rollout_steps / self.cfg.minibatches;
-        let saved = self.cfg.rollout_steps;
-        self.cfg.rollout_steps = steps.max(1);
         let t0 = Instant::now();
-        let out = self.rollout(&mut |_| {});
-        self.cfg.rollout_steps = saved;
-        let (b, last, _) = out?;
+        let (b, last, _) = self.rollout(steps.max(1), &mut |_| {})?;
         let rollout_s = t0.elapsed().as_secs_f64();
         let (n, t) = (self.cfg.n_envs, steps.max(1));
         let adv = gae(

@@ -219,10 +219,9 @@ pub fn mlp_lipschitz_input_scaled(mlp: &Mlp, g: &[f32]) -> Tensor<1> {
 
 /// The network bounds of `net`; `input_gain[j]` bounds |δo_j| / |δx| for observation
 /// component j after normalisation ([`crate::nets::policy::observation_gains`]),
-/// `param_lipschitz` the parameterisation's per-output constants, `sigma_min` the paper's
-/// LayerNorm σ_min.
-pub fn network_bounds(net: &ActorCritic, input_gain: &[f32], param_lipschitz: &[f32], sigma_min: f64) -> NetworkBounds {
-    let seq_len = net.history_len().unwrap_or(1);
+/// `param_lipschitz` the parameterisation's per-output constants, `seq_len` the history
+/// length L the block attends over, `sigma_min` the paper's LayerNorm σ_min.
+pub fn network_bounds(net: &ActorCritic, input_gain: &[f32], param_lipschitz: &[f32], seq_len: usize, sigma_min: f64) -> NetworkBounds {
     NetworkBounds {
         block: net.block.as_ref().map(|b| block_bounds(b, seq_len, sigma_min, 1.0)),
         l_gamma: mlp_lipschitz_input_scaled(&net.features, input_gain),

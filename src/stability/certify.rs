@@ -354,7 +354,7 @@ pub fn certify(
     anyhow::ensure!(opts.samples >= 1 && opts.snapshots >= 1, "--samples and --snapshots must be at least 1");
     let device = policy.device.clone();
     let gains = crate::nets::policy::observation_gains(policy.obs.as_ref(), scenario.kind == crate::env::ScenarioKind::Obstacle);
-    let bounds = network_bounds(&policy.net, &gains, &policy.cost.output_lipschitz(), stability.sigma_min);
+    let bounds = network_bounds(&policy.net, &gains, &policy.cost.output_lipschitz(), scenario.history_len, stability.sigma_min);
     let block = bounds.block.as_ref().map(BlockReport::new);
     // Sampling.
     let n = opts.samples;
@@ -398,7 +398,7 @@ pub fn certify(
         scalar(&regulariser(&bounds, q, &mpc, stability).0)
     };
     let block_check = policy.net.block.as_ref().zip(block.as_ref()).map(|(b, r)| {
-        check_block(b, policy.net.history_len().unwrap_or(1), [r.a_delta, r.b_delta], opts.pairs, opts.seed, &device)
+        check_block(b, scenario.history_len, [r.a_delta, r.b_delta], opts.pairs, opts.seed, &device)
     });
     let loop_spread = loop_spread(policy, model, scenario, n, opts.steps, opts.seed)?;
     Ok(CertifyReport {
