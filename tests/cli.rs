@@ -192,3 +192,42 @@ fn the_shipped_checkpoints_load_and_fly() {
         assert!(row["final_pos_err_max_m"].as_f64().unwrap() < 0.1, "{row}");
     }
 }
+
+/// metrics.jsonl without the wall-clock fields.
+fn metrics_without_timings(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v.as_object_mut().unwrap().retain(|k, _| k != "rollout_s" && k != "update_s");
+            v
+        })
+        .collect()
+}
+
+#[test]
+fn training_is_determined_by_the_seed_and_resume_continues_it_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let m = model.to_str().unwrap();
+    let train = |name: &str, extra: &[&str]| {
+        let out = dir.path().join(name);
+        let mut args = vec!["train", "--model", m, "--out", out.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let o = stac(&args);
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        out
+    };
+    let a = metrics_without_timings(&train("a", &["--iterations", "3", "--seed", "4"]));
+    let b = metrics_without_timings(&train("b", &["--iterations", "3", "--seed", "4"]));
+    assert_eq!(a.len(), 3);
+    assert_eq!(a, b, "same seed, different metrics");
+    let c = metrics_without_timings(&train("c", &["--iterations", "1", "--seed", "5"]));
+    assert_ne!(a[..1], c[..], "another seed gave the same run");
+    // Interrupted after 2 iterations, then resumed to 3: the same lines as the straight run.
+    let d = train("d", &["--iterations", "2", "--seed", "4"]);
+    let o = stac(&["train", "--resume", d.to_str().unwrap(), "--iterations", "3"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    assert_eq!(metrics_without_timings(&d), a);
+}

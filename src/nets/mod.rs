@@ -447,9 +447,12 @@ impl ActorCriticConfig {
         }
     }
 
-    /// Builds the network with weights drawn from `seed`, reproducibly: Burn's CPU
-    /// backends keep one global RNG and draw parameters lazily, so the seeding and every
-    /// draw happen under one process-wide lock, before the module is returned.
+    /// Builds the network with weights drawn from `seed`: Burn's CPU backends keep one
+    /// process-global RNG and draw parameters lazily, so the seeding and every draw happen
+    /// here, under a lock shared by every call, before the module is returned. One seed
+    /// fixes a run's weights; draws by other code running in parallel threads of the same
+    /// process (lazily initialised modules elsewhere, as in the test harness) can still
+    /// interleave, which is why cross-run identity is tested across processes.
     pub fn init_seeded(&self, device: &Device, seed: u64) -> ActorCritic {
         static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
         let _guard = INIT.lock().unwrap_or_else(|e| e.into_inner());

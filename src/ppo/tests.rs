@@ -35,18 +35,16 @@ fn cpu() -> burn::tensor::Device {
     init_device(DeviceChoice::Ndarray).unwrap()
 }
 
+/// The ratio before the first step is 1 for every sample. (Same seed → same metrics is
+/// tested across processes in tests/cli.rs: Burn's CPU RNG is process-global and draws
+/// lazily, so two networks initialised in parallel test threads can interleave.)
 #[test]
-fn ratio_starts_at_one_and_the_same_seed_gives_identical_metrics() {
+fn ratio_starts_at_one_and_the_regulariser_runs() {
     let a = run(&mut Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 7).unwrap(), 2);
-    let b = run(&mut Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 7).unwrap(), 2);
     for m in &a {
         assert!(m.ratio_dev <= 1e-5, "iteration {}: max |ratio − 1| = {}", m.iteration, m.ratio_dev);
         assert!(m.regulariser > 0.0 && m.margin_min.is_finite(), "the regulariser ran: {m:?}");
     }
-    let strip = |v: &[IterationMetrics]| v.iter().map(IterationMetrics::without_timings).collect::<Vec<_>>();
-    assert_eq!(strip(&a), strip(&b));
-    let c = run(&mut Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 8).unwrap(), 1);
-    assert_ne!(strip(&a[..1]), strip(&c), "another seed must give another run");
 }
 
 #[test]
@@ -77,14 +75,17 @@ fn a_tiny_run_improves_its_return() {
 
 #[test]
 fn resume_after_an_interruption_matches_the_uninterrupted_run() {
+    // One initialisation only (saved at iteration 0), so the runs share their start.
     let dir = tempfile::tempdir().unwrap();
-    let ck = dir.path().join("checkpoint");
-    let straight = run(&mut Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 3).unwrap(), 3);
-    let mut first = Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 3).unwrap();
+    let (ck0, ck2) = (dir.path().join("start"), dir.path().join("checkpoint"));
+    let mut fresh = Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 3).unwrap();
+    save(&fresh, &ck0, "test").unwrap();
+    let straight = run(&mut fresh, 3);
+    let mut first = load_trainer(&ck0, cpu()).unwrap();
     let mut resumed = run(&mut first, 2);
-    save(&first, &ck, "test").unwrap();
+    save(&first, &ck2, "test").unwrap();
     drop(first);
-    let mut second = load_trainer(&ck, cpu()).unwrap();
+    let mut second = load_trainer(&ck2, cpu()).unwrap();
     assert_eq!(second.iteration, 2);
     resumed.extend(run(&mut second, 1));
     let strip = |v: &[IterationMetrics]| v.iter().map(IterationMetrics::without_timings).collect::<Vec<_>>();
