@@ -73,8 +73,10 @@ pub struct TrainArgs {
     pub seed: u64,
     /// Continue the run in this directory from its last checkpoint (its preset and seed
     /// streams are restored; on a CPU device the metrics continue exactly as an
-    /// uninterrupted run would have printed them).
-    #[arg(long)]
+    /// uninterrupted run would have printed them). A run stopped before its first
+    /// checkpoint starts afresh from its config.toml and seed; metrics lines of
+    /// iterations after the checkpoint are recomputed.
+    #[arg(long, conflicts_with_all = ["model", "out", "seed"])]
     pub resume: Option<PathBuf>,
 }
 
@@ -285,6 +287,7 @@ pub fn run() -> anyhow::Result<()> {
             let preset = Preset::builtin(args.scenario);
             let model = Quadrotor::new(preset.quadrotor)?;
             anyhow::ensure!(args.envs > 0 && args.steps > 0, "--envs and --steps must be at least 1");
+            crate::budget::environments(args.envs, preset.scenario.history_len).check()?;
             let b = bench_env(&model, &preset.scenario, args.envs, args.steps, args.seed)?;
             println!(
                 "bench env: scenario {}, {} envs × {} steps, {} rayon threads",
@@ -300,6 +303,7 @@ pub fn run() -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Mpc(args)) => {
             anyhow::ensure!(args.batch > 0 && args.iterations > 0, "--batch and --iterations must be at least 1");
             let preset = Preset::builtin(ScenarioKind::Reach);
+            crate::budget::mpc_batch(args.batch, preset.mpc.horizon + 1).check()?;
             let model = Quadrotor::new(preset.quadrotor)?;
             let mut cfg = preset.mpc.clone();
             cfg.iterations = args.iterations;
@@ -329,6 +333,10 @@ pub fn run() -> anyhow::Result<()> {
         Command::Bench(BenchCommand::Train(args)) => {
             anyhow::ensure!(args.steps > 0 && args.minibatches > 0, "--steps and --minibatches must be at least 1");
             let preset = Preset::load(&args.model)?;
+            // The timed rollout holds --steps steps of every environment.
+            let mut timed = preset.clone();
+            timed.ppo.rollout_steps = timed.ppo.rollout_steps.max(args.steps);
+            crate::budget::training(&timed).check()?;
             let device = init_device(cli.device)?;
             let mut trainer = crate::ppo::train::Trainer::new(preset, device, args.seed)?;
             // One untimed step warms the allocator and the backend.
@@ -360,6 +368,10 @@ pub fn run() -> anyhow::Result<()> {
                 choices.push(DeviceChoice::Wgpu);
             }
             anyhow::ensure!(args.batch.iter().all(|b| *b > 0) && args.iters > 0, "--batch and --iters must be at least 1");
+            for b in &args.batch {
+                let mut e = crate::budget::Estimate::new(format!("an MLP batch of {b}"), "lower --batch");
+                e.add("activations and gradients", *b as f64, (187.0 + 256.0 + 256.0 + 64.0) * 4.0 * 16.0).check()?;
+            }
             println!("bench backends: MLP 187→256→256→64 tanh, forward + backward, best of {} × {} passes", args.reps, args.iters);
             for (batch, rows) in bench_backends(&choices, &args.batch, args.iters, args.reps) {
                 println!("  batch {batch}");
@@ -375,11 +387,12 @@ pub fn run() -> anyhow::Result<()> {
     }
 }
 
-/// `--noise X` / `--disturbance X`: every component's bound set to X (finite, ≥ 0).
+/// `--noise X` / `--disturbance X`: every component's bound set to X (in [0, 1e6]).
 fn override_noise(cfg: &mut crate::env::ScenarioConfig, noise: Option<f64>, disturbance: Option<f64>) -> anyhow::Result<()> {
     for (name, v) in [("--noise", noise), ("--disturbance", disturbance)] {
         if let Some(x) = v {
-            anyhow::ensure!(x >= 0.0 && x.is_finite(), "{name} must be a finite number ≥ 0, got {x}");
+            let max = crate::env::ScenarioConfig::MAX_BOUND;
+            anyhow::ensure!((0.0..=max).contains(&x), "{name} must be a number in [0, {max:e}], got {x:e}");
         }
     }
     if let Some(x) = noise {
@@ -413,6 +426,8 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     };
     let mut cfg = preset.scenario.clone();
     override_noise(&mut cfg, args.noise, args.disturbance)?;
+    let stages = if args.controller == FlyController::FixedMpc { preset.mpc.horizon + 1 } else { 0 };
+    crate::budget::episodes(args.episodes, cfg.episode_steps, cfg.history_len, stages).check()?;
     let model = Quadrotor::new(preset.quadrotor.clone())?;
     let mut controller: Box<dyn Controller> = match args.controller {
         FlyController::Pd => Box::new(PdController { gains: preset.pd.clone() }),
@@ -479,6 +494,8 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
     if let Some(kind) = args.scenario {
         preset.scenario = scenario_of_kind(&preset, kind);
     }
+    crate::budget::network(&net_cfg, preset.scenario.history_len, preset.mpc.horizon).check()?;
+    crate::budget::certify(args.samples, args.snapshots, args.pairs, preset.scenario.history_len, net_cfg.d_model, preset.mpc.horizon + 1).check()?;
     let device = init_device(device)?;
     let model = Quadrotor::new(preset.quadrotor.clone())?;
     let shapes = ActorCriticConfig::from_net(&net_cfg, preset.scenario.history_len, preset.mpc.horizon);
@@ -539,48 +556,46 @@ impl Progress {
 }
 
 fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
-    use crate::ppo::checkpoint;
+    use crate::ppo::run::{RunDir, RunInfo};
     use crate::ppo::train::{IterationMetrics, Trainer};
     let plain = init_device(device)?;
-    let (mut trainer, out, origin) = match &args.resume {
+    let (mut run, mut trainer) = match &args.resume {
         Some(dir) => {
-            let t = checkpoint::load_trainer(dir, plain)?;
-            println!("stac train: resuming {} at iteration {}", dir.display(), t.iteration);
-            (t, dir.clone(), format!("{}/config.toml", dir.display()))
+            let (run, t, how) = RunDir::resume(dir, plain)?;
+            match how {
+                crate::ppo::run::Resumed::Checkpoint { iteration } => println!("stac train: resuming {} at iteration {iteration}", dir.display()),
+                crate::ppo::run::Resumed::Afresh => println!("stac train: resuming {} from the start", dir.display()),
+            }
+            (run, t)
         }
         None => {
             let preset = Preset::load(&args.model)?;
             let stem = args.model.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "model".into());
             let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/train-{stem}-seed{}", args.seed)));
+            // Refuse an occupied directory before the (possibly large) trainer is built.
             anyhow::ensure!(
-                !out.join("checkpoint").exists() && !out.join("metrics.jsonl").exists(),
+                !RunDir::holds_a_run(&out),
                 "{} already holds a run: continue it with `stac train --resume {}` or choose another --out",
                 out.display(),
                 out.display()
             );
-            std::fs::create_dir_all(&out).with_context(|| format!("cannot create output directory {}", out.display()))?;
             let t = Trainer::new(preset, plain, args.seed)?;
-            write_atomic(&out.join("config.toml"), toml::to_string(&t.preset)?.as_bytes())?;
-            let run = serde_json::json!({
-                "command": std::env::args().collect::<Vec<_>>(),
-                "model": args.model.display().to_string(),
-                "seed": args.seed,
-                "device": format!("{device:?}"),
-                "stac_version": env!("CARGO_PKG_VERSION"),
-            });
-            write_atomic(&out.join("run.json"), serde_json::to_string_pretty(&run)?.as_bytes())?;
-            (t, out, args.model.display().to_string())
+            let info = RunInfo {
+                command: std::env::args().collect(),
+                model: args.model.display().to_string(),
+                seed: args.seed,
+                device: format!("{device:?}"),
+                stac_version: env!("CARGO_PKG_VERSION").to_string(),
+            };
+            (RunDir::create(&out, &t, &info, &args.model.display().to_string())?, t)
         }
     };
+    for note in run.take_notes() {
+        println!("stac train: {note}");
+    }
     let total = args.iterations.unwrap_or(trainer.cfg.iterations);
-    let metrics_path = out.join("metrics.jsonl");
-    // Keep the lines up to the checkpoint's iteration (a resumed run rewrites the rest).
-    let mut history: Vec<IterationMetrics> = std::fs::read_to_string(&metrics_path)
-        .unwrap_or_default()
-        .lines()
-        .filter_map(|l| serde_json::from_str::<IterationMetrics>(l).ok())
-        .filter(|m| m.iteration <= trainer.iteration)
-        .collect();
+    let out = run.root().to_path_buf();
+    let origin = run.origin().to_string();
     let cfg = trainer.cfg.clone();
     println!(
         "stac train: {} ({} parameters), scenario {}, {} envs × {} steps, {} epochs × {} minibatches, regulariser coef {}, device {device:?}, output {}",
@@ -637,14 +652,11 @@ fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
             m.update_s,
             samples * cfg.epochs as f64 / m.update_s,
         );
-        history.push(m);
-        let lines: String = history.iter().map(|m| serde_json::to_string(m).unwrap_or_default() + "\n").collect();
-        write_atomic(&metrics_path, lines.as_bytes())?;
-        if trainer.iteration % cfg.checkpoint_every == 0 || trainer.iteration == total {
-            checkpoint::save(&trainer, &out.join("checkpoint"), &origin)?;
-        }
+        let save = trainer.iteration % cfg.checkpoint_every == 0 || trainer.iteration == total;
+        run.record(&trainer, m, save)?;
     }
-    let curve = |f: &dyn Fn(&IterationMetrics) -> f64| history.iter().map(|m| (m.iteration as f64, f(m))).collect::<Vec<_>>();
+    let metrics_path = run.metrics_path();
+    let curve = |f: &dyn Fn(&IterationMetrics) -> f64| run.history().iter().map(|m| (m.iteration as f64, f(m))).collect::<Vec<_>>();
     crate::eval::plot::plot_curves(
         &out.join("learning.png"),
         &format!("{} — learning curve", origin),
@@ -695,6 +707,10 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
         };
         policies.push((ctrl.name().to_string(), ctrl));
     }
+    // Every policy's traces are kept for the plots; one policy flies at a time.
+    let mut need = crate::budget::episodes(args.episodes.saturating_mul(policies.len()), cfg.episode_steps, cfg.history_len, 0);
+    need.add("MPC solutions of one step", args.episodes as f64 * (base.mpc.horizon + 1) as f64, crate::budget::MPC_BYTES_PER_STAGE);
+    need.check()?;
     let model = Quadrotor::new(base.quadrotor.clone())?;
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/eval-{}", kind.name())));
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create output directory {}", out.display()))?;

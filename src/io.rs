@@ -35,6 +35,44 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     atomic_with(path, |tmp| std::fs::write(tmp, bytes).with_context(|| format!("cannot write {}", tmp.display())))
 }
 
+/// Test hook for the kill/resume torture test: with `STAC_CRASH_AT=<point>:<n>` in the
+/// environment, the process kills itself with SIGKILL (no unwinding, no cleanup: what a
+/// `kill -9` or a power cut leaves) the `n`-th time it passes the named point. Without the
+/// variable this is one relaxed atomic load. Points: `metrics-written` (the metrics log
+/// has the iteration's line, its checkpoint is not written yet), `checkpoint-files` (half
+/// of the new checkpoint is in its temporary directory), `checkpoint-swap` (the old
+/// checkpoint is moved aside, the new one not yet in place).
+pub fn crash_point(point: &str) {
+    use std::sync::OnceLock;
+    use std::sync::atomic::{AtomicUsize, Ordering};
+    static TARGET: OnceLock<Option<(String, usize)>> = OnceLock::new();
+    static PASSED: AtomicUsize = AtomicUsize::new(0);
+    let target = TARGET.get_or_init(|| {
+        let v = std::env::var("STAC_CRASH_AT").ok()?;
+        let (name, n) = v.rsplit_once(':')?;
+        Some((name.to_string(), n.parse().ok()?))
+    });
+    if let Some((name, n)) = target
+        && name == point
+        && PASSED.fetch_add(1, Ordering::Relaxed) + 1 == *n
+    {
+        #[cfg(unix)]
+        // SAFETY: kill(2) on our own pid; the process ends here.
+        unsafe {
+            libc::kill(libc::getpid(), libc::SIGKILL);
+        }
+        std::process::abort();
+    }
+}
+
+/// Serde helper for figures that may be undefined (NaN): serde_json writes a non-finite
+/// f64 as `null`, and `#[serde(deserialize_with = "crate::io::nan_if_null")]` reads that
+/// `null` back as NaN (a number is read as itself), so such a line round-trips.
+pub fn nan_if_null<'de, D: serde::Deserializer<'de>>(d: D) -> Result<f64, D::Error> {
+    use serde::Deserialize;
+    Ok(Option::<f64>::deserialize(d)?.unwrap_or(f64::NAN))
+}
+
 /// Serde helpers that store f64 values bit for bit (as their u64 bit patterns), for the
 /// checkpoint state a resumed run must reproduce exactly: serde_json's default float
 /// parser may miss the last bit, and its exact mode is a feature of a crate Burn builds.

@@ -17,6 +17,7 @@
 //! - [`cli`]: the `stac` command line.
 
 pub mod bench;
+pub mod budget;
 pub mod cli;
 pub mod control;
 pub mod device;

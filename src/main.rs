@@ -20,8 +20,38 @@ fn tune_allocator() {
     }
 }
 
+/// A panic is a bug in stac, not the user's doing: say so in one line (the backtrace only
+/// with `RUST_BACKTRACE` set).
+fn one_line_panics() {
+    if std::env::var_os("RUST_BACKTRACE").is_some() {
+        return;
+    }
+    std::panic::set_hook(Box::new(|info| {
+        let msg = info
+            .payload()
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| info.payload().downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown panic".into());
+        let at = info.location().map(|l| format!(" at {}:{}", l.file(), l.line())).unwrap_or_default();
+        eprintln!("error: internal error in stac ({msg}{at}); please report it with the command you ran (RUST_BACKTRACE=1 shows where)");
+    }));
+}
+
+/// Output piped into a program that stops reading (`stac eval … | head`) ends stac
+/// quietly, as it does any Unix tool, instead of a panic in `println!`.
+fn default_sigpipe() {
+    #[cfg(unix)]
+    // SAFETY: restores the default disposition of one signal before any threads start.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
+}
+
 fn main() -> ExitCode {
     tune_allocator();
+    default_sigpipe();
+    one_line_panics();
     match stac_mpc::cli::run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

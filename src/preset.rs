@@ -158,8 +158,13 @@ impl Preset {
         Self::from_toml(text, &PathBuf::from(name)).expect("shipped presets are valid (tested)")
     }
 
-    /// Checks every section.
+    /// Checks every section. Every real number anywhere in a preset must be finite (TOML
+    /// allows `nan` and `inf`); the sections then check their own ranges.
     pub fn validate(&self) -> Result<(), ConfigError> {
+        let table = toml::Value::try_from(self).map_err(|e| ConfigError::InvalidField { field: "preset".into(), reason: e.to_string() })?;
+        if let Some((field, v)) = first_non_finite(&table, "") {
+            return Err(ConfigError::InvalidField { field, reason: format!("must be a finite number, got {v}") });
+        }
         self.quadrotor.validate()?;
         self.scenario.validate()?;
         self.pd.validate()?;
@@ -169,6 +174,17 @@ impl Preset {
         }
         self.stability.validate()?;
         self.ppo.validate()
+    }
+}
+
+/// The dotted path and value of the first non-finite float in `v`.
+fn first_non_finite(v: &toml::Value, path: &str) -> Option<(String, f64)> {
+    let join = |k: &str| if path.is_empty() { k.to_string() } else { format!("{path}.{k}") };
+    match v {
+        toml::Value::Float(f) if !f.is_finite() => Some((path.to_string(), *f)),
+        toml::Value::Table(t) => t.iter().find_map(|(k, v)| first_non_finite(v, &join(k))),
+        toml::Value::Array(a) => a.iter().enumerate().find_map(|(i, v)| first_non_finite(v, &format!("{path}[{i}]"))),
+        _ => None,
     }
 }
 

@@ -231,3 +231,37 @@ fn training_is_determined_by_the_seed_and_resume_continues_it_exactly() {
     assert!(o.status.success(), "{}", text(&o.stderr));
     assert_eq!(metrics_without_timings(&d), a);
 }
+
+#[test]
+fn sizes_beyond_the_machine_and_non_finite_values_are_clear_errors_before_anything_is_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases = [
+        ("huge.toml", "extends = \"stac.toml\"\n[ppo]\nn_envs = 3000000000\n", "would need about"),
+        ("wide.toml", "extends = \"stac.toml\"\n[net]\nd_model = 100000000\nheads = 1\n", "would need about"),
+        ("nan.toml", "extends = \"stac.toml\"\n[quadrotor]\nthrust_max_n = nan\n", "quadrotor.thrust_max_n`: must be a finite number"),
+        ("inf.toml", "extends = \"stac.toml\"\n[mpc]\nsoft_weight = inf\n", "mpc.soft_weight`: must be a finite number"),
+    ];
+    for (name, body, want) in cases {
+        let path = dir.path().join(name);
+        std::fs::write(&path, body).unwrap();
+        let out = dir.path().join(format!("run-{name}"));
+        let o = stac(&["train", "--model", path.to_str().unwrap(), "--out", out.to_str().unwrap()]);
+        let err = text(&o.stderr);
+        assert!(!o.status.success() && err.contains(want), "{name}: {err}");
+        assert_eq!(err.lines().count(), 1, "{name}: not one line: {err}");
+        assert!(!out.exists(), "{name}: a run directory was created");
+    }
+    let o = stac(&["fly", "--episodes", "3000000000", "--out", dir.path().join("f").to_str().unwrap()]);
+    let err = text(&o.stderr);
+    assert!(!o.status.success() && err.contains("3000000000 episodes") && err.contains("--episodes"), "{err}");
+    let o = stac(&["fly", "--noise", "1e308", "--out", dir.path().join("g").to_str().unwrap()]);
+    assert!(!o.status.success() && text(&o.stderr).contains("--noise must be a number in [0, 1e6]"), "{}", text(&o.stderr));
+}
+
+#[test]
+fn resume_of_a_directory_without_a_run_says_which_command_starts_one() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = stac(&["train", "--resume", dir.path().to_str().unwrap()]);
+    let err = text(&o.stderr);
+    assert!(!o.status.success() && err.contains("holds no stac run") && err.contains("stac train --model"), "{err}");
+}

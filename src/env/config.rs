@@ -213,6 +213,10 @@ impl ScenarioConfig {
         self.disturbance = [bound; 12];
     }
 
+    /// The largest noise or disturbance bound accepted: beyond it the observations only
+    /// say "anything" (and overflow the network's f32 inputs long before f64 does).
+    pub const MAX_BOUND: f64 = 1e6;
+
     /// Checks ranges; the error names the field.
     pub fn validate(&self) -> Result<(), ConfigError> {
         field_check("scenario.episode_steps", self.episode_steps > 0, "must be at least 1")?;
@@ -224,13 +228,13 @@ impl ScenarioConfig {
         )?;
         field_check(
             "scenario.noise",
-            self.noise.iter().all(|b| *b >= 0.0 && b.is_finite()),
-            "bounds must be finite and ≥ 0",
+            self.noise.iter().all(|b| (0.0..=Self::MAX_BOUND).contains(b)),
+            "bounds must lie in [0, 1e6]",
         )?;
         field_check(
             "scenario.disturbance",
-            self.disturbance.iter().all(|b| *b >= 0.0 && b.is_finite()),
-            "bounds must be finite and ≥ 0",
+            self.disturbance.iter().all(|b| (0.0..=Self::MAX_BOUND).contains(b)),
+            "bounds must lie in [0, 1e6]",
         )?;
         field_check("scenario.max_tilt_rad", self.max_tilt_rad > 0.0, "must be positive")?;
         field_check("scenario.success_radius_m", self.success_radius_m > 0.0, "must be positive")?;

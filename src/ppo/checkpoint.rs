@@ -5,7 +5,14 @@
 //! - `preset.toml` — the resolved preset the run used (every section);
 //! - `state.json` — iteration, normalisers, environment state and every random stream,
 //!   so that `--resume` continues bit for bit on a CPU device;
-//! - `meta.json` — format version, crate and Burn versions, iteration, variant.
+//! - `meta.json` — format version, crate and Burn versions, iteration, variant;
+//! - `metrics.jsonl` — in a run's checkpoint: the lines of the run's metrics log that
+//!   belong to it, one per completed iteration, verbatim (see [`super::run`]).
+//!
+//! `meta.json` is written last, so a directory with it is complete. Replacing a
+//! checkpoint moves the old one aside, moves the new one in and deletes the old one; a
+//! kill between the two moves leaves no `checkpoint/` but a complete new (or old) one
+//! beside it, which [`recover`] puts back in place.
 //!
 //! A missing directory or file, a truncated record or a record of another architecture
 //! is an error that names the file and says what to do, never a panic.
@@ -72,44 +79,112 @@ fn read(path: &Path) -> anyhow::Result<String> {
     std::fs::read_to_string(path).with_context(|| format!("cannot read {} (is this a stac checkpoint directory?)", path.display()))
 }
 
+/// Name of the metrics-log copy inside a run's checkpoint.
+pub const LOG: &str = "metrics.jsonl";
+
 /// Writes `trainer`'s checkpoint to `dir` atomically (replacing an older one).
 pub fn save(trainer: &Trainer, dir: &Path, preset_origin: &str) -> anyhow::Result<()> {
+    save_with_log(trainer, dir, preset_origin, None)
+}
+
+/// [`save`], with the metrics lines that belong to the checkpoint (one per completed
+/// iteration) stored in it as [`LOG`].
+pub fn save_with_log(trainer: &Trainer, dir: &Path, preset_origin: &str, log: Option<&[String]>) -> anyhow::Result<()> {
     let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."));
     std::fs::create_dir_all(&parent).with_context(|| format!("cannot create {}", parent.display()))?;
     let name = dir.file_name().context("checkpoint path has no name")?.to_string_lossy().to_string();
     let tmp = parent.join(format!(".{name}.tmp-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&tmp);
-    std::fs::create_dir_all(&tmp)?;
-    trainer.net.clone().save_file(tmp.join("model.bpk")).map_err(|e| anyhow::anyhow!("cannot write model.bpk: {e}"))?;
-    trainer.optim.save(tmp.join("optim.bpk")).map_err(|e| anyhow::anyhow!("cannot write optim.bpk: {e}"))?;
-    write_atomic(&tmp.join("preset.toml"), toml::to_string(&trainer.preset)?.as_bytes())?;
-    let state = TrainState {
-        iteration: trainer.iteration,
-        obs_norm: trainer.obs_norm.clone(),
-        ret_norm: trainer.ret_norm.clone(),
-        env: trainer.env.snapshot(),
-        env_rng: trainer.env_rng.snapshot(),
-        rng: RngState::of(&trainer.rng),
-        episodes: trainer.episodes.clone(),
-    };
-    write_atomic(&tmp.join("state.json"), serde_json::to_string(&state)?.as_bytes())?;
-    let meta = Meta {
-        format: FORMAT,
-        stac_version: env!("CARGO_PKG_VERSION").to_string(),
-        burn_version: "0.22.1".to_string(),
-        iteration: trainer.iteration,
-        variant: trainer.net.block.as_ref().map_or("memoryless", |_| "transformer").to_string(),
-        parameters: trainer.net.num_params(),
-        preset_origin: preset_origin.to_string(),
-    };
-    write_atomic(&tmp.join("meta.json"), serde_json::to_string_pretty(&meta)?.as_bytes())?;
+    let written = (|| -> anyhow::Result<()> {
+        std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
+        trainer.net.clone().save_file(tmp.join("model.bpk")).map_err(|e| anyhow::anyhow!("cannot write model.bpk: {e}"))?;
+        trainer.optim.save(tmp.join("optim.bpk")).map_err(|e| anyhow::anyhow!("cannot write optim.bpk: {e}"))?;
+        write_atomic(&tmp.join("preset.toml"), toml::to_string(&trainer.preset)?.as_bytes())?;
+        let state = TrainState {
+            iteration: trainer.iteration,
+            obs_norm: trainer.obs_norm.clone(),
+            ret_norm: trainer.ret_norm.clone(),
+            env: trainer.env.snapshot(),
+            env_rng: trainer.env_rng.snapshot(),
+            rng: RngState::of(&trainer.rng),
+            episodes: trainer.episodes.clone(),
+        };
+        write_atomic(&tmp.join("state.json"), serde_json::to_string(&state)?.as_bytes())?;
+        if let Some(lines) = log {
+            anyhow::ensure!(lines.len() == trainer.iteration, "internal: {} metrics lines for a checkpoint at iteration {}", lines.len(), trainer.iteration);
+            let text: String = lines.iter().map(|l| format!("{l}\n")).collect();
+            write_atomic(&tmp.join(LOG), text.as_bytes())?;
+        }
+        crate::io::crash_point("checkpoint-files");
+        let meta = Meta {
+            format: FORMAT,
+            stac_version: env!("CARGO_PKG_VERSION").to_string(),
+            burn_version: "0.22.1".to_string(),
+            iteration: trainer.iteration,
+            variant: trainer.net.block.as_ref().map_or("memoryless", |_| "transformer").to_string(),
+            parameters: trainer.net.num_params(),
+            preset_origin: preset_origin.to_string(),
+        };
+        write_atomic(&tmp.join("meta.json"), serde_json::to_string_pretty(&meta)?.as_bytes())?;
+        Ok(())
+    })();
+    if let Err(e) = written {
+        let _ = std::fs::remove_dir_all(&tmp);
+        let kept = if dir.exists() { "the previous checkpoint is kept" } else { "there is no earlier checkpoint" };
+        return Err(e.context(format!("cannot write the checkpoint {} ({kept})", dir.display())));
+    }
     let old = parent.join(format!(".{name}.old-{}", std::process::id()));
     if dir.exists() {
         std::fs::rename(dir, &old).with_context(|| format!("cannot move the old checkpoint {} aside", dir.display()))?;
     }
-    std::fs::rename(&tmp, dir).with_context(|| format!("cannot move the new checkpoint into {}", dir.display()))?;
+    crate::io::crash_point("checkpoint-swap");
+    if let Err(e) = std::fs::rename(&tmp, dir) {
+        let _ = std::fs::rename(&old, dir);
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e).with_context(|| format!("cannot move the new checkpoint into {} (the previous one is kept)", dir.display()));
+    }
     let _ = std::fs::remove_dir_all(&old);
     Ok(())
+}
+
+/// Completed iterations of a complete checkpoint directory (one whose `meta.json` reads).
+fn complete_iteration(dir: &Path) -> Option<usize> {
+    let meta: Meta = serde_json::from_str(&std::fs::read_to_string(dir.join("meta.json")).ok()?).ok()?;
+    Some(meta.iteration)
+}
+
+/// Puts an interrupted replacement of the checkpoint `dir` right (see the module doc):
+/// with `dir` in place, the leftovers beside it (`.<name>.tmp-*`, `.<name>.old-*`) are
+/// removed; without it, the complete leftover of the highest iteration becomes `dir`.
+/// Returns a sentence for the user when it moved something, `None` otherwise.
+pub fn recover(dir: &Path) -> anyhow::Result<Option<String>> {
+    let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).map(Path::to_path_buf).unwrap_or_else(|| PathBuf::from("."));
+    let name = dir.file_name().context("checkpoint path has no name")?.to_string_lossy().to_string();
+    let (tmp, old) = (format!(".{name}.tmp-"), format!(".{name}.old-"));
+    let Ok(entries) = std::fs::read_dir(&parent) else { return Ok(None) };
+    let leftovers: Vec<PathBuf> = entries
+        .filter_map(|e| e.ok())
+        .filter(|e| {
+            let n = e.file_name().to_string_lossy().to_string();
+            n.starts_with(&tmp) || n.starts_with(&old)
+        })
+        .map(|e| e.path())
+        .collect();
+    let mut said = None;
+    if !dir.exists() {
+        let best = leftovers.iter().filter_map(|p| complete_iteration(p).map(|i| (i, p))).max_by_key(|(i, _)| *i);
+        if let Some((iteration, p)) = best {
+            std::fs::rename(p, dir).with_context(|| format!("cannot move {} into place as {}", p.display(), dir.display()))?;
+            said = Some(format!(
+                "recovered the checkpoint of iteration {iteration} from {} (a previous run was stopped while replacing it)",
+                p.display()
+            ));
+        }
+    }
+    for p in leftovers.iter().filter(|p| p.exists()) {
+        std::fs::remove_dir_all(p).with_context(|| format!("cannot remove the leftover {}", p.display()))?;
+    }
+    Ok(said)
 }
 
 /// The checkpoint directory of `path`: the directory itself, or `path/checkpoint` for a
@@ -124,7 +199,15 @@ pub fn resolve(path: &Path) -> anyhow::Result<PathBuf> {
     if path.join("checkpoint").join("meta.json").is_file() {
         return Ok(path.join("checkpoint"));
     }
-    anyhow::bail!("{} is not a stac checkpoint (no meta.json in it or in its checkpoint/ subdirectory)", path.display())
+    let interrupted = std::fs::read_dir(path)
+        .map(|d| d.filter_map(|e| e.ok()).any(|e| e.file_name().to_string_lossy().starts_with(".checkpoint.")))
+        .unwrap_or(false);
+    let hint = if interrupted {
+        format!("; a training run was stopped while saving its checkpoint: `stac train --resume {}` recovers it", path.display())
+    } else {
+        String::new()
+    };
+    anyhow::bail!("{} is not a stac checkpoint (no meta.json in it or in its checkpoint/ subdirectory){hint}", path.display())
 }
 
 /// Reads `meta.json` and `preset.toml` of a checkpoint directory.
@@ -139,6 +222,7 @@ pub fn read_meta(dir: &Path) -> anyhow::Result<(Meta, Preset)> {
 /// `device`.
 pub fn load_net(dir: &Path, preset: &Preset, device: &Device) -> anyhow::Result<ActorCritic> {
     let net_cfg = preset.net.clone().context("the checkpoint's preset has no [net] section")?;
+    crate::budget::network(&net_cfg, preset.scenario.history_len, preset.mpc.horizon).check()?;
     let net = ActorCriticConfig::from_net(&net_cfg, preset.scenario.history_len, preset.mpc.horizon).init(device);
     crate::nets::load_weights(net, &dir.join("model.bpk"))
 }

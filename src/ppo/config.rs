@@ -87,7 +87,7 @@ impl PpoConfig {
         field_check("ppo.epochs", self.epochs >= 1, "must be at least 1")?;
         field_check(
             "ppo.minibatches",
-            self.minibatches >= 1 && self.minibatches <= self.n_envs * self.rollout_steps,
+            self.minibatches >= 1 && self.minibatches <= self.n_envs.saturating_mul(self.rollout_steps),
             "must be at least 1 and at most n_envs × rollout_steps",
         )?;
         field_check("ppo.gamma", (0.0..=1.0).contains(&self.gamma), "must lie in [0, 1]")?;

@@ -19,7 +19,8 @@
 //!   CleanRL computes them, advantage normalisation, and explained variance (SB3).
 //!
 //! - [`config`]: `[ppo]` of a preset; [`train`]: the training loop through the MPC;
-//!   [`checkpoint`]: atomic checkpoints, resume and loading for evaluation.
+//!   [`checkpoint`]: atomic checkpoints, resume and loading for evaluation; [`run`]: the
+//!   run directory (log, checkpoint, run.json) and the rule that keeps them consistent.
 //!
 //! Shapes and lengths a caller gets wrong are reported as [`ShapeError`]s.
 
@@ -29,6 +30,7 @@ pub mod config;
 pub mod gae;
 pub mod loss;
 pub mod normalize;
+pub mod run;
 pub mod train;
 
 /// A flat batch argument whose length does not fit the shape it should have.

@@ -178,3 +178,117 @@ fn a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint() {
     assert_eq!(std::fs::read(ck.join("model.bpk")).unwrap(), before);
     assert_eq!(load_trainer(&ck, cpu()).unwrap().iteration, 1);
 }
+
+mod run_dir {
+    use super::*;
+    use crate::ppo::run::{Resumed, RunDir, RunInfo};
+
+    fn info(seed: u64) -> RunInfo {
+        RunInfo { command: vec!["test".into()], model: "tiny".into(), seed, device: "Ndarray".into(), stac_version: "test".into() }
+    }
+
+    /// A vanilla run (coef 0: `margin_min` is NaN in every line) of `n` iterations,
+    /// checkpointed after each one or only when `every` divides the iteration.
+    fn vanilla_run(root: &Path, n: usize, every: usize) -> (Vec<String>, Vec<IterationMetrics>) {
+        let mut t = Trainer::new(tiny(Variant::Transformer, 0.0), cpu(), 3).unwrap();
+        let mut run = RunDir::create(root, &t, &info(3), "tiny").unwrap();
+        let mut all = Vec::new();
+        for _ in 0..n {
+            let m = t.iterate(&mut |_, _, _| {}).unwrap();
+            assert!(m.margin_min.is_nan());
+            let save = t.iteration % every == 0;
+            all.push(m.clone());
+            run.record(&t, m, save).unwrap();
+        }
+        (std::fs::read_to_string(root.join("metrics.jsonl")).unwrap().lines().map(str::to_string).collect(), all)
+    }
+
+    #[test]
+    fn nan_figures_survive_resume_and_lines_past_the_checkpoint_are_cut() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("run");
+        // Checkpoint at iteration 2, a third line after it (as a kill before the next
+        // checkpoint leaves).
+        let (lines, metrics) = vanilla_run(&root, 3, 2);
+        assert_eq!(lines.len(), 3);
+        assert!(lines.iter().all(|l| l.contains("\"margin_min\":null")), "{lines:?}");
+        let (mut run, t, how) = RunDir::resume(&root, cpu()).unwrap();
+        assert_eq!(how, Resumed::Checkpoint { iteration: 2 });
+        assert_eq!(t.iteration, 2);
+        assert_eq!(run.history().len(), 2, "the NaN lines were dropped");
+        assert!(run.history()[0].margin_min.is_nan());
+        let notes = run.take_notes().join("\n");
+        assert!(notes.contains("1 line(s) of iterations after the checkpoint"), "{notes}");
+        let now: Vec<String> = std::fs::read_to_string(root.join("metrics.jsonl")).unwrap().lines().map(str::to_string).collect();
+        assert_eq!(now, lines[..2], "the checkpoint's lines are kept verbatim");
+        // Continuing gives the cut line again.
+        let mut t = t;
+        let m = t.iterate(&mut |_, _, _| {}).unwrap();
+        // (Compared as written: serde_json's float parser may miss the last bit.)
+        let text = |m: &IterationMetrics| serde_json::to_string(&m.without_timings()).unwrap();
+        assert_eq!(text(&m), text(&metrics[2]));
+        run.record(&t, m, true).unwrap();
+    }
+
+    #[test]
+    fn an_unreadable_or_edited_log_is_an_error_that_names_the_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("run");
+        let (lines, _) = vanilla_run(&root, 2, 1);
+        let log = root.join("metrics.jsonl");
+        // An unreadable line after the checkpoint's lines.
+        std::fs::write(&log, format!("{}\n{}\n{{\"iteration\": 3, \"garbage\n", lines[0], lines[1])).unwrap();
+        let err = RunDir::resume(&root, cpu()).err().unwrap().to_string();
+        assert!(err.contains("metrics.jsonl:3") && err.contains("not a metrics line"), "{err}");
+        // An edited line of the checkpoint's.
+        std::fs::write(&log, format!("{}\n{}\n", lines[0], lines[1].replace("\"iteration\":2", "\"iteration\":2 "))).unwrap();
+        let err = RunDir::resume(&root, cpu()).err().unwrap().to_string();
+        assert!(err.contains("metrics.jsonl:2") && err.contains("differs from the checkpoint"), "{err}");
+        assert!(std::fs::read_to_string(&log).unwrap().contains("\"iteration\":2 "), "the refused log was touched");
+        // A missing log is restored from the checkpoint.
+        std::fs::remove_file(&log).unwrap();
+        let (mut run, _, _) = RunDir::resume(&root, cpu()).unwrap();
+        assert!(run.take_notes().join(" ").contains("restored its 2 lines"));
+        assert_eq!(std::fs::read_to_string(&log).unwrap(), format!("{}\n{}\n", lines[0], lines[1]));
+    }
+
+    #[test]
+    fn an_interrupted_checkpoint_swap_is_recovered_and_a_run_without_checkpoint_starts_afresh() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("run");
+        vanilla_run(&root, 1, 1);
+        // What a kill between "old aside" and "new in place" leaves: no checkpoint/, the
+        // complete new one under its temporary name.
+        std::fs::rename(root.join("checkpoint"), root.join(".checkpoint.tmp-999")).unwrap();
+        std::fs::create_dir(root.join(".checkpoint.tmp-1000")).unwrap(); // incomplete
+        let (mut run, t, how) = RunDir::resume(&root, cpu()).unwrap();
+        assert_eq!((how, t.iteration), (Resumed::Checkpoint { iteration: 1 }, 1));
+        assert!(run.take_notes().join(" ").contains("recovered the checkpoint of iteration 1"));
+        assert!(!root.join(".checkpoint.tmp-999").exists() && !root.join(".checkpoint.tmp-1000").exists());
+        drop(run);
+        // Killed before the first checkpoint: resume starts it afresh, with its seed.
+        let fresh = dir.path().join("fresh");
+        let t0 = Trainer::new(tiny(Variant::Transformer, 0.0), cpu(), 3).unwrap();
+        drop(RunDir::create(&fresh, &t0, &info(3), "tiny").unwrap());
+        let (mut run, t, how) = RunDir::resume(&fresh, cpu()).unwrap();
+        assert_eq!((how, t.iteration), (Resumed::Afresh, 0));
+        assert!(run.take_notes().join(" ").contains("starting it afresh"));
+        // A directory that holds no run says which command starts one.
+        let err = RunDir::resume(&dir.path().join("empty"), cpu()).err().unwrap().to_string();
+        assert!(err.contains("holds no stac run") && err.contains("stac train --model"), "{err}");
+    }
+
+    #[test]
+    fn one_process_owns_a_run() {
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path().join("run");
+        let t = Trainer::new(tiny(Variant::Memoryless, 0.0), cpu(), 1).unwrap();
+        let held = RunDir::create(&root, &t, &info(1), "tiny").unwrap();
+        let err = RunDir::resume(&root, cpu()).err().unwrap().to_string();
+        assert!(err.contains("being trained by another stac process"), "{err}");
+        drop(held);
+        assert!(RunDir::resume(&root, cpu()).is_ok());
+        let err = RunDir::create(&root, &t, &info(1), "tiny").err().unwrap().to_string();
+        assert!(err.contains("already holds a run") && err.contains("--resume"), "{err}");
+    }
+}

@@ -60,7 +60,9 @@ pub enum TrainError {
     NonFinite { iteration: usize, what: &'static str, value: f64 },
 }
 
-/// One iteration's figures (a line of `metrics.jsonl`).
+/// One iteration's figures (a line of `metrics.jsonl`). A figure that is undefined in
+/// an iteration (no episode ended: `episode_return`, the rates; no regularised sample:
+/// `margin_min`) is NaN, written as `null` and read back as NaN.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct IterationMetrics {
     /// 1-based iteration.
@@ -70,44 +72,63 @@ pub struct IterationMetrics {
     /// Episodes that ended in this iteration's rollout.
     pub episodes: usize,
     /// Their mean undiscounted (raw) return (NaN if none ended).
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub episode_return: f64,
     /// Mean undiscounted reward per environment step of the rollout (always defined).
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub reward_per_step: f64,
     /// Their mean length [steps].
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub episode_length: f64,
     /// Fraction that timed out within the success radius.
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub success_rate: f64,
     /// Fraction that terminated (crash, collision, safety box, tilt).
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub crash_rate: f64,
     /// Fraction that collided with the obstacle.
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub collision_rate: f64,
     /// Mean clipped-surrogate loss.
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub policy_loss: f64,
     /// Mean value loss.
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub value_loss: f64,
     /// Entropy of the policy.
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub entropy: f64,
     /// Mean approx-KL.
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub approx_kl: f64,
     /// Mean clip fraction.
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub clip_fraction: f64,
     /// Explained variance of the values on the rollout.
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub explained_variance: f64,
     /// Mean regulariser value (0 with coef 0).
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub regulariser: f64,
     /// Smallest margin s seen in the regularised samples (NaN with coef 0).
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub margin_min: f64,
     /// Mean global gradient norm before clipping.
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub grad_norm: f64,
     /// max |ratio − 1| on the first minibatch before any step (should be ≈ 0).
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub ratio_dev: f64,
     /// MPC solves that fell back to hover in the rollout.
     pub mpc_fallbacks: usize,
     /// Policy σ (mean over the 4 inputs).
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub action_std: f64,
     /// Rollout wall time [s].
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub rollout_s: f64,
     /// Update wall time [s].
+    #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub update_s: f64,
 }
 
@@ -205,6 +226,7 @@ impl Trainer {
     /// A fresh run of `preset` on `device` (a plain device; updates use its autodiff twin).
     pub fn new(preset: Preset, device: Device, seed: u64) -> anyhow::Result<Self> {
         preset.validate()?;
+        crate::budget::training(&preset).check()?;
         let net_cfg = preset.net.clone().ok_or_else(|| {
             anyhow::anyhow!("the preset has no [net] section: there is no network to train (fixed-mpc has none; evaluate it with `stac eval --controller fixed-mpc`)")
         })?;

@@ -1,0 +1,323 @@
+//! A training run's directory, and the one rule that keeps it consistent.
+//!
+//! ```text
+//! <run>/config.toml     the resolved preset (written first)
+//! <run>/run.json        command, model, seed, device, version (written second: a
+//!                       directory with it holds a run)
+//! <run>/metrics.jsonl   one JSON line per completed iteration
+//! <run>/checkpoint/     the last checkpoint (see [`super::checkpoint`]), holding the
+//!                       metrics lines that belong to it
+//! <run>/learning.png    the learning curves (at the end of each invocation)
+//! <run>/.lock           held (flock) by the one process that trains the run
+//! ```
+//!
+//! **The invariant.** After every iteration the line goes to the log first, then (every
+//! `checkpoint_every` iterations) the checkpoint, which stores a copy of the log's lines
+//! up to its iteration. So at any instant, whatever was killed when, the log starts with
+//! exactly the checkpoint's lines and may have more (iterations after the checkpoint).
+//! Resuming cuts the log back to the checkpoint's lines, and the trainer, restored from
+//! the same checkpoint, recomputes the rest; on a CPU device the lines come out the same.
+//! A log that does *not* start with the checkpoint's lines was changed by someone else:
+//! resuming refuses and says which line differs. A missing log is restored from the
+//! checkpoint's copy. Every line must parse (figures that were NaN are `null` and read
+//! back as NaN); one that does not is an error naming the file and the line.
+//!
+//! All writes are atomic (temporary file, then rename; [`crate::io`]). A run killed
+//! before its first checkpoint resumes by starting afresh from its `config.toml` with its
+//! seed, which on a CPU device gives the same run.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+
+use super::checkpoint;
+use super::train::{IterationMetrics, Trainer};
+use crate::io::write_atomic;
+use crate::preset::Preset;
+
+/// `run.json`.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RunInfo {
+    /// The command line that started the run.
+    pub command: Vec<String>,
+    /// The model preset it was started from.
+    pub model: String,
+    /// The seed.
+    pub seed: u64,
+    /// The device it was started on.
+    pub device: String,
+    /// stac-mpc version that started it.
+    pub stac_version: String,
+}
+
+/// How [`RunDir::resume`] continued a run.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Resumed {
+    /// From the checkpoint of this iteration.
+    Checkpoint {
+        /// Its iteration.
+        iteration: usize,
+    },
+    /// No checkpoint had been written: started afresh from `config.toml` and the seed.
+    Afresh,
+}
+
+/// A run directory, opened by the one process that trains it (it holds the lock).
+pub struct RunDir {
+    root: PathBuf,
+    /// The log's lines, verbatim (the text on disk), one per completed iteration.
+    lines: Vec<String>,
+    /// The same lines, parsed.
+    history: Vec<IterationMetrics>,
+    /// Where the preset came from (recorded in checkpoints).
+    origin: String,
+    /// Things the user should be told (recoveries, cut lines), in order.
+    notes: Vec<String>,
+    _lock: Lock,
+}
+
+/// Parses one line of a metrics log; the error names the file and the 1-based line.
+fn parse_line(path: &Path, number: usize, line: &str) -> anyhow::Result<IterationMetrics> {
+    let m: IterationMetrics = serde_json::from_str(line)
+        .with_context(|| format!("{}:{number} is not a metrics line of this version of stac ({line:.60}…)", path.display()))?;
+    anyhow::ensure!(
+        m.iteration == number,
+        "{}:{number} is the line of iteration {} (each line must be the next iteration): the log was edited or mixed with another run's",
+        path.display(),
+        m.iteration
+    );
+    Ok(m)
+}
+
+/// The lines of a log file (none if it does not exist), each checked by [`parse_line`].
+fn read_log(path: &Path) -> anyhow::Result<Option<Vec<String>>> {
+    let text = match std::fs::read_to_string(path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e).with_context(|| format!("cannot read {}", path.display())),
+    };
+    let lines: Vec<String> = text.lines().map(str::to_string).collect();
+    Ok(Some(lines))
+}
+
+impl RunDir {
+    /// `config.toml`.
+    pub const CONFIG: &'static str = "config.toml";
+    /// `run.json`.
+    pub const RUN: &'static str = "run.json";
+    /// `metrics.jsonl`.
+    pub const METRICS: &'static str = "metrics.jsonl";
+    /// `checkpoint/`.
+    pub const CHECKPOINT: &'static str = "checkpoint";
+
+    /// True when `root` holds a run (its `run.json`, a log or a checkpoint).
+    pub fn holds_a_run(root: &Path) -> bool {
+        [Self::RUN, Self::METRICS, Self::CHECKPOINT].iter().any(|f| root.join(f).exists())
+    }
+
+    /// A new run of `trainer` (fresh, at iteration 0) in `root`: refuses a directory that
+    /// already holds a run (nothing in it is touched), creates it otherwise and writes
+    /// `config.toml`, then `run.json`.
+    pub fn create(root: &Path, trainer: &Trainer, info: &RunInfo, origin: &str) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            !Self::holds_a_run(root),
+            "{} already holds a run: continue it with `stac train --resume {}` or choose another --out",
+            root.display(),
+            root.display()
+        );
+        std::fs::create_dir_all(root).with_context(|| format!("cannot create output directory {}", root.display()))?;
+        let lock = Lock::take(root)?;
+        write_atomic(&root.join(Self::CONFIG), toml::to_string(&trainer.preset)?.as_bytes())?;
+        write_atomic(&root.join(Self::RUN), serde_json::to_string_pretty(info)?.as_bytes())?;
+        Ok(Self { root: root.to_path_buf(), lines: Vec::new(), history: Vec::new(), origin: origin.to_string(), notes: Vec::new(), _lock: lock })
+    }
+
+    /// Opens the run in `root` to continue it (see the module doc): recovers an
+    /// interrupted checkpoint replacement, restores the trainer from the checkpoint on
+    /// `device` (or starts afresh from `config.toml` and the seed when there is none),
+    /// and cuts the log back to the checkpoint's lines.
+    pub fn resume(root: &Path, device: Device) -> anyhow::Result<(Self, Trainer, Resumed)> {
+        let run_json = root.join(Self::RUN);
+        if !run_json.is_file() {
+            if root.join(Self::CHECKPOINT).join("meta.json").is_file() {
+                anyhow::bail!(
+                    "{} has a checkpoint but no run.json: it is not a run directory this version can continue \
+                     (evaluate the checkpoint with `stac eval --checkpoint {}`)",
+                    root.display(),
+                    root.display()
+                );
+            }
+            let model = if root.join(Self::CONFIG).is_file() { root.join(Self::CONFIG).display().to_string() } else { "<preset>".to_string() };
+            anyhow::bail!(
+                "{} holds no stac run (no run.json in it): start one with `stac train --model {model} --out {}`",
+                root.display(),
+                root.display()
+            );
+        }
+        let info: RunInfo = serde_json::from_str(&std::fs::read_to_string(&run_json).with_context(|| format!("cannot read {}", run_json.display()))?)
+            .with_context(|| format!("{} is corrupt", run_json.display()))?;
+        let lock = Lock::take(root)?;
+        let mut notes = Vec::new();
+        let ck = root.join(Self::CHECKPOINT);
+        if let Some(said) = checkpoint::recover(&ck)? {
+            notes.push(said);
+        }
+        let log_path = root.join(Self::METRICS);
+        let on_disk = read_log(&log_path)?;
+        let mut owned_from = ck.join(checkpoint::LOG);
+        let (trainer, owned, how): (Trainer, Vec<String>, Resumed) = if ck.join("meta.json").is_file() {
+            let trainer = checkpoint::load_trainer(&ck, device)?;
+            let owned = match read_log(&ck.join(checkpoint::LOG))? {
+                Some(lines) => lines,
+                // A checkpoint written before checkpoints held their lines: the log's first
+                // `iteration` lines are its.
+                None => {
+                    owned_from = log_path.clone();
+                    let lines = on_disk.clone().unwrap_or_default();
+                    anyhow::ensure!(
+                        lines.len() >= trainer.iteration,
+                        "{} has {} lines but its checkpoint is at iteration {}: the log lost lines, so the run cannot be continued consistently \
+                         (start a new run, or evaluate the checkpoint)",
+                        log_path.display(),
+                        lines.len(),
+                        trainer.iteration
+                    );
+                    lines[..trainer.iteration].to_vec()
+                }
+            };
+            anyhow::ensure!(
+                owned.len() == trainer.iteration,
+                "{}/{} holds {} lines for a checkpoint at iteration {}: the checkpoint is corrupt",
+                ck.display(),
+                checkpoint::LOG,
+                owned.len(),
+                trainer.iteration
+            );
+            let iteration = trainer.iteration;
+            (trainer, owned, Resumed::Checkpoint { iteration })
+        } else {
+            let config = root.join(Self::CONFIG);
+            let preset = Preset::load(&config).with_context(|| format!("{} was stopped before its first checkpoint; its preset", root.display()))?;
+            (Trainer::new(preset, device, info.seed)?, Vec::new(), Resumed::Afresh)
+        };
+        let history = owned.iter().enumerate().map(|(k, l)| parse_line(&owned_from, k + 1, l)).collect::<anyhow::Result<Vec<_>>>()?;
+        match &on_disk {
+            Some(lines) => {
+                if let Some(k) = (0..owned.len()).find(|&k| lines.get(k) != Some(&owned[k])) {
+                    anyhow::bail!(
+                        "{}:{} differs from the checkpoint's copy of that line{}: the log was changed after the run wrote it. \
+                         Move {} away (resuming then restores the checkpoint's lines) or start a new run",
+                        log_path.display(),
+                        k + 1,
+                        if k >= lines.len() { " (the log is shorter)" } else { "" },
+                        log_path.display()
+                    );
+                }
+                // Lines past the checkpoint must still be readable: a line that is not is an
+                // error, never dropped in silence.
+                for (k, l) in lines.iter().enumerate().skip(owned.len()) {
+                    parse_line(&log_path, k + 1, l)?;
+                }
+                let cut = lines.len() - owned.len();
+                if cut > 0 {
+                    notes.push(format!(
+                        "{} had {cut} line(s) of iterations after the checkpoint; they are recomputed from it",
+                        log_path.display()
+                    ));
+                }
+            }
+            None if !owned.is_empty() => notes.push(format!("{} was missing; restored its {} lines from the checkpoint", log_path.display(), owned.len())),
+            None => {}
+        }
+        let mut dir = Self { root: root.to_path_buf(), lines: owned, history, origin: format!("{}/{}", root.display(), Self::CONFIG), notes, _lock: lock };
+        dir.write_log()?;
+        if how == Resumed::Afresh {
+            dir.notes.push(format!("{} was stopped before its first checkpoint: starting it afresh from its {} with seed {}", root.display(), Self::CONFIG, info.seed));
+        }
+        Ok((dir, trainer, how))
+    }
+
+    /// The directory.
+    pub fn root(&self) -> &Path {
+        &self.root
+    }
+
+    /// The log's path.
+    pub fn metrics_path(&self) -> PathBuf {
+        self.root.join(Self::METRICS)
+    }
+
+    /// The checkpoint's path.
+    pub fn checkpoint_path(&self) -> PathBuf {
+        self.root.join(Self::CHECKPOINT)
+    }
+
+    /// Where the preset came from.
+    pub fn origin(&self) -> &str {
+        &self.origin
+    }
+
+    /// The completed iterations' figures.
+    pub fn history(&self) -> &[IterationMetrics] {
+        &self.history
+    }
+
+    /// Messages for the user (recoveries, cut lines), emptied.
+    pub fn take_notes(&mut self) -> Vec<String> {
+        std::mem::take(&mut self.notes)
+    }
+
+    fn write_log(&self) -> anyhow::Result<()> {
+        let text: String = self.lines.iter().map(|l| format!("{l}\n")).collect();
+        write_atomic(&self.metrics_path(), text.as_bytes())
+    }
+
+    /// Records the iteration `trainer` just completed: its line goes to the log, then, when
+    /// `save` is true, the checkpoint (with the log's lines) replaces the old one.
+    pub fn record(&mut self, trainer: &Trainer, m: IterationMetrics, save: bool) -> anyhow::Result<()> {
+        anyhow::ensure!(
+            m.iteration == self.lines.len() + 1 && trainer.iteration == m.iteration,
+            "internal: iteration {} recorded after {} lines (trainer at {})",
+            m.iteration,
+            self.lines.len(),
+            trainer.iteration
+        );
+        self.lines.push(serde_json::to_string(&m)?);
+        self.history.push(m);
+        self.write_log()?;
+        crate::io::crash_point("metrics-written");
+        if save {
+            checkpoint::save_with_log(trainer, &self.checkpoint_path(), &self.origin, Some(&self.lines))?;
+        }
+        Ok(())
+    }
+}
+
+/// An exclusive advisory lock on `<run>/.lock` (flock): two processes never train one
+/// run. The kernel releases it when the process ends, however it ends.
+struct Lock {
+    #[allow(dead_code)]
+    file: std::fs::File,
+}
+
+impl Lock {
+    fn take(root: &Path) -> anyhow::Result<Self> {
+        let path = root.join(".lock");
+        let file = std::fs::OpenOptions::new()
+            .create(true)
+            .truncate(false)
+            .write(true)
+            .open(&path)
+            .with_context(|| format!("cannot open {}", path.display()))?;
+        #[cfg(unix)]
+        {
+            use std::os::fd::AsRawFd;
+            // SAFETY: flock on a descriptor we own.
+            let rc = unsafe { libc::flock(file.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) };
+            anyhow::ensure!(rc == 0, "{} is being trained by another stac process (its .lock is held): wait for it to finish or stop it first", root.display());
+        }
+        Ok(Self { file })
+    }
+}
