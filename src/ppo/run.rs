@@ -222,20 +222,18 @@ impl RunDir {
                 }
                 let cut = lines.len() - owned.len();
                 if cut > 0 {
-                    notes.push(format!(
-                        "{} had {cut} line(s) of iterations after the checkpoint; they are recomputed from it",
-                        log_path.display()
-                    ));
+                    let after = if how == Resumed::Afresh { "no checkpoint covers" } else { "come after the checkpoint" };
+                    notes.push(format!("{}: {cut} line(s) of iterations that {after} are recomputed", log_path.display()));
                 }
             }
             None if !owned.is_empty() => notes.push(format!("{} was missing; restored its {} lines from the checkpoint", log_path.display(), owned.len())),
             None => {}
         }
-        let mut dir = Self { root: root.to_path_buf(), lines: owned, history, origin: format!("{}/{}", root.display(), Self::CONFIG), notes, _lock: lock };
-        dir.write_log()?;
         if how == Resumed::Afresh {
-            dir.notes.push(format!("{} was stopped before its first checkpoint: starting it afresh from its {} with seed {}", root.display(), Self::CONFIG, info.seed));
+            notes.insert(0, format!("{} was stopped before its first checkpoint: starting it afresh from its {} with seed {}", root.display(), Self::CONFIG, info.seed));
         }
+        let dir = Self { root: root.to_path_buf(), lines: owned, history, origin: format!("{}/{}", root.display(), Self::CONFIG), notes, _lock: lock };
+        dir.write_log()?;
         Ok((dir, trainer, how))
     }
 

@@ -218,7 +218,7 @@ mod run_dir {
         assert_eq!(run.history().len(), 2, "the NaN lines were dropped");
         assert!(run.history()[0].margin_min.is_nan());
         let notes = run.take_notes().join("\n");
-        assert!(notes.contains("1 line(s) of iterations after the checkpoint"), "{notes}");
+        assert!(notes.contains("1 line(s) of iterations that come after the checkpoint are recomputed"), "{notes}");
         let now: Vec<String> = std::fs::read_to_string(root.join("metrics.jsonl")).unwrap().lines().map(str::to_string).collect();
         assert_eq!(now, lines[..2], "the checkpoint's lines are kept verbatim");
         // Continuing gives the cut line again.
