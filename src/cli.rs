@@ -10,7 +10,7 @@ use crate::bench::{bench_backends, bench_env, bench_mpc};
 use crate::mpc::solver::LqSolver;
 use crate::control::{Controller, FixedMpcController, HoverController, PdController};
 use crate::device::{DEFAULT_DEVICE, DeviceChoice, init_device};
-use crate::env::ScenarioKind;
+use crate::env::{MpcState, ScenarioKind};
 use crate::eval::plot::{PolicyTraces, plot_episodes};
 use crate::eval::{metrics, metrics_table, run_episodes, write_trajectories_csv};
 use crate::io::write_atomic;
@@ -105,6 +105,11 @@ pub struct EvalArgs {
     /// Seed of the starts and the noise.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The controllers' state: `true` (the plant state: Fig. 1's loop, the noise only on
+    /// the network's input) or `observed` (x̃: the noise reaches the MPC too); default: the
+    /// preset's (a checkpoint's: the loop it was trained for).
+    #[arg(long, value_enum)]
+    pub mpc_state: Option<MpcState>,
     /// Output directory for metrics.json, eval.png and trajectories; default runs/eval-<scenario>.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -124,6 +129,11 @@ pub struct CertifyArgs {
     /// Scenario to sample states from; default: the preset's.
     #[arg(long, value_enum)]
     pub scenario: Option<ScenarioKind>,
+    /// The controllers' state: `true` (the plant state: Fig. 1's loop, the noise only on
+    /// the network's input) or `observed` (x̃: the noise reaches the MPC too); default: the
+    /// preset's (a checkpoint's: the loop it was trained for).
+    #[arg(long, value_enum)]
+    pub mpc_state: Option<MpcState>,
     /// Environments flown to sample states (training resets, the scenario's noise).
     #[arg(long, default_value_t = 32)]
     pub samples: usize,
@@ -181,6 +191,12 @@ pub struct FlyArgs {
     /// Seed of every random draw (starts, noise, disturbance).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// The controllers' state: `true` (the plant state: Fig. 1's loop, the noise only on
+    /// the network's input) or `observed` (x̃: the noise reaches the MPC too); default: the
+    /// preset's (a checkpoint's: the loop it was trained for).
+    #[arg(long, value_enum)]
+    pub mpc_state: Option<MpcState>,
+
     /// Output directory (created); default runs/fly-<scenario>-<controller>.
     #[arg(long, value_name = "DIR")]
     pub out: Option<PathBuf>,
@@ -412,6 +428,7 @@ fn scenario_of_kind(preset: &Preset, kind: ScenarioKind) -> crate::env::Scenario
     }
     let mut c = crate::env::ScenarioConfig::for_kind(kind);
     c.history_len = preset.scenario.history_len;
+    c.mpc_state = preset.scenario.mpc_state;
     c
 }
 
@@ -426,6 +443,9 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     };
     let mut cfg = preset.scenario.clone();
     override_noise(&mut cfg, args.noise, args.disturbance)?;
+    if let Some(m) = args.mpc_state {
+        cfg.mpc_state = m;
+    }
     let stages = if args.controller == FlyController::FixedMpc { preset.mpc.horizon + 1 } else { 0 };
     crate::budget::episodes(args.episodes, cfg.episode_steps, cfg.history_len, stages).check()?;
     let model = Quadrotor::new(preset.quadrotor.clone())?;
@@ -441,13 +461,14 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     let noise_max = cfg.noise.iter().cloned().fold(0.0, f64::max);
     let dist_max = cfg.disturbance.iter().cloned().fold(0.0, f64::max);
     println!(
-        "stac fly: scenario {}, controller {}, {} episodes, seed {}, noise ≤ {}, disturbance ≤ {} (preset {})",
+        "stac fly: scenario {}, controller {}, {} episodes, seed {}, noise ≤ {}, disturbance ≤ {}, {} (preset {})",
         cfg.kind.name(),
         name,
         args.episodes,
         args.seed,
         noise_max,
         dist_max,
+        cfg.mpc_state.describe(),
         origin
     );
     let traces = run_episodes(&model, &cfg, controller.as_mut(), args.episodes, args.seed)?;
@@ -463,6 +484,7 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     let record = serde_json::json!({
         "scenario": cfg.kind.name(),
         "seed": args.seed,
+        "mpc_state": cfg.mpc_state.name(),
         "noise": cfg.noise,
         "disturbance": cfg.disturbance,
         "preset": origin,
@@ -471,9 +493,10 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     write_atomic(&json, serde_json::to_string_pretty(&record)?.as_bytes())?;
     let png = out.join("fly.png");
     let title = format!(
-        "{} — {} — noise {noise_max}, disturbance {dist_max}, {} episodes",
+        "{} — {} — noise {noise_max}, disturbance {dist_max}, {}, {} episodes",
         cfg.kind.name(),
         name,
+        cfg.mpc_state.describe(),
         args.episodes
     );
     plot_episodes(&png, &title, &[PolicyTraces { label: &name, traces: &traces }], model.params.dt_s)?;
@@ -493,6 +516,9 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
     })?;
     if let Some(kind) = args.scenario {
         preset.scenario = scenario_of_kind(&preset, kind);
+    }
+    if let Some(m) = args.mpc_state {
+        preset.scenario.mpc_state = m;
     }
     crate::budget::network(&net_cfg, preset.scenario.history_len, preset.mpc.horizon).check()?;
     crate::budget::certify(args.samples, args.snapshots, args.pairs, preset.scenario.history_len, net_cfg.d_model, preset.mpc.horizon + 1).check()?;
@@ -517,7 +543,7 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
         }
     };
     let opts = CertifyOptions { samples: args.samples, steps: args.steps, snapshots: args.snapshots, pairs: args.pairs, seed: args.seed };
-    let name = format!("{} ({weights}; scenario {})", args.model.display(), preset.scenario.kind.name());
+    let name = format!("{} ({weights}; scenario {}, mpc_state = {})", args.model.display(), preset.scenario.kind.name(), preset.scenario.mpc_state.name());
     let report = certify(&name, &mut policy, &model, &preset.scenario, &preset.stability, &opts)?;
     print!("{}", format_report(&report));
     if let Some(path) = &args.json {
@@ -584,6 +610,7 @@ fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
                 command: std::env::args().collect(),
                 model: args.model.display().to_string(),
                 seed: args.seed,
+                mpc_state: t.preset.scenario.mpc_state.name().to_string(),
                 device: format!("{device:?}"),
                 stac_version: env!("CARGO_PKG_VERSION").to_string(),
             };
@@ -598,10 +625,11 @@ fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
     let origin = run.origin().to_string();
     let cfg = trainer.cfg.clone();
     println!(
-        "stac train: {} ({} parameters), scenario {}, {} envs × {} steps, {} epochs × {} minibatches, regulariser coef {}, device {device:?}, output {}",
+        "stac train: {} ({} parameters), scenario {} ({}), {} envs × {} steps, {} epochs × {} minibatches, regulariser coef {}, device {device:?}, output {}",
         origin,
         burn::module::Module::num_params(&trainer.net),
         trainer.preset.scenario.kind.name(),
+        trainer.preset.scenario.mpc_state.describe(),
         cfg.n_envs,
         cfg.rollout_steps,
         cfg.epochs,
@@ -674,6 +702,7 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     let device = init_device(device)?;
     let mut policies: Vec<(String, Box<dyn Controller>)> = Vec::new();
     let mut base: Option<Preset> = None;
+    let mut loops: Vec<(PathBuf, MpcState)> = Vec::new();
     for (k, path) in args.checkpoint.iter().enumerate() {
         let dir = crate::ppo::checkpoint::resolve(path)?;
         let run = if dir.file_name().is_some_and(|n| n == "checkpoint") { dir.parent().unwrap_or(&dir) } else { dir.as_path() };
@@ -692,6 +721,7 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
                 b.scenario.history_len
             );
         }
+        loops.push((path.clone(), preset.scenario.mpc_state));
         base.get_or_insert(preset);
         policies.push((label, Box::new(policy)));
     }
@@ -699,6 +729,16 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     let base = base.unwrap_or_else(|| Preset::builtin(kind));
     let mut cfg = scenario_of_kind(&base, kind);
     override_noise(&mut cfg, args.noise, args.disturbance)?;
+    if let Some(m) = args.mpc_state {
+        cfg.mpc_state = m;
+    } else if let Some((path, m)) = loops.iter().find(|(_, m)| *m != cfg.mpc_state) {
+        println!(
+            "note: {} was trained with `mpc_state = \"{}\"`; every policy is evaluated with `{}` (the first checkpoint's); choose with --mpc-state",
+            path.display(),
+            m.name(),
+            cfg.mpc_state.name()
+        );
+    }
     for c in &args.controller {
         let ctrl: Box<dyn Controller> = match c {
             FlyController::Pd => Box::new(PdController { gains: base.pd.clone() }),
@@ -717,10 +757,12 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     let noise_max = cfg.noise.iter().cloned().fold(0.0, f64::max);
     let dist_max = cfg.disturbance.iter().cloned().fold(0.0, f64::max);
     println!(
-        "stac eval: scenario {}, {} episodes per policy, seed {}, noise ≤ {noise_max}, disturbance ≤ {dist_max}",
+        "stac eval: scenario {}, {} episodes per policy, seed {}, noise ≤ {noise_max}, disturbance ≤ {dist_max}, {} (mpc_state = {})",
         kind.name(),
         args.episodes,
-        args.seed
+        args.seed,
+        cfg.mpc_state.describe(),
+        cfg.mpc_state.name()
     );
     let mut rows = Vec::new();
     let mut all_traces = Vec::new();
@@ -740,6 +782,7 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
         "scenario": kind.name(),
         "episodes": args.episodes,
         "seed": args.seed,
+        "mpc_state": cfg.mpc_state.name(),
         "noise": cfg.noise,
         "disturbance": cfg.disturbance,
         "checkpoints": args.checkpoint.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),
@@ -747,7 +790,7 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     });
     write_atomic(&json, serde_json::to_string_pretty(&record)?.as_bytes())?;
     let png = out.join("eval.png");
-    let title = format!("{} — noise {noise_max}, disturbance {dist_max}, {} episodes per policy", kind.name(), args.episodes);
+    let title = format!("{} — noise {noise_max}, disturbance {dist_max}, {}, {} episodes per policy", kind.name(), cfg.mpc_state.describe(), args.episodes);
     let panels: Vec<PolicyTraces> = all_traces.iter().map(|(l, t)| PolicyTraces { label: l, traces: t }).collect();
     plot_episodes(&png, &title, &panels, model.params.dt_s)?;
     println!("wrote {}, {}", json.display(), png.display());

@@ -1,4 +1,6 @@
-//! Controllers that fly the batched environments from the observed (noisy) state x̃.
+//! Controllers that fly the batched environments from the controller state the scenario
+//! gives them ([`BatchEnv::controller_state`]: the plant state in Fig. 1's loop, x̃ in the
+//! `observed` stress loop); a network policy also reads the noisy history.
 
 pub mod mpc;
 pub mod pd;
@@ -14,8 +16,8 @@ pub trait Controller {
     /// Short name, as on the command line.
     fn name(&self) -> &str;
     /// Writes the commanded input of every environment (`out.len() == env.n_envs()`);
-    /// it must only read what a real controller could see: the observed state
-    /// [`BatchEnv::observed`], the target and the obstacle.
+    /// it must only read what the loop gives a controller: the controller state
+    /// [`BatchEnv::controller_state`], the noisy history, the target and the obstacle.
     fn act(&mut self, env: &BatchEnv, out: &mut [Input]);
     /// A line about the controller's internals after a run (solver statistics), if any.
     fn summary(&self) -> Option<String> {

@@ -82,7 +82,7 @@ impl Controller for FixedMpcController {
             let target = env.target(i);
             let soft = self.cfg.soft_constraints(params, env.obstacle(i).into_iter().copied().collect());
             let inst = MpcInstance {
-                x0: *env.observed(i),
+                x0: *env.controller_state(i),
                 reference: Reference { p: target.p, q_d: target.q_d },
                 q: &self.q,
                 p: &self.p,

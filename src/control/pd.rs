@@ -115,7 +115,7 @@ impl Controller for PdController {
     fn act(&mut self, env: &BatchEnv, out: &mut [Input]) {
         let params = &env.model().params;
         for (i, u) in out.iter_mut().enumerate() {
-            *u = pd_input(params, &self.gains, env.observed(i), env.target(i));
+            *u = pd_input(params, &self.gains, env.controller_state(i), env.target(i));
         }
     }
 }

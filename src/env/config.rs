@@ -117,6 +117,37 @@ impl Default for RewardConfig {
     }
 }
 
+/// What the controllers (the MPC of every policy, fixed-mpc, PD) start from. The
+/// network's history is the noisy one x̃ in both loops.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum MpcState {
+    /// The plant state x: Fig. 1's wiring (the MPC's tap is before the noise junction);
+    /// the network alone sees the noise.
+    #[default]
+    True,
+    /// The observed state x̃ = x ⊞ n (a stress test: the noise reaches the MPC too).
+    Observed,
+}
+
+impl MpcState {
+    /// The name used on the command line and in presets.
+    pub fn name(self) -> &'static str {
+        match self {
+            MpcState::True => "true",
+            MpcState::Observed => "observed",
+        }
+    }
+
+    /// A short description for table headers and plot titles.
+    pub fn describe(self) -> &'static str {
+        match self {
+            MpcState::True => "MPC on the plant state",
+            MpcState::Observed => "MPC on the noisy state",
+        }
+    }
+}
+
 /// A scenario: everything about the batched environments except the vehicle.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -125,6 +156,8 @@ pub struct ScenarioConfig {
     pub kind: ScenarioKind,
     /// Steps per episode before a time-out (a truncation, not a termination); 200 × 0.02 s = 4 s.
     pub episode_steps: usize,
+    /// The controllers' state: `true` (the plant state, Fig. 1) or `observed` (x̃).
+    pub mpc_state: MpcState,
     /// Observation history length L fed to the network (SPEC: T + 1 = 11).
     pub history_len: usize,
     /// Lower corner of the arena box [m] that starts and targets are drawn from.
@@ -166,6 +199,7 @@ impl Default for ScenarioConfig {
         Self {
             kind: ScenarioKind::Reach,
             episode_steps: 200,
+            mpc_state: MpcState::True,
             history_len: 11,
             arena_min_m: [-1.0, -1.0, 0.0],
             arena_max_m: [1.0, 1.0, 1.0],

@@ -31,7 +31,7 @@ use nalgebra::{UnitQuaternion, Vector3};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-pub use config::{ObstacleConfig, ResetMode, RewardConfig, ScenarioConfig, ScenarioKind};
+pub use config::{MpcState, ObstacleConfig, ResetMode, RewardConfig, ScenarioConfig, ScenarioKind};
 pub use reward::{RewardTerms, reward};
 
 use crate::error::{ConfigError, InputError};
@@ -397,9 +397,18 @@ impl BatchEnv {
         &self.slots[i].x
     }
 
-    /// Observed (noisy) state x̃ of environment `i`: what controllers see.
+    /// Observed (noisy) state x̃ of environment `i`: what the network's history is made of.
     pub fn observed(&self, i: usize) -> &State {
         &self.slots[i].observed
+    }
+
+    /// The state the controllers start from: the plant state or x̃, as the scenario's
+    /// `mpc_state` says ([`MpcState`]).
+    pub fn controller_state(&self, i: usize) -> &State {
+        match self.cfg.mpc_state {
+            MpcState::True => &self.slots[i].x,
+            MpcState::Observed => &self.slots[i].observed,
+        }
     }
 
     /// Target of environment `i`.

@@ -196,3 +196,47 @@ fn shapes_are_checked() {
     assert!(err.to_string().contains("expected 2"), "{err}");
     assert!(BatchEnv::new(m, ScenarioConfig::default(), ResetMode::Train, 3, false, &mut rng).is_err());
 }
+
+#[test]
+fn mpc_state_gives_the_controllers_the_plant_state_or_the_observed_one() {
+    use crate::control::{Controller, FixedMpcController, PdController, PdGains};
+    use crate::nets::policy::mpc_start_rows;
+    let m = model();
+    let n = 12;
+    for mode in [MpcState::True, MpcState::Observed] {
+        let mut cfg = ScenarioConfig::for_kind(ScenarioKind::Obstacle);
+        cfg.mpc_state = mode;
+        let mut rng = EnvRng::new(5, n);
+        let mut env = BatchEnv::new(m.clone(), cfg, ResetMode::Train, n, true, &mut rng).unwrap();
+        let mut out = vec![StepOutcome::default(); n];
+        for _ in 0..3 {
+            env.step(&vec![m.params.hover_input(); n], &mut rng, &mut out).unwrap();
+        }
+        let rows = mpc_start_rows(&env);
+        let mut differs = 0;
+        for i in 0..n {
+            let want = match mode {
+                MpcState::True => env.state(i),
+                MpcState::Observed => env.observed(i),
+            };
+            let got: Vec<f32> = rows[i * 13..(i + 1) * 13].to_vec();
+            assert_eq!(got, want.to_array().map(|v| v as f32).to_vec(), "{mode:?}, env {i}");
+            differs += ((env.state(i).p - env.observed(i).p).norm() > 1e-3) as usize;
+        }
+        assert!(differs > n / 2, "the noise is on: x̃ ≠ x");
+    }
+    // In the true loop the baselines never see the observation noise: their flights are
+    // the same with and without it (same starts and disturbances from the same seed).
+    let fly = |noise: f64, mode: MpcState, ctrl: &mut dyn Controller| {
+        let mut cfg = ScenarioConfig::for_kind(ScenarioKind::Reach);
+        cfg.episode_steps = 30;
+        cfg.set_noise(noise);
+        cfg.mpc_state = mode;
+        crate::eval::run_episodes(&m, &cfg, ctrl, 4, 9).unwrap().into_iter().map(|t| t.states).collect::<Vec<_>>()
+    };
+    let mut pd = PdController { gains: PdGains::default() };
+    assert_eq!(fly(0.4, MpcState::True, &mut pd), fly(0.0, MpcState::True, &mut pd));
+    assert_ne!(fly(0.4, MpcState::Observed, &mut pd), fly(0.0, MpcState::Observed, &mut pd));
+    let mut mpc = FixedMpcController::new(crate::mpc::config::MpcConfig::default());
+    assert_eq!(fly(0.4, MpcState::True, &mut mpc), fly(0.0, MpcState::True, &mut mpc));
+}

@@ -73,9 +73,10 @@ pub fn mpc_batch(model: &Quadrotor, mpc: &MpcConfig, goals: &[Goal]) -> MpcBatch
     }
 }
 
-/// x̃ of every environment, `[B, 13]` row-major in f32 (the op's input layout).
-pub fn observed_rows(env: &BatchEnv) -> Vec<f32> {
-    (0..env.n_envs()).flat_map(|i| env.observed(i).to_array().map(|v| v as f32)).collect()
+/// The MPC's start state of every environment (the plant state or x̃, as the scenario's
+/// `mpc_state` says), `[B, 13]` row-major in f32 (the op's input layout).
+pub fn mpc_start_rows(env: &BatchEnv) -> Vec<f32> {
+    (0..env.n_envs()).flat_map(|i| env.controller_state(i).to_array().map(|v| v as f32)).collect()
 }
 
 /// Per observation component j, a bound on |δo_j| / |δx| after normalisation (the input
@@ -121,7 +122,7 @@ impl NetPolicy {
     pub fn evaluate(&mut self, env: &BatchEnv) -> PolicyStep {
         let heads = self.net.heads(self.histories(env));
         let batch = Arc::new(mpc_batch(env.model(), &self.mpc, &goals(env)));
-        let x0 = Tensor::<2>::from_data(TensorData::new(observed_rows(env), [env.n_envs(), 13]), &self.device);
+        let x0 = Tensor::<2>::from_data(TensorData::new(mpc_start_rows(env), [env.n_envs(), 13]), &self.device);
         let out = self
             .net
             .action_mean(&heads, &self.cost, &self.scaling, x0, batch.clone())

@@ -46,6 +46,10 @@ pub struct RunInfo {
     pub model: String,
     /// The seed.
     pub seed: u64,
+    /// The controllers' state the run trains with (`true` or `observed`; older runs
+    /// lack it: they trained with `observed`, and their config.toml says so).
+    #[serde(default)]
+    pub mpc_state: String,
     /// The device it was started on.
     pub device: String,
     /// stac-mpc version that started it.

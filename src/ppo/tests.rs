@@ -184,7 +184,7 @@ mod run_dir {
     use crate::ppo::run::{Resumed, RunDir, RunInfo};
 
     fn info(seed: u64) -> RunInfo {
-        RunInfo { command: vec!["test".into()], model: "tiny".into(), seed, device: "Ndarray".into(), stac_version: "test".into() }
+        RunInfo { command: vec!["test".into()], model: "tiny".into(), seed, mpc_state: "true".into(), device: "Ndarray".into(), stac_version: "test".into() }
     }
 
     /// A vanilla run (coef 0: `margin_min` is NaN in every line) of `n` iterations,

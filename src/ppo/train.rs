@@ -40,7 +40,7 @@ use super::normalize::{ObsNormConfig, ObsNormalizer, ReturnNormConfig, ReturnNor
 use crate::env::{BatchEnv, OBS_DIM, ResetMode, StepOutcome, Termination};
 use crate::mpc::batch::MpcBatch;
 use crate::mpc::problem::VecW;
-use crate::nets::policy::{Goal, goals, mpc_batch, observed_rows};
+use crate::nets::policy::{Goal, goals, mpc_batch, mpc_start_rows};
 use crate::nets::{ActionScaling, ActorCritic, ActorCriticConfig, CostParameterisation};
 use crate::preset::Preset;
 use crate::quadrotor::{Input, Quadrotor};
@@ -318,7 +318,7 @@ impl Trainer {
             let mut hist = vec![0f32; n * per];
             self.env.write_history(&mut hist)?;
             self.normalise(&mut hist);
-            let x0 = observed_rows(&self.env);
+            let x0 = mpc_start_rows(&self.env);
             let goals = goals(&self.env);
             let heads = net.heads(Tensor::from_data(TensorData::new(hist.clone(), [n, l, OBS_DIM]), &self.device));
             let batch = Arc::new(self.mpc_batch(&goals));
