@@ -2,6 +2,7 @@
 //! record the trajectories, reduce them to metrics, and write CSV, JSON and PNG.
 
 pub mod plot;
+pub mod stats;
 
 use std::io::Write;
 use std::path::Path;
@@ -124,6 +125,14 @@ pub struct Metrics {
     pub return_mean: f64,
     /// Standard deviation of the attitude error |θ(q; q_d)| over all recorded steps [rad].
     pub attitude_err_std_rad: f64,
+    /// 95 % Student-t interval of the mean final position error [m].
+    pub final_pos_err_ci_m: stats::Interval,
+    /// 95 % Wilson interval of the success rate.
+    pub success_rate_ci: stats::Interval,
+    /// 95 % Wilson interval of the crash rate.
+    pub crash_rate_ci: stats::Interval,
+    /// 95 % Wilson interval of the collision rate.
+    pub collision_rate_ci: stats::Interval,
 }
 
 /// Reduces traces to [`Metrics`].
@@ -134,6 +143,10 @@ pub fn metrics(controller: &str, traces: &[EpisodeTrace], success_radius_m: f64)
     let returns: Vec<f64> = traces.iter().map(|t| t.rewards.iter().sum()).collect();
     let (fm, fs) = mean_std(&finals);
     let count = |f: &dyn Fn(&EpisodeTrace) -> bool| traces.iter().filter(|t| f(t)).count();
+    let successes = traces.iter().zip(&finals).filter(|(t, e)| t.termination.is_none() && **e < success_radius_m).count();
+    let crashes = count(&|t| matches!(t.termination, Some(Termination::LeftSafetyBox | Termination::Tilt | Termination::NonFinite)));
+    let collisions = count(&|t| t.termination == Some(Termination::Collision));
+    let n = traces.len();
     Metrics {
         controller: controller.to_string(),
         episodes: traces.len(),
@@ -142,16 +155,13 @@ pub fn metrics(controller: &str, traces: &[EpisodeTrace], success_radius_m: f64)
         final_pos_err_max_m: finals.iter().cloned().fold(f64::NAN, f64::max),
         mean_tracking_err_m: mean_std(&all).0,
         final_yaw_err_mean_rad: mean_std(&yaw).0,
-        successes: traces
-            .iter()
-            .zip(&finals)
-            .filter(|(t, e)| t.termination.is_none() && **e < success_radius_m)
-            .count(),
-        crashes: count(&|t| matches!(
-            t.termination,
-            Some(Termination::LeftSafetyBox | Termination::Tilt | Termination::NonFinite)
-        )),
-        collisions: count(&|t| t.termination == Some(Termination::Collision)),
+        successes,
+        crashes,
+        collisions,
+        final_pos_err_ci_m: stats::mean_interval(&finals),
+        success_rate_ci: stats::wilson(successes, n),
+        crash_rate_ci: stats::wilson(crashes, n),
+        collision_rate_ci: stats::wilson(collisions, n),
         return_mean: mean_std(&returns).0,
         attitude_err_std_rad: mean_std(
             &traces
@@ -181,13 +191,17 @@ pub fn metrics_table(rows: &[Metrics]) -> String {
     };
     s += &line("episodes", &|m| m.episodes.to_string());
     s += &line("final pos err [m] mean±std", &|m| format!("{:.3}±{:.3}", m.final_pos_err_mean_m, m.final_pos_err_std_m));
+    s += &line("  95% CI of the mean [m]", &|m| format!("[{:.3}, {:.3}]", m.final_pos_err_ci_m.lo, m.final_pos_err_ci_m.hi));
     s += &line("final pos err max [m]", &|m| format!("{:.3}", m.final_pos_err_max_m));
     s += &line("mean tracking err [m]", &|m| format!("{:.3}", m.mean_tracking_err_m));
     s += &line("final yaw err [rad]", &|m| format!("{:.3}", m.final_yaw_err_mean_rad));
     s += &line("attitude err std [rad]", &|m| format!("{:.3}", m.attitude_err_std_rad));
     s += &line("successes", &|m| format!("{}/{}", m.successes, m.episodes));
+    s += &line("  95% CI (Wilson)", &|m| format!("[{:.1}, {:.1}] %", 100.0 * m.success_rate_ci.lo, 100.0 * m.success_rate_ci.hi));
     s += &line("crashes", &|m| format!("{}/{}", m.crashes, m.episodes));
+    s += &line("  95% CI (Wilson)", &|m| format!("[{:.1}, {:.1}] %", 100.0 * m.crash_rate_ci.lo, 100.0 * m.crash_rate_ci.hi));
     s += &line("collisions", &|m| format!("{}/{}", m.collisions, m.episodes));
+    s += &line("  95% CI (Wilson)", &|m| format!("[{:.1}, {:.1}] %", 100.0 * m.collision_rate_ci.lo, 100.0 * m.collision_rate_ci.hi));
     s += &line("return (mean)", &|m| format!("{:.1}", m.return_mean));
     s
 }
