@@ -1,8 +1,15 @@
 //! MPC configuration (`[mpc]` in a preset) and the parameterisation of network outputs
 //! into cost weights (SPEC §5):
 //! ```text
-//! Q_i = diag(q_floor + q_scale ⊙ softplus(raw_Q,i))      P_i = p_scale ⊙ tanh(raw_P,i)
+//! Q_i = diag(q_floor + q_scale ⊙ softplus(raw_Q,i))
+//! P_i = p_scale ⊙ tanh(raw_P,i)                    (p_form = "scaled")
+//! P_i = −2 Q_i ⊙ δ_i,  δ_i = δ_max ⊙ tanh(raw_P,i)   (p_form = "target-offset")
 //! ```
+//! The stage cost ωᵀ diag(Q) ω + Pᵀω is smallest at ω* = −½ Q⁻¹ P: with the target-offset
+//! form exactly ω* = δ, so the network moves each stage's target (position, velocity,
+//! attitude, rates, and the input reference) by at most δ_max, in physical units, whatever
+//! Q it chooses; with the scaled form the shift is p_scale/(2Q), a few millimetres at the
+//! default weights.
 //! A preset gives the weights at raw = 0 (`q_stage` for i < T, `q_terminal` for i = T)
 //! and the floor as a fraction φ of them: q_floor = φ q₀, q_scale = (1 − φ) q₀ / ln 2, so
 //! `fixed-mpc` (raw = 0) runs with exactly Q = q₀, P = 0. The floor gives the strong
@@ -37,6 +44,21 @@ const TERMINAL_Q: Weights =
     [2600.0, 2600.0, 2600.0, 150.0, 150.0, 150.0, 80.0, 80.0, 10.0, 2.0, 2.0, 2.0, 0.01, 0.5, 0.5, 0.3];
 /// Floor as a fraction of the default weight.
 const FLOOR_FRACTION: f64 = 0.1;
+
+/// How the network's P outputs enter the cost (see the module doc).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum PForm {
+    /// P = p_scale ⊙ tanh(raw_P).
+    #[default]
+    Scaled,
+    /// P = −2 Q ⊙ δ, δ = target_offset_max ⊙ tanh(raw_P): bounded target offsets.
+    TargetOffset,
+}
+
+/// Default δ_max of the target-offset form: 1 m of position (the scale of the arena),
+/// 0.5 m/s, 0.3 rad, 1 rad/s, 2 N of thrust and 0.3 / 0.3 / 0.1 N m of torque.
+const TARGET_OFFSET_MAX: Weights = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.3, 0.3, 0.3, 1.0, 1.0, 1.0, 2.0, 0.3, 0.3, 0.1];
 
 /// Initial guess of the SQP iterate.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -82,8 +104,13 @@ pub struct MpcConfig {
     pub q_terminal: Weights,
     /// φ: q_floor = φ q₀ (0 < φ < 1).
     pub q_floor_fraction: f64,
-    /// p_scale (all stages).
+    /// How P is formed: `scaled` (p_scale ⊙ tanh) or `target-offset` (−2 Q ⊙ δ).
+    pub p_form: PForm,
+    /// p_scale (all stages; `scaled` form).
     pub p_scale: Weights,
+    /// δ_max, the largest target offset per component (all stages; `target-offset`
+    /// form): [p m(3), v m/s(3), θ rad(3), ω rad/s(3), f N, τ N m(3)].
+    pub target_offset_max: Weights,
     /// Initial μ of the Q_uu regularisation.
     pub reg_mu0: f64,
     /// Largest μ tried before the solve falls back to hover.
@@ -107,7 +134,9 @@ impl Default for MpcConfig {
             q_stage: STAGE_Q,
             q_terminal: TERMINAL_Q,
             q_floor_fraction: FLOOR_FRACTION,
+            p_form: PForm::Scaled,
             p_scale: [1.0; 16],
+            target_offset_max: TARGET_OFFSET_MAX,
             reg_mu0: 1e-8,
             reg_mu_max: 1e4,
         }
@@ -135,6 +164,7 @@ impl MpcConfig {
             "must lie in (0, 1)",
         )?;
         field_check("mpc.p_scale", nonneg(&self.p_scale), "entries must be ≥ 0")?;
+        field_check("mpc.target_offset_max", nonneg(&self.target_offset_max), "entries must be finite and ≥ 0")?;
         field_check("mpc.soft_weight", self.soft_weight >= 0.0, "must be ≥ 0")?;
         field_check("mpc.input_sharpness", self.input_sharpness > 0.0, "must be > 0")?;
         field_check("mpc.obstacle_sharpness", self.obstacle_sharpness > 0.0, "must be > 0")?;
@@ -176,13 +206,21 @@ impl MpcConfig {
     /// Q_i and P_i from raw network outputs (`raw_q[i]`, `raw_p[i]`, i = 0..=T) on the host.
     pub fn parameterise(&self, raw_q: &[VecW], raw_p: &[VecW]) -> (Vec<VecW>, Vec<VecW>) {
         let t = self.horizon;
-        let q = (0..=t)
+        let q: Vec<VecW> = (0..=t)
             .map(|i| {
                 let (fl, sc) = self.floor_and_scale(i == t);
                 VecW::from_fn(|k, _| fl[k] + sc[k] * softplus(raw_q[i][k]))
             })
             .collect();
-        let p = (0..=t).map(|i| VecW::from_fn(|k, _| self.p_scale[k] * raw_p[i][k].tanh())).collect();
+        let p = (0..=t)
+            .map(|i| match self.p_form {
+                PForm::Scaled => VecW::from_fn(|k, _| self.p_scale[k] * raw_p[i][k].tanh()),
+                PForm::TargetOffset => {
+                    let q_i: &VecW = &q[i];
+                    VecW::from_fn(|k, _| -2.0 * q_i[k] * self.target_offset_max[k] * raw_p[i][k].tanh())
+                }
+            })
+            .collect();
         (q, p)
     }
 

@@ -327,22 +327,26 @@ impl DissBlock {
 pub struct CostParameterisation {
     /// T.
     pub horizon: usize,
+    /// How P is formed.
+    pub form: crate::mpc::config::PForm,
     floor: Vec<f32>,
     scale: Vec<f32>,
     p_scale: Vec<f32>,
+    offset_max: Vec<f32>,
 }
 
 impl CostParameterisation {
     /// From the `[mpc]` section.
     pub fn new(cfg: &MpcConfig) -> Self {
-        let (mut floor, mut scale, mut p_scale) = (Vec::new(), Vec::new(), Vec::new());
+        let (mut floor, mut scale, mut p_scale, mut offset_max) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for i in 0..=cfg.horizon {
             let (fl, sc) = cfg.floor_and_scale(i == cfg.horizon);
             floor.extend(fl.iter().map(|v| *v as f32));
             scale.extend(sc.iter().map(|v| *v as f32));
             p_scale.extend(cfg.p_scale.iter().map(|v| *v as f32));
+            offset_max.extend(cfg.target_offset_max.iter().map(|v| *v as f32));
         }
-        Self { horizon: cfg.horizon, floor, scale, p_scale }
+        Self { horizon: cfg.horizon, form: cfg.p_form, floor, scale, p_scale, offset_max }
     }
 
     fn stages(&self) -> usize {
@@ -361,12 +365,22 @@ impl CostParameterisation {
         let raw_q = raw.clone().slice([0..b, 0..s, 0..16]);
         let raw_p = raw.slice([0..b, 0..s, 16..32]);
         let q = self.table(&self.floor, &device) + self.table(&self.scale, &device) * softplus(raw_q, 1.0);
-        let p = self.table(&self.p_scale, &device) * raw_p.tanh();
+        let p = match self.form {
+            crate::mpc::config::PForm::Scaled => self.table(&self.p_scale, &device) * raw_p.tanh(),
+            crate::mpc::config::PForm::TargetOffset => (q.clone() * self.table(&self.offset_max, &device) * raw_p.tanh()).mul_scalar(-2.0),
+        };
         (q, p)
     }
 
+    /// The per-stage (q_floor, q_scale, δ_max) tables, each `[T+1 · 16]`.
+    pub fn tables(&self) -> (&[f32], &[f32], &[f32]) {
+        (&self.floor, &self.scale, &self.offset_max)
+    }
+
     /// The Lipschitz constant of each raw output → (Q, P) entry, in the actor's output
-    /// order ([stage][q(16), p(16)]): q_scale (softplus′ ≤ 1) and p_scale (tanh′ ≤ 1).
+    /// order ([stage][q(16), p(16)]): q_scale (softplus′ ≤ 1) and p_scale (tanh′ ≤ 1), for
+    /// the scaled form, where each entry depends on one raw output. (The target-offset
+    /// form couples P to Q; its bound is [`crate::stability::bounds::actor_lipschitz`].)
     pub fn output_lipschitz(&self) -> Vec<f32> {
         let mut c = Vec::with_capacity(self.stages() * 32);
         for i in 0..self.stages() {

@@ -53,3 +53,81 @@ fn tensor_parameterisation_equals_the_host_one() {
         }
     }
 }
+
+/// The target-offset form: tensor = host, the offsets are δ exactly, its gradient
+/// matches central finite differences of the host parameterisation, and the L_Ψ bound of
+/// the actor followed by it holds on random token pairs (and is not vacuous).
+#[test]
+fn target_offset_parameterisation_moves_targets_by_delta_with_exact_gradients_and_a_sound_bound() {
+    use crate::mpc::config::PForm;
+    use crate::mpc::problem::VecW;
+    let d = device();
+    let cfg = MpcConfig { p_form: PForm::TargetOffset, ..MpcConfig::default() };
+    let cost = CostParameterisation::new(&cfg);
+    let s = cfg.horizon + 1;
+    let raw: Vec<f32> = (0..s * 32).map(|k| ((k * 37 % 101) as f32 / 25.0) - 2.0).collect();
+    let stage = |r: &[f32], off: usize| (0..s).map(|i| VecW::from_fn(|k, _| r[i * 32 + off + k] as f64)).collect::<Vec<_>>();
+    // Tensor = host.
+    let (q, p) = cost.apply(Tensor::<3>::from_data(TensorData::new(raw.clone(), [1, s, 32]), &d));
+    let (q, p): (Vec<f32>, Vec<f32>) = (q.into_data().iter::<f32>().collect(), p.into_data().iter::<f32>().collect());
+    let (hq, hp) = cfg.parameterise(&stage(&raw, 0), &stage(&raw, 16));
+    for i in 0..s {
+        for k in 0..16 {
+            assert!((q[i * 16 + k] as f64 - hq[i][k]).abs() <= 1e-5 * hq[i][k].abs().max(1.0), "Q[{i}][{k}]");
+            assert!((p[i * 16 + k] as f64 - hp[i][k]).abs() <= 1e-5 * hp[i][k].abs().max(1.0), "P[{i}][{k}]");
+            // The stage's unconstrained minimiser ω* = −½ Q⁻¹ P is the offset δ.
+            let delta = cfg.target_offset_max[k] * (raw[i * 32 + 16 + k] as f64).tanh();
+            let omega = -0.5 * hp[i][k] / hq[i][k];
+            assert!((omega - delta).abs() <= 1e-12 * (1.0 + delta.abs()), "ω*[{i}][{k}] = {omega}, δ = {delta}");
+        }
+    }
+    // Gradient of L = Σ a·Q + b·P through autodiff against central differences (f64 host).
+    let ad = d.clone().autodiff();
+    let a: Vec<f64> = (0..s * 16).map(|k| ((k % 7) as f64 - 3.0) * 1e-3).collect();
+    let b: Vec<f64> = (0..s * 16).map(|k| ((k % 5) as f64 - 2.0) * 1e-2).collect();
+    let leaf = Tensor::<3>::from_data(TensorData::new(raw.clone(), [1, s, 32]), &ad).require_grad();
+    let (tq, tp) = cost.apply(leaf.clone());
+    let w = |v: &[f64]| Tensor::<3>::from_data(TensorData::new(v.iter().map(|x| *x as f32).collect::<Vec<_>>(), [1, s, 16]), &ad);
+    let loss = (tq * w(&a)).sum() + (tp * w(&b)).sum();
+    let grads = loss.backward();
+    let g: Vec<f32> = leaf.grad(&grads).expect("raw gradient").into_data().iter::<f32>().collect();
+    let host_loss = |r: &[f64]| {
+        let st = |off: usize| (0..s).map(|i| VecW::from_fn(|k, _| r[i * 32 + off + k])).collect::<Vec<_>>();
+        let (q, p) = cfg.parameterise(&st(0), &st(16));
+        (0..s).flat_map(|i| (0..16).map(move |k| (i, k))).map(|(i, k)| a[i * 16 + k] * q[i][k] + b[i * 16 + k] * p[i][k]).sum::<f64>()
+    };
+    let r64: Vec<f64> = raw.iter().map(|v| *v as f64).collect();
+    let gmax = g.iter().fold(0f32, |m, v| m.max(v.abs())) as f64;
+    for j in 0..s * 32 {
+        let h = 1e-5;
+        let (mut up, mut dn) = (r64.clone(), r64.clone());
+        up[j] += h;
+        dn[j] -= h;
+        let fd = (host_loss(&up) - host_loss(&dn)) / (2.0 * h);
+        assert!((g[j] as f64 - fd).abs() <= 1e-4 * gmax, "∂L/∂raw[{j}]: autodiff {} vs FD {fd}", g[j]);
+    }
+    // L_Ψ: |Δ(Q, P)|∞ ≤ L_Ψ |Δtoken|∞ for an actor with tanh hidden layers.
+    d.seed(4);
+    let net = ActorCriticConfig::from_net(&NetConfig { d_model: 16, ffn_dim: 16, actor_hidden: vec![24], critic_hidden: vec![8], actor_out_gain: 1.0, ..NetConfig::default() }, 11, cfg.horizon)
+        .init(&d);
+    let bound = crate::stability::bounds::scalar(&crate::stability::bounds::actor_lipschitz(&net.actor, &cost));
+    assert!(bound.is_finite() && bound > 0.0, "{bound}");
+    let qp = |t: Tensor<2>| {
+        let (q, p) = cost.apply(net.actor.forward(t).reshape([1, s, 32]));
+        let q: Vec<f32> = q.into_data().iter::<f32>().collect();
+        let p: Vec<f32> = p.into_data().iter::<f32>().collect();
+        [q, p].concat()
+    };
+    let mut worst = 0f64;
+    for k in 0..200 {
+        let z = Tensor::<2>::random([1, 16], burn::tensor::Distribution::Uniform(-3.0, 3.0), &d);
+        let dz = Tensor::<2>::random([1, 16], burn::tensor::Distribution::Uniform(-1.0, 1.0), &d).mul_scalar(10f32.powi(-(k % 4) as i32));
+        let dn = dz.clone().abs().max().into_data().iter::<f32>().next().unwrap() as f64;
+        let (y0, y1) = (qp(z.clone()), qp(z + dz));
+        let dy = y0.iter().zip(&y1).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max) as f64;
+        worst = worst.max(dy / dn);
+    }
+    eprintln!("target-offset L_Ψ: observed {worst:.3e}, bound {bound:.3e}");
+    assert!(worst <= bound, "observed gain {worst} exceeds the bound {bound}");
+    assert!(worst > 1e-3 * bound, "bound {bound} vacuous against observed {worst}");
+}

@@ -543,7 +543,7 @@ impl Trainer {
                 let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [consts.len()]), dev);
                 let q_sel = pm.q.clone().select(0, rows);
                 let mpc: Vec<_> = consts.into_iter().map(|(_, c)| c).collect();
-                let bounds = network_bounds(&self.net, &self.observation_gains(), &self.cost.output_lipschitz(), l, stab.sigma_min);
+                let bounds = network_bounds(&self.net, &self.observation_gains(), &self.cost, l, stab.sigma_min);
                 let (reg, s) = regulariser(&bounds, q_sel, &mpc, &stab);
                 let s_min = host(s.detach().min())[0] as f64;
                 acc.margin_min = if acc.reg_count == 0 { s_min } else { acc.margin_min.min(s_min) };

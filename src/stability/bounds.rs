@@ -79,6 +79,49 @@ pub fn mlp_lipschitz_scaled(mlp: &Mlp, c: &[f32]) -> Tensor<1> {
     mlp.layers[..n - 1].iter().fold(out, |acc, l| acc * linf(l.weight.val()))
 }
 
+/// L_Ψ of the actor followed by the cost parameterisation, in the ∞-norm from the token
+/// to (Q, P). Scaled form: [`mlp_lipschitz_scaled`] with the per-output constants.
+/// Target-offset form, where P_j = −2 Q_j δ_max,j tanh(r_p,j) depends on two raw outputs:
+/// |δP_j| ≤ 2 δ_max,j (q_scale,j |δr_q,j| + Q_max,j |δr_p,j|), with Q_max,j the largest Q_j
+/// the actor can output: its last layer reads tanh features in [−1, 1], so
+/// |r_q,j| ≤ Σ_i |W_ij| + |b_j| and Q_max,j = q_floor,j + q_scale,j softplus(that). An
+/// actor without hidden layers reads unbounded features: then the bound is +∞.
+pub fn actor_lipschitz(mlp: &Mlp, cost: &crate::nets::CostParameterisation) -> Tensor<1> {
+    use crate::mpc::config::PForm;
+    if cost.form == PForm::Scaled {
+        return mlp_lipschitz_scaled(mlp, &cost.output_lipschitz());
+    }
+    let n = mlp.layers.len();
+    let last = &mlp.layers[n - 1];
+    let w = last.weight.val();
+    let device = w.device();
+    let [_, d_out] = w.dims();
+    let s = d_out / 32;
+    let col = w.abs().sum_dim(0).reshape([s, 32]);
+    let (cq, cp) = (col.clone().slice([0..s, 0..16]), col.slice([0..s, 16..32]));
+    let (floor, scale, dmax) = cost.tables();
+    let table = |v: &[f32]| Tensor::<2>::from_data(TensorData::new(v.to_vec(), [s, 16]), &device);
+    let (floor, scale, dmax) = (table(floor), table(scale), table(dmax));
+    let rows_q = scale.clone() * cq.clone();
+    let out = if n == 1 {
+        Tensor::<1>::from_data(TensorData::new(vec![f32::INFINITY], [1]), &device)
+    } else {
+        let b = match &last.bias {
+            Some(b) => b.val().abs().reshape([s, 32]).slice([0..s, 0..16]),
+            None => Tensor::<2>::zeros([s, 16], &device),
+        };
+        let q_max = floor + scale.clone() * softplus_t(cq.clone() + b);
+        let rows_p = (dmax * (scale * cq + q_max * cp)).mul_scalar(2.0);
+        rows_q.max().reshape([1]).max_pair(rows_p.max().reshape([1]))
+    };
+    mlp.layers[..n - 1].iter().fold(out, |acc, l| acc * linf(l.weight.val()))
+}
+
+/// softplus(x) = ln(1 + eˣ), stable for large x.
+fn softplus_t(x: Tensor<2>) -> Tensor<2> {
+    x.clone().clamp_min(0.0) + x.abs().neg().exp().log1p()
+}
+
 /// The sound LayerNorm normalisation gain in the ∞-norm, without ‖c‖∞ (see the module doc).
 pub fn layer_norm_gain_sound(d: usize, epsilon: f64) -> f64 {
     let d_f = d as f64;
@@ -221,11 +264,11 @@ pub fn mlp_lipschitz_input_scaled(mlp: &Mlp, g: &[f32]) -> Tensor<1> {
 /// component j after normalisation ([`crate::nets::policy::observation_gains`]),
 /// `param_lipschitz` the parameterisation's per-output constants, `seq_len` the history
 /// length L the block attends over, `sigma_min` the paper's LayerNorm σ_min.
-pub fn network_bounds(net: &ActorCritic, input_gain: &[f32], param_lipschitz: &[f32], seq_len: usize, sigma_min: f64) -> NetworkBounds {
+pub fn network_bounds(net: &ActorCritic, input_gain: &[f32], cost: &crate::nets::CostParameterisation, seq_len: usize, sigma_min: f64) -> NetworkBounds {
     NetworkBounds {
         block: net.block.as_ref().map(|b| block_bounds(b, seq_len, sigma_min, 1.0)),
         l_gamma: mlp_lipschitz_input_scaled(&net.features, input_gain),
-        l_psi: mlp_lipschitz_scaled(&net.actor, param_lipschitz),
+        l_psi: actor_lipschitz(&net.actor, cost),
     }
 }
 

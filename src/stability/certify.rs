@@ -354,7 +354,7 @@ pub fn certify(
     anyhow::ensure!(opts.samples >= 1 && opts.snapshots >= 1, "--samples and --snapshots must be at least 1");
     let device = policy.device.clone();
     let gains = crate::nets::policy::observation_gains(policy.obs.as_ref(), scenario.kind == crate::env::ScenarioKind::Obstacle);
-    let bounds = network_bounds(&policy.net, &gains, &policy.cost.output_lipschitz(), scenario.history_len, stability.sigma_min);
+    let bounds = network_bounds(&policy.net, &gains, &policy.cost, scenario.history_len, stability.sigma_min);
     let block = bounds.block.as_ref().map(BlockReport::new);
     // Sampling.
     let n = opts.samples;

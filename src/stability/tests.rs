@@ -305,7 +305,7 @@ fn adam_raises_the_margin(form: RegulariserForm) {
         .collect();
     let cfg = StabilityConfig { coef: 1.0, form, ..StabilityConfig::default() };
     let margin_of = |net: &crate::nets::ActorCritic| {
-        let bounds = network_bounds(net, &[1.0; crate::env::OBS_DIM], &cost.output_lipschitz(), 11, 0.0);
+        let bounds = network_bounds(net, &[1.0; crate::env::OBS_DIM], &cost, 11, 0.0);
         let (q, _) = cost.apply(net.heads(obs.clone()).raw);
         regulariser(&bounds, q, &mpc, &cfg)
     };
