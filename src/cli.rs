@@ -51,6 +51,43 @@ pub enum Command {
     /// sampled states: every constant, its worst case, the small-gain verdict (with the
     /// paper's and the sound block constants) and an empirical δISS check.
     Certify(CertifyArgs),
+    /// The paper's validation as one resumable job: train stac, vanilla and acmpc for
+    /// several seeds on both scenarios, evaluate every run with fixed-mpc and PD on the
+    /// same episodes at the paper's noise in both loops, and write a results table with
+    /// 95 % intervals (results.md, results.json). Re-running continues what it finds.
+    Reproduce(ReproduceArgs),
+}
+
+/// Options of `stac reproduce`.
+#[derive(Debug, Args)]
+pub struct ReproduceArgs {
+    /// Output directory (train/, eval/, results.md, results.json).
+    #[arg(long, default_value = "runs/reproduce")]
+    pub out: PathBuf,
+    /// Training seeds per policy and scenario (0, 1, …).
+    #[arg(long, default_value_t = 3)]
+    pub seeds: u64,
+    /// Training iterations per run.
+    #[arg(long, default_value_t = 40)]
+    pub iterations: usize,
+    /// Evaluation episodes per run and loop (the same starts and noise for every policy).
+    #[arg(long, default_value_t = 100)]
+    pub episodes: usize,
+    /// Seed of the evaluation starts and noise (kept apart from the training seeds).
+    #[arg(long, default_value_t = 1000)]
+    pub eval_seed: u64,
+    /// Scenarios.
+    #[arg(long, value_enum, num_args = 1.., default_values_t = [ScenarioKind::Reach, ScenarioKind::Obstacle])]
+    pub scenarios: Vec<ScenarioKind>,
+    /// Policies (shipped preset stems).
+    #[arg(long, num_args = 1.., default_values_t = ["stac".to_string(), "vanilla".to_string(), "acmpc".to_string()])]
+    pub policies: Vec<String>,
+    /// Loops to evaluate in: true (the MPC on the plant state, Fig. 1) and observed.
+    #[arg(long, value_enum, num_args = 1.., default_values_t = [MpcState::True, MpcState::Observed])]
+    pub loops: Vec<MpcState>,
+    /// Size of each run: full (the shipped CPU presets) or tiny (seconds, for trying it).
+    #[arg(long, value_enum, default_value_t = crate::reproduce::Size::Full)]
+    pub size: crate::reproduce::Size,
 }
 
 /// Options of `stac train`.
@@ -299,6 +336,30 @@ pub fn run() -> anyhow::Result<()> {
         Command::Certify(args) => certify(cli.device, args),
         Command::Train(args) => train(cli.device, args),
         Command::Eval(args) => eval(cli.device, args),
+        Command::Reproduce(args) => {
+            let opts = crate::reproduce::Options {
+                out: args.out.clone(),
+                seeds: args.seeds,
+                iterations: args.iterations,
+                episodes: args.episodes,
+                eval_seed: args.eval_seed,
+                scenarios: args.scenarios.clone(),
+                policies: args.policies.clone(),
+                loops: args.loops.clone(),
+                size: args.size,
+            };
+            let device = init_device(cli.device)?;
+            let started = std::time::Instant::now();
+            let rows = crate::reproduce::reproduce(&opts, &device, &mut |line| println!("stac reproduce: {line}"))?;
+            print!("{}", crate::reproduce::results_markdown(&rows, &opts));
+            println!(
+                "stac reproduce: done in {:.1} min; wrote {}, {}",
+                started.elapsed().as_secs_f64() / 60.0,
+                args.out.join("results.md").display(),
+                args.out.join("results.json").display()
+            );
+            Ok(())
+        }
         Command::Bench(BenchCommand::Env(args)) => {
             let preset = Preset::builtin(args.scenario);
             let model = Quadrotor::new(preset.quadrotor)?;
@@ -583,7 +644,7 @@ impl Progress {
 
 fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
     use crate::ppo::run::{RunDir, RunInfo};
-    use crate::ppo::train::{IterationMetrics, Trainer};
+    use crate::ppo::train::Trainer;
     let plain = init_device(device)?;
     let (mut run, mut trainer) = match &args.resume {
         Some(dir) => {
@@ -638,59 +699,36 @@ fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
         out.display()
     );
     let progress = Progress::new();
-    while trainer.iteration < total {
-        let it = trainer.iteration + 1;
-        let mut started = std::time::Instant::now();
-        let mut last_phase = 0;
-        let m = trainer.iterate(&mut |phase, done, n| {
-            if phase != last_phase {
-                started = std::time::Instant::now();
-                last_phase = phase;
-            }
-            progress.show(it, total, phase, done, n, started);
-        });
-        let m = match m {
-            Ok(m) => m,
-            Err(e) => {
-                eprintln!();
-                let ck = out.join("checkpoint");
-                let kept = if ck.exists() { format!("the checkpoint in {} is the last good one", ck.display()) } else { "no checkpoint was written yet".to_string() };
-                return Err(e.context(format!("training stopped; {kept}")));
-            }
-        };
-        let samples = (cfg.n_envs * cfg.rollout_steps) as f64;
-        println!(
-            "iter {:>4}/{total}  return {:>8.2} ({} ep, success {:.2}, crash {:.2})  reward/step {:.3}  pl {:+.4} vl {:.4} kl {:.4} clip {:.3} ev {:+.2}  reg {:.3e} s_min {:.3e}  σ {:.3}  rollout {:.1}s ({:.0} steps/s) update {:.1}s ({:.0} samples/s)",
-            m.iteration,
-            m.episode_return,
-            m.episodes,
-            m.success_rate,
-            m.crash_rate,
-            m.reward_per_step,
-            m.policy_loss,
-            m.value_loss,
-            m.approx_kl,
-            m.clip_fraction,
-            m.explained_variance,
-            m.regulariser,
-            m.margin_min,
-            m.action_std,
-            m.rollout_s,
-            samples / m.rollout_s,
-            m.update_s,
-            samples * cfg.epochs as f64 / m.update_s,
-        );
-        let save = trainer.iteration % cfg.checkpoint_every == 0 || trainer.iteration == total;
-        run.record(&trainer, m, save)?;
-    }
-    let metrics_path = run.metrics_path();
-    let curve = |f: &dyn Fn(&IterationMetrics) -> f64| run.history().iter().map(|m| (m.iteration as f64, f(m))).collect::<Vec<_>>();
-    crate::eval::plot::plot_curves(
-        &out.join("learning.png"),
-        &format!("{} — learning curve", origin),
-        "undiscounted reward per step",
-        &[("reward per step (rollout)", curve(&|m| m.reward_per_step))],
+    let samples = (cfg.n_envs * cfg.rollout_steps) as f64;
+    run.train_to(
+        &mut trainer,
+        total,
+        &mut |it, phase, done, n, started| progress.show(it, total, phase, done, n, started),
+        &mut |m| {
+            println!(
+                "iter {:>4}/{total}  return {:>8.2} ({} ep, success {:.2}, crash {:.2})  reward/step {:.3}  pl {:+.4} vl {:.4} kl {:.4} clip {:.3} ev {:+.2}  reg {:.3e} s_min {:.3e}  σ {:.3}  rollout {:.1}s ({:.0} steps/s) update {:.1}s ({:.0} samples/s)",
+                m.iteration,
+                m.episode_return,
+                m.episodes,
+                m.success_rate,
+                m.crash_rate,
+                m.reward_per_step,
+                m.policy_loss,
+                m.value_loss,
+                m.approx_kl,
+                m.clip_fraction,
+                m.explained_variance,
+                m.regulariser,
+                m.margin_min,
+                m.action_std,
+                m.rollout_s,
+                samples / m.rollout_s,
+                m.update_s,
+                samples * cfg.epochs as f64 / m.update_s,
+            )
+        },
     )?;
+    let metrics_path = run.metrics_path();
     println!("wrote {}, {}, {}", metrics_path.display(), out.join("learning.png").display(), out.join("checkpoint").display());
     Ok(())
 }

@@ -30,5 +30,6 @@ pub mod nets;
 pub mod ppo;
 pub mod preset;
 pub mod quadrotor;
+pub mod reproduce;
 pub mod rng;
 pub mod stability;

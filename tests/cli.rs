@@ -265,3 +265,47 @@ fn resume_of_a_directory_without_a_run_says_which_command_starts_one() {
     let err = text(&o.stderr);
     assert!(!o.status.success() && err.contains("holds no stac run") && err.contains("stac train --model"), "{err}");
 }
+
+#[test]
+fn reproduce_resumes_a_half_finished_directory_without_redoing_finished_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("rep");
+    let o = out.to_str().unwrap();
+    let base = ["reproduce", "--out", o, "--size", "tiny", "--seeds", "1", "--episodes", "3", "--policies", "stac", "--scenarios", "reach"];
+    let run = |extra: &[&str]| {
+        let mut args = base.to_vec();
+        args.extend_from_slice(extra);
+        let r = stac(&args);
+        assert!(r.status.success(), "{}", text(&r.stderr));
+        text(&r.stdout)
+    };
+    // Half-finished: one iteration trained, everything evaluated.
+    let first = run(&["--iterations", "1"]);
+    assert!(first.contains("training from iteration 0 to 1") && first.contains("evaluating stac seed 0"), "{first}");
+    let train = out.join("train/stac-reach-seed0");
+    assert_eq!(std::fs::read_to_string(train.join("metrics.jsonl")).unwrap().lines().count(), 1);
+    // The same job again: nothing is trained or evaluated anew.
+    let metrics = std::fs::read(train.join("metrics.jsonl")).unwrap();
+    let again = run(&["--iterations", "1"]);
+    assert!(again.contains("trained (1 iterations), skipped") && !again.contains("evaluating"), "{again}");
+    assert_eq!(std::fs::read(train.join("metrics.jsonl")).unwrap(), metrics, "a finished run was retrained");
+    // A lost evaluation is redone alone.
+    std::fs::remove_file(out.join("eval/true/reach/pd.json")).unwrap();
+    let redo = run(&["--iterations", "1"]);
+    assert!(redo.contains("evaluating pd") && !redo.contains("evaluating stac") && !redo.contains("evaluating fixed-mpc"), "{redo}");
+    // Longer training continues the run from its checkpoint, and the new checkpoint is
+    // evaluated again (the baselines are not).
+    let longer = run(&["--iterations", "2"]);
+    assert!(longer.contains("training from iteration 1 to 2") && longer.contains("evaluating stac seed 0"), "{longer}");
+    assert!(!longer.contains("evaluating pd"), "{longer}");
+    assert_eq!(std::fs::read_to_string(train.join("metrics.jsonl")).unwrap().lines().count(), 2);
+    let results: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
+    let rows = results.as_array().unwrap();
+    assert_eq!(rows.len(), 2 * 3, "2 loops × (stac, fixed-mpc, pd)");
+    for r in rows {
+        assert_eq!(r["episodes"], 3, "{r}");
+        let (lo, hi) = (r["collision_rate"]["lo"].as_f64().unwrap(), r["collision_rate"]["hi"].as_f64().unwrap());
+        assert!(lo >= 0.0 && hi <= 1.0 && lo <= hi, "{r}");
+    }
+    assert!(std::fs::read_to_string(out.join("results.md")).unwrap().contains("| reach | observed | stac |"));
+}

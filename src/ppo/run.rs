@@ -297,6 +297,58 @@ impl RunDir {
     }
 }
 
+impl RunDir {
+    /// Trains `trainer` (this run's) up to `total` iterations, recording each one
+    /// ([`RunDir::record`]: a checkpoint every `checkpoint_every` iterations and at
+    /// `total`), then draws `learning.png`. `progress(iteration, phase, done, of,
+    /// phase start)` follows the work inside an iteration; `line` gets each iteration's
+    /// figures. A failed iteration leaves the last checkpoint as it was and says so.
+    pub fn train_to(
+        &mut self,
+        trainer: &mut Trainer,
+        total: usize,
+        progress: &mut dyn FnMut(usize, usize, usize, usize, std::time::Instant),
+        line: &mut dyn FnMut(&IterationMetrics),
+    ) -> anyhow::Result<()> {
+        let every = trainer.cfg.checkpoint_every;
+        while trainer.iteration < total {
+            let it = trainer.iteration + 1;
+            let mut started = std::time::Instant::now();
+            let mut last_phase = 0;
+            let m = trainer.iterate(&mut |phase, done, n| {
+                if phase != last_phase {
+                    started = std::time::Instant::now();
+                    last_phase = phase;
+                }
+                progress(it, phase, done, n, started);
+            });
+            let m = match m {
+                Ok(m) => m,
+                Err(e) => {
+                    let ck = self.checkpoint_path();
+                    let kept = if ck.exists() { format!("the checkpoint in {} is the last good one", ck.display()) } else { "no checkpoint was written yet".to_string() };
+                    return Err(e.context(format!("training stopped; {kept}")));
+                }
+            };
+            line(&m);
+            let save = trainer.iteration % every == 0 || trainer.iteration == total;
+            self.record(trainer, m, save)?;
+        }
+        self.plot_learning()
+    }
+
+    /// `learning.png`: the rollout's reward per step over the iterations.
+    pub fn plot_learning(&self) -> anyhow::Result<()> {
+        let curve: Vec<(f64, f64)> = self.history.iter().map(|m| (m.iteration as f64, m.reward_per_step)).collect();
+        crate::eval::plot::plot_curves(
+            &self.root.join("learning.png"),
+            &format!("{} — learning curve", self.origin),
+            "undiscounted reward per step",
+            &[("reward per step (rollout)", curve)],
+        )
+    }
+}
+
 /// An exclusive advisory lock on `<run>/.lock` (flock): two processes never train one
 /// run. The kernel releases it when the process ends, however it ends.
 struct Lock {

@@ -1,0 +1,304 @@
+//! `stac reproduce`: the paper's validation as one resumable job.
+//!
+//! For each scenario, each policy (`stac`, `vanilla`, `acmpc`) and each seed it trains a
+//! run (`<out>/train/<policy>-<scenario>-seed<k>`, an ordinary run directory: resumed if
+//! it is there, skipped if finished), then evaluates every run of the scenario together
+//! with `fixed-mpc` and PD on the same episodes (the same starts and noise draws: the
+//! evaluation seed is shared) at the paper's noise, in both loops (`mpc_state` `true` and
+//! `observed`). Each evaluation is cached as `<out>/eval/<loop>/<scenario>/<label>.json`,
+//! so a re-run continues where the last one stopped. The results table pools a policy's
+//! seeds × episodes and gives 95 % intervals: Wilson for the collision, crash and success
+//! rates, Student t for the mean final error (`results.md`, `results.json`).
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::Context;
+use burn::tensor::Device;
+use serde::{Deserialize, Serialize};
+
+use crate::control::{Controller, FixedMpcController, PdController};
+use crate::env::{MpcState, ScenarioKind};
+use crate::eval::stats::{Interval, mean_interval, wilson};
+use crate::eval::{EpisodeTrace, run_episodes};
+use crate::io::write_atomic;
+use crate::ppo::run::{RunDir, RunInfo};
+use crate::ppo::train::Trainer;
+use crate::preset::Preset;
+use crate::quadrotor::Quadrotor;
+
+/// How large the job is.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "kebab-case")]
+pub enum Size {
+    /// The CPU presets as shipped (32 environments; `--iterations` runs each).
+    Full,
+    /// A few seconds per run: 4 environments, 20-step rollouts and episodes, a 16-wide
+    /// network (for tests and for trying the pipeline).
+    Tiny,
+}
+
+/// Options of one job.
+#[derive(Clone, Debug)]
+pub struct Options {
+    /// Output directory.
+    pub out: PathBuf,
+    /// Seeds 0..seeds.
+    pub seeds: u64,
+    /// Training iterations per run.
+    pub iterations: usize,
+    /// Evaluation episodes per policy, seed and loop.
+    pub episodes: usize,
+    /// Seed of the evaluation starts and noise.
+    pub eval_seed: u64,
+    /// Scenarios.
+    pub scenarios: Vec<ScenarioKind>,
+    /// Policies (preset stems: `stac`, `vanilla`, `acmpc`).
+    pub policies: Vec<String>,
+    /// Loops to evaluate in.
+    pub loops: Vec<MpcState>,
+    /// Size.
+    pub size: Size,
+}
+
+/// One evaluation's per-episode outcomes (cached on disk).
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct EvalRecord {
+    /// Policy label (`stac`, …, `fixed-mpc`, `pd`).
+    pub policy: String,
+    /// Training seed (none for the baselines).
+    pub seed: Option<u64>,
+    /// The checkpoint's iteration it evaluated (none for the baselines): a cached record
+    /// of an older checkpoint is evaluated again.
+    #[serde(default)]
+    pub iteration: Option<usize>,
+    /// Final position error of each episode [m].
+    pub final_err_m: Vec<f64>,
+    /// Episodes that collided with the obstacle.
+    pub collisions: usize,
+    /// Episodes that crashed otherwise.
+    pub crashes: usize,
+    /// Episodes that ended within the success radius.
+    pub successes: usize,
+}
+
+/// A pooled row of the results table.
+#[derive(Clone, Debug, Serialize)]
+pub struct ResultRow {
+    /// Scenario.
+    pub scenario: String,
+    /// Loop (`true`, `observed`).
+    pub mpc_state: String,
+    /// Policy.
+    pub policy: String,
+    /// Seeds pooled.
+    pub seeds: usize,
+    /// Episodes pooled.
+    pub episodes: usize,
+    /// Mean final error [m] with its 95 % t interval.
+    pub final_err_m: Interval,
+    /// Collision rate, 95 % Wilson.
+    pub collision_rate: Interval,
+    /// Crash rate, 95 % Wilson.
+    pub crash_rate: Interval,
+    /// Success rate, 95 % Wilson.
+    pub success_rate: Interval,
+}
+
+fn record(policy: &str, seed: Option<u64>, iteration: Option<usize>, traces: &[EpisodeTrace], success_radius_m: f64) -> EvalRecord {
+    let m = crate::eval::metrics(policy, traces, success_radius_m);
+    EvalRecord {
+        policy: policy.to_string(),
+        seed,
+        iteration,
+        final_err_m: traces.iter().map(|t| *t.position_errors().last().unwrap_or(&f64::NAN)).collect(),
+        collisions: m.collisions,
+        crashes: m.crashes,
+        successes: m.successes,
+    }
+}
+
+/// The model preset of `policy` on `scenario`, resized for `size`.
+fn preset_of(policy: &str, scenario: ScenarioKind, size: Size) -> anyhow::Result<Preset> {
+    let name = match scenario {
+        ScenarioKind::Reach => format!("{policy}.toml"),
+        ScenarioKind::Obstacle => format!("{policy}-obstacle.toml"),
+    };
+    let mut p = Preset::load(Path::new("model").join(&name).as_path()).with_context(|| format!("policy `{policy}`: no shipped preset {name}"))?;
+    if size == Size::Tiny {
+        p.scenario.episode_steps = 20;
+        p.ppo.n_envs = 4;
+        p.ppo.rollout_steps = 20;
+        p.ppo.epochs = 1;
+        p.ppo.minibatches = 2;
+        p.ppo.reg_samples = 2;
+        if let Some(n) = p.net.as_mut() {
+            n.d_model = 16;
+            n.ffn_dim = 16;
+            n.actor_hidden = vec![32];
+            n.critic_hidden = vec![32];
+        }
+        p.validate()?;
+    }
+    Ok(p)
+}
+
+/// Runs the job; `say` gets the progress lines.
+pub fn reproduce(opts: &Options, device: &Device, say: &mut dyn FnMut(&str)) -> anyhow::Result<Vec<ResultRow>> {
+    anyhow::ensure!(opts.seeds >= 1 && opts.iterations >= 1 && opts.episodes >= 1, "--seeds, --iterations and --episodes must be at least 1");
+    std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
+    // Training.
+    let jobs: Vec<(ScenarioKind, String, u64)> = opts
+        .scenarios
+        .iter()
+        .flat_map(|s| opts.policies.iter().flat_map(move |p| (0..opts.seeds).map(move |k| (*s, p.clone(), k))))
+        .collect();
+    let started = Instant::now();
+    let mut trained_iterations = 0usize;
+    let mut remaining_iterations: usize = jobs.len() * opts.iterations;
+    for (j, (scenario, policy, seed)) in jobs.iter().enumerate() {
+        let dir = run_dir(&opts.out, policy, *scenario, *seed);
+        let label = format!("[{}/{}] {policy} {} seed {seed}", j + 1, jobs.len(), scenario.name());
+        let (mut run, mut trainer) = if dir.join(RunDir::RUN).is_file() {
+            let (run, t, _) = RunDir::resume(&dir, device.clone())?;
+            (run, t)
+        } else {
+            let preset = preset_of(policy, *scenario, opts.size)?;
+            let t = Trainer::new(preset, device.clone(), *seed)?;
+            let info = RunInfo {
+                command: std::env::args().collect(),
+                model: format!("{policy} ({})", scenario.name()),
+                seed: *seed,
+                mpc_state: t.preset.scenario.mpc_state.name().to_string(),
+                device: format!("{device:?}"),
+                stac_version: env!("CARGO_PKG_VERSION").to_string(),
+            };
+            (RunDir::create(&dir, &t, &info, &format!("model/{policy} ({})", scenario.name()))?, t)
+        };
+        let done = trainer.iteration.min(opts.iterations);
+        remaining_iterations -= done;
+        if trainer.iteration >= opts.iterations {
+            say(&format!("{label}: trained ({} iterations), skipped", trainer.iteration));
+            continue;
+        }
+        say(&format!("{label}: training from iteration {} to {}", trainer.iteration, opts.iterations));
+        let total = opts.iterations;
+        run.train_to(&mut trainer, total, &mut |_, _, _, _, _| {}, &mut |m| {
+            trained_iterations += 1;
+            remaining_iterations -= 1;
+            let per = started.elapsed().as_secs_f64() / trained_iterations as f64;
+            say(&format!(
+                "{label}: iteration {}/{total}, return {:.1}, reward/step {:.3} — about {:.0} min of training left",
+                m.iteration,
+                m.episode_return,
+                m.reward_per_step,
+                per * remaining_iterations as f64 / 60.0
+            ));
+        })?;
+    }
+    // Evaluation.
+    let mut rows = Vec::new();
+    for scenario in &opts.scenarios {
+        for mode in &opts.loops {
+            let dir = opts.out.join("eval").join(mode.name()).join(scenario.name());
+            std::fs::create_dir_all(&dir)?;
+            let mut records: Vec<EvalRecord> = Vec::new();
+            let base = preset_of("stac", *scenario, opts.size)?;
+            let mut cfg = base.scenario.clone();
+            cfg.set_noise(0.4);
+            cfg.set_disturbance(0.5);
+            cfg.mpc_state = *mode;
+            crate::budget::episodes(opts.episodes, cfg.episode_steps, cfg.history_len, base.mpc.horizon + 1).check()?;
+            let model = Quadrotor::new(base.quadrotor.clone())?;
+            let mut entries: Vec<(String, Option<u64>, Option<PathBuf>)> = Vec::new();
+            for p in &opts.policies {
+                for k in 0..opts.seeds {
+                    entries.push((p.clone(), Some(k), Some(run_dir(&opts.out, p, *scenario, k))));
+                }
+            }
+            entries.push(("fixed-mpc".into(), None, None));
+            entries.push(("pd".into(), None, None));
+            for (policy, seed, run) in entries {
+                let iteration = match &run {
+                    Some(r) => Some(crate::ppo::checkpoint::read_meta(&crate::ppo::checkpoint::resolve(r)?)?.0.iteration),
+                    None => None,
+                };
+                let file = dir.join(format!("{policy}{}.json", seed.map(|k| format!("-seed{k}")).unwrap_or_default()));
+                if let Ok(text) = std::fs::read_to_string(&file)
+                    && let Ok(r) = serde_json::from_str::<EvalRecord>(&text)
+                    && r.final_err_m.len() == opts.episodes
+                    && r.iteration == iteration
+                {
+                    records.push(r);
+                    continue;
+                }
+                say(&format!("evaluating {policy}{} on {} ({}), {} episodes", seed.map(|k| format!(" seed {k}")).unwrap_or_default(), scenario.name(), mode.describe(), opts.episodes));
+                let mut ctrl: Box<dyn Controller> = match (&run, policy.as_str()) {
+                    (Some(r), _) => Box::new(crate::ppo::checkpoint::load_policy(r, device, &policy)?.0),
+                    (None, "fixed-mpc") => Box::new(FixedMpcController::new(base.mpc.clone())),
+                    (None, _) => Box::new(PdController { gains: base.pd.clone() }),
+                };
+                let traces = run_episodes(&model, &cfg, ctrl.as_mut(), opts.episodes, opts.eval_seed)?;
+                let r = record(&policy, seed, iteration, &traces, cfg.success_radius_m);
+                write_atomic(&file, serde_json::to_string(&r)?.as_bytes())?;
+                records.push(r);
+            }
+            let mut names: Vec<String> = opts.policies.clone();
+            names.extend(["fixed-mpc".to_string(), "pd".to_string()]);
+            for name in names {
+                let rs: Vec<&EvalRecord> = records.iter().filter(|r| r.policy == name).collect();
+                let errs: Vec<f64> = rs.iter().flat_map(|r| r.final_err_m.iter().copied()).collect();
+                let n = errs.len();
+                let sum = |f: &dyn Fn(&EvalRecord) -> usize| rs.iter().map(|r| f(r)).sum::<usize>();
+                rows.push(ResultRow {
+                    scenario: scenario.name().into(),
+                    mpc_state: mode.name().into(),
+                    policy: name.clone(),
+                    seeds: rs.len(),
+                    episodes: n,
+                    final_err_m: mean_interval(&errs),
+                    collision_rate: wilson(sum(&|r| r.collisions), n),
+                    crash_rate: wilson(sum(&|r| r.crashes), n),
+                    success_rate: wilson(sum(&|r| r.successes), n),
+                });
+            }
+        }
+    }
+    write_atomic(&opts.out.join("results.json"), serde_json::to_string_pretty(&rows)?.as_bytes())?;
+    write_atomic(&opts.out.join("results.md"), results_markdown(&rows, opts).as_bytes())?;
+    Ok(rows)
+}
+
+/// `<out>/train/<policy>-<scenario>-seed<k>`.
+pub fn run_dir(out: &Path, policy: &str, scenario: ScenarioKind, seed: u64) -> PathBuf {
+    out.join("train").join(format!("{policy}-{}-seed{seed}", scenario.name()))
+}
+
+/// The results table as Markdown.
+pub fn results_markdown(rows: &[ResultRow], opts: &Options) -> String {
+    let mut s = format!(
+        "# stac reproduce\n\n{} seed(s) × {} episodes per policy and loop, {} training iterations, size {:?}, evaluation seed {}, \
+         noise 0.4, disturbance 0.5. 95 % intervals: Student t for the mean final error, Wilson for the rates.\n\n",
+        opts.seeds, opts.episodes, opts.iterations, opts.size, opts.eval_seed
+    );
+    s += "| scenario | loop | policy | seeds × episodes | final error [m] | collisions | crashes | successes |\n";
+    s += "| --- | --- | --- | --- | --- | --- | --- | --- |\n";
+    let pct = |i: &Interval| format!("{:.1} % [{:.1}, {:.1}]", 100.0 * i.estimate, 100.0 * i.lo, 100.0 * i.hi);
+    for r in rows {
+        s += &format!(
+            "| {} | {} | {} | {} × {} | {:.3} [{:.3}, {:.3}] | {} | {} | {} |\n",
+            r.scenario,
+            r.mpc_state,
+            r.policy,
+            r.seeds,
+            if r.seeds == 0 { 0 } else { r.episodes / r.seeds },
+            r.final_err_m.estimate,
+            r.final_err_m.lo,
+            r.final_err_m.hi,
+            pct(&r.collision_rate),
+            pct(&r.crash_rate),
+            pct(&r.success_rate)
+        );
+    }
+    s
+}
