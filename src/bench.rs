@@ -121,15 +121,20 @@ pub fn bench_backends(choices: &[DeviceChoice], batches: &[usize], iters: usize,
         .collect()
 }
 
-/// Throughput of the MPC (host solves and the Burn op on a device).
+/// Throughput of the MPC (host solves and the Burn op on a device) at one SQP iteration
+/// count.
 #[derive(Clone, Debug)]
 pub struct MpcBench {
     /// Problems per batch.
     pub batch: usize,
+    /// SQP iterations per solve.
+    pub iterations: usize,
     /// Host forward solves per second.
     pub host_forward_per_s: f64,
-    /// Host forward + IFT backward per second.
+    /// Host forward + backward (∂/∂Q, ∂/∂P) per second.
     pub host_forward_backward_per_s: f64,
+    /// Host forward + backward with ∂/∂x̃ as well, per second.
+    pub host_forward_backward_x0_per_s: f64,
     /// The op on the device: forward (untracked) per second.
     pub op_forward_per_s: f64,
     /// The op on the device under autodiff: forward + backward (∂/∂Q, ∂/∂P) per second.
@@ -138,6 +143,17 @@ pub struct MpcBench {
     pub op_forward_backward_x0_per_s: f64,
     /// Mean PCG relative residual of the forward solves (NaN with Riccati).
     pub mean_pcg_residual: f64,
+    /// How many problems of the batch took each gradient path.
+    pub paths: crate::mpc::solver::GradientPathCounts,
+}
+
+impl MpcBench {
+    /// Host backward time per solve [µs], from the forward and forward + backward rates
+    /// (`with_x0`: the ∂/∂x̃ variant).
+    pub fn host_backward_us(&self, with_x0: bool) -> f64 {
+        let fb = if with_x0 { self.host_forward_backward_x0_per_s } else { self.host_forward_backward_per_s };
+        1e6 * (1.0 / fb - 1.0 / self.host_forward_per_s)
+    }
 }
 
 /// A batch of `n` reach problems with the fixed-mpc weights from pseudo-random starts.
@@ -175,7 +191,68 @@ pub fn mpc_bench_problem(
     (batch, qs, ps, x0)
 }
 
-/// Times `reps` batches of `n` problems on the host and through the op on `device`.
+/// `n` training resets of the shipped `kind` preset as MPC problems: the MPC starts from
+/// the observed state x̃ (the reset state with the preset's observation noise, a generic
+/// state: moving, tilted, rotating), with `iterations` SQP iterations and raw network
+/// outputs for Q and P drawn uniformly in ±`raw` through the preset's parameterisation
+/// (the soft input box is active). In training resets the sphere sits at the midpoint of
+/// start and target, at least 0.4 m from the start, where its penalty is all but zero over
+/// the 0.2 s horizon; `sphere_ahead_m` moves it onto the line from x̃ to the target with its
+/// centre that far from x̃, so that the obstacle constraint is active too. Returns the batch
+/// and its flat Q, P `[n, T+1, 16]` and x̃ `[n, 13]`. Used by the gradient tests and
+/// `examples/mpc_gradient_errors.rs`.
+pub fn mpc_training_problems(
+    kind: crate::env::ScenarioKind,
+    n: usize,
+    iterations: usize,
+    seed: u64,
+    raw: f64,
+    sphere_ahead_m: Option<f64>,
+) -> (crate::mpc::batch::MpcBatch, Vec<f64>, Vec<f64>, Vec<f64>) {
+    use crate::mpc::problem::{Reference, VecW};
+    use rand::{Rng, SeedableRng};
+    let preset = crate::preset::Preset::builtin(kind);
+    let model = Quadrotor::new(preset.quadrotor.clone()).expect("shipped presets are valid");
+    let mut mpc = preset.mpc.clone();
+    mpc.iterations = iterations;
+    let env = BatchEnv::new(model.clone(), preset.scenario.clone(), ResetMode::Train, n, false, &mut EnvRng::new(seed, n))
+        .expect("shipped presets are valid");
+    let batch = crate::mpc::batch::MpcBatch {
+        opts: mpc.sqp_options(),
+        horizon: mpc.horizon,
+        references: (0..n).map(|i| Reference { p: env.target(i).p, q_d: env.target(i).q_d }).collect(),
+        soft: (0..n)
+            .map(|i| {
+                let mut spheres: Vec<crate::env::Sphere> = env.obstacle(i).into_iter().copied().collect();
+                if let Some(d) = sphere_ahead_m {
+                    let from = env.observed(i).p;
+                    let to_goal = env.target(i).p - from;
+                    for s in &mut spheres {
+                        s.centre = from + to_goal * (d / to_goal.norm().max(1e-9));
+                    }
+                }
+                mpc.soft_constraints(&model.params, spheres)
+            })
+            .collect(),
+        warm_starts: None,
+        model,
+    };
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed ^ 0x5eed);
+    let (mut q, mut p, mut x0) = (Vec::new(), Vec::new(), Vec::new());
+    for i in 0..n {
+        let mut draw = || (0..=mpc.horizon).map(|_| VecW::from_fn(|_, _| raw * (2.0 * rng.random::<f64>() - 1.0))).collect::<Vec<_>>();
+        let (raw_q, raw_p) = (draw(), draw());
+        let (qi, pi) = mpc.parameterise(&raw_q, &raw_p);
+        q.extend(qi.iter().flat_map(|v| v.iter().copied().collect::<Vec<_>>()));
+        p.extend(pi.iter().flat_map(|v| v.iter().copied().collect::<Vec<_>>()));
+        x0.extend(env.observed(i).to_array());
+    }
+    (batch, q, p, x0)
+}
+
+/// Times `reps` batches of `n` problems on the host and through the op on `device`, at
+/// `cfg.iterations` SQP iterations (each figure: the mean rate over `reps` batches after
+/// one untimed warm-up solve).
 pub fn bench_mpc(
     model: &Quadrotor,
     cfg: &crate::mpc::config::MpcConfig,
@@ -190,20 +267,27 @@ pub fn bench_mpc(
     let (batch, q, p, x0) = mpc_bench_problem(model, cfg, n, 0);
     let grad: Vec<f64> = (0..n * 4).map(|i| ((i % 5) as f64 - 2.0) * 0.1).collect();
     let reps = reps.max(1);
-    let _ = solve_batch(&batch, &q, &p, &x0);
-    let t0 = Instant::now();
-    let mut residual = 0.0;
-    for _ in 0..reps {
-        let s = solve_batch(&batch, &q, &p, &x0);
-        residual = s.iter().map(|s| s.stats.pcg_residual).sum::<f64>() / n as f64;
-    }
-    let fwd = (n * reps) as f64 / t0.elapsed().as_secs_f64();
-    let t0 = Instant::now();
-    for _ in 0..reps {
+    let warm = solve_batch(&batch, &q, &p, &x0);
+    let paths = crate::mpc::solver::gradient_path_counts(&warm);
+    let rate = |f: &dyn Fn()| {
+        let t0 = Instant::now();
+        for _ in 0..reps {
+            f();
+        }
+        (n * reps) as f64 / t0.elapsed().as_secs_f64()
+    };
+    let fwd = rate(&|| {
+        let _ = solve_batch(&batch, &q, &p, &x0);
+    });
+    let residual = warm.iter().map(|s| s.stats.pcg_residual).sum::<f64>() / n as f64;
+    let fwd_bwd = rate(&|| {
         let s = solve_batch(&batch, &q, &p, &x0);
         let _ = backward_batch(&batch, &s, &q, &p, &grad, false);
-    }
-    let fwd_bwd = (n * reps) as f64 / t0.elapsed().as_secs_f64();
+    });
+    let fwd_bwd_x0 = rate(&|| {
+        let s = solve_batch(&batch, &q, &p, &x0);
+        let _ = backward_batch(&batch, &s, &q, &p, &grad, true);
+    });
 
     let stages = cfg.horizon + 1;
     let batch = Arc::new(batch);
@@ -240,11 +324,14 @@ pub fn bench_mpc(
     let op_fwd_bwd_x0 = timed_backward(true)?;
     Ok(MpcBench {
         batch: n,
+        iterations: cfg.iterations,
         host_forward_per_s: fwd,
         host_forward_backward_per_s: fwd_bwd,
+        host_forward_backward_x0_per_s: fwd_bwd_x0,
         op_forward_per_s: op_fwd,
         op_forward_backward_per_s: op_fwd_bwd,
         op_forward_backward_x0_per_s: op_fwd_bwd_x0,
         mean_pcg_residual: residual,
+        paths,
     })
 }

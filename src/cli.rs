@@ -208,9 +208,9 @@ pub struct BenchMpcArgs {
     /// Problems per batch.
     #[arg(long, default_value_t = 2048)]
     pub batch: usize,
-    /// SQP iterations per solve.
-    #[arg(long, default_value_t = 1)]
-    pub iterations: usize,
+    /// SQP iteration counts to time, comma-separated (one row each).
+    #[arg(long, value_delimiter = ',', default_values_t = [1, 2, 3, 5])]
+    pub iterations: Vec<usize>,
     /// LQ solver.
     #[arg(long, value_enum, default_value_t = LqSolver::Riccati)]
     pub solver: LqSolver,
@@ -298,32 +298,50 @@ pub fn run() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench(BenchCommand::Mpc(args)) => {
-            anyhow::ensure!(args.batch > 0 && args.iterations > 0, "--batch and --iterations must be at least 1");
+            anyhow::ensure!(
+                args.batch > 0 && !args.iterations.is_empty() && args.iterations.iter().all(|k| *k > 0),
+                "--batch and every --iterations count must be at least 1"
+            );
             let preset = Preset::builtin(ScenarioKind::Reach);
             let model = Quadrotor::new(preset.quadrotor)?;
             let mut cfg = preset.mpc.clone();
-            cfg.iterations = args.iterations;
             cfg.solver = args.solver;
             cfg.pcg_max_iters = args.pcg_iters;
             let device = init_device(cli.device)?;
-            let b = bench_mpc(&model, &cfg, &device, args.batch, args.reps)?;
             println!(
-                "bench mpc: batch {}, T = {}, {} SQP iteration(s), {:?} LQ solver, device {}, {} rayon threads",
-                b.batch,
+                "bench mpc: batch {}, T = {}, {:?} LQ solver, device {}, {} rayon threads, mean of {} batches",
+                args.batch,
                 cfg.horizon,
-                cfg.iterations,
                 cfg.solver,
                 cli.device.name(),
-                rayon::current_num_threads()
+                rayon::current_num_threads(),
+                args.reps
             );
-            println!("  host forward              {:>10.0} solves/s", b.host_forward_per_s);
-            println!("  host forward + backward   {:>10.0} solves/s", b.host_forward_backward_per_s);
-            println!("  op forward ({:<7})      {:>10.0} solves/s", cli.device.name(), b.op_forward_per_s);
-            println!("  op forward + backward     {:>10.0} solves/s   (∂/∂Q, ∂/∂P)", b.op_forward_backward_per_s);
-            println!("  ... and ∂/∂x̃              {:>10.0} solves/s", b.op_forward_backward_x0_per_s);
-            if b.mean_pcg_residual.is_finite() {
-                println!("  mean PCG relative residual {:.2e}", b.mean_pcg_residual);
+            println!(
+                "  {:>3}  {:>10} {:>10} {:>10}  {:>8} {:>8}  {:>10} {:>10} {:>10}  {:>18}",
+                "K", "host fwd", "fwd+bwd", "+∂/∂x̃", "bwd µs", "+∂/∂x̃ µs", "op fwd", "op f+b", "op +∂/∂x̃", "paths unr/fp/zero"
+            );
+            for &k in &args.iterations {
+                cfg.iterations = k;
+                let b = bench_mpc(&model, &cfg, &device, args.batch, args.reps)?;
+                println!(
+                    "  {:>3}  {:>10.0} {:>10.0} {:>10.0}  {:>8.1} {:>8.1}  {:>10.0} {:>10.0} {:>10.0}  {:>18}",
+                    k,
+                    b.host_forward_per_s,
+                    b.host_forward_backward_per_s,
+                    b.host_forward_backward_x0_per_s,
+                    b.host_backward_us(false),
+                    b.host_backward_us(true),
+                    b.op_forward_per_s,
+                    b.op_forward_backward_per_s,
+                    b.op_forward_backward_x0_per_s,
+                    format!("{}/{}/{}", b.paths.unrolled, b.paths.fixed_point, b.paths.zero)
+                );
+                if b.mean_pcg_residual.is_finite() {
+                    println!("       mean PCG relative residual {:.2e}", b.mean_pcg_residual);
+                }
             }
+            println!("  (rates in solves/s; bwd µs = backward time per solve from the two rates; paths: gradient path per problem)");
             Ok(())
         }
         Command::Bench(BenchCommand::Train(args)) => {

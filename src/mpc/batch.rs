@@ -13,22 +13,30 @@
 //! ∂ℓ/∂x̃ = μ_0       (chart; see [`super::tangent`]: the linearisation moves with x̃)
 //! ```
 //! mapped to the [p, v, q, ω] coordinates by ∂ℓ/∂q = 2 q ⊗ [0, ∂ℓ/∂δθ] (tangent to |q| = 1).
-//! For one SQP iteration from the hover rollout all three are the exact derivative of the
-//! forward (tested against finite differences of the whole forward). With more iterations
-//! they are the IFT of the final LQ subproblem with the final nominal inputs held fixed:
-//! they omit how the nominal depends on the inputs and the curvature Gauss-Newton drops.
-//! The x̃ gradient costs 12 directional derivatives per stage; it is computed only when
-//! asked for.
+//!
+//! Which derivative each problem gets is the forward's decision
+//! ([`super::solver::GradientPath`], from the solve's relative KKT residual):
+//! - one SQP iteration: the VJP above through the LQ subproblem at the initial guess, the
+//!   exact derivative of the forward;
+//! - K ≥ 2 iterations that did not converge: the same VJP for the last iteration, with the
+//!   cotangent of its nominal inputs chained back through the K − 1 earlier iterations
+//!   ([`super::unroll`]): the exact derivative of the K iterations that ran, line-search
+//!   step sizes held fixed;
+//! - a converged solve: the fixed-point IFT of the SQP map (see [`backward_batch`]);
+//! - a fallback: zero gradients.
+//!
+//! The x̃ gradient of one iteration costs 12 directional derivatives per stage and is
+//! computed only when asked for; with more iterations the chain needs them anyway.
 
 use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;
 
-use super::lq::{LqSolution, MatXX, VecU, VecX, adjoint_problem, costates, gradients_from_adjoint, solve_adjoint_inputs};
+use super::lq::{LqSolution, MatXU, MatXX, VecU, VecX, adjoint_problem, costates, gradients_from_adjoint, solve_adjoint_inputs};
 use super::pcg::solve_pcg;
-use super::tangent::{d_data_du, d_jacobians, d_quadratise};
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
-use super::solver::{LqSolver, MpcInstance, MpcSolution, SqpOptions, solve};
-use crate::quadrotor::{Quadrotor, State, Tangent};
+use super::solver::{GradientPath, LqSolver, MpcInstance, MpcSolution, SqpOptions, solve};
+use super::unroll::{StageContext, StageCotangent, point_vjp, step_vjp};
+use crate::quadrotor::{Quadrotor, State};
 
 /// Host data of one batch that is not a tensor.
 #[derive(Clone, Debug)]
@@ -196,50 +204,84 @@ fn problem_vjp(
         sol
     };
     let lg = gradients_from_adjoint(&s.lq, sol, adj);
-    let inner = |a: &MatXX, b: &MatXX| a.component_mul(b).sum();
-    let soft = &batch.soft[b];
+    let ctx = StageContext { model: &batch.model, reference, soft: &batch.soft[b] };
     let mut mu = VecX::zeros();
     for i in (0..=t).rev() {
         let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
-        let mut c = VecX::zeros();
-        for k in 0..12 {
-            let mut e = Tangent::zeros();
-            e[k] = 1.0;
-            let (dh, dg) = d_quadratise(xn, un, &qb[i], &pb[i], reference, soft, params, &e);
-            let mut v = inner(&lg.h_xx[i], &dh) + lg.g_x[i].dot(&dg);
-            if i < t {
-                let (da, db) = d_jacobians(&batch.model, xn, un, &e);
-                v += inner(&lg.a[i], &da) + lg.b[i].component_mul(&db).sum();
-            }
-            c[k] = v;
-        }
+        let last = i == t;
+        let cot = StageCotangent {
+            h_xx: lg.h_xx[i],
+            h_uu: lg.h_uu[i],
+            g_x: lg.g_x[i],
+            g_u: lg.g_u[i],
+            a: if last { MatXX::zeros() } else { lg.a[i] },
+            b: if last { MatXU::zeros() } else { lg.b[i] },
+        };
+        let (c, cu) = point_vjp(&ctx, xn, un, &qb[i], &pb[i], &s.lq.costs[i].h_uu, &cot, last, want_u);
         if want_u {
-            let h_uu = &s.lq.costs[i].h_uu;
-            let bt_mu = if i < t { s.lq.dynamics[i].b.tr_mul(&mu) } else { VecU::zeros() };
-            for k in 0..4 {
-                let (da, dhkk) = d_data_du(&batch.model, xn, un, soft, k);
-                let mut v = lg.h_uu[i][(k, k)] * dhkk + lg.g_u[i][k] * h_uu[(k, k)];
-                if i < t {
-                    v += inner(&lg.a[i], &da) + bt_mu[k];
-                }
-                out.u_nominal[i][k] = v;
-            }
+            let bt_mu = if last { VecU::zeros() } else { s.lq.dynamics[i].b.tr_mul(&mu) };
+            out.u_nominal[i] = cu + bt_mu;
         }
-        mu = if i < t { c + s.lq.dynamics[i].a.tr_mul(&mu) } else { c };
+        mu = if last { c } else { c + s.lq.dynamics[i].a.tr_mul(&mu) };
     }
     out.x0 = mu;
     Some(out)
 }
 
+/// The unrolled VJP of a solve of K ≥ 2 iterations ([`super::unroll`]): the last
+/// iteration's VJP with the cotangent of its nominal inputs, then every earlier step in
+/// reverse. Writes ∂/∂Q, ∂/∂P to `gq`, `gp`; returns the chart ∂ℓ/∂x̃. `chain = false`
+/// drops the chain between iterates (the last LQ step with its nominal held fixed; what
+/// the backward computed before issue 11), for the tests' mutation check only.
+#[allow(clippy::too_many_arguments)]
+fn unrolled_vjp(
+    batch: &MpcBatch,
+    b: usize,
+    s: &MpcSolution,
+    qb: &[VecW],
+    pb: &[VecW],
+    g0: &VecU,
+    chain: bool,
+    gq: &mut [f64],
+    gp: &mut [f64],
+) -> Option<VecX> {
+    let t = batch.horizon;
+    let mut dl_du = vec![VecU::zeros(); t + 1];
+    dl_du[0] = *g0;
+    let v = problem_vjp(batch, b, s, qb, pb, &dl_du, true, chain, gq, gp)?;
+    let mut x0 = v.x0;
+    if !chain {
+        return Some(x0);
+    }
+    // u*_0 = ū_0 + δu*_0: the identity part of the last iteration's output.
+    let mut zeta = v.u_nominal;
+    zeta[0] += g0;
+    let ctx = StageContext { model: &batch.model, reference: &batch.references[b], soft: &batch.soft[b] };
+    for j in (0..s.steps.len()).rev() {
+        let (next_states, next_dynamics) = match s.steps.get(j + 1) {
+            Some(next) => (&next.states, &next.lq.dynamics),
+            None => (&s.nominal_states, &s.lq.dynamics),
+        };
+        zeta = step_vjp(&ctx, qb, pb, &s.steps[j], next_states, next_dynamics, &zeta, gq, gp, &mut x0);
+    }
+    Some(x0)
+}
+
 /// IFT backward of [`solve_batch`] for the incoming gradient `grad_u0` `[B, 4]`, given the
-/// forward's `q`, `p` `[B, T+1, 16]`. `want_x0` adds ∂ℓ/∂x̃ (otherwise zeros). A problem
-/// that fell back to hover gets zero gradients (its output does not depend on the inputs).
+/// forward's `q`, `p` `[B, T+1, 16]`. `want_x0` adds ∂ℓ/∂x̃ (otherwise zeros; with two or
+/// more unrolled iterations it comes at no extra cost and is always filled). Each problem
+/// takes the path its solve recorded ([`GradientPath`]):
 ///
-/// One SQP iteration: the VJP through the LQ subproblem at the hover rollout. More
-/// iterations: the IFT of the converged fixed point u* = G(u*; θ) of the SQP map
-/// G(ū) = ū + δu*(ū): the cotangent w solves (I − ∂G/∂ū)ᵀ w = ḡ (a dense
-/// (T+1)·4 system built from (T+1)·4 VJPs), then ∂ℓ/∂θ = (∂G/∂θ)ᵀ w. This is the exact
-/// derivative of a converged solve (it treats the last nominal as the fixed point).
+/// - [`GradientPath::Unrolled`]: one iteration, the VJP through the LQ subproblem at the
+///   initial guess; K ≥ 2 iterations, the derivative of the K iterations themselves
+///   ([`super::unroll`], line-search step sizes held fixed).
+/// - [`GradientPath::FixedPoint`] (converged): the IFT of the fixed point u* = G(u*; θ) of
+///   the SQP map G(ū) = ū + δu*(ū): the cotangent w solves (I − ∂G/∂ū)ᵀ w = ḡ (a dense
+///   (T+1)·4 system built from (T+1)·4 VJPs), then ∂ℓ/∂θ = (∂G/∂θ)ᵀ w. This treats the last
+///   nominal as the fixed point; the solver only records this path when the relative KKT
+///   residual is below [`SqpOptions::fixed_point_tol`].
+/// - [`GradientPath::Zero`] (fallback to hover): zero gradients (the output does not
+///   depend on the inputs).
 pub fn backward_batch(
     batch: &MpcBatch,
     solutions: &[MpcSolution],
@@ -247,6 +289,20 @@ pub fn backward_batch(
     p: &[f64],
     grad_u0: &[f64],
     want_x0: bool,
+) -> BatchGradients {
+    backward_batch_with(batch, solutions, q, p, grad_u0, want_x0, true)
+}
+
+/// [`backward_batch`] with the chain between iterates optionally dropped (`chain = false`,
+/// the tests' mutation check).
+pub(crate) fn backward_batch_with(
+    batch: &MpcBatch,
+    solutions: &[MpcSolution],
+    q: &[f64],
+    p: &[f64],
+    grad_u0: &[f64],
+    want_x0: bool,
+    chain: bool,
 ) -> BatchGradients {
     let n = solutions.len();
     let t = batch.horizon;
@@ -263,34 +319,46 @@ pub fn backward_batch(
         .enumerate()
         .with_min_len(8)
         .for_each(|(b, (((gq, gp), gx), s))| {
+            let g0 = VecU::from_column_slice(&grad_u0[b * 4..b * 4 + 4]);
+            let path = s.stats.gradient_path;
+            if path == GradientPath::Zero || s.stats.fallback.is_some() {
+                return zero(gq, gp);
+            }
+            let unrolled = path == GradientPath::Unrolled && !s.steps.is_empty();
             // Q and P per stage are only read by the directional derivatives (x̃, ū paths).
-            let needs_stages = want_x0 || batch.opts.iterations > 1;
+            let needs_stages = want_x0 || unrolled || path == GradientPath::FixedPoint;
             let (qb, pb) = if needs_stages { (stage_vectors(q, b, t), stage_vectors(p, b, t)) } else { (Vec::new(), Vec::new()) };
-            let mut dl_du = vec![VecU::zeros(); t + 1];
-            dl_du[0] = VecU::from_column_slice(&grad_u0[b * 4..b * 4 + 4]);
-            if batch.opts.iterations > 1 {
-                // (I − ∂G/∂ū)ᵀ = −(∂δu/∂ū)ᵀ, column j = −(VJP of δu in ū for e_j).
-                let mut m = DMatrix::<f64>::zeros(nu, nu);
-                for j in 0..nu {
-                    let mut e = vec![VecU::zeros(); t + 1];
-                    e[j / 4][j % 4] = 1.0;
-                    let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &e, false, true, gq, gp) else { return zero(gq, gp) };
-                    for (i, r) in v.u_nominal.iter().enumerate() {
-                        for k in 0..4 {
-                            m[(i * 4 + k, j)] = -r[k];
+            let x0_chart = if unrolled {
+                let Some(x) = unrolled_vjp(batch, b, s, &qb, &pb, &g0, chain, gq, gp) else { return zero(gq, gp) };
+                x
+            } else {
+                let mut dl_du = vec![VecU::zeros(); t + 1];
+                dl_du[0] = g0;
+                if path == GradientPath::FixedPoint {
+                    // (I − ∂G/∂ū)ᵀ = −(∂δu/∂ū)ᵀ, column j = −(VJP of δu in ū for e_j).
+                    let mut m = DMatrix::<f64>::zeros(nu, nu);
+                    for j in 0..nu {
+                        let mut e = vec![VecU::zeros(); t + 1];
+                        e[j / 4][j % 4] = 1.0;
+                        let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &e, false, true, gq, gp) else { return zero(gq, gp) };
+                        for (i, r) in v.u_nominal.iter().enumerate() {
+                            for k in 0..4 {
+                                m[(i * 4 + k, j)] = -r[k];
+                            }
                         }
                     }
+                    let gbar = DVector::from_iterator(nu, dl_du.iter().flat_map(|v| v.iter().cloned().collect::<Vec<_>>()));
+                    // m = −(∂δu/∂ū)ᵀ = (I − ∂G/∂ū)ᵀ, so m w = ḡ.
+                    let Some(w) = m.lu().solve(&gbar) else { return zero(gq, gp) };
+                    for i in 0..=t {
+                        dl_du[i] = VecU::from_fn(|k, _| w[i * 4 + k]);
+                    }
                 }
-                let gbar = DVector::from_iterator(nu, dl_du.iter().flat_map(|v| v.iter().cloned().collect::<Vec<_>>()));
-                // m = −(∂δu/∂ū)ᵀ = (I − ∂G/∂ū)ᵀ, so m w = ḡ.
-                let Some(w) = m.lu().solve(&gbar) else { return zero(gq, gp) };
-                for i in 0..=t {
-                    dl_du[i] = VecU::from_fn(|k, _| w[i * 4 + k]);
-                }
-            }
-            let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &dl_du, want_x0, false, gq, gp) else { return zero(gq, gp) };
-            if want_x0 {
-                let gc = v.x0;
+                let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &dl_du, want_x0, false, gq, gp) else { return zero(gq, gp) };
+                v.x0
+            };
+            if want_x0 || unrolled {
+                let gc = x0_chart;
                 gx[..6].copy_from_slice(&gc.as_slice()[..6]);
                 let q0 = s.nominal_states[0].q.into_inner();
                 let gq4 = q0 * Quaternion::from_parts(0.0, Vector3::new(gc[6], gc[7], gc[8])) * 2.0;

@@ -88,6 +88,12 @@ pub struct MpcConfig {
     pub reg_mu0: f64,
     /// Largest μ tried before the solve falls back to hover.
     pub reg_mu_max: f64,
+    /// Convergence tolerance of the gradient path: a solve of two or more iterations whose
+    /// KKT residual ‖∇_u J‖∞ at the last nominal is at most this fraction of the residual at
+    /// the initial guess gets the fixed-point IFT; any other is differentiated through its
+    /// iterations (exact for the iterations that ran). Dimensionless, ≥ 0 (0: the fixed-point
+    /// IFT only for an exactly stationary iterate).
+    pub fixed_point_tol: f64,
 }
 
 impl Default for MpcConfig {
@@ -110,6 +116,7 @@ impl Default for MpcConfig {
             p_scale: [1.0; 16],
             reg_mu0: 1e-8,
             reg_mu_max: 1e4,
+            fixed_point_tol: super::solver::DEFAULT_FIXED_POINT_TOL,
         }
     }
 }
@@ -138,7 +145,8 @@ impl MpcConfig {
         field_check("mpc.soft_weight", self.soft_weight >= 0.0, "must be ≥ 0")?;
         field_check("mpc.input_sharpness", self.input_sharpness > 0.0, "must be > 0")?;
         field_check("mpc.obstacle_sharpness", self.obstacle_sharpness > 0.0, "must be > 0")?;
-        field_check("mpc.reg_mu_max", self.reg_mu_max >= self.reg_mu0 && self.reg_mu0 > 0.0, "need 0 < reg_mu0 ≤ reg_mu_max")
+        field_check("mpc.reg_mu_max", self.reg_mu_max >= self.reg_mu0 && self.reg_mu0 > 0.0, "need 0 < reg_mu0 ≤ reg_mu_max")?;
+        field_check("mpc.fixed_point_tol", self.fixed_point_tol >= 0.0 && self.fixed_point_tol.is_finite(), "must be finite and ≥ 0")
     }
 
     /// The soft constraints of one problem: this configuration's weights with the
@@ -163,6 +171,7 @@ impl MpcConfig {
             pcg: super::pcg::PcgOptions { max_iters: self.pcg_max_iters, tol: self.pcg_tol },
             line_search_steps: self.line_search_steps,
             regularisation: super::lq::Regularisation { mu0: self.reg_mu0, mu_max: self.reg_mu_max },
+            fixed_point_tol: self.fixed_point_tol,
         }
     }
 

@@ -119,6 +119,11 @@ impl RiccatiFactor {
     pub fn gain(&self, i: usize) -> &MatUX {
         &self.stages[i].gain
     }
+
+    /// Q_uu,i⁻¹ b with stage i's (regularised) Q_uu, from its Cholesky factor.
+    pub fn solve_uu(&self, i: usize, b: &VecU) -> VecU {
+        self.stages[i].chol.solve(b)
+    }
 }
 
 /// Failure of the factorisation.

@@ -1,6 +1,9 @@
-//! Differentiable MPC (SPEC §5). Built so far: the LQ subproblem's Riccati solve, its
-//! IFT adjoint, and a dense KKT oracle ([`lq`]). The SQP loop, soft constraints and the
-//! Burn op follow (issue 3).
+//! Differentiable MPC (SPEC §5): the problem and its Gauss-Newton quadratisation
+//! ([`problem`]), the LQ subproblem's Riccati solve, IFT adjoint and a dense KKT oracle
+//! ([`lq`], PCG in [`pcg`]), the SQP solver ([`solver`]), batched solves and their
+//! backward ([`batch`]: one iteration, unrolled iterations in [`unroll`], or the
+//! fixed-point IFT of a converged solve), the second-order terms of the linearisation
+//! ([`tangent`]) and the Burn op ([`op`]).
 
 pub mod batch;
 pub mod config;
@@ -10,3 +13,4 @@ pub mod pcg;
 pub mod problem;
 pub mod solver;
 pub mod tangent;
+pub mod unroll;

@@ -11,6 +11,14 @@
 //! KKT residual: ‖∇_u J‖∞ of the reduced (rollout) problem at the last nominal, by the
 //! adjoint λ_T = g_x,T, λ_i = g_x,i + A_iᵀλ_{i+1}, ∇_{u_i}J = g_u,i + B_iᵀλ_{i+1}.
 //!
+//! Gradient path (recorded per problem in [`SolveStats::gradient_path`], read by the
+//! backward of [`super::batch`]): a solve whose KKT residual at the last nominal is at most
+//! `fixed_point_tol` times the residual at the initial guess is treated as converged and
+//! gets the fixed-point IFT ([`GradientPath::FixedPoint`]); any other solve keeps every
+//! iteration it ran ([`MpcSolution::steps`]) and gets the derivative of those iterations
+//! themselves ([`GradientPath::Unrolled`], [`super::unroll`]). One iteration is always
+//! unrolled (a single LQ step, differentiated exactly by its IFT).
+//!
 //! Failure policy (counted in [`SolveStats`], never silent, never a panic): non-finite
 //! x̃, Q or P, an LQ factorisation that stays indefinite after regularisation, or a
 //! non-finite result → the output is the hover input and `fallback` says why.
@@ -46,6 +54,10 @@ pub struct SqpOptions {
     pub line_search_steps: usize,
     /// Regularisation of indefinite Q_uu.
     pub regularisation: Regularisation,
+    /// A solve of two or more iterations counts as converged, and gets the fixed-point IFT
+    /// instead of the unrolled derivative, when its KKT residual at the last nominal is at
+    /// most this fraction of the residual at the initial guess (see [`GradientPath`]).
+    pub fixed_point_tol: f64,
 }
 
 impl Default for SqpOptions {
@@ -56,8 +68,68 @@ impl Default for SqpOptions {
             pcg: PcgOptions::default(),
             line_search_steps: 10,
             regularisation: Regularisation::default(),
+            fixed_point_tol: DEFAULT_FIXED_POINT_TOL,
         }
     }
+}
+
+/// Default of [`SqpOptions::fixed_point_tol`]: the relative KKT residual below which the
+/// fixed-point IFT is used. The fixed-point IFT applied to an iterate that is not a fixed
+/// point deviates from the exact derivative of the iterations that ran by about 10⁴ times
+/// the relative residual (relative to the largest gradient entry). Measured on 128
+/// training-reset problems of each scenario with random raw Q and P at 4–30 iterations
+/// (`cargo run --release --example mpc_gradient_errors`), the worst deviation was 1.1e-6
+/// for residuals in [1e-10, 1e-9), 8.8e-8 in [1e-11, 1e-10) and 7.1e-9 in [1e-12, 1e-11):
+/// at 1e-11 the fixed-point path stays two orders inside the 1e-6 the tests ask of the op.
+pub const DEFAULT_FIXED_POINT_TOL: f64 = 1e-11;
+
+/// Which derivative the backward computes for a problem (decided by the forward, from the
+/// solve's own convergence measure; see the module doc).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum GradientPath {
+    /// The iterations that ran, differentiated one by one: each LQ step by its IFT, chained
+    /// backward through the iterates (exact for the computation that ran; with one
+    /// iteration, the IFT of the single LQ step).
+    Unrolled,
+    /// The IFT of the converged fixed point of the SQP map (the solve met
+    /// [`SqpOptions::fixed_point_tol`]).
+    FixedPoint,
+    /// The solve fell back to hover: the output does not depend on Q, P or x̃ and the
+    /// gradient is zero.
+    Zero,
+}
+
+/// How many problems of a batch took each gradient path.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub struct GradientPathCounts {
+    /// Problems differentiated through their iterations ([`GradientPath::Unrolled`]).
+    pub unrolled: usize,
+    /// Converged problems differentiated by the fixed-point IFT.
+    pub fixed_point: usize,
+    /// Fallbacks (zero gradient).
+    pub zero: usize,
+}
+
+impl GradientPathCounts {
+    /// Adds another batch's counts.
+    pub fn add(&mut self, other: &Self) {
+        self.unrolled += other.unrolled;
+        self.fixed_point += other.fixed_point;
+        self.zero += other.zero;
+    }
+}
+
+/// Counts the gradient path of every solution.
+pub fn gradient_path_counts(solutions: &[MpcSolution]) -> GradientPathCounts {
+    let mut c = GradientPathCounts::default();
+    for s in solutions {
+        match s.stats.gradient_path {
+            GradientPath::Unrolled => c.unrolled += 1,
+            GradientPath::FixedPoint => c.fixed_point += 1,
+            GradientPath::Zero => c.zero += 1,
+        }
+    }
+    c
 }
 
 /// Why a solve fell back to the hover input.
@@ -78,6 +150,8 @@ pub struct SolveStats {
     pub iterations: usize,
     /// ‖∇_u J‖∞ at the last nominal trajectory.
     pub kkt_residual: f64,
+    /// ‖∇_u J‖∞ at the initial guess (the reference of [`SqpOptions::fixed_point_tol`]).
+    pub initial_kkt_residual: f64,
     /// Stages whose Q_uu needed regularisation (summed over iterations).
     pub regularised_stages: usize,
     /// Line searches that found no decrease.
@@ -86,6 +160,8 @@ pub struct SolveStats {
     pub fallback: Option<Fallback>,
     /// With PCG: the last forward solve's relative residual ‖γ − Sλ‖/‖γ‖ (NaN with Riccati).
     pub pcg_residual: f64,
+    /// The derivative the backward takes for this problem.
+    pub gradient_path: GradientPath,
 }
 
 /// One MPC problem instance.
@@ -128,6 +204,30 @@ pub struct MpcSolution {
     pub lq_solution: Option<LqSolution>,
     /// Solver statistics.
     pub stats: SolveStats,
+    /// The iterations before the last, in order, for the unrolled backward (empty with one
+    /// iteration, for a converged solve and after a fallback).
+    pub steps: Vec<SqpStep>,
+}
+
+/// One SQP iteration that another followed: what its derivative needs.
+///
+/// The next iterate is the rollout from x̃ of u_i = ū_i + α k_i + K_i (x_i ⊟ x̄_i), with
+/// k_i = δu*_i − K_i δx*_i; its nominal is the next step's (or the solution's) nominal.
+#[derive(Clone, Debug)]
+pub struct SqpStep {
+    /// Nominal states x̄_i of this iteration, i = 0..T.
+    pub states: Vec<State>,
+    /// Nominal inputs ū_i.
+    pub inputs: Vec<Input>,
+    /// The LQ subproblem at the nominal.
+    pub lq: LqProblem,
+    /// Its Riccati factorisation (the gains K_i of the update).
+    pub factor: RiccatiFactor,
+    /// Its solution (δx*, δu*; λ empty).
+    pub solution: LqSolution,
+    /// The accepted step size α; None when the line search found no decrease and the
+    /// iterate was kept.
+    pub alpha: Option<f64>,
 }
 
 fn rollout(model: &Quadrotor, x0: &State, inputs: &[Input]) -> Vec<State> {
@@ -187,13 +287,16 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
     let mut stats = SolveStats {
         iterations: 0,
         kkt_residual: f64::NAN,
+        initial_kkt_residual: f64::NAN,
         regularised_stages: 0,
         stalled: 0,
         fallback: None,
         pcg_residual: f64::NAN,
+        gradient_path: GradientPath::Unrolled,
     };
     let fail = |xs: Vec<State>, us: Vec<Input>, lq: LqProblem, mut stats: SolveStats, why: Fallback| {
         stats.fallback = Some(why);
+        stats.gradient_path = GradientPath::Zero;
         MpcSolution {
             u0: hover,
             states: xs.clone(),
@@ -204,6 +307,7 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
             factor: None,
             lq_solution: None,
             stats,
+            steps: Vec::new(),
         }
     };
     let empty_lq = LqProblem { costs: Vec::new(), dynamics: Vec::new(), x_init: VecX::zeros() };
@@ -213,9 +317,13 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
     let mut xs = rollout(model, &inst.x0, &us);
     // The cost is only needed by the line search between iterations.
     let mut cost = if opts.iterations > 1 { total_cost(model, inst, &xs, &us) } else { f64::NAN };
+    let mut steps: Vec<SqpStep> = Vec::with_capacity(opts.iterations.saturating_sub(1));
     loop {
         let lq = build_lq(model, inst, &xs, &us);
         stats.kkt_residual = reduced_gradient_norm(&lq);
+        if stats.iterations == 0 {
+            stats.initial_kkt_residual = stats.kkt_residual;
+        }
         let last = stats.iterations + 1 >= opts.iterations.max(1);
         // Riccati needs its factorisation; with PCG it is only needed for the feedback
         // gains of the line search between iterations, so the last PCG solve skips it.
@@ -248,6 +356,11 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
             if !u0.iter().all(|v| v.is_finite()) {
                 return fail(xs, us, lq, stats, Fallback::NonFiniteOutput);
             }
+            // A converged solve needs only its last LQ step (fixed-point IFT).
+            if stats.iterations > 1 && stats.kkt_residual <= opts.fixed_point_tol * stats.initial_kkt_residual {
+                stats.gradient_path = GradientPath::FixedPoint;
+                steps = Vec::new();
+            }
             return MpcSolution {
                 u0,
                 states,
@@ -258,12 +371,13 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
                 factor,
                 lq_solution: Some(sol),
                 stats,
+                steps,
             };
         }
         // Line search on the rollout of the feedback update.
         let factor = factor.expect("factorised whenever another iteration follows");
         let mut alpha = 1.0;
-        let mut accepted = false;
+        let mut accepted = None;
         for _ in 0..=opts.line_search_steps {
             let mut new_x = Vec::with_capacity(t + 1);
             let mut new_u = Vec::with_capacity(t + 1);
@@ -281,17 +395,23 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
             // Accept a step that does not raise the cost beyond rounding, so that the
             // iteration keeps converging once the decrease is below the cost's precision.
             if c.is_finite() && c <= cost + 1e-12 * cost.abs().max(1.0) {
-                xs = new_x;
-                us = new_u;
-                cost = c;
-                accepted = true;
+                accepted = Some((alpha, new_x, new_u, c));
                 break;
             }
             alpha *= 0.5;
         }
-        if !accepted {
-            stats.stalled += 1;
-        }
+        // The step is kept for the unrolled backward (its data is moved, not copied).
+        let (states, inputs, alpha) = match accepted {
+            Some((alpha, new_x, new_u, c)) => {
+                cost = c;
+                (std::mem::replace(&mut xs, new_x), std::mem::replace(&mut us, new_u), Some(alpha))
+            }
+            None => {
+                stats.stalled += 1;
+                (xs.clone(), us.clone(), None)
+            }
+        };
+        steps.push(SqpStep { states, inputs, lq, factor, solution: sol, alpha });
     }
 }
 
