@@ -31,11 +31,12 @@
 use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;
 
-use super::lq::{LqSolution, MatXU, MatXX, VecU, VecX, adjoint_problem, costates, gradients_from_adjoint, solve_adjoint_inputs};
+use super::lq::{LqSolution, VecU, VecX, adjoint_problem, costates, solve_adjoint_inputs};
 use super::pcg::solve_pcg;
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
 use super::solver::{GradientPath, LqSolver, MpcInstance, MpcSolution, SqpOptions, solve};
-use super::unroll::{StageContext, StageCotangent, point_vjp, step_vjp};
+use super::pullback::{StageContext, StageCotangent, pullback};
+use super::unroll::step_vjp;
 use crate::quadrotor::{Quadrotor, State};
 
 /// Host data of one batch that is not a tensor.
@@ -192,8 +193,8 @@ fn problem_vjp(
     if !(want_x || want_u) {
         return Some(out);
     }
-    // The data D_i move with the nominal x̄_i (and ū_i): contract their directional
-    // derivatives (`tangent`) with ∂ℓ/∂D_i and run the recursion back along the rollout,
+    // The data D_i move with the nominal x̄_i (and ū_i): pull ∂ℓ/∂D_i back to the nominal
+    // point (`pullback`, the transpose of `tangent`) and run the recursion back along the rollout,
     // μ_i = c_i + A_iᵀ μ_{i+1}; the ū_i cotangent is c^u_i + B_iᵀ μ_{i+1}.
     let with_costates;
     let sol = if sol.lambda.is_empty() {
@@ -203,21 +204,22 @@ fn problem_vjp(
     } else {
         sol
     };
-    let lg = gradients_from_adjoint(&s.lq, sol, adj);
     let ctx = StageContext { model: &batch.model, reference, soft: &batch.soft[b] };
     let mut mu = VecX::zeros();
     for i in (0..=t).rev() {
         let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
         let last = i == t;
-        let cot = StageCotangent {
-            h_xx: lg.h_xx[i],
-            h_uu: lg.h_uu[i],
-            g_x: lg.g_x[i],
-            g_u: lg.g_u[i],
-            a: if last { MatXX::zeros() } else { lg.a[i] },
-            b: if last { MatXU::zeros() } else { lg.b[i] },
-        };
-        let (c, cu) = point_vjp(&ctx, xn, un, &qb[i], &pb[i], &s.lq.costs[i].h_uu, &cot, last, want_u);
+        // ∂ℓ/∂D_i of the IFT (`lq::gradients_from_adjoint`), on the blocks the data depend on.
+        let mut cot = StageCotangent { g_x: -adj.x[i], g_u: -adj.u[i], ..Default::default() };
+        cot.sub_sym_outer_x(&adj.x[i], &sol.x[i]);
+        cot.sub_sym_outer_u(&adj.u[i], &sol.u[i]);
+        if !last {
+            cot.sub_outer_a(&adj.lambda[i + 1], &sol.x[i]);
+            cot.sub_outer_a(&sol.lambda[i + 1], &adj.x[i]);
+            cot.sub_outer_b(&adj.lambda[i + 1], &sol.u[i]);
+            cot.sub_outer_b(&sol.lambda[i + 1], &adj.u[i]);
+        }
+        let (c, cu) = pullback(&ctx, xn, un, &qb[i], &pb[i], &s.lq.costs[i].h_uu, &cot, last, want_u);
         if want_u {
             let bt_mu = if last { VecU::zeros() } else { s.lq.dynamics[i].b.tr_mul(&mu) };
             out.u_nominal[i] = cu + bt_mu;

@@ -3,7 +3,7 @@
 //! ([`lq`], PCG in [`pcg`]), the SQP solver ([`solver`]), batched solves and their
 //! backward ([`batch`]: one iteration, unrolled iterations in [`unroll`], or the
 //! fixed-point IFT of a converged solve), the second-order terms of the linearisation
-//! ([`tangent`]) and the Burn op ([`op`]).
+//! ([`tangent`], pulled back in `pullback`) and the Burn op ([`op`]).
 
 pub mod batch;
 pub mod config;
@@ -11,6 +11,7 @@ pub mod lq;
 pub mod op;
 pub mod pcg;
 pub mod problem;
+pub(crate) mod pullback;
 pub mod solver;
 pub mod tangent;
 pub mod unroll;

@@ -23,7 +23,7 @@ use super::problem::{Reference, SoftConstraints, VecW, attitude_error_jacobian, 
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, Tangent, quat_exp, right_jacobian, skew};
 
 /// d J_r(φ)[dφ].
-fn d_right_jacobian(phi: &Vector3<f64>, dphi: &Vector3<f64>) -> Matrix3<f64> {
+pub(crate) fn d_right_jacobian(phi: &Vector3<f64>, dphi: &Vector3<f64>) -> Matrix3<f64> {
     let a = phi.norm();
     // c1 = (1 − cos a)/a², c2 = (a − sin a)/a³ and c'(a)/a (series near 0).
     let (c1, c2, dc1_over_a, dc2_over_a) = if a > 1e-2 {

@@ -26,8 +26,9 @@
 //! stage (ζ_i = ζ̄_i + B⁺_iᵀ ξ_{i+1}, ξ_i = A⁺_iᵀ ξ_{i+1} + (∂w_i/∂x_i)ᵀ K_iᵀ ζ_i with A⁺, B⁺
 //! the Jacobians at the new iterate, which are the next iteration's), the data cotangents
 //! are pulled back to (Q, P) directly and to the nominal (x̄_i, ū_i) through the analytic
-//! second-order terms of [`super::tangent`] (the derivatives of A, B and of the
-//! Gauss-Newton H, g, softplus terms included, in the linearisation point), and the
+//! second-order terms ([`super::pullback`], the transpose of [`super::tangent`]: the
+//! derivatives of A, B and of the Gauss-Newton H, g and softplus terms in the
+//! linearisation point), and the
 //! nominal's cotangent runs back along its rollout (μ_i = c_i + A_iᵀ μ_{i+1},
 //! ū_i: + B_iᵀ μ_{i+1}, x̃: + μ_0).
 //!
@@ -38,119 +39,11 @@
 
 use nalgebra::Matrix3;
 
-use super::lq::{LqProblem, MatUU, MatXU, MatXX, RiccatiFactor, StageDynamics, VecU, VecX};
-use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
+use super::lq::{LqProblem, RiccatiFactor, StageDynamics, VecU, VecX};
+use super::problem::{NW, VecW};
+use super::pullback::{StageContext, StageCotangent, pullback, pullback_weights};
 use super::solver::SqpStep;
-use super::tangent::{d_data_du, d_jacobians, d_quadratise};
-use crate::quadrotor::{Quadrotor, State, Tangent, boxminus, quat_log, right_jacobian};
-
-/// Cotangent ∂ℓ/∂D_i of one stage's LQ data (H_ux is identically zero in this problem and
-/// not tracked).
-#[derive(Clone, Copy, Debug)]
-pub(crate) struct StageCotangent {
-    pub h_xx: MatXX,
-    pub h_uu: MatUU,
-    pub g_x: VecX,
-    pub g_u: VecU,
-    /// ∂ℓ/∂A_i (zero at the last stage, which has no dynamics).
-    pub a: MatXX,
-    /// ∂ℓ/∂B_i.
-    pub b: MatXU,
-}
-
-impl StageCotangent {
-    fn zeros() -> Self {
-        Self { h_xx: MatXX::zeros(), h_uu: MatUU::zeros(), g_x: VecX::zeros(), g_u: VecU::zeros(), a: MatXX::zeros(), b: MatXU::zeros() }
-    }
-}
-
-/// What a stage's data depend on besides the nominal: the problem's constants.
-#[derive(Clone, Copy, Debug)]
-pub(crate) struct StageContext<'a> {
-    pub model: &'a Quadrotor,
-    pub reference: &'a Reference,
-    pub soft: &'a SoftConstraints,
-}
-
-/// Pulls a data cotangent back to the nominal point (x̄_i, ū_i) of stage i: (∂ℓ/∂δx̄_i in the
-/// chart, ∂ℓ/∂ū_i; the latter zero unless `want_u`). `h_uu` is the stage's H_uu, `last` says
-/// that the stage has no dynamics.
-///
-/// Directions whose derivative is known to vanish are skipped: A and B do not depend on p
-/// and v; H_xx depends on θ (Θ) and, with spheres, on p; g_x moves as 2 q_k along every
-/// non-attitude direction (plus the sphere terms along p).
-#[allow(clippy::too_many_arguments)]
-pub(crate) fn point_vjp(
-    ctx: &StageContext,
-    x: &State,
-    u: &crate::quadrotor::Input,
-    q: &VecW,
-    p: &VecW,
-    h_uu: &MatUU,
-    cot: &StageCotangent,
-    last: bool,
-    want_u: bool,
-) -> (VecX, VecU) {
-    let params = &ctx.model.params;
-    let inner = |a: &MatXX, b: &MatXX| a.component_mul(b).sum();
-    let spheres = !ctx.soft.spheres.is_empty();
-    let mut c = VecX::zeros();
-    for k in 0..12 {
-        let attitude = (6..9).contains(&k);
-        let mut v = if attitude || (k < 3 && spheres) {
-            let mut e = Tangent::zeros();
-            e[k] = 1.0;
-            let (dh, dg) = d_quadratise(x, u, q, p, ctx.reference, ctx.soft, params, &e);
-            inner(&cot.h_xx, &dh) + cot.g_x.dot(&dg)
-        } else {
-            2.0 * q[k] * cot.g_x[k]
-        };
-        if !last && k >= 6 {
-            let mut e = Tangent::zeros();
-            e[k] = 1.0;
-            let (da, db) = d_jacobians(ctx.model, x, u, &e);
-            v += inner(&cot.a, &da) + cot.b.component_mul(&db).sum();
-        }
-        c[k] = v;
-    }
-    let mut cu = VecU::zeros();
-    if want_u {
-        for k in 0..4 {
-            let (da, dhkk) = d_data_du(ctx.model, x, u, ctx.soft, k);
-            let mut v = cot.h_uu[(k, k)] * dhkk + cot.g_u[k] * h_uu[(k, k)];
-            if !last {
-                v += inner(&cot.a, &da);
-            }
-            cu[k] = v;
-        }
-    }
-    (c, cu)
-}
-
-/// Pulls a data cotangent back to Q_i and P_i (stage i's weights): with W = blockdiag(E, I₄)
-/// and ω̄ the nominal decision, H = Wᵀ 2 diag(Q) W + (soft terms) and g = Wᵀ(2 Q ω̄ + P) +
-/// (soft terms), so ∂ℓ/∂Q_k = 2 (W H̄ Wᵀ)_kk + 2 ω̄_k (W ḡ)_k and ∂ℓ/∂P_k = (W ḡ)_k.
-fn qp_vjp(ctx: &StageContext, x: &State, u: &crate::quadrotor::Input, cot: &StageCotangent) -> (VecW, VecW) {
-    let w = decision(x, u, ctx.reference, &ctx.model.params);
-    let theta = attitude_error_jacobian(x, ctx.reference);
-    let mut wg = VecW::zeros();
-    let mut diag = VecW::zeros();
-    for k in 0..12 {
-        wg[k] = cot.g_x[k];
-        diag[k] = cot.h_xx[(k, k)];
-    }
-    let gth = theta * cot.g_x.fixed_rows::<3>(6);
-    let hth = theta * cot.h_xx.fixed_view::<3, 3>(6, 6) * theta.transpose();
-    for k in 0..3 {
-        wg[6 + k] = gth[k];
-        diag[6 + k] = hth[(k, k)];
-    }
-    for k in 0..4 {
-        wg[12 + k] = cot.g_u[k];
-        diag[12 + k] = cot.h_uu[(k, k)];
-    }
-    (VecW::from_fn(|k, _| 2.0 * diag[k] + 2.0 * w[k] * wg[k]), wg)
-}
+use crate::quadrotor::{State, boxminus, quat_log, right_jacobian};
 
 /// The attitude blocks of the chart Jacobians of w = y ⊟ x at φ = Log(q_x⁻¹ q_y):
 /// ∂w_θ/∂δy_θ = J_r(φ)⁻¹ and ∂w_θ/∂δx_θ = −J_l(φ)⁻¹ = −J_r(φ)⁻ᵀ (the position, velocity and
@@ -161,8 +54,10 @@ pub(crate) fn boxminus_attitude_jacobians(y: &State, x: &State) -> (Matrix3<f64>
     (inv, -inv.transpose())
 }
 
-/// Work vectors of [`tail_vjp`], stages 0..=T.
-struct TailBuffers {
+/// The work vectors of [`tail_vjp`], stages 0..=T.
+struct TailData {
+    /// Whether H_ux is nonzero (it is zero in this problem; kept for a general LQ).
+    h_ux: Vec<bool>,
     x: Vec<VecX>,
     u: Vec<VecU>,
     xh: Vec<VecX>,
@@ -171,9 +66,11 @@ struct TailBuffers {
     lamh: Vec<VecX>,
 }
 
-impl TailBuffers {
-    fn new(t: usize) -> Self {
+impl TailData {
+    fn new(lq: &LqProblem) -> Self {
+        let t = lq.dynamics.len();
         Self {
+            h_ux: lq.costs.iter().map(|c| c.h_ux.iter().any(|v| *v != 0.0)).collect(),
             x: vec![VecX::zeros(); t + 1],
             u: vec![VecU::zeros(); t + 1],
             xh: vec![VecX::zeros(); t + 1],
@@ -196,10 +93,10 @@ fn tail_vjp(
     w: &VecX,
     zeta: &VecU,
     cot: &mut [StageCotangent],
-    buf: &mut TailBuffers,
+    d: &mut TailData,
 ) {
     let t = lq.dynamics.len();
-    let TailBuffers { x, u, xh, uh, lam, lamh } = buf;
+    let TailData { h_ux, x, u, xh, uh, lam, lamh } = d;
     x[i] = *w;
     xh[i] = VecX::zeros();
     for m in i..=t {
@@ -216,9 +113,13 @@ fn tail_vjp(
     lam[t + 1] = VecX::zeros();
     lamh[t + 1] = VecX::zeros();
     for m in (i + 1..=t).rev() {
-        let c = &lq.costs[m];
-        let mut l = c.h_xx * x[m] + c.h_ux.tr_mul(&u[m]) + c.g_x * alpha;
-        let mut lh = c.h_xx * xh[m] + c.h_ux.tr_mul(&uh[m]);
+        let h_xx = &lq.costs[m].h_xx;
+        let mut l = h_xx * x[m] + lq.costs[m].g_x * alpha;
+        let mut lh = h_xx * xh[m];
+        if h_ux[m] {
+            l += lq.costs[m].h_ux.tr_mul(&u[m]);
+            lh += lq.costs[m].h_ux.tr_mul(&uh[m]);
+        }
         if m < t {
             let a = &lq.dynamics[m].a;
             l += a.tr_mul(&lam[m + 1]);
@@ -230,16 +131,16 @@ fn tail_vjp(
     for m in i..=t {
         let cm = &mut cot[m];
         if m > i {
-            let xx = xh[m] * x[m].transpose();
-            cm.h_xx -= (xx + xx.transpose()) * 0.5;
+            cm.sub_sym_outer_x(&xh[m], &x[m]);
             cm.g_x -= xh[m] * alpha;
         }
-        let uu = uh[m] * u[m].transpose();
-        cm.h_uu -= (uu + uu.transpose()) * 0.5;
+        cm.sub_sym_outer_u(&uh[m], &u[m]);
         cm.g_u -= uh[m] * alpha;
         if m < t {
-            cm.a -= lamh[m + 1] * x[m].transpose() + lam[m + 1] * xh[m].transpose();
-            cm.b -= lamh[m + 1] * u[m].transpose() + lam[m + 1] * uh[m].transpose();
+            cm.sub_outer_a(&lamh[m + 1], &x[m]);
+            cm.sub_outer_a(&lam[m + 1], &xh[m]);
+            cm.sub_outer_b(&lamh[m + 1], &u[m]);
+            cm.sub_outer_b(&lam[m + 1], &uh[m]);
         }
     }
 }
@@ -267,10 +168,10 @@ pub(crate) fn step_vjp(
     let f = &step.factor;
     let sol = &step.solution;
     let kff: Vec<VecU> = (0..=t).map(|m| sol.u[m] - f.gain(m) * sol.x[m]).collect();
-    let mut cot = vec![StageCotangent::zeros(); t + 1];
+    let mut cot = vec![StageCotangent::default(); t + 1];
     let mut u_cot = vec![VecU::zeros(); t + 1];
     let mut xbar_cot = vec![VecX::zeros(); t + 1];
-    let mut buf = TailBuffers::new(t);
+    let mut tails = TailData::new(lq);
     // Reverse of the closed-loop rollout; ξ is the cotangent of its state x_{i+1}.
     let mut xi = VecX::zeros();
     for i in (0..=t).rev() {
@@ -283,7 +184,7 @@ pub(crate) fn step_vjp(
         u_cot[i] += zeta;
         if zeta.iter().any(|v| *v != 0.0) {
             let w = boxminus(&next_states[i], &step.states[i]);
-            tail_vjp(lq, f, &kff, alpha, i, &w, &zeta, &mut cot, &mut buf);
+            tail_vjp(lq, f, &kff, alpha, i, &w, &zeta, &mut cot, &mut tails);
             let wbar = f.gain(i).tr_mul(&zeta);
             let (jy, jx) = boxminus_attitude_jacobians(&next_states[i], &step.states[i]);
             let wth = wbar.fixed_rows::<3>(6).into_owned();
@@ -300,12 +201,12 @@ pub(crate) fn step_vjp(
     *x0 += xi;
     for m in 0..=t {
         let (x, u) = (&step.states[m], &step.inputs[m]);
-        let (qb, pb) = qp_vjp(ctx, x, u, &cot[m]);
+        let (qb, pb) = pullback_weights(ctx, x, u, &cot[m]);
         for k in 0..NW {
             gq[m * NW + k] += qb[k];
             gp[m * NW + k] += pb[k];
         }
-        let (cx, cu) = point_vjp(ctx, x, u, &q[m], &p[m], &lq.costs[m].h_uu, &cot[m], m == t, true);
+        let (cx, cu) = pullback(ctx, x, u, &q[m], &p[m], &lq.costs[m].h_uu, &cot[m], m == t, true);
         xbar_cot[m] += cx;
         u_cot[m] += cu;
     }
