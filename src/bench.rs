@@ -135,6 +135,10 @@ pub struct MpcBench {
     pub host_forward_backward_per_s: f64,
     /// Host forward + backward with ∂/∂x̃ as well, per second.
     pub host_forward_backward_x0_per_s: f64,
+    /// Host backward alone (∂/∂Q, ∂/∂P) on stored solutions, per second.
+    pub host_backward_per_s: f64,
+    /// Host backward alone with ∂/∂x̃ as well, per second.
+    pub host_backward_x0_per_s: f64,
     /// The op on the device: forward (untracked) per second.
     pub op_forward_per_s: f64,
     /// The op on the device under autodiff: forward + backward (∂/∂Q, ∂/∂P) per second.
@@ -145,15 +149,6 @@ pub struct MpcBench {
     pub mean_pcg_residual: f64,
     /// How many problems of the batch took each gradient path.
     pub paths: crate::mpc::solver::GradientPathCounts,
-}
-
-impl MpcBench {
-    /// Host backward time per solve [µs], from the forward and forward + backward rates
-    /// (`with_x0`: the ∂/∂x̃ variant).
-    pub fn host_backward_us(&self, with_x0: bool) -> f64 {
-        let fb = if with_x0 { self.host_forward_backward_x0_per_s } else { self.host_forward_backward_per_s };
-        1e6 * (1.0 / fb - 1.0 / self.host_forward_per_s)
-    }
 }
 
 /// A batch of `n` reach problems with the fixed-mpc weights from pseudo-random starts.
@@ -288,6 +283,12 @@ pub fn bench_mpc(
         let s = solve_batch(&batch, &q, &p, &x0);
         let _ = backward_batch(&batch, &s, &q, &p, &grad, true);
     });
+    let bwd = rate(&|| {
+        let _ = backward_batch(&batch, &warm, &q, &p, &grad, false);
+    });
+    let bwd_x0 = rate(&|| {
+        let _ = backward_batch(&batch, &warm, &q, &p, &grad, true);
+    });
 
     let stages = cfg.horizon + 1;
     let batch = Arc::new(batch);
@@ -328,6 +329,8 @@ pub fn bench_mpc(
         host_forward_per_s: fwd,
         host_forward_backward_per_s: fwd_bwd,
         host_forward_backward_x0_per_s: fwd_bwd_x0,
+        host_backward_per_s: bwd,
+        host_backward_x0_per_s: bwd_x0,
         op_forward_per_s: op_fwd,
         op_forward_backward_per_s: op_fwd_bwd,
         op_forward_backward_x0_per_s: op_fwd_bwd_x0,

@@ -318,20 +318,20 @@ pub fn run() -> anyhow::Result<()> {
                 args.reps
             );
             println!(
-                "  {:>3}  {:>10} {:>10} {:>10}  {:>8} {:>8}  {:>10} {:>10} {:>10}  {:>18}",
-                "K", "host fwd", "fwd+bwd", "+∂/∂x̃", "bwd µs", "+∂/∂x̃ µs", "op fwd", "op f+b", "op +∂/∂x̃", "paths unr/fp/zero"
+                "  {:>3}  {:>9} {:>9} {:>9}  {:>9} {:>9}  {:>9} {:>9} {:>9}  {:>17}",
+                "K", "host fwd", "fwd+bwd", "+∂/∂x̃", "bwd only", "+∂/∂x̃", "op fwd", "op f+b", "op +∂/∂x̃", "paths unr/fp/zero"
             );
             for &k in &args.iterations {
                 cfg.iterations = k;
                 let b = bench_mpc(&model, &cfg, &device, args.batch, args.reps)?;
                 println!(
-                    "  {:>3}  {:>10.0} {:>10.0} {:>10.0}  {:>8.1} {:>8.1}  {:>10.0} {:>10.0} {:>10.0}  {:>18}",
+                    "  {:>3}  {:>9.0} {:>9.0} {:>9.0}  {:>9.0} {:>9.0}  {:>9.0} {:>9.0} {:>9.0}  {:>17}",
                     k,
                     b.host_forward_per_s,
                     b.host_forward_backward_per_s,
                     b.host_forward_backward_x0_per_s,
-                    b.host_backward_us(false),
-                    b.host_backward_us(true),
+                    b.host_backward_per_s,
+                    b.host_backward_x0_per_s,
                     b.op_forward_per_s,
                     b.op_forward_backward_per_s,
                     b.op_forward_backward_x0_per_s,
@@ -341,7 +341,7 @@ pub fn run() -> anyhow::Result<()> {
                     println!("       mean PCG relative residual {:.2e}", b.mean_pcg_residual);
                 }
             }
-            println!("  (rates in solves/s; bwd µs = backward time per solve from the two rates; paths: gradient path per problem)");
+            println!("  (solves/s; bwd only: the backward on stored solutions; op: the Burn op on --device; paths: gradient path per problem)");
             Ok(())
         }
         Command::Bench(BenchCommand::Train(args)) => {

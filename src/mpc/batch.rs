@@ -34,7 +34,7 @@ use rayon::prelude::*;
 use super::lq::{LqSolution, VecU, VecX, adjoint_problem, costates, solve_adjoint_inputs};
 use super::pcg::solve_pcg;
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
-use super::solver::{GradientPath, LqSolver, MpcInstance, MpcSolution, SqpOptions, solve};
+use super::solver::{GradientPath, LqSolver, MpcInstance, MpcSolution, SqpOptions, build_lq, solve};
 use super::pullback::{StageContext, StageCotangent, pullback};
 use super::unroll::step_vjp;
 use crate::quadrotor::{Quadrotor, State};
@@ -259,12 +259,26 @@ fn unrolled_vjp(
     let mut zeta = v.u_nominal;
     zeta[0] += g0;
     let ctx = StageContext { model: &batch.model, reference: &batch.references[b], soft: &batch.soft[b] };
+    let inst = MpcInstance {
+        x0: s.nominal_states[0],
+        reference: batch.references[b],
+        q: qb,
+        p: pb,
+        soft: &batch.soft[b],
+        warm_start: None,
+    };
+    // Each step's LQ data, rebuilt from its nominal once: for its own VJP, then as the
+    // "next" Jacobians of the step before.
+    let mut next_lq: Option<super::lq::LqProblem> = None;
     for j in (0..s.steps.len()).rev() {
-        let (next_states, next_dynamics) = match s.steps.get(j + 1) {
-            Some(next) => (&next.states, &next.lq.dynamics),
-            None => (&s.nominal_states, &s.lq.dynamics),
+        let step = &s.steps[j];
+        let lq = build_lq(&batch.model, &inst, &step.states, &step.inputs);
+        let (next_states, next_dynamics) = match (&next_lq, s.steps.get(j + 1)) {
+            (Some(next), Some(n)) => (&n.states, &next.dynamics),
+            _ => (&s.nominal_states, &s.lq.dynamics),
         };
-        zeta = step_vjp(&ctx, qb, pb, &s.steps[j], next_states, next_dynamics, &zeta, gq, gp, &mut x0);
+        zeta = step_vjp(&ctx, qb, pb, step, &lq, next_states, next_dynamics, &zeta, gq, gp, &mut x0);
+        next_lq = Some(lq);
     }
     Some(x0)
 }

@@ -213,15 +213,16 @@ pub struct MpcSolution {
 ///
 /// The next iterate is the rollout from x̃ of u_i = ū_i + α k_i + K_i (x_i ⊟ x̄_i), with
 /// k_i = δu*_i − K_i δx*_i; its nominal is the next step's (or the solution's) nominal.
+/// The LQ data are not kept: the backward rebuilds them from the nominal (about 12 % of the
+/// step's backward), so that a step holds about 9 kB at T = 10 instead of 45 kB.
 #[derive(Clone, Debug)]
 pub struct SqpStep {
     /// Nominal states x̄_i of this iteration, i = 0..T.
     pub states: Vec<State>,
     /// Nominal inputs ū_i.
     pub inputs: Vec<Input>,
-    /// The LQ subproblem at the nominal.
-    pub lq: LqProblem,
-    /// Its Riccati factorisation (the gains K_i of the update).
+    /// The Riccati factorisation of the LQ subproblem at the nominal (the gains K_i of the
+    /// update).
     pub factor: RiccatiFactor,
     /// Its solution (δx*, δu*; λ empty).
     pub solution: LqSolution,
@@ -244,7 +245,9 @@ fn total_cost(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input])
     (0..xs.len()).map(|i| stage_cost(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)).sum()
 }
 
-fn build_lq(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> LqProblem {
+/// The LQ subproblem of the iteration at the nominal (xs, us) (deterministic: the backward
+/// rebuilds the one of an [`SqpStep`] from its nominal).
+pub(crate) fn build_lq(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> LqProblem {
     let t = xs.len() - 1;
     let costs = (0..=t)
         .map(|i| quadratise(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params))
@@ -400,7 +403,8 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
             }
             alpha *= 0.5;
         }
-        // The step is kept for the unrolled backward (its data is moved, not copied).
+        // The step is kept for the unrolled backward (moved, not copied; its LQ data are
+        // dropped and rebuilt by the backward).
         let (states, inputs, alpha) = match accepted {
             Some((alpha, new_x, new_u, c)) => {
                 cost = c;
@@ -411,7 +415,7 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
                 (xs.clone(), us.clone(), None)
             }
         };
-        steps.push(SqpStep { states, inputs, lq, factor, solution: sol, alpha });
+        steps.push(SqpStep { states, inputs, factor, solution: sol, alpha });
     }
 }
 

@@ -21,8 +21,9 @@
 //! ∂/∂H_m = −sym(ẑ_m z_mᵀ)   ∂/∂g_m = −α ẑ_m   ∂/∂A_m = −(λ̂_{m+1} x_mᵀ + λ_{m+1} x̂_mᵀ)
 //! ∂/∂B_m = −(λ̂_{m+1} u_mᵀ + λ_{m+1} û_mᵀ)   ∂/∂w_i = −λ̂_i = K_iᵀ ζ_i          (m ≥ i)
 //! ```
-//! reusing the step's stored factorisation (K_i and the Cholesky factor of Q_uu). The
-//! T + 1 tails cost O(T²) small products per step. The closed loop is reversed stage by
+//! reusing the step's stored factorisation (K_i and the Cholesky factor of Q_uu; the LQ
+//! data are rebuilt from the stored nominal). The T + 1 tails cost O(T²) small products
+//! per step, about two thirds of a step's backward. The closed loop is reversed stage by
 //! stage (ζ_i = ζ̄_i + B⁺_iᵀ ξ_{i+1}, ξ_i = A⁺_iᵀ ξ_{i+1} + (∂w_i/∂x_i)ᵀ K_iᵀ ζ_i with A⁺, B⁺
 //! the Jacobians at the new iterate, which are the next iteration's), the data cotangents
 //! are pulled back to (Q, P) directly and to the nominal (x̄_i, ū_i) through the analytic
@@ -148,13 +149,14 @@ fn tail_vjp(
 /// One step's VJP: for the cotangent `zeta_in` of the next iterate's inputs ū^{j+1}
 /// (`next_states`, `next_dynamics`: its nominal and Jacobians), returns the cotangent of
 /// this step's nominal inputs ūʲ and adds ∂ℓ/∂Q, ∂ℓ/∂P (flat `[T+1, 16]`) to `gq`, `gp`
-/// and the chart ∂ℓ/∂x̃ to `x0`.
+/// and the chart ∂ℓ/∂x̃ to `x0`. `lq` is the step's LQ subproblem (rebuilt from its nominal).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn step_vjp(
     ctx: &StageContext,
     q: &[VecW],
     p: &[VecW],
     step: &SqpStep,
+    lq: &LqProblem,
     next_states: &[State],
     next_dynamics: &[StageDynamics],
     zeta_in: &[VecU],
@@ -163,7 +165,6 @@ pub(crate) fn step_vjp(
     x0: &mut VecX,
 ) -> Vec<VecU> {
     let Some(alpha) = step.alpha else { return zeta_in.to_vec() };
-    let lq = &step.lq;
     let t = lq.dynamics.len();
     let f = &step.factor;
     let sol = &step.solution;
