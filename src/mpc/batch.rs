@@ -25,8 +25,9 @@
 //! - a converged solve: the fixed-point IFT of the SQP map (see [`backward_batch`]);
 //! - a fallback: zero gradients.
 //!
-//! The x̃ gradient of one iteration costs 12 directional derivatives per stage and is
-//! computed only when asked for; with more iterations the chain needs them anyway.
+//! The x̃ gradient of one iteration pulls every stage's data cotangent back to its
+//! linearisation point (`pullback`) and is computed only when asked for; with more
+//! iterations the chain needs those pullbacks anyway.
 
 use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;

@@ -75,12 +75,14 @@ impl Default for SqpOptions {
 
 /// Default of [`SqpOptions::fixed_point_tol`]: the relative KKT residual below which the
 /// fixed-point IFT is used. The fixed-point IFT applied to an iterate that is not a fixed
-/// point deviates from the exact derivative of the iterations that ran by about 10⁴ times
-/// the relative residual (relative to the largest gradient entry). Measured on 128
-/// training-reset problems of each scenario with random raw Q and P at 4–30 iterations
-/// (`cargo run --release --example mpc_gradient_errors`), the worst deviation was 1.1e-6
-/// for residuals in [1e-10, 1e-9), 8.8e-8 in [1e-11, 1e-10) and 7.1e-9 in [1e-12, 1e-11):
-/// at 1e-11 the fixed-point path stays two orders inside the 1e-6 the tests ask of the op.
+/// point deviates from the exact derivative of the iterations that ran by about 10⁴–10⁵
+/// times the relative residual (relative to the largest gradient entry). Measured on 128
+/// training-reset problems of each scenario with random raw Q and P (obstacle: the sphere
+/// moved ahead of x̃ so that it is active) at 4–30 iterations (`cargo run --release
+/// --example mpc_gradient_errors`), the worst deviation was 1.1e-5 for residuals in
+/// [1e-10, 1e-9), 8.8e-8 in [1e-11, 1e-10) and 2.9e-9 (reach) / 1.7e-8 (obstacle) in
+/// [1e-12, 1e-11): at 1e-11 the fixed-point path stays more than an order of magnitude
+/// inside the 1e-6 the tests ask of the op.
 pub const DEFAULT_FIXED_POINT_TOL: f64 = 1e-11;
 
 /// Which derivative the backward computes for a problem (decided by the forward, from the

@@ -1,5 +1,7 @@
 //! Directional derivatives of the SQP linearisation with respect to the linearisation
-//! point, for the exact ∂u*₀/∂x̃ of a one-iteration solve.
+//! point: the second-order terms of the exact ∂u*₀/∂x̃ of a one-iteration solve and of the
+//! chain between iterates of an unrolled solve ([`super::unroll`]). The backward uses their
+//! transpose, contracted block by block (`pullback`, tested against these).
 //!
 //! With one SQP iteration from the hover rollout, x̄_0 = x̃ and x̄_{i+1} = Φ(x̄_i, u_h), so
 //! the LQ data D_i = (A_i, B_i, H_i, g_i) are functions of x̃ through x̄_i, while

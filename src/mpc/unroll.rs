@@ -23,15 +23,14 @@
 //! ```
 //! reusing the step's stored factorisation (K_i and the Cholesky factor of Q_uu; the LQ
 //! data are rebuilt from the stored nominal). The T + 1 tails cost O(T²) small products
-//! per step, about two thirds of a step's backward. The closed loop is reversed stage by
+//! per step, most of a step's backward. The closed loop is reversed stage by
 //! stage (ζ_i = ζ̄_i + B⁺_iᵀ ξ_{i+1}, ξ_i = A⁺_iᵀ ξ_{i+1} + (∂w_i/∂x_i)ᵀ K_iᵀ ζ_i with A⁺, B⁺
 //! the Jacobians at the new iterate, which are the next iteration's), the data cotangents
 //! are pulled back to (Q, P) directly and to the nominal (x̄_i, ū_i) through the analytic
-//! second-order terms ([`super::pullback`], the transpose of [`super::tangent`]: the
+//! second-order terms (`pullback`, the transpose of [`super::tangent`]: the
 //! derivatives of A, B and of the Gauss-Newton H, g and softplus terms in the
-//! linearisation point), and the
-//! nominal's cotangent runs back along its rollout (μ_i = c_i + A_iᵀ μ_{i+1},
-//! ū_i: + B_iᵀ μ_{i+1}, x̃: + μ_0).
+//! linearisation point), and the nominal's cotangent runs back along its rollout
+//! (μ_i = c_i + A_iᵀ μ_{i+1}, ū_i: + B_iᵀ μ_{i+1}, x̃: + μ_0).
 //!
 //! **The chain.** The last iteration's VJP ([`super::batch`]) gives the cotangent of its
 //! nominal inputs ū^{K−1} (plus ḡ on ū_0, since u*_0 = ū_0 + δu*_0); each earlier step maps
