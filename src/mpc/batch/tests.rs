@@ -1,0 +1,195 @@
+//! Finite-difference and oracle tests of the batched solve and its backward.
+
+use super::*;
+
+fn loss(batch: &MpcBatch, w: &[f64], q: &[f64], p: &[f64], x0: &[f64]) -> f64 {
+    first_inputs(&solve_batch(batch, q, p, x0)).iter().zip(w).map(|(a, b)| a * b).sum()
+}
+
+fn check_qp_gradients(with_obstacle: bool) {
+    check_qp_gradients_of(test_batch(2, 1, with_obstacle), with_obstacle);
+}
+
+#[test]
+fn ift_gradients_match_finite_differences_with_a_shifted_warm_start() {
+    // Warm start from a previous plan (the predicted inputs of a solve): a different
+    // linearisation, the same exactness.
+    let mut batch = test_batch(2, 1, false);
+    let (q, p, x0) = test_inputs(&batch, 8);
+    let plans: Vec<Vec<crate::quadrotor::Input>> = solve_batch(&batch, &q, &p, &x0).iter().map(|s| s.inputs.clone()).collect();
+    let cold = first_inputs(&solve_batch(&batch, &q, &p, &x0));
+    batch.warm_starts = Some(plans);
+    let warm = first_inputs(&solve_batch(&batch, &q, &p, &x0));
+    assert!(cold.iter().zip(&warm).any(|(a, b)| (a - b).abs() > 1e-6), "the warm start changed nothing");
+    check_qp_gradients_of(batch, false);
+}
+
+fn check_qp_gradients_of(batch: MpcBatch, with_obstacle: bool) {
+    let (q, p, x0) = test_inputs(&batch, 7);
+    let w = [0.3, -1.2, 0.7, 2.0, -0.4, 0.9, 1.5, -0.8];
+    let sols = solve_batch(&batch, &q, &p, &x0);
+    assert!(sols.iter().all(|s| s.stats.fallback.is_none()));
+    if with_obstacle {
+        // The sphere constraint is active on the predicted trajectory.
+        let s = &sols[0];
+        let sphere = &batch.soft[0].spheres[0];
+        let active = s.nominal_states.iter().any(|x| (x.p - sphere.centre).norm() < sphere.radius_m + 0.1 + 0.1);
+        assert!(active, "obstacle constraint not active");
+    }
+    let g = backward_batch(&batch, &sols, &q, &p, &w, false);
+    let h = 1e-6;
+    let stride = 7; // a spread of entries over stages and components
+    for (which, base, grad) in [("Q", &q, &g.q), ("P", &p, &g.p)] {
+        let mut ift = Vec::new();
+        let mut fds = Vec::new();
+        for idx in (0..q.len()).step_by(stride) {
+            let mut plus = base.clone();
+            let mut minus = base.clone();
+            plus[idx] += h;
+            minus[idx] -= h;
+            let (lp, lm) = if which == "Q" {
+                (loss(&batch, &w, &plus, &p, &x0), loss(&batch, &w, &minus, &p, &x0))
+            } else {
+                (loss(&batch, &w, &q, &plus, &x0), loss(&batch, &w, &q, &minus, &x0))
+            };
+            ift.push(grad[idx]);
+            fds.push((lp - lm) / (2.0 * h));
+        }
+        assert_matches_fd(which, &ift, &fds, 1e-6);
+    }
+    // The gradients are not trivially zero.
+    assert!(g.q.iter().any(|v| v.abs() > 1e-6) && g.p.iter().any(|v| v.abs() > 1e-6));
+}
+
+/// Relative error (norm-wise) and the per-entry check against FD of the whole forward.
+fn assert_matches_fd(which: &str, ift: &[f64], fds: &[f64], tol: f64) {
+    let scale = fds.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    let err = ift.iter().zip(fds).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt()
+        / fds.iter().map(|b| b * b).sum::<f64>().sqrt();
+    assert!(err <= tol, "{which}: relative error {err:e}");
+    for (k, (a, b)) in ift.iter().zip(fds).enumerate() {
+        assert!((a - b).abs() <= tol * scale, "{which} entry {k}: IFT {a} vs FD {b}");
+    }
+}
+
+fn check_converged(with_obstacle: bool) {
+    let batch = test_batch(1, 60, with_obstacle);
+    let (q, p, x0) = test_inputs(&batch, 21);
+    let w = [0.7, -0.4, 1.1, 0.3];
+    let sols = solve_batch(&batch, &q, &p, &x0);
+    let first = solve_batch(&MpcBatch { opts: SqpOptions { iterations: 1, ..batch.opts.clone() }, ..batch.clone() }, &q, &p, &x0);
+    assert!(
+        sols[0].stats.kkt_residual < 1e-11 * first[0].stats.kkt_residual,
+        "not converged: residual {:e} (first {:e})",
+        sols[0].stats.kkt_residual,
+        first[0].stats.kkt_residual
+    );
+    let g = backward_batch(&batch, &sols, &q, &p, &w, true);
+    let h = 1e-6;
+    let fd = |base: &[f64], k: usize, f: &dyn Fn(&[f64]) -> f64| {
+        let mut a = base.to_vec();
+        let mut b = base.to_vec();
+        a[k] += h;
+        b[k] -= h;
+        (f(&a) - f(&b)) / (2.0 * h)
+    };
+    let idx: Vec<usize> = (0..q.len()).step_by(5).collect();
+    let fq: Vec<f64> = idx.iter().map(|&k| fd(&q, k, &|v| loss(&batch, &w, v, &p, &x0))).collect();
+    let fp: Vec<f64> = idx.iter().map(|&k| fd(&p, k, &|v| loss(&batch, &w, &q, v, &x0))).collect();
+    let fx: Vec<f64> = (0..13).map(|k| fd(&x0, k, &|v| loss(&batch, &w, &q, &p, v))).collect();
+    assert_matches_fd("Q", &idx.iter().map(|&k| g.q[k]).collect::<Vec<_>>(), &fq, 1e-6);
+    assert_matches_fd("P", &idx.iter().map(|&k| g.p[k]).collect::<Vec<_>>(), &fp, 1e-6);
+    assert_matches_fd("x0", &g.x0, &fx, 1e-6);
+}
+
+#[test]
+fn converged_solve_gradients_match_finite_differences_of_the_whole_forward() {
+    check_converged(false);
+}
+
+#[test]
+fn converged_solve_gradients_match_finite_differences_with_active_soft_constraints() {
+    check_converged(true);
+}
+
+#[test]
+fn ift_gradients_wrt_q_and_p_match_finite_differences_of_the_forward() {
+    check_qp_gradients(false);
+}
+
+#[test]
+fn ift_gradients_wrt_q_and_p_match_finite_differences_with_active_soft_constraints() {
+    check_qp_gradients(true);
+}
+
+fn check_x0_gradient(with_obstacle: bool) {
+    let batch = test_batch(2, 1, with_obstacle);
+    let (q, p, x0) = test_inputs(&batch, 3);
+    let w = [0.5, -1.0, 2.0, 0.25, -0.3, 0.8, 0.1, 1.2];
+    let sols = solve_batch(&batch, &q, &p, &x0);
+    let g = backward_batch(&batch, &sols, &q, &p, &w, true);
+    let h = 1e-6;
+    let mut ift = Vec::new();
+    let mut fds = Vec::new();
+    for k in 0..x0.len() {
+        let mut plus = x0.clone();
+        let mut minus = x0.clone();
+        plus[k] += h;
+        minus[k] -= h;
+        ift.push(g.x0[k]);
+        fds.push((loss(&batch, &w, &q, &p, &plus) - loss(&batch, &w, &q, &p, &minus)) / (2.0 * h));
+    }
+    assert_matches_fd("x0", &ift, &fds, 1e-6);
+}
+
+#[test]
+fn x0_gradient_matches_finite_differences_of_the_whole_forward() {
+    check_x0_gradient(false);
+}
+
+#[test]
+fn x0_gradient_matches_finite_differences_with_active_soft_constraints() {
+    check_x0_gradient(true);
+}
+
+#[test]
+fn pcg_with_enough_iterations_equals_riccati_in_forward_and_backward() {
+    let riccati = test_batch(2, 1, true);
+    let mut pcg = riccati.clone();
+    pcg.opts.solver = LqSolver::Pcg;
+    pcg.opts.pcg = crate::mpc::pcg::PcgOptions { max_iters: 400, tol: 1e-14 };
+    let (q, p, x0) = test_inputs(&riccati, 9);
+    let (sr, sp) = (solve_batch(&riccati, &q, &p, &x0), solve_batch(&pcg, &q, &p, &x0));
+    let (ur, up) = (first_inputs(&sr), first_inputs(&sp));
+    for (a, b) in ur.iter().zip(&up) {
+        assert!((a - b).abs() <= 1e-8 * (1.0 + a.abs()), "u0: riccati {a} vs pcg {b}");
+    }
+    assert!(sp.iter().all(|s| s.stats.pcg_residual <= 1e-10), "PCG residual not reported or too large");
+    assert!(sr.iter().all(|s| s.stats.pcg_residual.is_nan()));
+    let w = [1.0, -0.5, 0.25, 2.0, 0.3, 0.1, -1.0, 0.7];
+    let (gr, gp) = (backward_batch(&riccati, &sr, &q, &p, &w, false), backward_batch(&pcg, &sp, &q, &p, &w, false));
+    let scale = gr.q.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+    for (a, b) in gr.q.iter().zip(&gp.q) {
+        assert!((a - b).abs() <= 1e-7 * scale, "dQ: {a} vs {b}");
+    }
+    // The paper's 20 iterations are an approximate solve: its residual is reported.
+    let mut paper = pcg.clone();
+    paper.opts.pcg.max_iters = 20;
+    let s20 = solve_batch(&paper, &q, &p, &x0);
+    assert!(s20.iter().all(|s| s.stats.pcg_residual.is_finite() && s.stats.pcg_residual > 1e-10));
+}
+
+#[test]
+fn fallback_problems_get_zero_gradients() {
+    let batch = test_batch(2, 1, false);
+    let (q, p, mut x0) = test_inputs(&batch, 1);
+    x0[13 + 3] = f64::NAN;
+    let sols = solve_batch(&batch, &q, &p, &x0);
+    assert!(sols[0].stats.fallback.is_none());
+    assert!(sols[1].stats.fallback.is_some());
+    assert_eq!(&first_inputs(&sols)[4..], batch.model.params.hover_input().as_slice());
+    let g = backward_batch(&batch, &sols, &q, &p, &[1.0; 8], true);
+    let per = (batch.horizon + 1) * NW;
+    assert!(g.q[per..].iter().all(|v| *v == 0.0));
+    assert!(g.q[..per].iter().any(|v| *v != 0.0));
+}
