@@ -13,22 +13,32 @@
 //! ∂ℓ/∂x̃ = μ_0       (chart; see [`super::tangent`]: the linearisation moves with x̃)
 //! ```
 //! mapped to the [p, v, q, ω] coordinates by ∂ℓ/∂q = 2 q ⊗ [0, ∂ℓ/∂δθ] (tangent to |q| = 1).
-//! For one SQP iteration from the hover rollout all three are the exact derivative of the
-//! forward (tested against finite differences of the whole forward). With more iterations
-//! they are the IFT of the final LQ subproblem with the final nominal inputs held fixed:
-//! they omit how the nominal depends on the inputs and the curvature Gauss-Newton drops.
-//! The x̃ gradient costs 12 directional derivatives per stage; it is computed only when
-//! asked for.
+//!
+//! Which derivative each problem gets is the forward's decision
+//! ([`super::solver::GradientPath`], from the solve's relative KKT residual):
+//! - one SQP iteration: the VJP above through the LQ subproblem at the initial guess, the
+//!   exact derivative of the forward;
+//! - K ≥ 2 iterations that did not converge: the same VJP for the last iteration, with the
+//!   cotangent of its nominal inputs chained back through the K − 1 earlier iterations
+//!   ([`super::unroll`]): the exact derivative of the K iterations that ran, line-search
+//!   step sizes held fixed;
+//! - a converged solve: the fixed-point IFT of the SQP map (see [`backward_batch`]);
+//! - a fallback: zero gradients.
+//!
+//! The x̃ gradient of one iteration pulls every stage's data cotangent back to its
+//! linearisation point (`pullback`) and is computed only when asked for; with more
+//! iterations the chain needs those pullbacks anyway.
 
 use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;
 
-use super::lq::{LqSolution, MatXX, VecU, VecX, adjoint_problem, costates, gradients_from_adjoint, solve_adjoint_inputs};
+use super::lq::{LqSolution, VecU, VecX, adjoint_problem, costates, solve_adjoint_inputs};
 use super::pcg::solve_pcg;
-use super::tangent::{d_data_du, d_jacobians, d_quadratise};
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
-use super::solver::{LqSolver, MpcInstance, MpcSolution, SqpOptions, solve};
-use crate::quadrotor::{Quadrotor, State, Tangent};
+use super::solver::{GradientPath, LqSolver, MpcInstance, MpcSolution, SqpOptions, build_lq, solve};
+use super::pullback::{StageContext, StageCotangent, pullback};
+use super::unroll::step_vjp;
+use crate::quadrotor::{Quadrotor, State};
 
 /// Host data of one batch that is not a tensor.
 #[derive(Clone, Debug)]
@@ -184,8 +194,8 @@ fn problem_vjp(
     if !(want_x || want_u) {
         return Some(out);
     }
-    // The data D_i move with the nominal x̄_i (and ū_i): contract their directional
-    // derivatives (`tangent`) with ∂ℓ/∂D_i and run the recursion back along the rollout,
+    // The data D_i move with the nominal x̄_i (and ū_i): pull ∂ℓ/∂D_i back to the nominal
+    // point (`pullback`, the transpose of `tangent`) and run the recursion back along the rollout,
     // μ_i = c_i + A_iᵀ μ_{i+1}; the ū_i cotangent is c^u_i + B_iᵀ μ_{i+1}.
     let with_costates;
     let sol = if sol.lambda.is_empty() {
@@ -195,51 +205,100 @@ fn problem_vjp(
     } else {
         sol
     };
-    let lg = gradients_from_adjoint(&s.lq, sol, adj);
-    let inner = |a: &MatXX, b: &MatXX| a.component_mul(b).sum();
-    let soft = &batch.soft[b];
+    let ctx = StageContext { model: &batch.model, reference, soft: &batch.soft[b] };
     let mut mu = VecX::zeros();
     for i in (0..=t).rev() {
         let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
-        let mut c = VecX::zeros();
-        for k in 0..12 {
-            let mut e = Tangent::zeros();
-            e[k] = 1.0;
-            let (dh, dg) = d_quadratise(xn, un, &qb[i], &pb[i], reference, soft, params, &e);
-            let mut v = inner(&lg.h_xx[i], &dh) + lg.g_x[i].dot(&dg);
-            if i < t {
-                let (da, db) = d_jacobians(&batch.model, xn, un, &e);
-                v += inner(&lg.a[i], &da) + lg.b[i].component_mul(&db).sum();
-            }
-            c[k] = v;
+        let last = i == t;
+        // ∂ℓ/∂D_i of the IFT (`lq::gradients_from_adjoint`), on the blocks the data depend on.
+        let mut cot = StageCotangent { g_x: -adj.x[i], g_u: -adj.u[i], ..Default::default() };
+        cot.sub_sym_outer_x(&adj.x[i], &sol.x[i]);
+        cot.sub_sym_outer_u(&adj.u[i], &sol.u[i]);
+        if !last {
+            cot.sub_outer_a(&adj.lambda[i + 1], &sol.x[i]);
+            cot.sub_outer_a(&sol.lambda[i + 1], &adj.x[i]);
+            cot.sub_outer_b(&adj.lambda[i + 1], &sol.u[i]);
+            cot.sub_outer_b(&sol.lambda[i + 1], &adj.u[i]);
         }
+        let (c, cu) = pullback(&ctx, xn, un, &qb[i], &pb[i], &s.lq.costs[i].h_uu, &cot, last, want_u);
         if want_u {
-            let h_uu = &s.lq.costs[i].h_uu;
-            let bt_mu = if i < t { s.lq.dynamics[i].b.tr_mul(&mu) } else { VecU::zeros() };
-            for k in 0..4 {
-                let (da, dhkk) = d_data_du(&batch.model, xn, un, soft, k);
-                let mut v = lg.h_uu[i][(k, k)] * dhkk + lg.g_u[i][k] * h_uu[(k, k)];
-                if i < t {
-                    v += inner(&lg.a[i], &da) + bt_mu[k];
-                }
-                out.u_nominal[i][k] = v;
-            }
+            let bt_mu = if last { VecU::zeros() } else { s.lq.dynamics[i].b.tr_mul(&mu) };
+            out.u_nominal[i] = cu + bt_mu;
         }
-        mu = if i < t { c + s.lq.dynamics[i].a.tr_mul(&mu) } else { c };
+        mu = if last { c } else { c + s.lq.dynamics[i].a.tr_mul(&mu) };
     }
     out.x0 = mu;
     Some(out)
 }
 
+/// The unrolled VJP of a solve of K ≥ 2 iterations ([`super::unroll`]): the last
+/// iteration's VJP with the cotangent of its nominal inputs, then every earlier step in
+/// reverse. Writes ∂/∂Q, ∂/∂P to `gq`, `gp`; returns the chart ∂ℓ/∂x̃. `chain = false`
+/// drops the chain between iterates (the last LQ step with its nominal held fixed; what
+/// the backward computed before issue 11), for the tests' mutation check only.
+#[allow(clippy::too_many_arguments)]
+fn unrolled_vjp(
+    batch: &MpcBatch,
+    b: usize,
+    s: &MpcSolution,
+    qb: &[VecW],
+    pb: &[VecW],
+    g0: &VecU,
+    chain: bool,
+    gq: &mut [f64],
+    gp: &mut [f64],
+) -> Option<VecX> {
+    let t = batch.horizon;
+    let mut dl_du = vec![VecU::zeros(); t + 1];
+    dl_du[0] = *g0;
+    let v = problem_vjp(batch, b, s, qb, pb, &dl_du, true, chain, gq, gp)?;
+    let mut x0 = v.x0;
+    if !chain {
+        return Some(x0);
+    }
+    // u*_0 = ū_0 + δu*_0: the identity part of the last iteration's output.
+    let mut zeta = v.u_nominal;
+    zeta[0] += g0;
+    let ctx = StageContext { model: &batch.model, reference: &batch.references[b], soft: &batch.soft[b] };
+    let inst = MpcInstance {
+        x0: s.nominal_states[0],
+        reference: batch.references[b],
+        q: qb,
+        p: pb,
+        soft: &batch.soft[b],
+        warm_start: None,
+    };
+    // Each step's LQ data, rebuilt from its nominal once: for its own VJP, then as the
+    // "next" Jacobians of the step before.
+    let mut next_lq: Option<super::lq::LqProblem> = None;
+    for j in (0..s.steps.len()).rev() {
+        let step = &s.steps[j];
+        let lq = build_lq(&batch.model, &inst, &step.states, &step.inputs);
+        let (next_states, next_dynamics) = match (&next_lq, s.steps.get(j + 1)) {
+            (Some(next), Some(n)) => (&n.states, &next.dynamics),
+            _ => (&s.nominal_states, &s.lq.dynamics),
+        };
+        zeta = step_vjp(&ctx, qb, pb, step, &lq, next_states, next_dynamics, &zeta, gq, gp, &mut x0);
+        next_lq = Some(lq);
+    }
+    Some(x0)
+}
+
 /// IFT backward of [`solve_batch`] for the incoming gradient `grad_u0` `[B, 4]`, given the
-/// forward's `q`, `p` `[B, T+1, 16]`. `want_x0` adds ∂ℓ/∂x̃ (otherwise zeros). A problem
-/// that fell back to hover gets zero gradients (its output does not depend on the inputs).
+/// forward's `q`, `p` `[B, T+1, 16]`. `want_x0` adds ∂ℓ/∂x̃ (otherwise zeros; with two or
+/// more unrolled iterations it comes at no extra cost and is always filled). Each problem
+/// takes the path its solve recorded ([`GradientPath`]):
 ///
-/// One SQP iteration: the VJP through the LQ subproblem at the hover rollout. More
-/// iterations: the IFT of the converged fixed point u* = G(u*; θ) of the SQP map
-/// G(ū) = ū + δu*(ū): the cotangent w solves (I − ∂G/∂ū)ᵀ w = ḡ (a dense
-/// (T+1)·4 system built from (T+1)·4 VJPs), then ∂ℓ/∂θ = (∂G/∂θ)ᵀ w. This is the exact
-/// derivative of a converged solve (it treats the last nominal as the fixed point).
+/// - [`GradientPath::Unrolled`]: one iteration, the VJP through the LQ subproblem at the
+///   initial guess; K ≥ 2 iterations, the derivative of the K iterations themselves
+///   ([`super::unroll`], line-search step sizes held fixed).
+/// - [`GradientPath::FixedPoint`] (converged): the IFT of the fixed point u* = G(u*; θ) of
+///   the SQP map G(ū) = ū + δu*(ū): the cotangent w solves (I − ∂G/∂ū)ᵀ w = ḡ (a dense
+///   (T+1)·4 system built from (T+1)·4 VJPs), then ∂ℓ/∂θ = (∂G/∂θ)ᵀ w. This treats the last
+///   nominal as the fixed point; the solver only records this path when the relative KKT
+///   residual is below [`SqpOptions::fixed_point_tol`].
+/// - [`GradientPath::Zero`] (fallback to hover): zero gradients (the output does not
+///   depend on the inputs).
 pub fn backward_batch(
     batch: &MpcBatch,
     solutions: &[MpcSolution],
@@ -247,6 +306,20 @@ pub fn backward_batch(
     p: &[f64],
     grad_u0: &[f64],
     want_x0: bool,
+) -> BatchGradients {
+    backward_batch_with(batch, solutions, q, p, grad_u0, want_x0, true)
+}
+
+/// [`backward_batch`] with the chain between iterates optionally dropped (`chain = false`,
+/// the tests' mutation check).
+pub(crate) fn backward_batch_with(
+    batch: &MpcBatch,
+    solutions: &[MpcSolution],
+    q: &[f64],
+    p: &[f64],
+    grad_u0: &[f64],
+    want_x0: bool,
+    chain: bool,
 ) -> BatchGradients {
     let n = solutions.len();
     let t = batch.horizon;
@@ -263,34 +336,46 @@ pub fn backward_batch(
         .enumerate()
         .with_min_len(8)
         .for_each(|(b, (((gq, gp), gx), s))| {
+            let g0 = VecU::from_column_slice(&grad_u0[b * 4..b * 4 + 4]);
+            let path = s.stats.gradient_path;
+            if path == GradientPath::Zero || s.stats.fallback.is_some() {
+                return zero(gq, gp);
+            }
+            let unrolled = path == GradientPath::Unrolled && !s.steps.is_empty();
             // Q and P per stage are only read by the directional derivatives (x̃, ū paths).
-            let needs_stages = want_x0 || batch.opts.iterations > 1;
+            let needs_stages = want_x0 || unrolled || path == GradientPath::FixedPoint;
             let (qb, pb) = if needs_stages { (stage_vectors(q, b, t), stage_vectors(p, b, t)) } else { (Vec::new(), Vec::new()) };
-            let mut dl_du = vec![VecU::zeros(); t + 1];
-            dl_du[0] = VecU::from_column_slice(&grad_u0[b * 4..b * 4 + 4]);
-            if batch.opts.iterations > 1 {
-                // (I − ∂G/∂ū)ᵀ = −(∂δu/∂ū)ᵀ, column j = −(VJP of δu in ū for e_j).
-                let mut m = DMatrix::<f64>::zeros(nu, nu);
-                for j in 0..nu {
-                    let mut e = vec![VecU::zeros(); t + 1];
-                    e[j / 4][j % 4] = 1.0;
-                    let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &e, false, true, gq, gp) else { return zero(gq, gp) };
-                    for (i, r) in v.u_nominal.iter().enumerate() {
-                        for k in 0..4 {
-                            m[(i * 4 + k, j)] = -r[k];
+            let x0_chart = if unrolled {
+                let Some(x) = unrolled_vjp(batch, b, s, &qb, &pb, &g0, chain, gq, gp) else { return zero(gq, gp) };
+                x
+            } else {
+                let mut dl_du = vec![VecU::zeros(); t + 1];
+                dl_du[0] = g0;
+                if path == GradientPath::FixedPoint {
+                    // (I − ∂G/∂ū)ᵀ = −(∂δu/∂ū)ᵀ, column j = −(VJP of δu in ū for e_j).
+                    let mut m = DMatrix::<f64>::zeros(nu, nu);
+                    for j in 0..nu {
+                        let mut e = vec![VecU::zeros(); t + 1];
+                        e[j / 4][j % 4] = 1.0;
+                        let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &e, false, true, gq, gp) else { return zero(gq, gp) };
+                        for (i, r) in v.u_nominal.iter().enumerate() {
+                            for k in 0..4 {
+                                m[(i * 4 + k, j)] = -r[k];
+                            }
                         }
                     }
+                    let gbar = DVector::from_iterator(nu, dl_du.iter().flat_map(|v| v.iter().cloned().collect::<Vec<_>>()));
+                    // m = −(∂δu/∂ū)ᵀ = (I − ∂G/∂ū)ᵀ, so m w = ḡ.
+                    let Some(w) = m.lu().solve(&gbar) else { return zero(gq, gp) };
+                    for i in 0..=t {
+                        dl_du[i] = VecU::from_fn(|k, _| w[i * 4 + k]);
+                    }
                 }
-                let gbar = DVector::from_iterator(nu, dl_du.iter().flat_map(|v| v.iter().cloned().collect::<Vec<_>>()));
-                // m = −(∂δu/∂ū)ᵀ = (I − ∂G/∂ū)ᵀ, so m w = ḡ.
-                let Some(w) = m.lu().solve(&gbar) else { return zero(gq, gp) };
-                for i in 0..=t {
-                    dl_du[i] = VecU::from_fn(|k, _| w[i * 4 + k]);
-                }
-            }
-            let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &dl_du, want_x0, false, gq, gp) else { return zero(gq, gp) };
-            if want_x0 {
-                let gc = v.x0;
+                let Some(v) = problem_vjp(batch, b, s, &qb, &pb, &dl_du, want_x0, false, gq, gp) else { return zero(gq, gp) };
+                v.x0
+            };
+            if want_x0 || unrolled {
+                let gc = x0_chart;
                 gx[..6].copy_from_slice(&gc.as_slice()[..6]);
                 let q0 = s.nominal_states[0].q.into_inner();
                 let gq4 = q0 * Quaternion::from_parts(0.0, Vector3::new(gc[6], gc[7], gc[8])) * 2.0;
@@ -368,198 +453,4 @@ pub(crate) fn test_inputs(batch: &MpcBatch, seed: u64) -> (Vec<f64>, Vec<f64>, V
 }
 
 #[cfg(test)]
-mod tests {
-    use super::*;
-
-    fn loss(batch: &MpcBatch, w: &[f64], q: &[f64], p: &[f64], x0: &[f64]) -> f64 {
-        first_inputs(&solve_batch(batch, q, p, x0)).iter().zip(w).map(|(a, b)| a * b).sum()
-    }
-
-    fn check_qp_gradients(with_obstacle: bool) {
-        check_qp_gradients_of(test_batch(2, 1, with_obstacle), with_obstacle);
-    }
-
-    #[test]
-    fn ift_gradients_match_finite_differences_with_a_shifted_warm_start() {
-        // Warm start from a previous plan (the predicted inputs of a solve): a different
-        // linearisation, the same exactness.
-        let mut batch = test_batch(2, 1, false);
-        let (q, p, x0) = test_inputs(&batch, 8);
-        let plans: Vec<Vec<crate::quadrotor::Input>> = solve_batch(&batch, &q, &p, &x0).iter().map(|s| s.inputs.clone()).collect();
-        let cold = first_inputs(&solve_batch(&batch, &q, &p, &x0));
-        batch.warm_starts = Some(plans);
-        let warm = first_inputs(&solve_batch(&batch, &q, &p, &x0));
-        assert!(cold.iter().zip(&warm).any(|(a, b)| (a - b).abs() > 1e-6), "the warm start changed nothing");
-        check_qp_gradients_of(batch, false);
-    }
-
-    fn check_qp_gradients_of(batch: MpcBatch, with_obstacle: bool) {
-        let (q, p, x0) = test_inputs(&batch, 7);
-        let w = [0.3, -1.2, 0.7, 2.0, -0.4, 0.9, 1.5, -0.8];
-        let sols = solve_batch(&batch, &q, &p, &x0);
-        assert!(sols.iter().all(|s| s.stats.fallback.is_none()));
-        if with_obstacle {
-            // The sphere constraint is active on the predicted trajectory.
-            let s = &sols[0];
-            let sphere = &batch.soft[0].spheres[0];
-            let active = s.nominal_states.iter().any(|x| (x.p - sphere.centre).norm() < sphere.radius_m + 0.1 + 0.1);
-            assert!(active, "obstacle constraint not active");
-        }
-        let g = backward_batch(&batch, &sols, &q, &p, &w, false);
-        let h = 1e-6;
-        let stride = 7; // a spread of entries over stages and components
-        for (which, base, grad) in [("Q", &q, &g.q), ("P", &p, &g.p)] {
-            let mut ift = Vec::new();
-            let mut fds = Vec::new();
-            for idx in (0..q.len()).step_by(stride) {
-                let mut plus = base.clone();
-                let mut minus = base.clone();
-                plus[idx] += h;
-                minus[idx] -= h;
-                let (lp, lm) = if which == "Q" {
-                    (loss(&batch, &w, &plus, &p, &x0), loss(&batch, &w, &minus, &p, &x0))
-                } else {
-                    (loss(&batch, &w, &q, &plus, &x0), loss(&batch, &w, &q, &minus, &x0))
-                };
-                ift.push(grad[idx]);
-                fds.push((lp - lm) / (2.0 * h));
-            }
-            assert_matches_fd(which, &ift, &fds, 1e-6);
-        }
-        // The gradients are not trivially zero.
-        assert!(g.q.iter().any(|v| v.abs() > 1e-6) && g.p.iter().any(|v| v.abs() > 1e-6));
-    }
-
-    /// Relative error (norm-wise) and the per-entry check against FD of the whole forward.
-    fn assert_matches_fd(which: &str, ift: &[f64], fds: &[f64], tol: f64) {
-        let scale = fds.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        let err = ift.iter().zip(fds).map(|(a, b)| (a - b).powi(2)).sum::<f64>().sqrt()
-            / fds.iter().map(|b| b * b).sum::<f64>().sqrt();
-        assert!(err <= tol, "{which}: relative error {err:e}");
-        for (k, (a, b)) in ift.iter().zip(fds).enumerate() {
-            assert!((a - b).abs() <= tol * scale, "{which} entry {k}: IFT {a} vs FD {b}");
-        }
-    }
-
-    fn check_converged(with_obstacle: bool) {
-        let batch = test_batch(1, 60, with_obstacle);
-        let (q, p, x0) = test_inputs(&batch, 21);
-        let w = [0.7, -0.4, 1.1, 0.3];
-        let sols = solve_batch(&batch, &q, &p, &x0);
-        let first = solve_batch(&MpcBatch { opts: SqpOptions { iterations: 1, ..batch.opts.clone() }, ..batch.clone() }, &q, &p, &x0);
-        assert!(
-            sols[0].stats.kkt_residual < 1e-11 * first[0].stats.kkt_residual,
-            "not converged: residual {:e} (first {:e})",
-            sols[0].stats.kkt_residual,
-            first[0].stats.kkt_residual
-        );
-        let g = backward_batch(&batch, &sols, &q, &p, &w, true);
-        let h = 1e-6;
-        let fd = |base: &[f64], k: usize, f: &dyn Fn(&[f64]) -> f64| {
-            let mut a = base.to_vec();
-            let mut b = base.to_vec();
-            a[k] += h;
-            b[k] -= h;
-            (f(&a) - f(&b)) / (2.0 * h)
-        };
-        let idx: Vec<usize> = (0..q.len()).step_by(5).collect();
-        let fq: Vec<f64> = idx.iter().map(|&k| fd(&q, k, &|v| loss(&batch, &w, v, &p, &x0))).collect();
-        let fp: Vec<f64> = idx.iter().map(|&k| fd(&p, k, &|v| loss(&batch, &w, &q, v, &x0))).collect();
-        let fx: Vec<f64> = (0..13).map(|k| fd(&x0, k, &|v| loss(&batch, &w, &q, &p, v))).collect();
-        assert_matches_fd("Q", &idx.iter().map(|&k| g.q[k]).collect::<Vec<_>>(), &fq, 1e-6);
-        assert_matches_fd("P", &idx.iter().map(|&k| g.p[k]).collect::<Vec<_>>(), &fp, 1e-6);
-        assert_matches_fd("x0", &g.x0, &fx, 1e-6);
-    }
-
-    #[test]
-    fn converged_solve_gradients_match_finite_differences_of_the_whole_forward() {
-        check_converged(false);
-    }
-
-    #[test]
-    fn converged_solve_gradients_match_finite_differences_with_active_soft_constraints() {
-        check_converged(true);
-    }
-
-    #[test]
-    fn ift_gradients_wrt_q_and_p_match_finite_differences_of_the_forward() {
-        check_qp_gradients(false);
-    }
-
-    #[test]
-    fn ift_gradients_wrt_q_and_p_match_finite_differences_with_active_soft_constraints() {
-        check_qp_gradients(true);
-    }
-
-    fn check_x0_gradient(with_obstacle: bool) {
-        let batch = test_batch(2, 1, with_obstacle);
-        let (q, p, x0) = test_inputs(&batch, 3);
-        let w = [0.5, -1.0, 2.0, 0.25, -0.3, 0.8, 0.1, 1.2];
-        let sols = solve_batch(&batch, &q, &p, &x0);
-        let g = backward_batch(&batch, &sols, &q, &p, &w, true);
-        let h = 1e-6;
-        let mut ift = Vec::new();
-        let mut fds = Vec::new();
-        for k in 0..x0.len() {
-            let mut plus = x0.clone();
-            let mut minus = x0.clone();
-            plus[k] += h;
-            minus[k] -= h;
-            ift.push(g.x0[k]);
-            fds.push((loss(&batch, &w, &q, &p, &plus) - loss(&batch, &w, &q, &p, &minus)) / (2.0 * h));
-        }
-        assert_matches_fd("x0", &ift, &fds, 1e-6);
-    }
-
-    #[test]
-    fn x0_gradient_matches_finite_differences_of_the_whole_forward() {
-        check_x0_gradient(false);
-    }
-
-    #[test]
-    fn x0_gradient_matches_finite_differences_with_active_soft_constraints() {
-        check_x0_gradient(true);
-    }
-
-    #[test]
-    fn pcg_with_enough_iterations_equals_riccati_in_forward_and_backward() {
-        let riccati = test_batch(2, 1, true);
-        let mut pcg = riccati.clone();
-        pcg.opts.solver = LqSolver::Pcg;
-        pcg.opts.pcg = crate::mpc::pcg::PcgOptions { max_iters: 400, tol: 1e-14 };
-        let (q, p, x0) = test_inputs(&riccati, 9);
-        let (sr, sp) = (solve_batch(&riccati, &q, &p, &x0), solve_batch(&pcg, &q, &p, &x0));
-        let (ur, up) = (first_inputs(&sr), first_inputs(&sp));
-        for (a, b) in ur.iter().zip(&up) {
-            assert!((a - b).abs() <= 1e-8 * (1.0 + a.abs()), "u0: riccati {a} vs pcg {b}");
-        }
-        assert!(sp.iter().all(|s| s.stats.pcg_residual <= 1e-10), "PCG residual not reported or too large");
-        assert!(sr.iter().all(|s| s.stats.pcg_residual.is_nan()));
-        let w = [1.0, -0.5, 0.25, 2.0, 0.3, 0.1, -1.0, 0.7];
-        let (gr, gp) = (backward_batch(&riccati, &sr, &q, &p, &w, false), backward_batch(&pcg, &sp, &q, &p, &w, false));
-        let scale = gr.q.iter().fold(0.0f64, |m, v| m.max(v.abs()));
-        for (a, b) in gr.q.iter().zip(&gp.q) {
-            assert!((a - b).abs() <= 1e-7 * scale, "dQ: {a} vs {b}");
-        }
-        // The paper's 20 iterations are an approximate solve: its residual is reported.
-        let mut paper = pcg.clone();
-        paper.opts.pcg.max_iters = 20;
-        let s20 = solve_batch(&paper, &q, &p, &x0);
-        assert!(s20.iter().all(|s| s.stats.pcg_residual.is_finite() && s.stats.pcg_residual > 1e-10));
-    }
-
-    #[test]
-    fn fallback_problems_get_zero_gradients() {
-        let batch = test_batch(2, 1, false);
-        let (q, p, mut x0) = test_inputs(&batch, 1);
-        x0[13 + 3] = f64::NAN;
-        let sols = solve_batch(&batch, &q, &p, &x0);
-        assert!(sols[0].stats.fallback.is_none());
-        assert!(sols[1].stats.fallback.is_some());
-        assert_eq!(&first_inputs(&sols)[4..], batch.model.params.hover_input().as_slice());
-        let g = backward_batch(&batch, &sols, &q, &p, &[1.0; 8], true);
-        let per = (batch.horizon + 1) * NW;
-        assert!(g.q[per..].iter().all(|v| *v == 0.0));
-        assert!(g.q[..per].iter().any(|v| *v != 0.0));
-    }
-}
+mod tests;

@@ -1,5 +1,7 @@
 //! Directional derivatives of the SQP linearisation with respect to the linearisation
-//! point, for the exact ∂u*₀/∂x̃ of a one-iteration solve.
+//! point: the second-order terms of the exact ∂u*₀/∂x̃ of a one-iteration solve and of the
+//! chain between iterates of an unrolled solve ([`super::unroll`]). The backward uses their
+//! transpose, contracted block by block (`pullback`, tested against these).
 //!
 //! With one SQP iteration from the hover rollout, x̄_0 = x̃ and x̄_{i+1} = Φ(x̄_i, u_h), so
 //! the LQ data D_i = (A_i, B_i, H_i, g_i) are functions of x̃ through x̄_i, while
@@ -23,7 +25,7 @@ use super::problem::{Reference, SoftConstraints, VecW, attitude_error_jacobian, 
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, Tangent, quat_exp, right_jacobian, skew};
 
 /// d J_r(φ)[dφ].
-fn d_right_jacobian(phi: &Vector3<f64>, dphi: &Vector3<f64>) -> Matrix3<f64> {
+pub(crate) fn d_right_jacobian(phi: &Vector3<f64>, dphi: &Vector3<f64>) -> Matrix3<f64> {
     let a = phi.norm();
     // c1 = (1 − cos a)/a², c2 = (a − sin a)/a³ and c'(a)/a (series near 0).
     let (c1, c2, dc1_over_a, dc2_over_a) = if a > 1e-2 {
