@@ -121,6 +121,17 @@ pub struct IterationMetrics {
     pub ratio_dev: f64,
     /// MPC solves that fell back to hover in the rollout.
     pub mpc_fallbacks: usize,
+    /// Update solves whose gradient went through their unrolled SQP steps (not converged;
+    /// every solve at one SQP iteration). Absent from lines of older runs: 0.
+    #[serde(default)]
+    pub mpc_grad_unrolled: usize,
+    /// Update solves whose gradient is the fixed-point IFT (converged, see
+    /// `mpc.fixed_point_tol`).
+    #[serde(default)]
+    pub mpc_grad_fixed_point: usize,
+    /// Update solves with a zero gradient (fallbacks).
+    #[serde(default)]
+    pub mpc_grad_zero: usize,
     /// Policy σ (mean over the 4 inputs).
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub action_std: f64,
@@ -450,6 +461,9 @@ impl Trainer {
             grad_norm: acc.grad_norm / c,
             ratio_dev: acc.ratio_dev,
             mpc_fallbacks: stats.fallbacks,
+            mpc_grad_unrolled: acc.paths.unrolled,
+            mpc_grad_fixed_point: acc.paths.fixed_point,
+            mpc_grad_zero: acc.paths.zero,
             action_std: host(self.net.log_std.val().exp().mean())[0] as f64,
             rollout_s,
             update_s,
@@ -471,6 +485,7 @@ struct UpdateAcc {
     reg_count: usize,
     margin_min: f64,
     ratio_dev: f64,
+    paths: crate::mpc::solver::GradientPathCounts,
 }
 
 /// Throughput of the two phases (`stac bench train`).
@@ -516,6 +531,7 @@ impl Trainer {
         let batch = Arc::new(self.mpc_batch(&goals));
         let heads = self.net.heads(hist);
         let pm = self.net.action_mean(&heads, &self.cost, &self.scaling, x0, batch.clone())?;
+        acc.paths.add(&crate::mpc::solver::gradient_path_counts(&pm.solutions));
         let new_logp = gaussian_log_prob(actions, pm.mean, self.net.log_std.val());
         let old_logp = t1d(gather(&b.logp, 1));
         if first {
