@@ -187,38 +187,58 @@ fn draw_view(area: &Area, policies: &[PolicyTraces], (a, b): (usize, usize), lab
     Ok(())
 }
 
-/// A learning curve: one series of (iteration, value) per label, into `path` (PNG,
-/// atomically). Non-finite points are skipped.
+/// Curves over the iterations in one chart (a learning curve).
 pub fn plot_curves(path: &Path, title: &str, y_label: &str, series: &[(&str, Vec<(f64, f64)>)]) -> anyhow::Result<()> {
+    let panel = Panel { y_label: y_label.to_string(), series: series.iter().map(|(l, s)| (l.to_string(), s.clone())).collect() };
+    plot_panels(path, title, std::slice::from_ref(&panel), 1)
+}
+
+/// One chart of [`plot_panels`]: curves over the iterations sharing a y axis.
+#[derive(Clone, Debug)]
+pub struct Panel {
+    /// The y axis label.
+    pub y_label: String,
+    /// (legend label, (iteration, value) points); non-finite points are skipped.
+    pub series: Vec<(String, Vec<(f64, f64)>)>,
+}
+
+/// Charts in a grid of `columns` columns (a learning dashboard), written atomically.
+pub fn plot_panels(path: &Path, title: &str, panels: &[Panel], columns: usize) -> anyhow::Result<()> {
     ensure_font()?;
+    let columns = columns.clamp(1, panels.len().max(1));
+    let rows = panels.len().div_ceil(columns).max(1);
+    let size = if panels.len() == 1 { (1000, 600) } else { (520 * columns as u32, 380 * rows as u32 + 40) };
     atomic_with(path, |tmp| {
-        let root = BitMapBackend::new(tmp, (1000, 600)).into_drawing_area();
+        let root = BitMapBackend::new(tmp, size).into_drawing_area();
         root.fill(&WHITE).map_err(err)?;
         let root = root.titled(title, (FONT, 22)).map_err(err)?;
-        let pts = || series.iter().flat_map(|(_, s)| s.iter()).filter(|(x, y)| x.is_finite() && y.is_finite());
-        let (x0, x1) = pts().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (x, _)| (a.min(*x), b.max(*x)));
-        let (y0, y1) = pts().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (_, y)| (a.min(*y), b.max(*y)));
-        let (x0, x1) = if x0.is_finite() { (x0, x1.max(x0 + 1.0)) } else { (0.0, 1.0) };
-        let (y0, y1) = if y0.is_finite() { (y0, y1.max(y0 + 1e-9)) } else { (0.0, 1.0) };
-        let pad = 0.05 * (y1 - y0);
-        let mut chart = ChartBuilder::on(&root)
-            .margin(12)
-            .x_label_area_size(40)
-            .y_label_area_size(70)
-            .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
-            .map_err(err)?;
-        chart.configure_mesh().x_desc("iteration").y_desc(y_label).label_style((FONT, 15)).draw().map_err(err)?;
-        for (k, (label, s)) in series.iter().enumerate() {
-            let c = PALETTE[k % PALETTE.len()];
-            let pts: Vec<(f64, f64)> = s.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
-            chart
-                .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-                .map_err(err)?
-                .label(label.to_string())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
-            chart.draw_series(pts.into_iter().map(|p| Circle::new(p, 3, c.filled()))).map_err(err)?;
+        let areas = root.split_evenly((rows, columns));
+        for (panel, area) in panels.iter().zip(areas.iter()) {
+            let pts = || panel.series.iter().flat_map(|(_, s)| s.iter()).filter(|(x, y)| x.is_finite() && y.is_finite());
+            let (x0, x1) = pts().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (x, _)| (a.min(*x), b.max(*x)));
+            let (y0, y1) = pts().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (_, y)| (a.min(*y), b.max(*y)));
+            let (x0, x1) = if x0.is_finite() { (x0, x1.max(x0 + 1.0)) } else { (0.0, 1.0) };
+            let (y0, y1) = if y0.is_finite() { (y0, y1.max(y0 + 1e-9)) } else { (0.0, 1.0) };
+            let pad = 0.05 * (y1 - y0);
+            let mut chart = ChartBuilder::on(area)
+                .margin(12)
+                .x_label_area_size(40)
+                .y_label_area_size(70)
+                .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
+                .map_err(err)?;
+            chart.configure_mesh().x_desc("iteration").y_desc(panel.y_label.as_str()).label_style((FONT, 15)).draw().map_err(err)?;
+            for (k, (label, s)) in panel.series.iter().enumerate() {
+                let c = PALETTE[k % PALETTE.len()];
+                let pts: Vec<(f64, f64)> = s.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
+                chart
+                    .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
+                    .map_err(err)?
+                    .label(label.clone())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+                chart.draw_series(pts.into_iter().map(|p| Circle::new(p, 3, c.filled()))).map_err(err)?;
+            }
+            chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).label_font((FONT, 15)).draw().map_err(err)?;
         }
-        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).label_font((FONT, 15)).draw().map_err(err)?;
         root.present().map_err(err)?;
         Ok(())
     })

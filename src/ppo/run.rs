@@ -337,15 +337,32 @@ impl RunDir {
         self.plot_learning()
     }
 
-    /// `learning.png`: the rollout's reward per step over the iterations.
+    /// `learning.png`: eight panels over the iterations: the episode return, the reward
+    /// per step, the success / crash / collision rates, approx-KL and clip fraction, the
+    /// losses, the gradient norm, σ with the regulariser, and the margin (log₁₀ of −s_min
+    /// while it is negative).
     pub fn plot_learning(&self) -> anyhow::Result<()> {
-        let curve: Vec<(f64, f64)> = self.history.iter().map(|m| (m.iteration as f64, m.reward_per_step)).collect();
-        crate::eval::plot::plot_curves(
-            &self.root.join("learning.png"),
-            &format!("{} — learning curve", self.origin),
-            "undiscounted reward per step",
-            &[("reward per step (rollout)", curve)],
-        )
+        use crate::eval::plot::{Panel, plot_panels};
+        let h = &self.history;
+        let curve = |f: &dyn Fn(&IterationMetrics) -> f64| h.iter().map(|m| (m.iteration as f64, f(m))).collect::<Vec<_>>();
+        let panel = |y: &str, s: Vec<(&str, Vec<(f64, f64)>)>| Panel { y_label: y.to_string(), series: s.into_iter().map(|(l, c)| (l.to_string(), c)).collect() };
+        let panels = [
+            panel("episode return", vec![("mean undiscounted return of the episodes that ended", curve(&|m| m.episode_return))]),
+            panel("reward per step", vec![("rollout mean", curve(&|m| m.reward_per_step))]),
+            panel(
+                "fraction of episodes",
+                vec![("success", curve(&|m| m.success_rate)), ("crash", curve(&|m| m.crash_rate)), ("collision", curve(&|m| m.collision_rate))],
+            ),
+            panel("PPO step size", vec![("approx-KL", curve(&|m| m.approx_kl)), ("clip fraction", curve(&|m| m.clip_fraction))]),
+            panel("loss", vec![("value loss", curve(&|m| m.value_loss)), ("policy loss", curve(&|m| m.policy_loss))]),
+            panel("gradient norm", vec![("global L2 norm before clipping", curve(&|m| m.grad_norm))]),
+            panel("σ, regulariser", vec![("action σ", curve(&|m| m.action_std)), ("regulariser", curve(&|m| m.regulariser))]),
+            panel(
+                "small-gain margin",
+                vec![("log10(-s_min), s_min < 0 (certificate fails)", curve(&|m| if m.margin_min < 0.0 { (-m.margin_min).log10() } else { f64::NAN }))],
+            ),
+        ];
+        plot_panels(&self.root.join("learning.png"), &format!("{} — learning curves", self.origin), &panels, 4)
     }
 }
 
