@@ -138,6 +138,8 @@ impl NetConfig {
 
 /// A tanh MLP: `widths[0] → … → widths[n]`, tanh after every hidden layer and, when
 /// `out_tanh`, after the last.
+// The derive's default attribute takes a literal: √2 cannot be written as SQRT_2 there.
+#[allow(clippy::approx_constant)]
 #[derive(Config, Debug)]
 pub struct MlpConfig {
     /// Input, hidden and output widths.
@@ -145,7 +147,7 @@ pub struct MlpConfig {
     /// tanh after the output layer too.
     #[config(default = false)]
     pub out_tanh: bool,
-    /// Orthogonal gain of the hidden layers.
+    /// Orthogonal gain of the hidden layers (√2, tanh's usual gain).
     #[config(default = 1.4142135623730951)]
     pub hidden_gain: f64,
     /// Orthogonal gain of the output layer.

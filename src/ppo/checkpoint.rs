@@ -210,11 +210,22 @@ pub fn resolve(path: &Path) -> anyhow::Result<PathBuf> {
     anyhow::bail!("{} is not a stac checkpoint (no meta.json in it or in its checkpoint/ subdirectory){hint}", path.display())
 }
 
+/// A preset a run saved (`config.toml`, a checkpoint's `preset.toml`). One written before
+/// `[scenario] mpc_state` existed has no such line and was trained with the MPC on the
+/// observed state: it is read as `observed`, not as today's default.
+pub fn saved_preset(text: &str, origin: &Path) -> anyhow::Result<Preset> {
+    let mut preset = Preset::from_toml(text, origin)?;
+    if !text.contains("mpc_state") {
+        preset.scenario.mpc_state = crate::env::MpcState::Observed;
+    }
+    Ok(preset)
+}
+
 /// Reads `meta.json` and `preset.toml` of a checkpoint directory.
 pub fn read_meta(dir: &Path) -> anyhow::Result<(Meta, Preset)> {
     let meta: Meta = serde_json::from_str(&read(&dir.join("meta.json"))?).with_context(|| format!("{}/meta.json is corrupt", dir.display()))?;
     anyhow::ensure!(meta.format == FORMAT, "{}: checkpoint format {} is not supported (this build reads {FORMAT})", dir.display(), meta.format);
-    let preset = Preset::from_toml(&read(&dir.join("preset.toml"))?, &dir.join("preset.toml"))?;
+    let preset = saved_preset(&read(&dir.join("preset.toml"))?, &dir.join("preset.toml"))?;
     Ok((meta, preset))
 }
 

@@ -35,7 +35,6 @@ use serde::{Deserialize, Serialize};
 use super::checkpoint;
 use super::train::{IterationMetrics, Trainer};
 use crate::io::write_atomic;
-use crate::preset::Preset;
 
 /// `run.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -203,7 +202,8 @@ impl RunDir {
             (trainer, owned, Resumed::Checkpoint { iteration })
         } else {
             let config = root.join(Self::CONFIG);
-            let preset = Preset::load(&config).with_context(|| format!("{} was stopped before its first checkpoint; its preset", root.display()))?;
+            let text = std::fs::read_to_string(&config).with_context(|| format!("{} was stopped before its first checkpoint; cannot read its {}", root.display(), config.display()))?;
+            let preset = checkpoint::saved_preset(&text, &config)?;
             (Trainer::new(preset, device, info.seed)?, Vec::new(), Resumed::Afresh)
         };
         let history = owned.iter().enumerate().map(|(k, l)| parse_line(&owned_from, k + 1, l)).collect::<anyhow::Result<Vec<_>>>()?;

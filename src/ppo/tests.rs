@@ -292,3 +292,16 @@ mod run_dir {
         assert!(err.contains("already holds a run") && err.contains("--resume"), "{err}");
     }
 }
+
+#[test]
+fn presets_saved_before_mpc_state_existed_read_as_the_observed_loop() {
+    use crate::env::MpcState;
+    let p = tiny(Variant::Transformer, 0.0);
+    assert_eq!(p.scenario.mpc_state, MpcState::True, "today's default");
+    let text = toml::to_string(&p).unwrap();
+    assert!(text.contains("mpc_state = \"true\""));
+    let old = text.replace("mpc_state = \"true\"\n", "");
+    let path = Path::new("old/preset.toml");
+    assert_eq!(super::checkpoint::saved_preset(&old, path).unwrap().scenario.mpc_state, MpcState::Observed);
+    assert_eq!(super::checkpoint::saved_preset(&text, path).unwrap().scenario.mpc_state, MpcState::True);
+}
