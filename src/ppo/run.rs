@@ -132,6 +132,7 @@ impl RunDir {
         );
         std::fs::create_dir_all(root).with_context(|| format!("cannot create output directory {}", root.display()))?;
         let lock = Lock::take(root)?;
+        remove_stale_temporaries(root)?;
         write_atomic(&root.join(Self::CONFIG), toml::to_string(&trainer.preset)?.as_bytes())?;
         write_atomic(&root.join(Self::RUN), serde_json::to_string_pretty(info)?.as_bytes())?;
         Ok(Self { root: root.to_path_buf(), lines: Vec::new(), history: Vec::new(), origin: origin.to_string(), notes: Vec::new(), _lock: lock })
@@ -163,6 +164,7 @@ impl RunDir {
             .with_context(|| format!("{} is corrupt", run_json.display()))?;
         let lock = Lock::take(root)?;
         let mut notes = Vec::new();
+        remove_stale_temporaries(root)?;
         let ck = root.join(Self::CHECKPOINT);
         if let Some(said) = checkpoint::recover(&ck)? {
             notes.push(said);
@@ -364,6 +366,20 @@ impl RunDir {
         ];
         plot_panels(&self.root.join("learning.png"), &format!("{} — learning curves", self.origin), &panels, 4)
     }
+}
+
+/// Removes the temporary files a killed writer left in `root` (`.<name>.tmp-<pid>.<ext>`
+/// of [`crate::io::atomic_with`]); the caller holds the run's lock, so no live writer owns
+/// them. The checkpoint's temporary directories are [`checkpoint::recover`]'s.
+fn remove_stale_temporaries(root: &Path) -> anyhow::Result<()> {
+    let Ok(entries) = std::fs::read_dir(root) else { return Ok(()) };
+    for e in entries.filter_map(|e| e.ok()) {
+        let name = e.file_name().to_string_lossy().to_string();
+        if name.starts_with('.') && name.contains(".tmp-") && e.file_type().is_ok_and(|t| t.is_file()) {
+            std::fs::remove_file(e.path()).with_context(|| format!("cannot remove the leftover {}", e.path().display()))?;
+        }
+    }
+    Ok(())
 }
 
 /// An exclusive advisory lock on `<run>/.lock` (flock): two processes never train one

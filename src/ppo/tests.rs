@@ -261,10 +261,12 @@ mod run_dir {
         // complete new one under its temporary name.
         std::fs::rename(root.join("checkpoint"), root.join(".checkpoint.tmp-999")).unwrap();
         std::fs::create_dir(root.join(".checkpoint.tmp-1000")).unwrap(); // incomplete
+        std::fs::write(root.join(".metrics.tmp-1001.jsonl"), "half a li").unwrap(); // a killed atomic write
         let (mut run, t, how) = RunDir::resume(&root, cpu()).unwrap();
         assert_eq!((how, t.iteration), (Resumed::Checkpoint { iteration: 1 }, 1));
         assert!(run.take_notes().join(" ").contains("recovered the checkpoint of iteration 1"));
         assert!(!root.join(".checkpoint.tmp-999").exists() && !root.join(".checkpoint.tmp-1000").exists());
+        assert!(!root.join(".metrics.tmp-1001.jsonl").exists(), "a killed write's temporary file was left");
         drop(run);
         // Killed before the first checkpoint: resume starts it afresh, with its seed.
         let fresh = dir.path().join("fresh");
