@@ -181,7 +181,7 @@ pub fn mpc_batch(batch: usize, stages: usize) -> Estimate {
 /// the network's forward under autodiff: the tape's f32 activations and their gradients.
 /// Calibrated on `stac bench train --model model/paper-stac.toml --steps 8
 /// --minibatches 1` (one 16 384-sample minibatch): 2.84 GB peak resident, where this
-/// estimate gives about 4.5 GB.
+/// estimate gives 3.9 GiB for the update (4.6 GiB for the whole paper-size run).
 const TAPE_BYTES_PER_UNIT: f64 = 8.0;
 
 /// Parameters of a tanh MLP with these widths.

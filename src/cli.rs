@@ -643,6 +643,13 @@ impl Progress {
         Self { tty: std::io::stderr().is_terminal() }
     }
 
+    /// Ends a progress line left open (before an error message).
+    fn end_line(&self) {
+        if self.tty {
+            eprintln!();
+        }
+    }
+
     fn show(&self, iter: usize, total_iters: usize, phase: usize, done: usize, total: usize, started: std::time::Instant) {
         if !self.tty {
             return;
@@ -678,21 +685,9 @@ fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
             let stem = args.model.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "model".into());
             let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/train-{stem}-seed{}", args.seed)));
             // Refuse an occupied directory before the (possibly large) trainer is built.
-            anyhow::ensure!(
-                !RunDir::holds_a_run(&out),
-                "{} already holds a run: continue it with `stac train --resume {}` or choose another --out",
-                out.display(),
-                out.display()
-            );
+            RunDir::ensure_free(&out)?;
             let t = Trainer::new(preset, plain, args.seed)?;
-            let info = RunInfo {
-                command: std::env::args().collect(),
-                model: args.model.display().to_string(),
-                seed: args.seed,
-                mpc_state: t.preset.scenario.mpc_state.name().to_string(),
-                device: format!("{device:?}"),
-                stac_version: env!("CARGO_PKG_VERSION").to_string(),
-            };
+            let info = RunInfo::now(args.model.display().to_string(), args.seed, &t.preset, &format!("{device:?}"));
             (RunDir::create(&out, &t, &info, &args.model.display().to_string())?, t)
         }
     };
@@ -745,7 +740,8 @@ fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
                 samples * cfg.epochs as f64 / m.update_s,
             )
         },
-    )?;
+    )
+    .inspect_err(|_| progress.end_line())?;
     let metrics_path = run.metrics_path();
     println!("wrote {}, {}, {}", metrics_path.display(), out.join("learning.png").display(), out.join("checkpoint").display());
     Ok(())

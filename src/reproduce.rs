@@ -165,14 +165,7 @@ pub fn reproduce(opts: &Options, device: &Device, say: &mut dyn FnMut(&str)) -> 
         } else {
             let preset = preset_of(policy, *scenario, opts.size)?;
             let t = Trainer::new(preset, device.clone(), *seed)?;
-            let info = RunInfo {
-                command: std::env::args().collect(),
-                model: format!("{policy} ({})", scenario.name()),
-                seed: *seed,
-                mpc_state: t.preset.scenario.mpc_state.name().to_string(),
-                device: format!("{device:?}"),
-                stac_version: env!("CARGO_PKG_VERSION").to_string(),
-            };
+            let info = RunInfo::now(format!("{policy} ({})", scenario.name()), *seed, &t.preset, &format!("{device:?}"));
             (RunDir::create(&dir, &t, &info, &format!("model/{policy} ({})", scenario.name()))?, t)
         };
         let done = trainer.iteration.min(opts.iterations);

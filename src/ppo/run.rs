@@ -35,6 +35,7 @@ use serde::{Deserialize, Serialize};
 use super::checkpoint;
 use super::train::{IterationMetrics, Trainer};
 use crate::io::write_atomic;
+use crate::preset::Preset;
 
 /// `run.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -53,6 +54,20 @@ pub struct RunInfo {
     pub device: String,
     /// stac-mpc version that started it.
     pub stac_version: String,
+}
+
+impl RunInfo {
+    /// The record of a run started now by this process from `model` with `seed`.
+    pub fn now(model: String, seed: u64, preset: &Preset, device: &str) -> Self {
+        Self {
+            command: std::env::args().collect(),
+            model,
+            seed,
+            mpc_state: preset.scenario.mpc_state.name().to_string(),
+            device: device.to_string(),
+            stac_version: env!("CARGO_PKG_VERSION").to_string(),
+        }
+    }
 }
 
 /// How [`RunDir::resume`] continued a run.
@@ -115,21 +130,25 @@ impl RunDir {
     /// `checkpoint/`.
     pub const CHECKPOINT: &'static str = "checkpoint";
 
-    /// True when `root` holds a run (its `run.json`, a log or a checkpoint).
-    pub fn holds_a_run(root: &Path) -> bool {
-        [Self::RUN, Self::METRICS, Self::CHECKPOINT].iter().any(|f| root.join(f).exists())
+    /// `Ok` when `root` holds no run (no `run.json`, log or checkpoint), else the error
+    /// that says how to continue it. [`RunDir::create`] checks it; a caller may check it
+    /// first to refuse before building a (large) trainer.
+    pub fn ensure_free(root: &Path) -> anyhow::Result<()> {
+        let taken = [Self::RUN, Self::METRICS, Self::CHECKPOINT].iter().any(|f| root.join(f).exists());
+        anyhow::ensure!(
+            !taken,
+            "{} already holds a run: continue it with `stac train --resume {}` or choose another --out",
+            root.display(),
+            root.display()
+        );
+        Ok(())
     }
 
     /// A new run of `trainer` (fresh, at iteration 0) in `root`: refuses a directory that
     /// already holds a run (nothing in it is touched), creates it otherwise and writes
     /// `config.toml`, then `run.json`.
     pub fn create(root: &Path, trainer: &Trainer, info: &RunInfo, origin: &str) -> anyhow::Result<Self> {
-        anyhow::ensure!(
-            !Self::holds_a_run(root),
-            "{} already holds a run: continue it with `stac train --resume {}` or choose another --out",
-            root.display(),
-            root.display()
-        );
+        Self::ensure_free(root)?;
         std::fs::create_dir_all(root).with_context(|| format!("cannot create output directory {}", root.display()))?;
         let lock = Lock::take(root)?;
         remove_stale_temporaries(root)?;
