@@ -88,6 +88,11 @@ pub struct ReproduceArgs {
     /// Size of each run: full (the shipped CPU presets) or tiny (seconds, for trying it).
     #[arg(long, value_enum, default_value_t = crate::reproduce::Size::Full)]
     pub size: crate::reproduce::Size,
+    /// Preset override applied to every trained run (repeatable), KEY=VALUE with KEY a
+    /// dotted field: `--set scenario.noise=0` trains noise-free, `--set
+    /// mpc.p_form=target-offset` the other P form. Evaluation noise and loops are fixed.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
 }
 
 /// Options of `stac train`.
@@ -113,8 +118,13 @@ pub struct TrainArgs {
     /// uninterrupted run would have printed them). A run stopped before its first
     /// checkpoint starts afresh from its config.toml and seed; metrics lines of
     /// iterations after the checkpoint are recomputed.
-    #[arg(long, conflicts_with_all = ["model", "out", "seed"])]
+    #[arg(long, conflicts_with_all = ["model", "out", "seed", "overrides"])]
     pub resume: Option<PathBuf>,
+    /// Preset override (repeatable), KEY=VALUE with KEY a dotted field and VALUE a TOML
+    /// value: `--set mpc.p_form=target-offset`, `--set scenario.noise=0` (a number sets
+    /// every entry of an array). Saved with the run in config.toml.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
 }
 
 /// Options of `stac eval`.
@@ -347,11 +357,12 @@ pub fn run() -> anyhow::Result<()> {
                 policies: args.policies.clone(),
                 loops: args.loops.clone(),
                 size: args.size,
+                overrides: args.overrides.clone(),
             };
             let device = init_device(cli.device)?;
             let started = std::time::Instant::now();
-            let rows = crate::reproduce::reproduce(&opts, &device, &mut |line| println!("stac reproduce: {line}"))?;
-            print!("{}", crate::reproduce::results_markdown(&rows, &opts));
+            let report = crate::reproduce::reproduce(&opts, &device, &mut |line| println!("stac reproduce: {line}"))?;
+            print!("{}", crate::reproduce::results_markdown(&report, &opts));
             println!(
                 "stac reproduce: done in {:.1} min; wrote {}, {}",
                 started.elapsed().as_secs_f64() / 60.0,
@@ -681,7 +692,7 @@ fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
             (run, t)
         }
         None => {
-            let preset = Preset::load(&args.model)?;
+            let preset = Preset::load(&args.model)?.with_overrides(&args.overrides)?;
             let stem = args.model.file_stem().map(|s| s.to_string_lossy().to_string()).unwrap_or_else(|| "model".into());
             let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/train-{stem}-seed{}", args.seed)));
             // Refuse an occupied directory before the (possibly large) trainer is built.

@@ -177,6 +177,55 @@ impl Preset {
     }
 }
 
+impl Preset {
+    /// This preset with `KEY=VALUE` overrides applied (`--set`): KEY is a dotted field
+    /// path (`mpc.p_form`, `scenario.noise`), VALUE a TOML value (`"target-offset"`, `0.0`,
+    /// `[1.0, 2.0]`; a bare word is read as a string). A number given for an array field
+    /// sets every entry (`scenario.noise=0` is noise-free). The result is validated; an
+    /// unknown field or a wrong type is an error that names the override.
+    pub fn with_overrides(&self, sets: &[String]) -> Result<Self, ConfigError> {
+        if sets.is_empty() {
+            return Ok(self.clone());
+        }
+        let bad = |set: &str, reason: String| ConfigError::InvalidField { field: format!("--set {set}"), reason };
+        let mut root = toml::Value::try_from(self).map_err(|e| bad("", e.to_string()))?;
+        for set in sets {
+            let (key, raw) = set.split_once('=').ok_or_else(|| bad(set, "expected KEY=VALUE, e.g. mpc.p_form=target-offset".into()))?;
+            let key = key.trim();
+            let raw = raw.trim();
+            let value: toml::Value = match toml::from_str::<toml::Table>(&format!("v = {raw}")) {
+                Ok(mut t) => t.remove("v").expect("parsed `v = …`"),
+                Err(_) => toml::Value::String(raw.to_string()),
+            };
+            let parts: Vec<&str> = key.split('.').collect();
+            let (last, path) = parts.split_last().expect("split yields one part");
+            let mut node = &mut root;
+            for (i, part) in path.iter().enumerate() {
+                node = node
+                    .as_table_mut()
+                    .and_then(|t| t.get_mut(*part))
+                    .filter(|v| v.is_table())
+                    .ok_or_else(|| bad(set, format!("no table `{}` in the preset", parts[..=i].join("."))))?;
+            }
+            let slot = node.as_table_mut().and_then(|t| t.get_mut(*last)).ok_or_else(|| bad(set, format!("no field `{key}` in the preset")))?;
+            *slot = match (&*slot, value) {
+                (toml::Value::Array(a), v @ (toml::Value::Float(_) | toml::Value::Integer(_))) => {
+                    let x = match (v, a.first()) {
+                        (toml::Value::Integer(n), Some(toml::Value::Float(_))) => toml::Value::Float(n as f64),
+                        (other, _) => other,
+                    };
+                    toml::Value::Array(vec![x; a.len()])
+                }
+                (toml::Value::Float(_), toml::Value::Integer(n)) => toml::Value::Float(n as f64),
+                (_, v) => v,
+            };
+        }
+        let preset: Preset = root.try_into().map_err(|e: toml::de::Error| bad(&sets.join(" "), e.to_string()))?;
+        preset.validate()?;
+        Ok(preset)
+    }
+}
+
 /// The dotted path and value of the first non-finite float in `v`.
 fn first_non_finite(v: &toml::Value, path: &str) -> Option<(String, f64)> {
     let join = |k: &str| if path.is_empty() { k.to_string() } else { format!("{path}.{k}") };
@@ -252,6 +301,20 @@ mod tests {
         assert_ne!(text, REACH_TOML);
         let err = Preset::from_toml(&text, Path::new("neg.toml")).unwrap_err().to_string();
         assert!(err.contains("neg.toml") && err.contains("quadrotor.mass_kg"), "{err}");
+    }
+
+    #[test]
+    fn overrides_set_fields_broadcast_scalars_and_name_bad_keys() {
+        let base = Preset::builtin(ScenarioKind::Obstacle);
+        let p = base.with_overrides(&["mpc.p_form=target-offset".into(), "scenario.noise=0".into(), "ppo.n_envs=4".into()]).unwrap();
+        assert_eq!(p.mpc.p_form, crate::mpc::config::PForm::TargetOffset);
+        assert_eq!(p.scenario.noise, [0.0; 12]);
+        assert_eq!(p.ppo.n_envs, 4);
+        assert_eq!((p.quadrotor, p.scenario.disturbance), (base.quadrotor.clone(), base.scenario.disturbance));
+        for bad in ["mpc.nope=1", "nope.x=1", "mpc.p_form=sideways", "scenario.noise=-1", "mpc.horizon"] {
+            let err = base.with_overrides(&[bad.into()]).unwrap_err().to_string();
+            assert!(err.contains("--set") || err.contains("noise"), "{bad}: {err}");
+        }
     }
 
     #[test]

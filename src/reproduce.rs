@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use crate::control::{Controller, FixedMpcController, PdController};
 use crate::env::{MpcState, ScenarioKind};
 use crate::eval::stats::{Interval, mean_interval, wilson};
+use crate::eval::plot::PolicyTraces;
 use crate::eval::{EpisodeTrace, run_episodes};
 use crate::io::write_atomic;
 use crate::ppo::run::{RunDir, RunInfo};
@@ -59,6 +60,18 @@ pub struct Options {
     pub loops: Vec<MpcState>,
     /// Size.
     pub size: Size,
+    /// `KEY=VALUE` preset overrides applied to every run's preset (`--set`), e.g.
+    /// `scenario.noise=0` (train noise-free) or `mpc.p_form=target-offset`. The
+    /// evaluation's noise, disturbance and loop are set by the job itself.
+    pub overrides: Vec<String>,
+}
+
+/// What a job directory was started with (`<out>/reproduce.json`): re-running it with
+/// other overrides or another size would mix runs of different settings in one table.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+struct JobKey {
+    size: Size,
+    overrides: Vec<String>,
 }
 
 /// One evaluation's per-episode outcomes (cached on disk).
@@ -80,6 +93,10 @@ pub struct EvalRecord {
     pub crashes: usize,
     /// Episodes that ended within the success radius.
     pub successes: usize,
+    /// Standard deviation of the attitude error over every step [rad] (older cached
+    /// records lack it and are evaluated again).
+    #[serde(default)]
+    pub attitude_err_std_rad: Option<f64>,
 }
 
 /// A pooled row of the results table.
@@ -103,7 +120,51 @@ pub struct ResultRow {
     pub crash_rate: Interval,
     /// Success rate, 95 % Wilson.
     pub success_rate: Interval,
+    /// Attitude-error std [rad], the mean over the seeds of each run's std over all steps.
+    pub attitude_err_std_rad: f64,
 }
+
+/// The bundling test of one policy: rollouts from one start under different noise draws.
+#[derive(Clone, Debug, Serialize)]
+pub struct BundleRow {
+    /// Scenario.
+    pub scenario: String,
+    /// Loop.
+    pub mpc_state: String,
+    /// Policy.
+    pub policy: String,
+    /// The run's seed (the best by evaluation; none for the baselines).
+    pub seed: Option<u64>,
+    /// Rollouts in the bundle.
+    pub rollouts: usize,
+    /// Largest spread over time (RMS distance from the bundle's mean position) [m].
+    pub peak_spread_m: f64,
+    /// Mean spread over the last second [m]; NaN (null) if fewer than two rollouts flew
+    /// to the end.
+    pub final_spread_m: f64,
+    /// Rollouts that collided or crashed.
+    pub terminated: usize,
+}
+
+/// Everything a job produced (`results.json`).
+#[derive(Clone, Debug, Serialize)]
+pub struct Report {
+    /// The pooled table.
+    pub results: Vec<ResultRow>,
+    /// The bundling test.
+    pub bundles: Vec<BundleRow>,
+    /// (scenario, policy, seed): the run of each policy that the figures and the bundling
+    /// test show, the best by the evaluation in the first loop (fewest collisions and
+    /// crashes, then the smallest mean final error).
+    pub best_seeds: Vec<(String, String, u64)>,
+    /// The figures written, relative to the output directory.
+    pub figures: Vec<String>,
+}
+
+/// Rollouts of the bundling test.
+pub const BUNDLE_ROLLOUTS: usize = 20;
+/// Paths per policy drawn in the validation figure.
+const FIGURE_PATHS: usize = 25;
 
 fn record(policy: &str, seed: Option<u64>, iteration: Option<usize>, traces: &[EpisodeTrace], success_radius_m: f64) -> EvalRecord {
     let m = crate::eval::metrics(policy, traces, success_radius_m);
@@ -115,11 +176,30 @@ fn record(policy: &str, seed: Option<u64>, iteration: Option<usize>, traces: &[E
         collisions: m.collisions,
         crashes: m.crashes,
         successes: m.successes,
+        attitude_err_std_rad: Some(m.attitude_err_std_rad),
     }
 }
 
+/// The controller of `policy` (a trained run, or the `fixed-mpc` and PD baselines of `base`).
+fn controller(run: Option<&Path>, policy: &str, base: &Preset, device: &Device) -> anyhow::Result<Box<dyn Controller>> {
+    Ok(match (run, policy) {
+        (Some(r), _) => Box::new(crate::ppo::checkpoint::load_policy(r, device, policy)?.0),
+        (None, "fixed-mpc") => Box::new(FixedMpcController::new(base.mpc.clone())),
+        (None, _) => Box::new(PdController { gains: base.pd.clone() }),
+    })
+}
+
+/// The evaluation scenario of `base` in loop `mode`: the paper's noise and disturbance.
+fn eval_config(base: &Preset, mode: MpcState) -> crate::env::ScenarioConfig {
+    let mut cfg = base.scenario.clone();
+    cfg.set_noise(0.4);
+    cfg.set_disturbance(0.5);
+    cfg.mpc_state = mode;
+    cfg
+}
+
 /// The model preset of `policy` on `scenario`, resized for `size`.
-fn preset_of(policy: &str, scenario: ScenarioKind, size: Size) -> anyhow::Result<Preset> {
+fn preset_of(policy: &str, scenario: ScenarioKind, size: Size, overrides: &[String]) -> anyhow::Result<Preset> {
     let name = match scenario {
         ScenarioKind::Reach => format!("{policy}.toml"),
         ScenarioKind::Obstacle => format!("{policy}-obstacle.toml"),
@@ -140,13 +220,36 @@ fn preset_of(policy: &str, scenario: ScenarioKind, size: Size) -> anyhow::Result
         }
         p.validate()?;
     }
-    Ok(p)
+    Ok(p.with_overrides(overrides)?)
 }
 
 /// Runs the job; `say` gets the progress lines.
-pub fn reproduce(opts: &Options, device: &Device, say: &mut dyn FnMut(&str)) -> anyhow::Result<Vec<ResultRow>> {
+pub fn reproduce(opts: &Options, device: &Device, say: &mut dyn FnMut(&str)) -> anyhow::Result<Report> {
     anyhow::ensure!(opts.seeds >= 1 && opts.iterations >= 1 && opts.episodes >= 1, "--seeds, --iterations and --episodes must be at least 1");
     std::fs::create_dir_all(&opts.out).with_context(|| format!("cannot create {}", opts.out.display()))?;
+    let key = JobKey { size: opts.size, overrides: opts.overrides.clone() };
+    let key_file = opts.out.join("reproduce.json");
+    match std::fs::read_to_string(&key_file) {
+        Ok(text) => {
+            let old: JobKey = serde_json::from_str(&text).with_context(|| format!("{} is not a stac reproduce job file", key_file.display()))?;
+            anyhow::ensure!(
+                old == key,
+                "{} was started with --size {:?} and --set {:?}, not --size {:?} and --set {:?}: re-run with those, or use another --out",
+                opts.out.display(),
+                old.size,
+                old.overrides,
+                key.size,
+                key.overrides
+            );
+        }
+        Err(_) => write_atomic(&key_file, serde_json::to_string_pretty(&key)?.as_bytes())?,
+    }
+    // Every preset must resolve before anything is trained.
+    for s in &opts.scenarios {
+        for p in &opts.policies {
+            preset_of(p, *s, opts.size, &opts.overrides)?;
+        }
+    }
     // Training.
     let jobs: Vec<(ScenarioKind, String, u64)> = opts
         .scenarios
@@ -163,7 +266,7 @@ pub fn reproduce(opts: &Options, device: &Device, say: &mut dyn FnMut(&str)) -> 
             let (run, t, _) = RunDir::resume(&dir, device.clone())?;
             (run, t)
         } else {
-            let preset = preset_of(policy, *scenario, opts.size)?;
+            let preset = preset_of(policy, *scenario, opts.size, &opts.overrides)?;
             let t = Trainer::new(preset, device.clone(), *seed)?;
             let info = RunInfo::now(format!("{policy} ({})", scenario.name()), *seed, &t.preset, &format!("{device:?}"));
             (RunDir::create(&dir, &t, &info, &format!("model/{policy} ({})", scenario.name()))?, t)
@@ -191,16 +294,14 @@ pub fn reproduce(opts: &Options, device: &Device, say: &mut dyn FnMut(&str)) -> 
     }
     // Evaluation.
     let mut rows = Vec::new();
+    let mut evaluated: Vec<(ScenarioKind, MpcState, Vec<EvalRecord>)> = Vec::new();
     for scenario in &opts.scenarios {
         for mode in &opts.loops {
             let dir = opts.out.join("eval").join(mode.name()).join(scenario.name());
             std::fs::create_dir_all(&dir)?;
             let mut records: Vec<EvalRecord> = Vec::new();
-            let base = preset_of("stac", *scenario, opts.size)?;
-            let mut cfg = base.scenario.clone();
-            cfg.set_noise(0.4);
-            cfg.set_disturbance(0.5);
-            cfg.mpc_state = *mode;
+            let base = preset_of("stac", *scenario, opts.size, &opts.overrides)?;
+            let cfg = eval_config(&base, *mode);
             crate::budget::episodes(opts.episodes, cfg.episode_steps, cfg.history_len, base.mpc.horizon + 1).check()?;
             let model = Quadrotor::new(base.quadrotor.clone())?;
             let mut entries: Vec<(String, Option<u64>, Option<PathBuf>)> = Vec::new();
@@ -221,16 +322,13 @@ pub fn reproduce(opts: &Options, device: &Device, say: &mut dyn FnMut(&str)) -> 
                     && let Ok(r) = serde_json::from_str::<EvalRecord>(&text)
                     && r.final_err_m.len() == opts.episodes
                     && r.iteration == iteration
+                    && r.attitude_err_std_rad.is_some()
                 {
                     records.push(r);
                     continue;
                 }
                 say(&format!("evaluating {policy}{} on {} ({}), {} episodes", seed.map(|k| format!(" seed {k}")).unwrap_or_default(), scenario.name(), mode.describe(), opts.episodes));
-                let mut ctrl: Box<dyn Controller> = match (&run, policy.as_str()) {
-                    (Some(r), _) => Box::new(crate::ppo::checkpoint::load_policy(r, device, &policy)?.0),
-                    (None, "fixed-mpc") => Box::new(FixedMpcController::new(base.mpc.clone())),
-                    (None, _) => Box::new(PdController { gains: base.pd.clone() }),
-                };
+                let mut ctrl = controller(run.as_deref(), &policy, &base, device)?;
                 let traces = run_episodes(&model, &cfg, ctrl.as_mut(), opts.episodes, opts.eval_seed)?;
                 let r = record(&policy, seed, iteration, &traces, cfg.success_radius_m);
                 write_atomic(&file, serde_json::to_string(&r)?.as_bytes())?;
@@ -253,13 +351,92 @@ pub fn reproduce(opts: &Options, device: &Device, say: &mut dyn FnMut(&str)) -> 
                     collision_rate: wilson(sum(&|r| r.collisions), n),
                     crash_rate: wilson(sum(&|r| r.crashes), n),
                     success_rate: wilson(sum(&|r| r.successes), n),
+                    attitude_err_std_rad: rs.iter().filter_map(|r| r.attitude_err_std_rad).sum::<f64>() / rs.len().max(1) as f64,
                 });
+            }
+            evaluated.push((*scenario, *mode, records));
+        }
+    }
+    // The best run of each policy, by the first loop's evaluation.
+    let mut best_seeds = Vec::new();
+    for scenario in &opts.scenarios {
+        let Some((_, _, records)) = evaluated.iter().find(|(s, _, _)| s == scenario) else { continue };
+        for p in &opts.policies {
+            let score = |r: &EvalRecord| (r.collisions + r.crashes, r.final_err_m.iter().sum::<f64>() / r.final_err_m.len().max(1) as f64);
+            let best = records
+                .iter()
+                .filter(|r| &r.policy == p)
+                .min_by(|a, b| score(a).partial_cmp(&score(b)).unwrap_or(std::cmp::Ordering::Equal))
+                .and_then(|r| r.seed);
+            if let Some(k) = best {
+                best_seeds.push((scenario.name().to_string(), p.clone(), k));
             }
         }
     }
-    write_atomic(&opts.out.join("results.json"), serde_json::to_string_pretty(&rows)?.as_bytes())?;
-    write_atomic(&opts.out.join("results.md"), results_markdown(&rows, opts).as_bytes())?;
-    Ok(rows)
+    // Figures and the bundling test, for the best run of each policy and the baselines.
+    let fig_dir = opts.out.join("figures");
+    std::fs::create_dir_all(&fig_dir)?;
+    let mut figures = Vec::new();
+    let mut bundles = Vec::new();
+    for scenario in &opts.scenarios {
+        let base = preset_of("stac", *scenario, opts.size, &opts.overrides)?;
+        let model = Quadrotor::new(base.quadrotor.clone())?;
+        let dt = base.quadrotor.dt_s;
+        let mut entries: Vec<(String, Option<u64>)> = best_seeds.iter().filter(|(s, _, _)| s == scenario.name()).map(|(_, p, k)| (p.clone(), Some(*k))).collect();
+        entries.push(("fixed-mpc".into(), None));
+        entries.push(("pd".into(), None));
+        for mode in &opts.loops {
+            say(&format!("figures of {} ({})", scenario.name(), mode.describe()));
+            let cfg = eval_config(&base, *mode);
+            let mut episodes = Vec::new();
+            let mut bundle = Vec::new();
+            let mut bundle_cfg = cfg.clone();
+            for (policy, seed) in &entries {
+                let run = seed.map(|k| run_dir(&opts.out, policy, *scenario, k));
+                let mut ctrl = controller(run.as_deref(), policy, &base, device)?;
+                let traces = run_episodes(&model, &cfg, ctrl.as_mut(), opts.episodes, opts.eval_seed)?;
+                // One start for every bundle: the first evaluation episode's.
+                bundle_cfg.eval_start_m = Some(traces[0].states[0].p.into());
+                let mut ctrl = controller(run.as_deref(), policy, &base, device)?;
+                let b = run_episodes(&model, &bundle_cfg, ctrl.as_mut(), BUNDLE_ROLLOUTS, opts.eval_seed + 1)?;
+                let spread = crate::eval::bundle_spread(&b);
+                let last = spread.len().saturating_sub((1.0 / dt).round() as usize);
+                bundles.push(BundleRow {
+                    scenario: scenario.name().into(),
+                    mpc_state: mode.name().into(),
+                    policy: policy.clone(),
+                    seed: *seed,
+                    rollouts: b.len(),
+                    peak_spread_m: spread.iter().copied().filter(|v| v.is_finite()).fold(0.0, f64::max),
+                    final_spread_m: spread[last..].iter().sum::<f64>() / (spread.len() - last).max(1) as f64,
+                    terminated: b.iter().filter(|t| t.termination.is_some()).count(),
+                });
+                let label = match seed {
+                    Some(k) => format!("{policy} (seed {k})"),
+                    None => policy.clone(),
+                };
+                episodes.push((label.clone(), traces));
+                bundle.push((label, b));
+            }
+            let name = format!("validation-{}-{}.png", scenario.name(), mode.name());
+            let title = format!("{}: {}, noise 0.4, disturbance 0.5, evaluation seed {}", scenario.name(), mode.describe(), opts.eval_seed);
+            crate::eval::plot::plot_validation(&fig_dir.join(&name), &title, &view(&episodes), dt, FIGURE_PATHS)?;
+            figures.push(format!("figures/{name}"));
+            let name = format!("bundle-{}-{}.png", scenario.name(), mode.name());
+            let title = format!("bundling test, {}: {} rollouts from one start, {}", scenario.name(), BUNDLE_ROLLOUTS, mode.describe());
+            crate::eval::plot::plot_bundles(&fig_dir.join(&name), &title, &view(&bundle), dt)?;
+            figures.push(format!("figures/{name}"));
+        }
+    }
+    let report = Report { results: rows, bundles, best_seeds, figures };
+    write_atomic(&opts.out.join("results.json"), serde_json::to_string_pretty(&report)?.as_bytes())?;
+    write_atomic(&opts.out.join("results.md"), results_markdown(&report, opts).as_bytes())?;
+    Ok(report)
+}
+
+/// Borrowed views of labelled traces, for the plots.
+fn view(set: &[(String, Vec<EpisodeTrace>)]) -> Vec<PolicyTraces<'_>> {
+    set.iter().map(|(l, t)| PolicyTraces { label: l.as_str(), traces: t.as_slice() }).collect()
 }
 
 /// `<out>/train/<policy>-<scenario>-seed<k>`.
@@ -268,18 +445,24 @@ pub fn run_dir(out: &Path, policy: &str, scenario: ScenarioKind, seed: u64) -> P
 }
 
 /// The results table as Markdown.
-pub fn results_markdown(rows: &[ResultRow], opts: &Options) -> String {
+pub fn results_markdown(report: &Report, opts: &Options) -> String {
+    let rows = &report.results;
     let mut s = format!(
         "# stac reproduce\n\n{} seed(s) × {} episodes per policy and loop, {} training iterations, size {:?}, evaluation seed {}, \
-         noise 0.4, disturbance 0.5. 95 % intervals: Student t for the mean final error, Wilson for the rates.\n\n",
-        opts.seeds, opts.episodes, opts.iterations, opts.size, opts.eval_seed
+         noise 0.4, disturbance 0.5{}. 95 % intervals: Student t for the mean final error, Wilson for the rates.\n\n",
+        opts.seeds,
+        opts.episodes,
+        opts.iterations,
+        opts.size,
+        opts.eval_seed,
+        if opts.overrides.is_empty() { String::new() } else { format!(", presets with --set {}", opts.overrides.join(" ")) }
     );
-    s += "| scenario | loop | policy | seeds × episodes | final error [m] | collisions | crashes | successes |\n";
-    s += "| --- | --- | --- | --- | --- | --- | --- | --- |\n";
+    s += "| scenario | loop | policy | seeds × episodes | final error [m] | collisions | crashes | successes | attitude-error std [rad] |\n";
+    s += "| --- | --- | --- | --- | --- | --- | --- | --- | --- |\n";
     let pct = |i: &Interval| format!("{:.1} % [{:.1}, {:.1}]", 100.0 * i.estimate, 100.0 * i.lo, 100.0 * i.hi);
     for r in rows {
         s += &format!(
-            "| {} | {} | {} | {} × {} | {:.3} [{:.3}, {:.3}] | {} | {} | {} |\n",
+            "| {} | {} | {} | {} × {} | {:.3} [{:.3}, {:.3}] | {} | {} | {} | {:.3} |\n",
             r.scenario,
             r.mpc_state,
             r.policy,
@@ -290,8 +473,32 @@ pub fn results_markdown(rows: &[ResultRow], opts: &Options) -> String {
             r.final_err_m.hi,
             pct(&r.collision_rate),
             pct(&r.crash_rate),
-            pct(&r.success_rate)
+            pct(&r.success_rate),
+            r.attitude_err_std_rad
         );
+    }
+    if !report.bundles.is_empty() {
+        s += &format!(
+            "\n## Bundling test\n\n{BUNDLE_ROLLOUTS} rollouts of each policy from one start (the first evaluation episode's) under different noise \
+             draws (seed {}); spread = RMS distance of the positions from the bundle's mean. Trained policies: the best run by the evaluation \
+             (seeds: {}).\n\n| scenario | loop | policy | peak spread [m] | spread over the last second [m] | collided or crashed |\n| --- | --- | --- | --- | --- | --- |\n",
+            opts.eval_seed + 1,
+            report.best_seeds.iter().map(|(sc, p, k)| format!("{p} {sc} {k}")).collect::<Vec<_>>().join(", ")
+        );
+        for b in &report.bundles {
+            let who = match b.seed {
+                Some(k) => format!("{} (seed {k})", b.policy),
+                None => b.policy.clone(),
+            };
+            let fin = if b.final_spread_m.is_finite() { format!("{:.3}", b.final_spread_m) } else { "— (fewer than 2 flew)".into() };
+            s += &format!("| {} | {} | {who} | {:.3} | {fin} | {}/{} |\n", b.scenario, b.mpc_state, b.peak_spread_m, b.terminated, b.rollouts);
+        }
+    }
+    if !report.figures.is_empty() {
+        s += "\n## Figures\n\n";
+        for f in &report.figures {
+            s += &format!("- [{f}]({f})\n");
+        }
     }
     s
 }

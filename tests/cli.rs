@@ -300,8 +300,15 @@ fn reproduce_resumes_a_half_finished_directory_without_redoing_finished_work() {
     assert!(!longer.contains("evaluating pd"), "{longer}");
     assert_eq!(std::fs::read_to_string(train.join("metrics.jsonl")).unwrap().lines().count(), 2);
     let results: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
-    let rows = results.as_array().unwrap();
+    let rows = results["results"].as_array().unwrap();
     assert_eq!(rows.len(), 2 * 3, "2 loops × (stac, fixed-mpc, pd)");
+    let bundles = results["bundles"].as_array().unwrap();
+    assert_eq!(bundles.len(), 2 * 3, "a bundle per loop and policy");
+    assert!(bundles.iter().all(|b| b["rollouts"] == 20 && b["peak_spread_m"].as_f64().unwrap() > 0.0), "{bundles:?}");
+    for f in results["figures"].as_array().unwrap() {
+        let png = std::fs::read(out.join(f.as_str().unwrap())).unwrap();
+        assert_eq!(&png[1..4], b"PNG", "{f}");
+    }
     for r in rows {
         assert_eq!(r["episodes"], 3, "{r}");
         let (lo, hi) = (r["collision_rate"]["lo"].as_f64().unwrap(), r["collision_rate"]["hi"].as_f64().unwrap());

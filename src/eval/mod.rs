@@ -40,6 +40,11 @@ impl EpisodeTrace {
         self.states.iter().map(|x| (x.p - self.target.p).norm()).collect()
     }
 
+    /// |θ(q_k; q_d)|, the attitude error's angle, for every recorded state [rad].
+    pub fn attitude_errors(&self) -> Vec<f64> {
+        self.states.iter().map(|x| crate::quadrotor::attitude_error(&x.q, &self.target.q_d).norm()).collect()
+    }
+
     /// |wrap(ψ_k − ψ_d)| for every recorded state [rad].
     pub fn yaw_errors(&self) -> Vec<f64> {
         self.states.iter().map(|x| wrap_angle(yaw_of(&x.q) - self.target.yaw_rad).abs()).collect()
@@ -85,6 +90,24 @@ pub fn run_episodes(
         }
     }
     Ok(traces)
+}
+
+/// The spread of a bundle of rollouts at each step: the RMS distance of the positions
+/// from their mean, over the rollouts still flying at that step (the empirical
+/// counterpart of a δISS gain: with one start, the spread is the noise's doing). NaN at
+/// the steps where fewer than two rollouts are still flying.
+pub fn bundle_spread(traces: &[EpisodeTrace]) -> Vec<f64> {
+    let steps = traces.iter().map(|t| t.states.len()).max().unwrap_or(0);
+    (0..steps)
+        .map(|k| {
+            let at: Vec<Vector3<f64>> = traces.iter().filter_map(|t| t.states.get(k).map(|x| x.p)).collect();
+            if at.len() < 2 {
+                return f64::NAN;
+            }
+            let mean = at.iter().sum::<Vector3<f64>>() / at.len() as f64;
+            (at.iter().map(|p| (p - mean).norm_squared()).sum::<f64>() / at.len() as f64).sqrt()
+        })
+        .collect()
 }
 
 /// Mean and (population) standard deviation.
@@ -163,14 +186,14 @@ pub fn metrics(controller: &str, traces: &[EpisodeTrace], success_radius_m: f64)
         crash_rate_ci: stats::wilson(crashes, n),
         collision_rate_ci: stats::wilson(collisions, n),
         return_mean: mean_std(&returns).0,
-        attitude_err_std_rad: mean_std(
-            &traces
-                .iter()
-                .flat_map(|t| t.states.iter().map(|x| crate::quadrotor::attitude_error(&x.q, &t.target.q_d).norm()))
-                .collect::<Vec<f64>>(),
-        )
-        .1,
+        attitude_err_std_rad: attitude_err_std(traces),
     }
+}
+
+/// Standard deviation of the attitude error's angle over every recorded step of `traces`
+/// [rad] (the paper's "attitude-error std").
+pub fn attitude_err_std(traces: &[EpisodeTrace]) -> f64 {
+    mean_std(&traces.iter().flat_map(|t| t.attitude_errors()).collect::<Vec<f64>>()).1
 }
 
 /// The metrics as an aligned text table (one row per metric, one column per controller).
@@ -314,6 +337,21 @@ mod tests {
         assert_eq!(m.crashes + m.collisions, 0);
         let (mean, _) = mean_std(&traces.iter().map(|t| t.position_errors()[0]).collect::<Vec<_>>());
         assert!((m.final_pos_err_mean_m - mean).abs() < 1e-9);
+    }
+
+    #[test]
+    fn bundle_spread_is_zero_for_copies_and_half_the_offset_for_two() {
+        let (model, cfg, mut pd) = quiet(ScenarioKind::Reach);
+        let t = run_episodes(&model, &cfg, &mut pd, 1, 0).unwrap().remove(0);
+        assert!(bundle_spread(&[t.clone(), t.clone(), t.clone()]).iter().all(|s| *s == 0.0));
+        let mut moved = t.clone();
+        let d = Vector3::new(0.3, -0.4, 0.0);
+        moved.states.iter_mut().for_each(|x| x.p += d);
+        moved.states.truncate(5);
+        let s = bundle_spread(&[t.clone(), moved]);
+        assert_eq!(s.len(), t.states.len());
+        assert!(s[..5].iter().all(|v| (v - 0.25).abs() < 1e-12), "{:?}", &s[..5]);
+        assert!(s[5..].iter().all(|v| v.is_nan()), "after the short rollout ends only one is left");
     }
 
     #[test]
