@@ -12,7 +12,7 @@ use crate::control::{Controller, FixedMpcController, HoverController, PdControll
 use crate::device::{DEFAULT_DEVICE, DeviceChoice, init_device};
 use crate::env::{MpcState, ScenarioKind};
 use crate::eval::plot::{PolicyTraces, plot_episodes};
-use crate::eval::{metrics, metrics_table, run_episodes, write_trajectories_csv};
+use crate::eval::{metrics, metrics_table, run_episodes, run_episodes_with, write_trajectories_csv};
 use crate::io::write_atomic;
 use crate::preset::Preset;
 use crate::quadrotor::Quadrotor;
@@ -56,6 +56,18 @@ pub enum Command {
     /// same episodes at the paper's noise in both loops, and write a results table with
     /// 95 % intervals (results.md, results.json). Re-running continues what it finds.
     Reproduce(ReproduceArgs),
+}
+
+/// When [`run`] started: the origin of the "first step" time that `fly` and `eval` print.
+static STARTED: std::sync::OnceLock<std::time::Instant> = std::sync::OnceLock::new();
+
+/// Prints how long after the start of the process the first step of `what` finished.
+fn first_step_line(what: &str) -> impl FnMut() + '_ {
+    move || {
+        if let Some(t0) = STARTED.get() {
+            println!("{what}: first step done {:.0} ms after start", t0.elapsed().as_secs_f64() * 1e3);
+        }
+    }
 }
 
 /// Options of `stac reproduce`.
@@ -340,6 +352,7 @@ pub struct BenchBackendsArgs {
 
 /// Parses the command line and runs it.
 pub fn run() -> anyhow::Result<()> {
+    STARTED.get_or_init(std::time::Instant::now);
     let cli = Cli::parse();
     match &cli.command {
         Command::Fly(args) => fly(cli.device, args),
@@ -561,7 +574,7 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
         cfg.mpc_state.describe(),
         origin
     );
-    let traces = run_episodes(&model, &cfg, controller.as_mut(), args.episodes, args.seed)?;
+    let traces = run_episodes_with(&model, &cfg, controller.as_mut(), args.episodes, args.seed, &mut first_step_line("stac fly"))?;
     let m = metrics(&name, &traces, cfg.success_radius_m);
     print!("{}", metrics_table(std::slice::from_ref(&m)));
     if let Some(line) = controller.summary() {
@@ -829,8 +842,12 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     );
     let mut rows = Vec::new();
     let mut all_traces = Vec::new();
-    for (label, ctrl) in policies.iter_mut() {
-        let traces = run_episodes(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed)?;
+    for (k, (label, ctrl)) in policies.iter_mut().enumerate() {
+        let traces = if k == 0 {
+            run_episodes_with(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed, &mut first_step_line("stac eval"))?
+        } else {
+            run_episodes(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed)?
+        };
         rows.push(metrics(label, &traces, cfg.success_radius_m));
         if let Some(line) = ctrl.summary() {
             println!("{label}: {line}");

@@ -22,6 +22,7 @@ fn fly_pd_reach_writes_outputs_and_reaches_the_target() {
     assert!(o.status.success(), "stderr: {}", text(&o.stderr));
     let stdout = text(&o.stdout);
     assert!(stdout.contains("final pos err") && stdout.contains("collisions"), "{stdout}");
+    assert!(stdout.contains("stac fly: first step done") && stdout.contains("ms after start"), "{stdout}");
     for f in ["trajectories.csv", "metrics.json", "fly.png"] {
         assert!(out.join(f).is_file(), "{f} missing");
     }

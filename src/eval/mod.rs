@@ -60,6 +60,19 @@ pub fn run_episodes(
     episodes: usize,
     seed: u64,
 ) -> anyhow::Result<Vec<EpisodeTrace>> {
+    run_episodes_with(model, cfg, controller, episodes, seed, &mut || {})
+}
+
+/// [`run_episodes`], calling `first_step` once the first step of every episode is done
+/// (the CLI prints the time to first action from it).
+pub fn run_episodes_with(
+    model: &Quadrotor,
+    cfg: &ScenarioConfig,
+    controller: &mut dyn Controller,
+    episodes: usize,
+    seed: u64,
+    first_step: &mut dyn FnMut(),
+) -> anyhow::Result<Vec<EpisodeTrace>> {
     let mut rng = EnvRng::new(seed, episodes);
     let mut env = BatchEnv::new(model.clone(), cfg.clone(), ResetMode::Eval, episodes, false, &mut rng)?;
     let mut traces: Vec<EpisodeTrace> = (0..episodes)
@@ -74,7 +87,7 @@ pub fn run_episodes(
         .collect();
     let mut u = vec![Input::zeros(); episodes];
     let mut out = vec![StepOutcome::default(); episodes];
-    for _ in 0..cfg.episode_steps {
+    for k in 0..cfg.episode_steps {
         controller.act(&env, &mut u);
         let active: Vec<bool> = (0..episodes).map(|i| !env.is_done(i)).collect();
         env.step(&u, &mut rng, &mut out)?;
@@ -84,6 +97,9 @@ pub fn run_episodes(
             t.inputs.push(*env.last_input(i));
             t.rewards.push(out[i].reward);
             t.termination = out[i].terminated;
+        }
+        if k == 0 {
+            first_step();
         }
         if (0..episodes).all(|i| env.is_done(i)) {
             break;
