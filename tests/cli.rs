@@ -177,20 +177,25 @@ fn certify_prints_the_table_on_initial_weights() {
 #[test]
 fn the_shipped_checkpoints_load_and_fly() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let dir = tempfile::tempdir().unwrap();
-    let ck: Vec<String> = ["stac-reach-cpu", "vanilla-reach-cpu", "acmpc-reach-cpu"]
-        .iter()
-        .map(|n| root.join("checkpoints").join(n).to_string_lossy().into_owned())
-        .collect();
-    let mut args = vec!["eval", "--episodes", "2", "--noise", "0", "--disturbance", "0", "--out", dir.path().to_str().unwrap(), "--checkpoint"];
-    args.extend(ck.iter().map(String::as_str));
-    let o = stac(&args);
-    assert!(o.status.success(), "{}", text(&o.stderr));
-    let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("metrics.json")).unwrap()).unwrap();
-    for row in m["metrics"].as_array().unwrap() {
-        // Without noise every trained policy ends near the target and never crashes.
-        assert_eq!(row["crashes"], 0, "{row}");
-        assert!(row["final_pos_err_max_m"].as_f64().unwrap() < 0.1, "{row}");
+    for scenario in ["reach", "obstacle"] {
+        let dir = tempfile::tempdir().unwrap();
+        let ck: Vec<String> = ["stac", "vanilla", "acmpc"]
+            .iter()
+            .map(|p| root.join("checkpoints").join(format!("{p}-{scenario}-cpu")).to_string_lossy().into_owned())
+            .collect();
+        let mut args = vec!["eval", "--episodes", "2", "--noise", "0", "--disturbance", "0", "--out", dir.path().to_str().unwrap(), "--checkpoint"];
+        args.extend(ck.iter().map(String::as_str));
+        let o = stac(&args);
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        // They were trained in Fig. 1's loop, and eval flies them there.
+        assert!(text(&o.stdout).contains("MPC on the plant state"), "{}", text(&o.stdout));
+        let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("metrics.json")).unwrap()).unwrap();
+        for row in m["metrics"].as_array().unwrap() {
+            // Without noise every trained policy ends near the target and never crashes
+            // or collides.
+            assert_eq!((row["crashes"].as_u64(), row["collisions"].as_u64()), (Some(0), Some(0)), "{scenario}: {row}");
+            assert!(row["final_pos_err_max_m"].as_f64().unwrap() < 0.1, "{scenario}: {row}");
+        }
     }
 }
 
