@@ -321,4 +321,13 @@ fn reproduce_resumes_a_half_finished_directory_without_redoing_finished_work() {
         assert!(lo >= 0.0 && hi <= 1.0 && lo <= hi, "{r}");
     }
     assert!(std::fs::read_to_string(out.join("results.md")).unwrap().contains("| reach | observed | stac |"));
+    // The same directory with other preset overrides is refused before anything runs.
+    let mut args = base.to_vec();
+    args.extend_from_slice(&["--iterations", "2", "--set", "ppo.epochs=2"]);
+    let r = stac(&args);
+    assert!(!r.status.success() && text(&r.stderr).contains("was started with"), "{}", text(&r.stderr));
+    assert_eq!(std::fs::read_to_string(train.join("metrics.jsonl")).unwrap().lines().count(), 2);
+    // A bad override is one clear line naming it.
+    let r = stac(&["train", "--model", "model/stac.toml", "--set", "mpc.nope=1", "--out", out.join("t").to_str().unwrap()]);
+    assert!(!r.status.success() && text(&r.stderr).contains("--set mpc.nope=1") && !out.join("t").exists(), "{}", text(&r.stderr));
 }

@@ -359,7 +359,7 @@ mod tests {
     fn bundle_spread_is_zero_for_copies_and_half_the_offset_for_two() {
         let (model, cfg, mut pd) = quiet(ScenarioKind::Reach);
         let t = run_episodes(&model, &cfg, &mut pd, 1, 0).unwrap().remove(0);
-        assert!(bundle_spread(&[t.clone(), t.clone(), t.clone()]).iter().all(|s| *s == 0.0));
+        assert!(bundle_spread(&[t.clone(), t.clone(), t.clone()]).iter().all(|s| s.abs() < 1e-12), "copies spread (beyond the rounding of their mean)");
         let mut moved = t.clone();
         let d = Vector3::new(0.3, -0.4, 0.0);
         moved.states.iter_mut().for_each(|x| x.p += d);
