@@ -197,7 +197,7 @@ impl Mlp {
         for (i, layer) in self.layers.iter().enumerate() {
             x = layer.forward(x);
             if i + 1 < n || self.out_tanh {
-                x = x.tanh();
+                x = tanh::tanh(x);
             }
         }
         x
@@ -318,7 +318,7 @@ impl DissBlock {
         let a = self.attention(z.clone(), p);
         let y = self.norm.forward(z * self.alpha1 + a);
         let hidden = self.ffn_in.forward(y.clone());
-        let hidden = if self.relu { relu(hidden) } else { hidden.tanh() };
+        let hidden = if self.relu { relu(hidden) } else { tanh::tanh(hidden) };
         y * self.alpha2 + self.ffn_out.forward(hidden)
     }
 }
@@ -368,8 +368,8 @@ impl CostParameterisation {
         let raw_p = raw.slice([0..b, 0..s, 16..32]);
         let q = self.table(&self.floor, &device) + self.table(&self.scale, &device) * softplus(raw_q, 1.0);
         let p = match self.form {
-            crate::mpc::config::PForm::Scaled => self.table(&self.p_scale, &device) * raw_p.tanh(),
-            crate::mpc::config::PForm::TargetOffset => (q.clone() * self.table(&self.offset_max, &device) * raw_p.tanh()).mul_scalar(-2.0),
+            crate::mpc::config::PForm::Scaled => self.table(&self.p_scale, &device) * tanh::tanh(raw_p),
+            crate::mpc::config::PForm::TargetOffset => (q.clone() * self.table(&self.offset_max, &device) * tanh::tanh(raw_p)).mul_scalar(-2.0),
         };
         (q, p)
     }
@@ -555,9 +555,9 @@ impl ActorCritic {
         match &self.positional {
             Some(e) => {
                 let [l, d] = e.dims();
-                (pre + e.val().reshape([1, l, d])).tanh()
+                tanh::tanh(pre + e.val().reshape([1, l, d]))
             }
-            None => pre.tanh(),
+            None => tanh::tanh(pre),
         }
     }
 
@@ -629,6 +629,7 @@ pub fn load_weights(net: ActorCritic, path: &std::path::Path) -> anyhow::Result<
 }
 
 pub mod policy;
+pub mod tanh;
 
 #[cfg(test)]
 mod tests;
