@@ -3,8 +3,9 @@
 //! Burn 0.22's tanh evaluates f32 inputs in f64 on the NdArray backend (`(x as f64).tanh()`,
 //! glibc's scalar `tanh` through `expm1`), and its autodiff recomputes tanh of the input in
 //! the backward. Measured with `perf` on `stac bench train` (CPU preset, 800-sample
-//! minibatches), `__tanh` and `__expm1_fma` took 18 % of the update. This op evaluates f32
-//! tanh in f32 on NdArray (one vectorisable pass) and stores y = tanh(x) for the
+//! minibatches), `__tanh` and `__expm1_fma` took 18 % of the update (and glibc's `tanhf`
+//! still 9.5 %). This op evaluates f32 tanh on NdArray as a rational function in one
+//! vectorised pass ([`tanh_f32`], within a few ulp) and stores y = tanh(x) for the
 //! backward, whose gradient is g ⊙ (1 − y²) in one pass: no tanh is evaluated twice. On the
 //! other backends and dtypes it is Burn's own tanh, with the same stored-output backward.
 //! The results differ from Burn's by f32 rounding (tested).
@@ -37,10 +38,31 @@ pub trait TanhBackend: Backend {
     }
 }
 
+/// tanh in f32 as a branch-free odd rational function (Eigen's minimax 13/6 form on
+/// [−7.9053, 7.9053], where f32 tanh is within rounding of ±1 outside): it vectorises, and
+/// it is within 4 f32 ulp of tanh (3.34 measured on a dense grid of [−12, 12]).
+#[inline(always)]
+pub fn tanh_f32(x: f32) -> f32 {
+    const CLAMP: f32 = 7.905_311;
+    let x = x.clamp(-CLAMP, CLAMP);
+    let x2 = x * x;
+    let mut p = x2 * -2.760_768_5e-16 + 2.000_188e-13;
+    p = x2 * p + -8.604_672e-11;
+    p = x2 * p + 5.122_297e-8;
+    p = x2 * p + 1.485_722_4e-5;
+    p = x2 * p + 6.372_619e-4;
+    p = x2 * p + 4.893_524_6e-3;
+    p *= x;
+    let mut q = x2 * 1.198_258_4e-6 + 1.185_347e-4;
+    q = x2 * q + 2.268_434_6e-3;
+    q = x2 * q + 4.893_525e-3;
+    p / q
+}
+
 impl TanhBackend for NdArray {
     fn tanh_forward(x: FloatTensor<Self>) -> FloatTensor<Self> {
         match x {
-            NdArrayTensor::F32(s) => NdArrayTensor::from(s.view().mapv(f32::tanh).into_shared()),
+            NdArrayTensor::F32(s) => NdArrayTensor::from(s.view().mapv(tanh_f32).into_shared()),
             other => NdArray::float_tanh(other),
         }
     }
@@ -108,13 +130,13 @@ mod tests {
         let grads = (theirs.clone() * w).sum().backward();
         let g_theirs = x.grad(&grads).unwrap().into_data().to_vec::<f32>().unwrap();
         let (a, b) = (ours.into_data().to_vec::<f32>().unwrap(), theirs.into_data().to_vec::<f32>().unwrap());
-        // Values within 2 ulp; gradients w (1 − y²) within the rounding of y carried
+        // Values within the rational form's few ulp; gradients w (1 − y²) within the rounding of y carried
         // through 1 − y² (2 |y| ulp(y) ≤ 2 ε absolute, |w| ≤ 1) plus the products'.
         for (u, v) in a.iter().zip(&b) {
-            assert!((u - v).abs() <= 2.0 * f32::EPSILON * v.abs(), "value {u} vs {v} on {device:?}");
+            assert!((u - v).abs() <= 8.0 * f32::EPSILON * v.abs().max(f32::MIN_POSITIVE), "value {u} vs {v} on {device:?}");
         }
         for (u, v) in g_ours.iter().zip(&g_theirs) {
-            assert!((u - v).abs() <= 4.0 * f32::EPSILON, "gradient {u} vs {v} on {device:?}");
+            assert!((u - v).abs() <= 6.0 * f32::EPSILON, "gradient {u} vs {v} on {device:?}");
         }
         // And a gradient against central differences in f64 of the definition.
         let xs = x.clone().into_data().to_vec::<f32>().unwrap();
@@ -135,10 +157,28 @@ mod tests {
     }
 
     #[test]
+    fn tanh_f32_is_within_a_few_ulp_of_tanh_on_a_dense_grid() {
+        let mut worst_ulp = 0.0f64;
+        let mut worst_abs = 0.0f64;
+        for i in -2_000_000..=2_000_000 {
+            let x = i as f32 * 1e-5 * 6.0; // [-12, 12]
+            let want = (x as f64).tanh();
+            let got = super::tanh_f32(x) as f64;
+            let ulp = (want.abs() as f32).max(f32::MIN_POSITIVE) as f64 * f32::EPSILON as f64;
+            worst_ulp = worst_ulp.max((got - want).abs() / ulp);
+            worst_abs = worst_abs.max((got - want).abs());
+        }
+        assert!(worst_ulp <= 4.0 && worst_abs <= 4.0 * f32::EPSILON as f64, "worst {worst_ulp:.2} ulp, {worst_abs:.2e} absolute");
+        assert!(super::tanh_f32(0.0) == 0.0 && super::tanh_f32(1e-30) > 0.0 && super::tanh_f32(-50.0) >= -1.0 && super::tanh_f32(50.0) <= 1.0);
+    }
+
+    #[test]
     fn tanh_runs_without_autodiff() {
         let x = Tensor::<1>::from_floats([-30.0, -1.0, 0.0, 0.5, 30.0], &Device::ndarray());
         let y = super::tanh(x).into_data().to_vec::<f32>().unwrap();
         let want = [-1.0f32, (-1.0f32).tanh(), 0.0, 0.5f32.tanh(), 1.0];
-        assert_eq!(y, want);
+        for (u, v) in y.iter().zip(&want) {
+            assert!((u - v).abs() <= 2.0 * f32::EPSILON, "{u} vs {v}");
+        }
     }
 }
