@@ -24,7 +24,10 @@ use serde::Serialize;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::bounds::{BlockBounds, BoundForm, network_bounds, scalar};
+use super::local::{SampleStep, history_jacobians, local_sample};
 use super::metric::{DareOptions, MpcBounds, mpc_bounds};
+use super::tight::{mpc_jacobians, mpc_tight, network_tight, raw_jacobians};
+use super::tight_report::{LocalReport, SoundInputs, TightReport, format_tight, local_report, tight_report};
 use super::{Margin, NetScalars, StabilityConfig, margin, regulariser};
 use crate::control::Controller;
 use crate::env::{BatchEnv, ResetMode, ScenarioConfig, StepOutcome};
@@ -67,7 +70,8 @@ pub struct Spread {
 }
 
 impl Spread {
-    fn of(xs: impl Iterator<Item = f64>) -> Self {
+    /// Mean, min and max of `xs` (NaN-free input expected).
+    pub fn of(xs: impl Iterator<Item = f64>) -> Self {
         let v: Vec<f64> = xs.collect();
         let n = v.len().max(1) as f64;
         Spread {
@@ -219,10 +223,21 @@ pub struct CertifyReport {
     pub block_check: Option<BlockCheck>,
     /// Closed-loop spread.
     pub loop_spread: LoopSpread,
+    /// The tight column ([`super::tight`]).
+    pub tight: TightReport,
+    /// The local certificate of the flown loop ([`super::local`]).
+    pub local: LocalReport,
 }
 
 fn margin_report(net: &NetScalars, mpc: &[MpcBounds]) -> MarginReport {
     let ms: Vec<Margin> = mpc.iter().map(|m| margin(net, m)).collect();
+    let rho = mpc.iter().map(|x| x.rho).fold(0.0, f64::max);
+    margin_summary(net, &ms, rho)
+}
+
+/// The summary of per-sample margins `ms` with the network constants `net` and the worst
+/// MPC rate `rho`.
+pub(super) fn margin_summary(net: &NetScalars, ms: &[Margin], rho: f64) -> MarginReport {
     let s = Spread::of(ms.iter().map(|m| m.s));
     let certified = ms.iter().filter(|m| m.s > 0.0).count();
     let holds = !ms.is_empty() && certified == ms.len();
@@ -234,7 +249,6 @@ fn margin_report(net: &NetScalars, mpc: &[MpcBounds]) -> MarginReport {
                 format!("A_δ = {:.3e} ≥ 1: the block itself is not certified δISS (Theorem 1)", m.a_delta)
             }
             Some(m) => {
-                let rho = mpc.iter().map(|x| x.rho).fold(0.0, f64::max);
                 format!(
                     "the cross gain γ_z γ_x = {:.3e} exceeds the slack (1 − ρ)(1 − A_δ) ≤ {:.3e} (1 − ρ_mpc = {:.3e} at worst)",
                     m.gamma_z * m.gamma_x,
@@ -362,20 +376,42 @@ pub fn certify(
     let mut env = BatchEnv::new(model.clone(), scenario.clone(), ResetMode::Train, n, true, &mut rng)?;
     let every = if opts.snapshots > 1 { (opts.steps / (opts.snapshots - 1)).max(1) } else { usize::MAX };
     let mut mpc: Vec<MpcBounds> = Vec::new();
+    let mut tight = Vec::new();
+    let mut local = Vec::new();
     let mut q_rows: Vec<f32> = Vec::new();
     let mut skipped = 0;
     let stages = policy.mpc.horizon + 1;
     let mut out = vec![StepOutcome::default(); n];
     let dare = DareOptions::default();
+    let l = scenario.history_len;
+    let observed = scenario.mpc_state == crate::env::MpcState::Observed;
+    // The normaliser's 1/σ_j of the raw observation (the local Jacobian's N).
+    let inv_std: Vec<f32> = match &policy.obs {
+        Some(norm) => norm.stats.var.iter().map(|v| (1.0 / (v + norm.config.epsilon).sqrt()) as f32).collect(),
+        None => vec![1.0; crate::env::OBS_DIM],
+    };
     for step in 0..=opts.steps {
         let eval = policy.evaluate(&env);
         if step % every == 0 && mpc.len() + skipped < n * opts.snapshots {
+            // The exact Jacobians of every solve (four IFT backward passes) and their
+            // chains through the parameterisation and the network (four VJPs each).
+            let hist_t = policy.histories(&env);
+            let hist: Vec<f32> = hist_t.clone().into_data().iter::<f32>().collect();
+            let raw: Vec<f32> = policy.net.heads(hist_t).raw.into_data().iter::<f32>().collect();
+            let widen = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
+            let jacs = mpc_jacobians(&eval.batch, &eval.solutions, &widen(&eval.q), &widen(&eval.p));
+            let raw_jacs = raw_jacobians(&policy.cost, &raw, &jacs, &device);
+            let hist_jacs = history_jacobians(&policy.net, &policy.cost, &hist, l, &jacs, &device);
             for i in 0..n {
                 let stage = |v: &[f32], s: usize| VecW::from_fn(|k, _| v[(i * stages + s) * 16 + k] as f64);
                 let q: Vec<VecW> = (0..stages).map(|s| stage(&eval.q, s)).collect();
                 let p: Vec<VecW> = (0..stages).map(|s| stage(&eval.p, s)).collect();
                 match mpc_bounds(model, &eval.solutions[i], &q, &p, &eval.batch.references[i], &dare) {
                     Ok(m) => {
+                        tight.push(mpc_tight(&m, &jacs[i], &raw_jacs[i]));
+                        let u = policy.scaling.denormalise(&eval.mean[i]);
+                        let sample = SampleStep { state: env.state(i), noisy: env.observed(i), input: &u, target: env.target(i), obstacle: env.obstacle(i), observed };
+                        local.extend(local_sample(model, &sample, &m, &jacs[i].du_dx, &hist_jacs[i], &inv_std));
                         mpc.push(m);
                         q_rows.extend_from_slice(&eval.q[i * stages * 16..(i + 1) * stages * 16]);
                     }
@@ -401,6 +437,9 @@ pub fn certify(
         check_block(b, scenario.history_len, [r.a_delta, r.b_delta], opts.pairs, opts.seed, &device)
     });
     let loop_spread = loop_spread(policy, model, scenario, n, opts.steps, opts.seed)?;
+    let sound = margin_report(&sound_scalars, &mpc);
+    let net_tight = network_tight(&policy.net, &gains);
+    let tight = tight_report(&net_tight, &tight, &SoundInputs { block: block.as_ref(), net: &sound_scalars, margin: &sound, mpc: &mpc });
     Ok(CertifyReport {
         model: name.to_string(),
         memoryless: bounds.block.is_none(),
@@ -425,10 +464,12 @@ pub fn certify(
         j_norm: spread(&|m| m.j_norm),
         s_y: spread(&|m| m.s_y),
         dare_residual: spread(&|m| m.dare_residual),
-        sound: margin_report(&sound_scalars, &mpc),
+        sound,
         paper: margin_report(&paper_scalars, &mpc),
         regulariser: regulariser_value,
         block_check,
+        tight,
+        local: local_report(&local),
         loop_spread,
     })
 }
@@ -532,5 +573,6 @@ pub fn format_report(r: &CertifyReport) -> String {
     let _ = writeln!(s, "\nclosed loop: {} episode pairs, same start, different noise draws", l.episodes);
     let _ = writeln!(s, "  max_t |p¹ − p²|∞ [m]   mean {:.4}  max {:.4}", l.max_spread_m.mean, l.max_spread_m.max);
     let _ = writeln!(s, "  final |p¹ − p²|∞ [m]   mean {:.4}  max {:.4}", l.final_spread_m.mean, l.final_spread_m.max);
+    s.push_str(&format_tight(&r.tight, &r.local, &r.loop_spread, r.samples));
     s
 }

@@ -151,6 +151,14 @@ pub struct MpcBounds {
     pub dare_residual: f64,
     /// SDA doublings.
     pub dare_doublings: usize,
+    /// The DRE's M_0 (the metric at the sample).
+    pub m0: Mat12,
+    /// The DRE's M_1 (the metric the next distance is measured in).
+    pub m1: Mat12,
+    /// A_cl = A_0 − B_0 K_0 of the DRE's gain.
+    pub a_cl: Mat12,
+    /// B_0 of the solver's linearisation.
+    pub b0: MatB,
 }
 
 /// Why the MPC-side bounds could not be formed.
@@ -239,5 +247,9 @@ pub fn mpc_bounds(
         lemma3,
         dare_residual: dare.residual,
         dare_doublings: dare.doublings,
+        m0,
+        m1,
+        a_cl,
+        b0,
     })
 }

@@ -30,10 +30,46 @@
 //! No other
 //! constant enters: the coefficient, the target, σ_min and the bound form are config
 //! fields of `[stability]` and every one is printed by `stac certify`.
+//!
+//! The tight column ([`tight`], reported by [`tight_report`]) recomputes every constant
+//! soundly and as tight as the argument allows (the exact MPC rate and derivative, ℓ2 norms
+//! inside the network); [`local`] linearises the flown loop along the samples.
+//!
+//! ## The network as what it is: a static map of the delayed, noisy history
+//! The paper's block is a layer recursion z⁺ = f(z, p) and Theorem 2 treats it as a
+//! dynamical system (γ_z = S_Y L_Ψ A_δ, A_δ < 1 required). The network that flies is one
+//! layer with z = p: a *static* map of the last L observations,
+//! Y_k = N(o_{k−L+1}, …, o_k), o_j = observe(x_j ⊞ n_j). [`tight::static_margin`] computes the
+//! small-gain condition of that loop:
+//!
+//! **Theorem (static map of a delayed history).** Let d_k = d_{M_k}(x¹_k, x²_k) for two
+//! trajectories of the plant with the MPC, and suppose that for every k
+//! (i) d_{k+1} ≤ ρ d_k + S_Y |ΔY_k| + w_k (Lemma 3 with the metric shift and the process
+//! disturbance in w_k, |w_k| ≤ w̄), (ii) |ΔY_k| ≤ L_N max_{k−L<j≤k} |Δo_j| + ν_k (the network is
+//! L_N-Lipschitz in its window; ν_k ≤ ν̄ collects the observation noise), and
+//! (iii) |Δo_j| ≤ c d_j (c = c_o/√λ_min(M), the observation's Lipschitz constant from the
+//! metric). With γ = S_Y L_N c and θ = ρ + γ: if θ < 1, then
+//! V_k = max_{k−L<j≤k} d_j obeys V_{k+L} ≤ θ V_k + L e with e = w̄ + S_Y ν̄, so the loop
+//! is incrementally exponentially stable with rate θ^{1/L} per step and
+//! limsup_k V_k ≤ L e/(1 − θ) (incremental ISS from noise and disturbance).
+//!
+//! *Proof.* By (i)–(iii), d_{k+1} ≤ ρ d_k + γ V_k + e ≤ θ V_k + e, since d_k ≤ V_k. Hence
+//! V_{k+1} ≤ max(V_k, θ V_k + e) ≤ V_k + e, and by induction V_{k+i} ≤ V_k + i e. Then
+//! d_{k+i} ≤ θ V_{k+i−1} + e ≤ θ V_k + i e for i = 1..L, and V_{k+L} = max_{i ≤ L} d_{k+i}
+//! ≤ θ V_k + L e. Iterating, V_{k+jL} ≤ θ^j V_k + L e/(1 − θ): the rate and the limit. ∎
+//!
+//! The condition is s_static = 1 − ρ − γ > 0: A_δ < 1 is not needed (the layer recursion
+//! is not iterated), the block enters through its total gain A_δ + B_δ in p (z = p), and
+//! for the memoryless network (L = 1) it is the memoryless margin above. Theorem 2's form
+//! is kept (paper and sound columns, and with the tight constants) for fidelity; the
+//! certificate reports both.
 
 pub mod bounds;
 pub mod certify;
+pub mod local;
 pub mod metric;
+pub mod tight;
+pub mod tight_report;
 
 use burn::tensor::activation::relu;
 use burn::tensor::{Tensor, TensorData};
@@ -127,20 +163,25 @@ impl NetScalars {
 
 /// Theorem 2's margin for one sample.
 pub fn margin(net: &NetScalars, mpc: &MpcBounds) -> Margin {
-    let gamma_x = net.b_delta * net.l_gamma / mpc.m_min.sqrt();
+    margin_from(net, mpc.rho, mpc.s_y, mpc.m_min)
+}
+
+/// Theorem 2's margin from the network constants and the MPC's ρ, S_Y and λ_min(M_0).
+pub fn margin_from(net: &NetScalars, rho: f64, s_y: f64, m_min: f64) -> Margin {
+    let gamma_x = net.b_delta * net.l_gamma / m_min.sqrt();
     if net.memoryless {
-        let gamma_z = mpc.s_y * net.l_psi;
-        let s = 1.0 - mpc.rho - gamma_z * gamma_x;
+        let gamma_z = s_y * net.l_psi;
+        let s = 1.0 - rho - gamma_z * gamma_x;
         return Margin { a_delta: 0.0, b_delta: 1.0, gamma_z, gamma_x, s, spectral: 1.0 - s };
     }
-    let gamma_z = mpc.s_y * net.l_psi * net.a_delta;
+    let gamma_z = s_y * net.l_psi * net.a_delta;
     Margin {
         a_delta: net.a_delta,
         b_delta: net.b_delta,
         gamma_z,
         gamma_x,
-        s: (1.0 - mpc.rho) * (1.0 - net.a_delta) - gamma_z * gamma_x,
-        spectral: 0.5 * (mpc.rho + net.a_delta) + (0.25 * (mpc.rho - net.a_delta).powi(2) + gamma_z * gamma_x).sqrt(),
+        s: (1.0 - rho) * (1.0 - net.a_delta) - gamma_z * gamma_x,
+        spectral: 0.5 * (rho + net.a_delta) + (0.25 * (rho - net.a_delta).powi(2) + gamma_z * gamma_x).sqrt(),
     }
 }
 
@@ -177,3 +218,5 @@ pub fn regulariser(bounds: &NetworkBounds, q: Tensor<3>, mpc: &[MpcBounds], cfg:
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tight_tests;

@@ -77,7 +77,7 @@ fn block_constants_equal_a_hand_computation() {
     assert!(close(scalar(&bb.b_sound), 6.5 * ln_sound * 11.25));
 }
 
-fn rand_block(d: &Device, dm: usize, heads: usize, gain: f32, seed: u64) -> DissBlock {
+pub(super) fn rand_block(d: &Device, dm: usize, heads: usize, gain: f32, seed: u64) -> DissBlock {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let mut m = |r: usize, c: usize| {
         let v: Vec<f32> = (0..r * c).map(|_| rng.random_range(-gain..gain)).collect();
@@ -102,7 +102,7 @@ fn max_abs_diff(a: Tensor<3>, b: Tensor<3>) -> Vec<f64> {
 }
 
 /// Random pairs (uniform, ±1 extremes, nearly constant rows), perturbing z, p or both.
-fn pairs(n: usize, l: usize, dm: usize, seed: u64, d: &Device) -> [Tensor<3>; 4] {
+pub(super) fn pairs(n: usize, l: usize, dm: usize, seed: u64, d: &Device) -> [Tensor<3>; 4] {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let per = l * dm;
     let mut v = [vec![0f32; n * per], vec![0f32; n * per], vec![0f32; n * per], vec![0f32; n * per]];

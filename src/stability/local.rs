@@ -1,0 +1,165 @@
+//! The flown loop: a local certificate along sampled trajectories, through the controller
+//! that actually flies (the network, the cost parameterisation, the SQP solve).
+//!
+//! One closed-loop step from the plant state x_k and the normalised observation history
+//! h_k = (o_{k−L+1}, …, o_k) (o_j = N(observe(x̃_j)), N the normaliser):
+//! ```text
+//! u_k = u*₀(x̂_k, Y(h_k)),   x_{k+1} = Φ(x_k, u_k) ⊞ w_k,   x̂_k = x_k (mpc_state = true) or x̃_k
+//! ```
+//! Its Jacobian at a sample:
+//! - ∂u/∂x̂ = J_x, exactly, from the op's IFT path ([`super::tight::mpc_jacobians`]);
+//! - ∂u/∂h = J_h = J_QP ∂(Q, P)/∂h, the network's and the parameterisation's Jacobian by
+//!   autodiff with the rows of J_QP as cotangents (four VJPs);
+//! - ∂x⁺/∂x = A, ∂x⁺/∂u = B: the plant's chart Jacobians at (x_k, u_k)
+//!   ([`crate::quadrotor::Quadrotor::jacobians`]);
+//! - ∂o_j/∂x̃_j = N S(x̃_j), S the observation's chart Jacobian ([`observation_jacobian`]:
+//!   identity blocks for p, v, ω, the obstacle offset; central differences in f64 of the
+//!   attitude and yaw errors), taken at the current x̃ for every row of the window (exact for
+//!   the translational rows, first order for the attitude rows of older observations).
+//!
+//! From it, in the sample's DRE metric (M_0 now, M_1 next, as the tight column):
+//! ```text
+//! ρ_loc = σ_max(L_1ᵀ (A + B J_x) L_0⁻ᵀ)                       local contraction of the state path
+//! γ_loc = Σ_j σ_max(L_1ᵀ B J_h,j N S) / √λ_min(M_0)           the window's rows → d_{M_1}(x⁺)
+//! s_loc = 1 − ρ_loc − γ_loc                                     the static small gain, locally
+//! g_noise = σ_max(L_1ᵀ B (J_h,L N S + [x̂ = x̃] J_x))             one step, noise on x̃ (ℓ2) → d_{M_1}(x⁺)
+//! ```
+//! (mpc_state = true: the state path sees the true x, so the window's newest row carries
+//! the state's own feedback through the network; γ_loc counts it.) These are the
+//! linearisation's numbers at the samples, not bounds over a region: they say how far the
+//! global constants are from what the trained controller does where it flies.
+
+use nalgebra::{Cholesky, DMatrix, SMatrix, UnitQuaternion, Vector3};
+use serde::Serialize;
+
+use burn::tensor::{Tensor, TensorData};
+
+use super::metric::{Mat12, MpcBounds};
+use super::tight::{MpcJacobian, top_singular_value};
+use crate::env::{OBS_DIM, Sphere, Target};
+use crate::nets::{ActorCritic, CostParameterisation};
+use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, attitude_error, quat_exp, wrap_angle, yaw_of};
+
+/// Central-difference step of the attitude rows of [`observation_jacobian`] (rad).
+const ATTITUDE_FD_STEP: f64 = 1e-6;
+
+/// ∂observe(x)/∂δx in the chart `[17, 12]` (raw units; see the module doc).
+pub fn observation_jacobian(x: &State, target: &Target, obstacle: Option<&Sphere>) -> SMatrix<f64, OBS_DIM, 12> {
+    let mut s = SMatrix::<f64, OBS_DIM, 12>::zeros();
+    for k in 0..3 {
+        s[(k, k)] = 1.0; // p − p_d
+        s[(3 + k, 3 + k)] = 1.0; // v
+        s[(9 + k, 9 + k)] = 1.0; // ω
+        if obstacle.is_some() {
+            s[(13 + k, k)] = -1.0; // c − p
+        }
+    }
+    let att = |q: &UnitQuaternion<f64>| {
+        let th = attitude_error(q, &target.q_d);
+        [th.x, th.y, th.z, wrap_angle(yaw_of(q) - target.yaw_rad)]
+    };
+    for j in 0..3 {
+        let e = Vector3::ith(j, ATTITUDE_FD_STEP);
+        let (up, dn) = (att(&(x.q * quat_exp(&e))), att(&(x.q * quat_exp(&-e))));
+        for r in 0..4 {
+            let d = if r == 3 { wrap_angle(up[r] - dn[r]) } else { up[r] - dn[r] };
+            s[(6 + r, 6 + j)] = d / (2.0 * ATTITUDE_FD_STEP);
+        }
+    }
+    s
+}
+
+/// ∂u*₀/∂h for every sample `[4, L·17]`: the network's (and the parameterisation's)
+/// Jacobian of the normalised histories `hist` `[B, L, 17]` contracted with J_QP by autodiff.
+pub fn history_jacobians(net: &ActorCritic, cost: &CostParameterisation, hist: &[f32], l: usize, jac: &[MpcJacobian], device: &burn::tensor::Device) -> Vec<DMatrix<f64>> {
+    let n = jac.len();
+    let s = cost.horizon + 1;
+    assert_eq!(hist.len(), n * l * OBS_DIM, "histories: expected [{n}, {l}, {OBS_DIM}]");
+    let ad = device.clone().autodiff();
+    let mut out = vec![DMatrix::zeros(4, l * OBS_DIM); n];
+    for k in 0..4 {
+        // The weights stay constants (no autodiff); the history is the only leaf.
+        let leaf = Tensor::<3>::from_data(TensorData::new(hist.to_vec(), [n, l, OBS_DIM]), &ad).require_grad();
+        let (q, p) = cost.apply(net.heads(leaf.clone()).raw);
+        let cot = |off: usize| {
+            let v: Vec<f32> = jac.iter().flat_map(|j| (0..s).flat_map(move |i| (0..16).map(move |c| j.du_dqp[(k, i * 32 + off + c)] as f32))).collect();
+            Tensor::<3>::from_data(TensorData::new(v, [n, s, 16]), &ad)
+        };
+        let loss = (q * cot(0)).sum() + (p * cot(16)).sum();
+        let grads = loss.backward();
+        let g: Vec<f64> = leaf.grad(&grads).expect("history gradient").into_data().iter::<f64>().collect();
+        for (b, o) in out.iter_mut().enumerate() {
+            for c in 0..l * OBS_DIM {
+                o[(k, c)] = g[b * l * OBS_DIM + c];
+            }
+        }
+    }
+    out
+}
+
+/// What a sample contributes to the local certificate.
+#[derive(Clone, Debug, PartialEq)]
+pub struct SampleStep<'a> {
+    /// The plant state x_k.
+    pub state: &'a State,
+    /// The observed x̃_k (the newest observation is computed from it; the MPC's start
+    /// when `observed`).
+    pub noisy: &'a State,
+    /// The applied input u_k.
+    pub input: &'a Input,
+    /// The target and obstacle of the episode.
+    pub target: &'a Target,
+    /// Obstacle.
+    pub obstacle: Option<&'a Sphere>,
+    /// True when the MPC sees x̃ (noise reaches it).
+    pub observed: bool,
+}
+
+/// The local constants of one sample (module doc).
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct LocalSample {
+    /// ρ_loc.
+    pub rho: f64,
+    /// γ_loc.
+    pub gamma: f64,
+    /// s_loc = 1 − ρ_loc − γ_loc.
+    pub s: f64,
+    /// g_noise: one step, noise on x̃ (ℓ2 chart) → d_{M_1}(x⁺).
+    pub noise_gain: f64,
+    /// ‖M_1^½ B ∂u/∂h‖₂: the whole normalised history (ℓ2) → d_{M_1}(x⁺).
+    pub history_gain: f64,
+}
+
+/// The closed-loop step's Jacobian blocks at a sample: (A + B J_x, B J_h N S per row).
+pub fn step_blocks(model: &Quadrotor, step: &SampleStep, du_dx: &SMatrix<f64, 4, 12>, du_dh: &DMatrix<f64>, obs_gain: &[f32]) -> (MatA, MatB, Vec<SMatrix<f64, 12, 12>>) {
+    let (a, b) = model.jacobians(step.state, step.input);
+    // The newest observation is computed from x̃ (the noisy state).
+    let s = observation_jacobian(step.noisy, step.target, step.obstacle);
+    let l = du_dh.ncols() / OBS_DIM;
+    let ns = SMatrix::<f64, OBS_DIM, 12>::from_fn(|r, c| obs_gain[r] as f64 * s[(r, c)]);
+    let rows = (0..l)
+        .map(|j| {
+            let jh = SMatrix::<f64, 4, OBS_DIM>::from_fn(|r, c| du_dh[(r, j * OBS_DIM + c)]);
+            b * (jh * ns)
+        })
+        .collect();
+    (a + b * du_dx, b, rows)
+}
+
+/// The local constants of a sample with its metric `m` (M_0, M_1 of the DRE).
+/// `obs_gain[j]` is the normaliser's 1/σ_j (1 without a normaliser).
+pub fn local_sample(model: &Quadrotor, step: &SampleStep, m: &MpcBounds, du_dx: &SMatrix<f64, 4, 12>, du_dh: &DMatrix<f64>, obs_gain: &[f32]) -> Option<LocalSample> {
+    let (f_x, b, rows) = step_blocks(model, step, du_dx, du_dh, obs_gain);
+    let l0 = Cholesky::new(m.m0)?.l();
+    let l1 = Cholesky::new(m.m1)?.l();
+    let l0_inv_t = l0.try_inverse()?.transpose();
+    let to_d = |x: &Mat12| DMatrix::from_column_slice(12, 12, x.as_slice());
+    let rho = top_singular_value(&to_d(&(l1.transpose() * f_x * l0_inv_t)));
+    let gamma = rows.iter().map(|r| top_singular_value(&to_d(&(l1.transpose() * r)))).sum::<f64>() / m.m_min.sqrt();
+    let newest = rows.last().copied().unwrap_or_else(SMatrix::zeros);
+    let noise = if step.observed { newest + b * du_dx } else { newest };
+    let noise_gain = top_singular_value(&to_d(&(l1.transpose() * noise)));
+    let lb = l1.transpose() * b;
+    let history_gain = top_singular_value(&(DMatrix::from_column_slice(12, 4, lb.as_slice()) * du_dh));
+    Some(LocalSample { rho, gamma, s: 1.0 - rho - gamma, noise_gain, history_gain })
+}

@@ -1,0 +1,376 @@
+//! Tests of the tight column ([`super::tight`]) and the flown loop ([`super::local`]):
+//! soundness on random and adversarial pairs, non-vacuity, and the exact derivatives
+//! against finite differences.
+
+use burn::tensor::{Device, Distribution, Tensor, TensorData};
+use nalgebra::{Cholesky, DMatrix, DVector};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+use super::local::{SampleStep, history_jacobians, local_sample, observation_jacobian, step_blocks};
+use super::metric::{DareOptions, mpc_bounds};
+use super::tests::{pairs, rand_block};
+use super::tight::*;
+use crate::device::{DeviceChoice, init_device};
+use crate::env::{OBS_DIM, Target, observe};
+use crate::mpc::batch::{solve_batch, test_batch, test_inputs};
+use crate::mpc::config::{MpcConfig, PForm};
+use crate::mpc::problem::VecW;
+use crate::nets::{ActorCriticConfig, CostParameterisation, MlpConfig, NetConfig};
+use crate::quadrotor::{State, Tangent, boxminus, boxplus};
+
+fn device() -> Device {
+    init_device(DeviceChoice::Ndarray).unwrap()
+}
+
+fn random_matrix(r: usize, c: usize, seed: u64) -> DMatrix<f64> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    DMatrix::from_fn(r, c, |_, _| rng.random_range(-1.0..1.0))
+}
+
+#[test]
+fn spectral_bracket_contains_the_svd_norm_and_its_upper_end_is_within_one_percent() {
+    let low_rank = &random_matrix(128, 32, 3) * random_matrix(128, 32, 4).transpose(); // M_h = W_Q W_Kᵀ
+    let mut spiky = random_matrix(40, 30, 5) * 0.01;
+    spiky[(3, 7)] = 5.0; // one dominant entry
+    for (k, w) in [random_matrix(17, 128, 1), random_matrix(256, 352, 2), low_rank, spiky, DMatrix::identity(8, 8) * 3.0].iter().enumerate() {
+        let s = spectral_norm(w);
+        let exact = w.singular_values().max();
+        assert!(s.lower <= exact * (1.0 + 1e-12), "case {k}: lower {} > σ {exact}", s.lower);
+        assert!(s.upper >= exact, "case {k}: upper {} < σ {exact}", s.upper);
+        assert!(s.upper <= exact * 1.012, "case {k}: upper {} vs σ {exact}", s.upper);
+        assert!(s.lower >= exact * 0.9, "case {k}: lower {} vs σ {exact}", s.lower);
+    }
+    assert_eq!(spectral_norm(&DMatrix::zeros(3, 4)), Spectral { lower: 0.0, upper: 0.0 });
+}
+
+/// max_i ‖x_i‖₂ over the rows of each sample of `[n, l, w]`.
+fn row_norm_max(t: Tensor<3>) -> Vec<f64> {
+    let [n, l, w] = t.dims();
+    let v: Vec<f64> = t.into_data().iter::<f64>().collect();
+    (0..n).map(|k| (0..l).map(|r| (0..w).map(|j| v[(k * l + r) * w + j].powi(2)).sum::<f64>().sqrt()).fold(0.0, f64::max)).collect()
+}
+
+#[test]
+fn sampled_pairs_never_exceed_the_tight_block_bound_and_the_layer_norm_bound_is_reached() {
+    let d = device();
+    let (n, l, dm) = (1200, 3, 4);
+    let mut worst = [0f64; 3];
+    for (seed, gain) in [(1u64, 0.3f32), (2, 1.0), (3, 3.0)] {
+        let block = rand_block(&d, dm, 2, gain, seed);
+        let radius = (dm as f64).sqrt();
+        let bt = block_tight(&block, radius, radius);
+        let [z1, p1, z2, p2] = pairs(n, l, dm, seed + 10, &d);
+        let dz = row_norm_max(z1.clone() - z2.clone());
+        let dp = row_norm_max(p1.clone() - p2.clone());
+        let df = row_norm_max(block.forward(z1.clone(), p1.clone()) - block.forward(z2.clone(), p2.clone()));
+        let da = row_norm_max(block.attention(z1.clone(), p1.clone()) - block.attention(z2.clone(), p2.clone()));
+        let dn = row_norm_max(block.norm.forward(z1) - block.norm.forward(z2));
+        for k in 0..n {
+            if dz[k] + dp[k] == 0.0 {
+                continue;
+            }
+            let slack = 1e-5; // f32 rounding of the forward
+            let (fb, ab) = (bt.a_delta * dz[k] + bt.b_delta * dp[k], bt.mha_z * dz[k] + bt.mha_p * dp[k]);
+            assert!(df[k] <= fb + slack, "block: pair {k}: {} > {fb}", df[k]);
+            assert!(da[k] <= ab + slack, "attention: pair {k}: {} > {ab}", da[k]);
+            worst[0] = worst[0].max(df[k] / fb);
+            worst[1] = worst[1].max(da[k] / ab);
+            if dz[k] > 0.0 {
+                assert!(dn[k] <= bt.ln * dz[k] + slack, "LayerNorm: pair {k}: {} > {}", dn[k], bt.ln * dz[k]);
+                worst[2] = worst[2].max(dn[k] / (bt.ln * dz[k]));
+            }
+        }
+    }
+    // The pairs come within reach of the bounds (they could catch a wrong constant).
+    assert!(worst[1] > 1e-3 && worst[2] > 0.05, "pairs too weak to test the bounds: {worst:?}");
+    // Adversarial LayerNorm pair: a constant row (t = 0) moved along e_0 − e_1 with
+    // c = (3, 0.1, 0.1, 0.1): gain √(9 + 0.01)/√2/√ε against the bound 3/√ε (ratio 0.707).
+    let mut block = rand_block(&d, dm, 2, 1.0, 7);
+    block.norm.gamma = burn::module::Param::from_tensor(Tensor::from_data(TensorData::new(vec![3.0f32, 0.1, 0.1, 0.1], [dm]), &d));
+    let bt = block_tight(&block, 2.0, 2.0);
+    let h = 1e-3f32;
+    let x1 = Tensor::<3>::full([1, 1, dm], 0.3, &d);
+    let x2 = Tensor::<3>::from_data(TensorData::new(vec![0.3 + h, 0.3 - h, 0.3, 0.3], [1, 1, dm]), &d);
+    let gain = row_norm_max(block.norm.forward(x2.clone()) - block.norm.forward(x1.clone()))[0] / row_norm_max(x2 - x1)[0];
+    assert!(gain <= bt.ln * (1.0 + 1e-3) && gain >= 0.7 * bt.ln, "LayerNorm gain {gain} vs bound {}", bt.ln);
+}
+
+#[test]
+fn spectral_mlp_bounds_hold_on_random_pairs_and_a_linear_layer_reaches_its_bound() {
+    let d = device();
+    d.seed(3);
+    let mut rng = ChaCha8Rng::seed_from_u64(9);
+    let mlp = MlpConfig::new(vec![6, 16, 16, 5]).init(&d);
+    let gain: Vec<f32> = (0..6).map(|_| rng.random_range(0.1f32..3.0)).collect();
+    let bound = mlp_spectral(&mlp, Some(&gain));
+    let n = 500;
+    let x1: Vec<f32> = (0..n * 6).map(|_| rng.random_range(-2f32..2.0)).collect();
+    let x2: Vec<f32> = x1.iter().enumerate().map(|(i, v)| v + [1e-3f32, 0.1, 1.0][i / 6 % 3] * rng.random_range(-1f32..1.0)).collect();
+    let scaled = |x: &[f32]| Tensor::<2>::from_data(TensorData::new(x.iter().enumerate().map(|(i, v)| v * gain[i % 6]).collect::<Vec<_>>(), [n, 6]), &d);
+    let y1: Vec<f64> = mlp.forward(scaled(&x1)).into_data().iter::<f64>().collect();
+    let y2: Vec<f64> = mlp.forward(scaled(&x2)).into_data().iter::<f64>().collect();
+    let norm = |v: &[f64]| v.iter().map(|x| x * x).sum::<f64>().sqrt();
+    for k in 0..n {
+        let dx: Vec<f64> = (0..6).map(|j| (x1[k * 6 + j] - x2[k * 6 + j]) as f64).collect();
+        let dy: Vec<f64> = (0..5).map(|j| y1[k * 5 + j] - y2[k * 5 + j]).collect();
+        assert!(norm(&dy) <= bound * norm(&dx) + 1e-5, "pair {k}: {} > {}", norm(&dy), bound * norm(&dx));
+    }
+    // One linear layer: the top right singular vector attains σ.
+    let lin = MlpConfig::new(vec![6, 5]).init(&d);
+    let w = host_matrix(lin.layers[0].weight.val());
+    let svd = w.transpose().svd(false, true); // y = x W: the map is Wᵀ on column vectors
+    let v = svd.v_t.unwrap().row(0).transpose();
+    let dx = Tensor::<2>::from_data(TensorData::new(v.iter().map(|x| *x as f32).collect::<Vec<_>>(), [1, 6]), &d);
+    let dy: Vec<f64> = (lin.forward(dx) - lin.forward(Tensor::zeros([1, 6], &d))).into_data().iter::<f64>().collect();
+    let ratio = norm(&dy) / mlp_spectral(&lin, None);
+    assert!(ratio > 0.999 && ratio <= 1.0 + 1e-5, "linear layer: attained {ratio} of the bound");
+}
+
+/// A test batch with network-shaped raw outputs: (batch, parameterisation, raw [B, T+1, 32], Q, P, x0).
+fn solved(n: usize, iterations: usize, form: PForm, seed: u64) -> (crate::mpc::batch::MpcBatch, CostParameterisation, Vec<f32>, Vec<f64>, Vec<f64>, Vec<f64>) {
+    let batch = test_batch(n, iterations, false);
+    let cfg = MpcConfig { p_form: form, ..MpcConfig::default() };
+    let cost = CostParameterisation::new(&cfg);
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let s = batch.horizon + 1;
+    let raw: Vec<f32> = (0..n * s * 32).map(|_| rng.random_range(-0.8f32..0.8)).collect();
+    let (q, p) = host_qp(&cost, &raw, n);
+    let (_, _, x0) = test_inputs(&batch, seed);
+    (batch, cost, raw, q, p, x0)
+}
+
+fn host_qp(cost: &CostParameterisation, raw: &[f32], n: usize) -> (Vec<f64>, Vec<f64>) {
+    let d = device();
+    let s = cost.horizon + 1;
+    let (q, p) = cost.apply(Tensor::<3>::from_data(TensorData::new(raw.to_vec(), [n, s, 32]), &d));
+    (q.into_data().iter::<f64>().collect(), p.into_data().iter::<f64>().collect())
+}
+
+fn stage_vecs(v: &[f64], b: usize, s: usize) -> Vec<VecW> {
+    (0..s).map(|i| VecW::from_fn(|k, _| v[(b * s + i) * 16 + k])).collect()
+}
+
+#[test]
+fn mpc_jacobian_matches_finite_differences_of_the_solve() {
+    for iterations in [1, 3] {
+        let (batch, _, _, q, p, x0) = solved(2, iterations, PForm::Scaled, 11);
+        let sols = solve_batch(&batch, &q, &p, &x0);
+        let jac = mpc_jacobians(&batch, &sols, &q, &p);
+        let s = batch.horizon + 1;
+        let mut rng = ChaCha8Rng::seed_from_u64(2);
+        for b in 0..2 {
+            let scale = jac[b].du_dqp.amax();
+            assert!(scale > 0.0);
+            for _ in 0..24 {
+                let col = rng.random_range(0..s * 32);
+                let (stage, k) = (col / 32, col % 32);
+                let idx = (b * s + stage) * 16 + k % 16;
+                let h = 1e-6 * if k < 16 { q[idx] } else { 1.0 };
+                let fd = |sign: f64| {
+                    let (mut q2, mut p2) = (q.clone(), p.clone());
+                    if k < 16 { q2[idx] += sign * h } else { p2[idx] += sign * h }
+                    solve_batch(&batch, &q2, &p2, &x0)[b].u0
+                };
+                let d = (fd(1.0) - fd(-1.0)) / (2.0 * h);
+                for r in 0..4 {
+                    let err = (d[r] - jac[b].du_dqp[(r, col)]).abs();
+                    assert!(err <= 1e-5 * scale, "K = {iterations}, sample {b}, column {col}, row {r}: FD {} vs IFT {}", d[r], jac[b].du_dqp[(r, col)]);
+                }
+            }
+            // ∂u/∂x̃ in the chart against x̃ ⊞ hδ.
+            let x: [f64; 13] = x0[b * 13..(b + 1) * 13].try_into().unwrap();
+            let x = State::from_array(&x).unwrap();
+            let sx = jac[b].du_dx.amax();
+            for c in 0..12 {
+                let h = 1e-6;
+                let at = |sign: f64| {
+                    let mut x2 = x0.clone();
+                    x2[b * 13..(b + 1) * 13].copy_from_slice(&boxplus(&x, &Tangent::ith(c, sign * h)).to_array());
+                    solve_batch(&batch, &q, &p, &x2)[b].u0
+                };
+                let d = (at(1.0) - at(-1.0)) / (2.0 * h);
+                for r in 0..4 {
+                    let err = (d[r] - jac[b].du_dx[(r, c)]).abs();
+                    assert!(err <= 1e-5 * sx, "K = {iterations}, sample {b}, chart {c}, row {r}: FD {} vs IFT {}", d[r], jac[b].du_dx[(r, c)]);
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn exact_rate_is_the_smallest_rho_of_lemma3_and_never_above_the_rayleigh_bound() {
+    let (batch, _, _, q, p, x0) = solved(4, 1, PForm::Scaled, 5);
+    let sols = solve_batch(&batch, &q, &p, &x0);
+    let s = batch.horizon + 1;
+    let mut rng = ChaCha8Rng::seed_from_u64(8);
+    for b in 0..4 {
+        let m = mpc_bounds(&batch.model, &sols[b], &stage_vecs(&q, b, s), &stage_vecs(&p, b, s), &batch.references[b], &DareOptions::default()).unwrap();
+        let jac = &mpc_jacobians(&batch, &sols, &q, &p)[b];
+        let t = mpc_tight(&m, jac, &jac.du_dqp);
+        assert!(t.rho <= m.rho * (1.0 + 1e-12) && t.rho > 0.0, "tight {} vs Rayleigh {}", t.rho, m.rho);
+        let ratio = |v: &DVector<f64>| (v.transpose() * m.a_cl.transpose() * m.m1 * m.a_cl * v)[0] / (v.transpose() * m.m0 * v)[0];
+        let mut seen = 0f64;
+        for k in 0..2000 {
+            // Random directions, half of them in the metric's stiffest and softest corners.
+            let v = DVector::from_fn(12, |i, _| if k % 2 == 0 { rng.random_range(-1.0..1.0) } else { 10f64.powi(rng.random_range(-3..3)) * if i % 2 == 0 { 1.0 } else { -1.0 } });
+            let r = ratio(&v);
+            assert!(r <= t.rho * t.rho * (1.0 + 1e-9), "sample {b}: ratio {r} > ρ² {}", t.rho * t.rho);
+            seen = seen.max(r);
+        }
+        // The generalised eigenvector attains it.
+        let l0 = Cholesky::new(m.m0).unwrap().l();
+        let l0_inv = l0.try_inverse().unwrap();
+        let g = l0_inv * m.a_cl.transpose() * m.m1 * m.a_cl * l0_inv.transpose();
+        let eig = nalgebra::SymmetricEigen::new(0.5 * (g + g.transpose()));
+        let top = eig.eigenvalues.imax();
+        let v = l0_inv.transpose() * eig.eigenvectors.column(top);
+        let attained = ratio(&DVector::from_column_slice(v.as_slice()));
+        assert!(attained >= t.rho * t.rho * (1.0 - 1e-9), "sample {b}: eigenvector ratio {attained} vs ρ² {}", t.rho * t.rho);
+        assert!(seen < attained, "random directions cannot beat the eigenvector");
+    }
+}
+
+#[test]
+fn exact_sensitivity_bounds_finite_differences_of_the_solve_and_is_attained() {
+    for form in [PForm::Scaled, PForm::TargetOffset] {
+        let n = 2;
+        let (batch, cost, raw, q, p, x0) = solved(n, 1, form, 21);
+        let sols = solve_batch(&batch, &q, &p, &x0);
+        let jac = mpc_jacobians(&batch, &sols, &q, &p);
+        let raw_jac = raw_jacobians(&cost, &raw, &jac, &device());
+        let s = batch.horizon + 1;
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        for b in 0..n {
+            let m = mpc_bounds(&batch.model, &sols[b], &stage_vecs(&q, b, s), &stage_vecs(&p, b, s), &batch.references[b], &DareOptions::default()).unwrap();
+            let t = mpc_tight(&m, &jac[b], &raw_jac[b]);
+            let r = input_metric_factor(&m.m1, &m.b0).unwrap();
+            // u*₀ through the parameterisation (f32 tensor code, f64 solve) at raw + h d.
+            let u_at = |dir: &[f64], h: f64| {
+                let moved: Vec<f32> = raw.iter().enumerate().map(|(i, v)| if i / (s * 32) == b { v + (h * dir[i % (s * 32)]) as f32 } else { *v }).collect();
+                let (q2, p2) = host_qp(&cost, &moved, n);
+                solve_batch(&batch, &q2, &p2, &x0)[b].u0
+            };
+            let gain = |dir: &[f64]| {
+                let h = 1e-2 / dir.iter().map(|x| x * x).sum::<f64>().sqrt();
+                let du = (u_at(dir, h) - u_at(dir, -h)) / (2.0 * h);
+                (r.transpose() * du).norm() / dir.iter().map(|x| x * x).sum::<f64>().sqrt()
+            };
+            for _ in 0..6 {
+                let dir: Vec<f64> = (0..s * 32).map(|_| rng.random_range(-1.0..1.0)).collect();
+                let g = gain(&dir);
+                assert!(g <= t.s_y * 1.02, "{form:?} sample {b}: FD gain {g} > S_Y {}", t.s_y);
+            }
+            // The top right singular vector of Rᵀ J_raw attains it (to FD accuracy).
+            let rt = DMatrix::from_column_slice(4, 4, r.transpose().as_slice());
+            let g = &rt * &raw_jac[b];
+            let svd = g.clone().svd(false, true);
+            let top = svd.singular_values.imax();
+            let v: Vec<f64> = svd.v_t.unwrap().row(top).iter().copied().collect();
+            let attained = gain(&v);
+            assert!(attained >= 0.97 * t.s_y && attained <= 1.02 * t.s_y, "{form:?} sample {b}: attained {attained} of S_Y {}", t.s_y);
+            // The ℓ∞ bracket: random sign vectors stay below its upper end; the ends are
+            // within a factor √rank = 2 of each other.
+            let gq = &rt * &jac[b].du_dqp;
+            for _ in 0..200 {
+                let y = DVector::from_fn(s * 32, |_, _| if rng.random_bool(0.5) { 1.0 } else { -1.0 });
+                assert!((&gq * y).norm() <= t.s_y_inf_upper * (1.0 + 1e-12));
+            }
+            assert!(t.s_y_inf_lower <= t.s_y_inf_upper && t.s_y_inf_upper <= 2.0 * t.s_y_inf_lower * (1.0 + 1e-12), "bracket [{}, {}]", t.s_y_inf_lower, t.s_y_inf_upper);
+        }
+    }
+}
+
+#[test]
+fn observation_jacobian_matches_finite_differences_of_observe() {
+    let x = State {
+        p: nalgebra::Vector3::new(0.3, -0.2, 1.1),
+        v: nalgebra::Vector3::new(0.5, 0.1, -0.3),
+        q: crate::quadrotor::quat_exp(&nalgebra::Vector3::new(0.2, -0.3, 0.9)),
+        w: nalgebra::Vector3::new(0.4, -0.6, 0.2),
+    };
+    let target = Target::new(nalgebra::Vector3::new(0.0, 0.5, 1.0), 0.4);
+    let sphere = crate::env::Sphere { centre: nalgebra::Vector3::new(0.5, 0.5, 0.5), radius_m: 0.2 };
+    for obstacle in [None, Some(&sphere)] {
+        let s = observation_jacobian(&x, &target, obstacle);
+        for c in 0..12 {
+            let h = 1e-3;
+            let up = observe(&boxplus(&x, &Tangent::ith(c, h)), &target, obstacle);
+            let dn = observe(&boxplus(&x, &Tangent::ith(c, -h)), &target, obstacle);
+            for r in 0..OBS_DIM {
+                let fd = (up[r] as f64 - dn[r] as f64) / (2.0 * h);
+                assert!((fd - s[(r, c)]).abs() <= 2e-3, "∂o_{r}/∂x_{c}: FD {fd} vs {}", s[(r, c)]);
+            }
+        }
+    }
+}
+
+#[test]
+fn local_step_jacobian_matches_finite_differences_of_the_closed_loop_step() {
+    let d = device();
+    d.seed(13);
+    let (n, l) = (2, 11);
+    let net_cfg = NetConfig { d_model: 8, ffn_dim: 8, actor_hidden: vec![16], critic_hidden: vec![16], actor_out_gain: 1.0, ..NetConfig::default() };
+    let mpc_cfg = MpcConfig::default();
+    let net = ActorCriticConfig::from_net(&net_cfg, l, mpc_cfg.horizon).init(&d);
+    let cost = CostParameterisation::new(&mpc_cfg);
+    let batch = test_batch(n, mpc_cfg.iterations, false);
+    let hist_t = Tensor::<3>::random([n, l, OBS_DIM], Distribution::Uniform(-1.0, 1.0), &d);
+    let hist: Vec<f32> = hist_t.into_data().iter::<f32>().collect();
+    let (_, _, x0) = test_inputs(&batch, 3);
+    let solve = |h: &[f32], x0: &[f64]| {
+        let raw: Vec<f32> = net.heads(Tensor::from_data(TensorData::new(h.to_vec(), [n, l, OBS_DIM]), &d)).raw.into_data().iter::<f32>().collect();
+        let (q, p) = host_qp(&cost, &raw, n);
+        let sols = solve_batch(&batch, &q, &p, x0);
+        (q, p, sols)
+    };
+    let (q, p, sols) = solve(&hist, &x0);
+    let jac = mpc_jacobians(&batch, &sols, &q, &p);
+    let hj = history_jacobians(&net, &cost, &hist, l, &jac, &d);
+    let s = batch.horizon + 1;
+    let gains = vec![1.0f32; OBS_DIM];
+    for b in 0..n {
+        let x = State::from_array(&x0[b * 13..(b + 1) * 13].try_into().unwrap()).unwrap();
+        let u = sols[b].u0;
+        let target = Target::new(batch.references[b].p, crate::quadrotor::yaw_of(&batch.references[b].q_d));
+        let step = SampleStep { state: &x, noisy: &x, input: &u, target: &target, obstacle: None, observed: false };
+        let (f_x, _, _) = step_blocks(&batch.model, &step, &jac[b].du_dx, &hj[b], &gains);
+        // x ↦ Φ(x, u*(x, h)) ⊟ Φ(x, u*(x, h)) in the chart, h fixed.
+        let x_next = batch.model.step(&x, &u);
+        let fx_scale = f_x.amax();
+        for c in 0..12 {
+            let e = 1e-6;
+            let at = |sign: f64| {
+                let xs = boxplus(&x, &Tangent::ith(c, sign * e));
+                let mut x2 = x0.clone();
+                x2[b * 13..(b + 1) * 13].copy_from_slice(&xs.to_array());
+                let u2 = solve_batch(&batch, &q, &p, &x2)[b].u0;
+                boxminus(&batch.model.step(&xs, &u2), &x_next)
+            };
+            let fd = (at(1.0) - at(-1.0)) / (2.0 * e);
+            let err = (fd - f_x.column(c)).amax();
+            assert!(err <= 1e-5 * fx_scale, "sample {b}, chart {c}: FD {fd} vs {}", f_x.column(c));
+        }
+        // h ↦ Φ(x, u*(x, h)): B ∂u/∂h against f32 central differences of the network.
+        let jh_scale = hj[b].amax();
+        assert!(jh_scale > 0.0, "the network must reach the input");
+        for col in [0, 5, 16, (l - 1) * OBS_DIM, (l - 1) * OBS_DIM + 3, (l - 1) * OBS_DIM + 11, l * OBS_DIM - 1] {
+            let h = 2e-2f32;
+            let at = |sign: f32| {
+                let mut h2 = hist.clone();
+                h2[b * l * OBS_DIM + col] += sign * h;
+                solve(&h2, &x0).2[b].u0
+            };
+            let fd = (at(1.0) - at(-1.0)) / (2.0 * h as f64);
+            for r in 0..4 {
+                let err = (fd[r] - hj[b][(r, col)]).abs();
+                assert!(err <= 2e-2 * jh_scale, "sample {b}, history column {col}, row {r}: FD {} vs autodiff {}", fd[r], hj[b][(r, col)]);
+            }
+        }
+        // The local constants are finite and consistent with their definitions.
+        let m = mpc_bounds(&batch.model, &sols[b], &stage_vecs(&q, b, s), &stage_vecs(&p, b, s), &batch.references[b], &DareOptions::default()).unwrap();
+        let ls = local_sample(&batch.model, &step, &m, &jac[b].du_dx, &hj[b], &gains).unwrap();
+        assert!(ls.rho.is_finite() && ls.rho > 0.0 && ls.gamma > 0.0 && (ls.s - (1.0 - ls.rho - ls.gamma)).abs() < 1e-12);
+    }
+}
