@@ -61,10 +61,10 @@ pub fn observation_jacobian(x: &State, target: &Target, obstacle: Option<&Sphere
     for j in 0..3 {
         let e = Vector3::ith(j, ATTITUDE_FD_STEP);
         let (up, dn) = (att(&(x.q * quat_exp(&e))), att(&(x.q * quat_exp(&-e))));
-        for r in 0..4 {
-            let d = if r == 3 { wrap_angle(up[r] - dn[r]) } else { up[r] - dn[r] };
-            s[(6 + r, 6 + j)] = d / (2.0 * ATTITUDE_FD_STEP);
+        for r in 0..3 {
+            s[(6 + r, 6 + j)] = (up[r] - dn[r]) / (2.0 * ATTITUDE_FD_STEP); // attitude error
         }
+        s[(12, 6 + j)] = wrap_angle(up[3] - dn[3]) / (2.0 * ATTITUDE_FD_STEP); // yaw error
     }
     s
 }
@@ -128,10 +128,52 @@ pub struct LocalSample {
     pub noise_gain: f64,
     /// ‖M_1^½ B ∂u/∂h‖₂: the whole normalised history (ℓ2) → d_{M_1}(x⁺).
     pub history_gain: f64,
+    /// The spectral radius of A + B J_x: the one-step gain in the best constant metric for
+    /// this sample alone (the infimum over metrics of ‖·‖_M-induced norms).
+    pub spectral_radius: f64,
+    /// The spectral radius of the whole step ξ = (x, h) ↦ ξ⁺ (the state and the history,
+    /// the network's feedback included): below 1, the frozen linearisation at the sample
+    /// is stable.
+    pub loop_spectral_radius: f64,
+}
+
+/// The Jacobian of the whole closed-loop step ξ = (δx, h) ↦ ξ⁺ `[12 + 17L]²`: x⁺ = F_x δx +
+/// B J_h h, the history shifts by one row and its new row is N S δx⁺ (S at x̃, see the
+/// module doc).
+pub fn loop_jacobian(f_x: &MatA, b: &MatB, du_dh: &DMatrix<f64>, ns: &SMatrix<f64, OBS_DIM, 12>) -> DMatrix<f64> {
+    let l = du_dh.ncols() / OBS_DIM;
+    let n = 12 + l * OBS_DIM;
+    let mut f = DMatrix::zeros(n, n);
+    let bd = DMatrix::from_column_slice(12, 4, b.as_slice());
+    let top_right = &bd * du_dh;
+    f.view_mut((0, 0), (12, 12)).copy_from(f_x);
+    f.view_mut((0, 12), (12, l * OBS_DIM)).copy_from(&top_right);
+    for j in 0..l.saturating_sub(1) {
+        f.view_mut((12 + j * OBS_DIM, 12 + (j + 1) * OBS_DIM), (OBS_DIM, OBS_DIM)).fill_with_identity();
+    }
+    let nsd = DMatrix::from_column_slice(OBS_DIM, 12, ns.as_slice());
+    let top = f.rows(0, 12).into_owned();
+    f.view_mut((12 + (l - 1) * OBS_DIM, 0), (OBS_DIM, n)).copy_from(&(nsd * top));
+    f
+}
+
+/// The smallest g with fᵀ M_1 f ⪯ g² M_0: σ_max(L_1ᵀ f L_0⁻ᵀ) (None if a metric is not
+/// positive definite). With f = A_cl it is the tight rate of [`super::tight`].
+pub fn metric_gain(m: &MpcBounds, f: &Mat12) -> Option<f64> {
+    let l0 = Cholesky::new(m.m0)?.l();
+    let l1 = Cholesky::new(m.m1)?.l();
+    let g = l1.transpose() * f * l0.try_inverse()?.transpose();
+    Some(top_singular_value(&DMatrix::from_column_slice(12, 12, g.as_slice())))
 }
 
 /// The closed-loop step's Jacobian blocks at a sample: (A + B J_x, B J_h N S per row).
 pub fn step_blocks(model: &Quadrotor, step: &SampleStep, du_dx: &SMatrix<f64, 4, 12>, du_dh: &DMatrix<f64>, obs_gain: &[f32]) -> (MatA, MatB, Vec<SMatrix<f64, 12, 12>>) {
+    let (f_x, b, rows, _) = step_parts(model, step, du_dx, du_dh, obs_gain);
+    (f_x, b, rows)
+}
+
+/// [`step_blocks`] and N S.
+fn step_parts(model: &Quadrotor, step: &SampleStep, du_dx: &SMatrix<f64, 4, 12>, du_dh: &DMatrix<f64>, obs_gain: &[f32]) -> (MatA, MatB, Vec<SMatrix<f64, 12, 12>>, SMatrix<f64, OBS_DIM, 12>) {
     let (a, b) = model.jacobians(step.state, step.input);
     // The newest observation is computed from x̃ (the noisy state).
     let s = observation_jacobian(step.noisy, step.target, step.obstacle);
@@ -143,23 +185,23 @@ pub fn step_blocks(model: &Quadrotor, step: &SampleStep, du_dx: &SMatrix<f64, 4,
             b * (jh * ns)
         })
         .collect();
-    (a + b * du_dx, b, rows)
+    (a + b * du_dx, b, rows, ns)
 }
 
 /// The local constants of a sample with its metric `m` (M_0, M_1 of the DRE).
 /// `obs_gain[j]` is the normaliser's 1/σ_j (1 without a normaliser).
 pub fn local_sample(model: &Quadrotor, step: &SampleStep, m: &MpcBounds, du_dx: &SMatrix<f64, 4, 12>, du_dh: &DMatrix<f64>, obs_gain: &[f32]) -> Option<LocalSample> {
-    let (f_x, b, rows) = step_blocks(model, step, du_dx, du_dh, obs_gain);
-    let l0 = Cholesky::new(m.m0)?.l();
+    let (f_x, b, rows, ns) = step_parts(model, step, du_dx, du_dh, obs_gain);
+    let loop_spectral_radius = loop_jacobian(&f_x, &b, du_dh, &ns).complex_eigenvalues().iter().map(|c| c.norm()).fold(0.0, f64::max);
     let l1 = Cholesky::new(m.m1)?.l();
-    let l0_inv_t = l0.try_inverse()?.transpose();
     let to_d = |x: &Mat12| DMatrix::from_column_slice(12, 12, x.as_slice());
-    let rho = top_singular_value(&to_d(&(l1.transpose() * f_x * l0_inv_t)));
+    let rho = metric_gain(m, &f_x)?;
+    let spectral_radius = f_x.complex_eigenvalues().iter().map(|c| c.norm()).fold(0.0, f64::max);
     let gamma = rows.iter().map(|r| top_singular_value(&to_d(&(l1.transpose() * r)))).sum::<f64>() / m.m_min.sqrt();
     let newest = rows.last().copied().unwrap_or_else(SMatrix::zeros);
     let noise = if step.observed { newest + b * du_dx } else { newest };
     let noise_gain = top_singular_value(&to_d(&(l1.transpose() * noise)));
     let lb = l1.transpose() * b;
     let history_gain = top_singular_value(&(DMatrix::from_column_slice(12, 4, lb.as_slice()) * du_dh));
-    Some(LocalSample { rho, gamma, s: 1.0 - rho - gamma, noise_gain, history_gain })
+    Some(LocalSample { rho, gamma, s: 1.0 - rho - gamma, noise_gain, history_gain, spectral_radius, loop_spectral_radius })
 }

@@ -88,6 +88,12 @@ pub struct LocalReport {
     pub noise_gain: Spread,
     /// ‖M_1^½ B ∂u/∂h‖₂.
     pub history_gain: Spread,
+    /// Spectral radius of A + B J_x (each sample's best constant metric).
+    pub spectral_radius: Spread,
+    /// Spectral radius of the whole step (state and history).
+    pub loop_spectral_radius: Spread,
+    /// Samples whose whole-step spectral radius is below 1.
+    pub loop_stable: usize,
 }
 
 fn worst(v: &[f64]) -> f64 {
@@ -209,6 +215,9 @@ pub fn local_report(samples: &[LocalSample]) -> LocalReport {
         orders_remaining: samples.iter().map(|s| remaining(s.gamma, s.rho)).fold(f64::NEG_INFINITY, f64::max),
         noise_gain: sp(&|s| s.noise_gain),
         history_gain: sp(&|s| s.history_gain),
+        spectral_radius: sp(&|s| s.spectral_radius),
+        loop_spectral_radius: sp(&|s| s.loop_spectral_radius),
+        loop_stable: samples.iter().filter(|s| s.loop_spectral_radius < 1.0).count(),
     }
 }
 
@@ -270,6 +279,25 @@ pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, sampl
         e(l.noise_gain.max),
         e(l.noise_gain.mean)
     );
+    let _ = writeln!(
+        s,
+        "  {:<40} {:>11}  {:>11}  {:>11}  {:>11}",
+        "ρ(A + B J_x), best metric per sample",
+        "—",
+        "—",
+        e(l.spectral_radius.max),
+        e(l.spectral_radius.mean)
+    );
+    let _ = writeln!(
+        s,
+        "  {:<40} {:>11}  {:>11}  {:>11}  {:>11}",
+        "ρ(whole step: state and history)",
+        "—",
+        "—",
+        e(l.loop_spectral_radius.max),
+        e(l.loop_spectral_radius.mean)
+    );
+    let _ = writeln!(s, "  whole step stable (ρ < 1) at {} of {} samples", l.loop_stable, l.samples);
     let _ = writeln!(s, "  local certificate s_loc > 0: {} of {} samples", l.certified, l.samples);
     let _ = writeln!(
         s,

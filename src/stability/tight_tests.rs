@@ -123,8 +123,8 @@ fn spectral_mlp_bounds_hold_on_random_pairs_and_a_linear_layer_reaches_its_bound
     let v = svd.v_t.unwrap().row(0).transpose();
     let dx = Tensor::<2>::from_data(TensorData::new(v.iter().map(|x| *x as f32).collect::<Vec<_>>(), [1, 6]), &d);
     let dy: Vec<f64> = (lin.forward(dx) - lin.forward(Tensor::zeros([1, 6], &d))).into_data().iter::<f64>().collect();
-    let ratio = norm(&dy) / mlp_spectral(&lin, None);
-    assert!(ratio > 0.999 && ratio <= 1.0 + 1e-5, "linear layer: attained {ratio} of the bound");
+    let (exact, bound) = (w.singular_values().max(), mlp_spectral(&lin, None));
+    assert!(norm(&dy) >= 0.999 * exact && norm(&dy) <= bound * (1.0 + 1e-6), "linear layer: gain {} vs σ {exact}, bound {bound}", norm(&dy));
 }
 
 /// A test batch with network-shaped raw outputs: (batch, parameterisation, raw [B, T+1, 32], Q, P, x0).
@@ -229,6 +229,9 @@ fn exact_rate_is_the_smallest_rho_of_lemma3_and_never_above_the_rayleigh_bound()
         let attained = ratio(&DVector::from_column_slice(v.as_slice()));
         assert!(attained >= t.rho * t.rho * (1.0 - 1e-9), "sample {b}: eigenvector ratio {attained} vs ρ² {}", t.rho * t.rho);
         assert!(seen < attained, "random directions cannot beat the eigenvector");
+        // The local machinery with the DRE's own closed loop reproduces the tight rate.
+        let g = super::local::metric_gain(&m, &m.a_cl).unwrap();
+        assert!((g - t.rho).abs() <= 1e-9 * t.rho, "metric gain of A_cl {g} vs ρ_tight {}", t.rho);
     }
 }
 
@@ -372,5 +375,41 @@ fn local_step_jacobian_matches_finite_differences_of_the_closed_loop_step() {
         let m = mpc_bounds(&batch.model, &sols[b], &stage_vecs(&q, b, s), &stage_vecs(&p, b, s), &batch.references[b], &DareOptions::default()).unwrap();
         let ls = local_sample(&batch.model, &step, &m, &jac[b].du_dx, &hj[b], &gains).unwrap();
         assert!(ls.rho.is_finite() && ls.rho > 0.0 && ls.gamma > 0.0 && (ls.s - (1.0 - ls.rho - ls.gamma)).abs() < 1e-12);
+        // The whole step ξ = (x, h) ↦ (Φ(x, u*(x, h)), shift(h) + new row observe(x⁺)) against
+        // central differences (N = 1, S at x: the target observation of the next state).
+        let ns = observation_jacobian(&x, &target, None);
+        let (a_pl, b_pl) = batch.model.jacobians(&x, &u);
+        let _ = a_pl;
+        let big = super::local::loop_jacobian(&f_x, &b_pl, &hj[b], &ns);
+        let xi_next = |xs: &State, h: &[f32]| {
+            let mut x2 = x0.clone();
+            x2[b * 13..(b + 1) * 13].copy_from_slice(&xs.to_array());
+            let u2 = solve(h, &x2).2[b].u0;
+            let xn = batch.model.step(xs, &u2);
+            let mut out: Vec<f64> = boxminus(&xn, &x_next).iter().copied().collect();
+            out.extend(hist[b * l * OBS_DIM + OBS_DIM..(b + 1) * l * OBS_DIM].iter().zip(&h[b * l * OBS_DIM + OBS_DIM..(b + 1) * l * OBS_DIM]).map(|(a0, a1)| (a1 - a0) as f64));
+            let (o1, o0) = (observe(&xn, &target, None), observe(&x_next, &target, None));
+            out.extend(o1.iter().zip(&o0).map(|(a1, a0)| (a1 - a0) as f64));
+            DVector::from_vec(out)
+        };
+        let scale = big.amax();
+        for col in [3usize, 7, 12 + 2 * OBS_DIM + 1, 12 + (l - 1) * OBS_DIM + 4] {
+            let fd = if col < 12 {
+                let e = 1e-4;
+                (xi_next(&boxplus(&x, &Tangent::ith(col, e)), &hist) - xi_next(&boxplus(&x, &Tangent::ith(col, -e)), &hist)) / (2.0 * e)
+            } else {
+                let e = 2e-2f32;
+                let shifted = |sign: f32| {
+                    let mut h2 = hist.clone();
+                    h2[b * l * OBS_DIM + col - 12] += sign * e;
+                    xi_next(&x, &h2)
+                };
+                (shifted(1.0) - shifted(-1.0)) / (2.0 * e as f64)
+            };
+            let err = (&fd - big.column(col)).amax();
+            assert!(err <= 2e-2 * scale, "sample {b}, whole-step column {col}: error {err} (scale {scale})");
+        }
+        // No metric beats the spectral radius.
+        assert!(ls.spectral_radius <= ls.rho * (1.0 + 1e-9), "ρ(F) {} > metric gain {}", ls.spectral_radius, ls.rho);
     }
 }
