@@ -135,6 +135,27 @@ pub struct LocalSample {
     /// the network's feedback included): below 1, the frozen linearisation at the sample
     /// is stable.
     pub loop_spectral_radius: f64,
+    /// The chart block (0 p, 1 v, 2 θ, 3 ω) that carries most of A + B J_x's dominant mode
+    /// (power iteration).
+    pub dominant_block: usize,
+}
+
+/// Power iterations of [`dominant_block`].
+const MODE_ITERATIONS: usize = 400;
+
+/// The chart block (p, v, θ, ω) holding most of the dominant mode of `f` (power iteration
+/// from a fixed start; for a complex pair, the plane it spans).
+pub fn dominant_block(f: &MatA) -> usize {
+    let mut v = crate::quadrotor::Tangent::from_fn(|i, _| 1.0 + 0.1 * i as f64);
+    for _ in 0..MODE_ITERATIONS {
+        let next = f * v;
+        let norm = next.norm();
+        if norm == 0.0 || !norm.is_finite() {
+            break;
+        }
+        v = next / norm;
+    }
+    (0..4).max_by(|a, b| v.fixed_rows::<3>(3 * a).norm().total_cmp(&v.fixed_rows::<3>(3 * b).norm())).unwrap_or(0)
 }
 
 /// The Jacobian of the whole closed-loop step ξ = (δx, h) ↦ ξ⁺ `[12 + 17L]²`: x⁺ = F_x δx +
@@ -203,5 +224,5 @@ pub fn local_sample(model: &Quadrotor, step: &SampleStep, m: &MpcBounds, du_dx: 
     let noise_gain = top_singular_value(&to_d(&(l1.transpose() * noise)));
     let lb = l1.transpose() * b;
     let history_gain = top_singular_value(&(DMatrix::from_column_slice(12, 4, lb.as_slice()) * du_dh));
-    Some(LocalSample { rho, gamma, s: 1.0 - rho - gamma, noise_gain, history_gain, spectral_radius, loop_spectral_radius })
+    Some(LocalSample { rho, gamma, s: 1.0 - rho - gamma, noise_gain, history_gain, spectral_radius, loop_spectral_radius, dominant_block: dominant_block(&f_x) })
 }

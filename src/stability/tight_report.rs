@@ -94,6 +94,9 @@ pub struct LocalReport {
     pub loop_spectral_radius: Spread,
     /// Samples whose whole-step spectral radius is below 1.
     pub loop_stable: usize,
+    /// Among the samples with ρ(A + B J_x) ≥ 1: how many have their dominant mode in the
+    /// p, v, θ, ω block.
+    pub unstable_modes: [usize; 4],
 }
 
 fn worst(v: &[f64]) -> f64 {
@@ -218,6 +221,7 @@ pub fn local_report(samples: &[LocalSample]) -> LocalReport {
         spectral_radius: sp(&|s| s.spectral_radius),
         loop_spectral_radius: sp(&|s| s.loop_spectral_radius),
         loop_stable: samples.iter().filter(|s| s.loop_spectral_radius < 1.0).count(),
+        unstable_modes: std::array::from_fn(|k| samples.iter().filter(|s| s.spectral_radius >= 1.0 && s.dominant_block == k).count()),
     }
 }
 
@@ -298,6 +302,8 @@ pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, sampl
         e(l.loop_spectral_radius.mean)
     );
     let _ = writeln!(s, "  whole step stable (ρ < 1) at {} of {} samples", l.loop_stable, l.samples);
+    let m = l.unstable_modes;
+    let _ = writeln!(s, "  dominant mode of A + B J_x where ρ ≥ 1, by chart block: p {}, v {}, θ {}, ω {}", m[0], m[1], m[2], m[3]);
     let _ = writeln!(s, "  local certificate s_loc > 0: {} of {} samples", l.certified, l.samples);
     let _ = writeln!(
         s,
