@@ -82,7 +82,8 @@ pub struct LocalReport {
     pub s: Spread,
     /// Samples with s_loc > 0.
     pub certified: usize,
-    /// log₁₀(γ_loc / (1 − ρ_loc)) at the worst sample (≤ 0: certified there).
+    /// log₁₀(γ_loc / (1 − ρ_loc)) at the worst sample (≤ 0: certified there; +∞, written
+    /// as `null` in JSON, where ρ_loc ≥ 1).
     pub orders_remaining: f64,
     /// g_noise (noise on x̃, ℓ2 → d_{M_1}(x⁺), one step).
     pub noise_gain: Spread,
