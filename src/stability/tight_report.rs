@@ -54,6 +54,9 @@ pub struct TightReport {
     pub static_certified: usize,
     /// log₁₀ of the factor by which γ must shrink for s_static > 0 (worst sample).
     pub static_orders_remaining: f64,
+    /// The factors of γ at the sample with the largest γ/(1 − ρ): S_Y, L_Ψ, A_δ + B_δ,
+    /// L_Γ, 1/√λ_min(M_0), and 1 − ρ.
+    pub static_factors: [f64; 6],
     /// S_Y L_Ψ (A_δ + B_δ) L_Γ: the tight bound of the one-step gain from a state-form
     /// noise on the newest observation (ℓ2) to d_{M_1}(x⁺) (the network path).
     pub noise_bound: Spread,
@@ -155,6 +158,11 @@ pub fn tight_report(net: &NetworkTight, mpc: &[MpcTight], sound: &SoundInputs) -
         static_s: Spread::of(statics.iter().map(|s| s.1)),
         static_certified: statics.iter().filter(|s| s.1 > 0.0).count(),
         static_orders_remaining,
+        static_factors: {
+            let (a, b) = net.a_b();
+            let worst = mpc.iter().zip(&statics).max_by(|x, y| remaining(x.1.0, x.0.rho).total_cmp(&remaining(y.1.0, y.0.rho))).map(|(m, _)| *m);
+            worst.map_or([f64::NAN; 6], |m| [m.s_y, net.l_psi, a + b, net.l_gamma, 1.0 / m.m_min.sqrt(), 1.0 - m.rho])
+        },
         noise_bound: Spread::of(mpc.iter().zip(&statics).map(|(m, s)| s.0 * m.m_min.sqrt())),
         sound_static_gamma: Spread::of(sg.iter().copied()),
         sound_static_s: Spread::of(sound.mpc.iter().zip(&sg).map(|(m, g)| 1.0 - m.rho - g)),
@@ -267,6 +275,17 @@ pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, sampl
         t.static_certified,
         samples,
         t.static_orders_remaining
+    );
+    let f = t.static_factors;
+    let _ = writeln!(
+        s,
+        "    γ = S_Y {} × L_Ψ {} × (A_δ + B_δ) {} × L_Γ {} × 1/√λ_min(M_0) {} against 1 − ρ = {} (worst sample)",
+        e(f[0]),
+        e(f[1]),
+        e(f[2]),
+        e(f[3]),
+        e(f[4]),
+        e(f[5])
     );
     let (sound_rem, rho_sound) = (t.sound_static_orders_remaining, t.sound_rho_max);
     let _ = writeln!(s, "\nbound, local and observed (the flown loop, src/stability/local.rs; {} samples)", l.samples);
