@@ -164,12 +164,22 @@ fn eval_of_a_missing_or_corrupt_checkpoint_is_a_clear_error() {
 
 #[test]
 fn certify_prints_the_table_on_initial_weights() {
-    let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--pairs", "64"]);
+    let dir = tempfile::tempdir().unwrap();
+    let json = dir.path().join("certify.json");
+    let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--pairs", "64", "--json", json.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let s = text(&o.stdout);
-    for key in ["L_MHA,z", "A_δ", "B_δ", "L_Γ", "L_Ψ", "m̄ = λ_max(M_0)", "κ(M_0)", "S_Y", "γ_z", "γ_x", "λ(M_sg)", "empirical δISS", "closed loop"] {
+    for key in ["L_MHA,z", "A_δ", "B_δ", "L_Γ", "L_Ψ", "m̄ = λ_max(M_0)", "κ(M_0)", "S_Y", "γ_z", "γ_x", "λ(M_sg)", "empirical δISS", "closed loop", "tight column", "static-map small gain", "bound, local and observed"] {
         assert!(s.contains(key), "{key} missing:\n{s}");
     }
+    // The JSON has the tight column row by row and the local certificate.
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let rows = r["tight"]["rows"].as_array().unwrap();
+    for name in ["1 − ρ_mpc (worst sample)", "S_Y, Y = (Q, P) in ℓ∞ → d_M", "A_δ", "B_δ", "L_Γ features", "L_Ψ actor head", "γ, static-map small gain (worst)"] {
+        let row = rows.iter().find(|x| x["name"] == name).unwrap_or_else(|| panic!("no tight row {name}"));
+        assert!(row["tight"].as_f64().unwrap().is_finite() && row["sound"].as_f64().is_some(), "{row}");
+    }
+    assert!(r["local"]["samples"].as_u64().unwrap() > 0 && r["local"]["gamma"]["max"].as_f64().unwrap() > 0.0, "{}", r["local"]);
     let o = stac(&["certify", "--model", "model/fixed-mpc.toml"]);
     assert!(!o.status.success() && text(&o.stderr).contains("no [net] section"), "{}", text(&o.stderr));
 }
