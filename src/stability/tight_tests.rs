@@ -82,8 +82,10 @@ fn sampled_pairs_never_exceed_the_tight_block_bound_and_the_layer_norm_bound_is_
             }
         }
     }
-    // The pairs come within reach of the bounds (they could catch a wrong constant).
-    assert!(worst[1] > 1e-3 && worst[2] > 0.05, "pairs too weak to test the bounds: {worst:?}");
+    // The pairs come within reach of the bounds (they could catch a wrong constant): on
+    // this D = 4 block they reach about 0.4 of the block bound, 0.3 of the attention bound
+    // and 0.99 of the LayerNorm bound.
+    assert!(worst[0] > 0.1 && worst[1] > 0.1 && worst[2] > 0.5, "pairs too weak to test the bounds: {worst:?}");
     // Adversarial LayerNorm pair: a constant row (t = 0) moved along e_0 − e_1 with
     // c = (3, 0.1, 0.1, 0.1): gain √(9 + 0.01)/√2/√ε against the bound 3/√ε (ratio 0.707).
     let mut block = rand_block(&d, dm, 2, 1.0, 7);
