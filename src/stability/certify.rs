@@ -16,6 +16,11 @@
 //! above 1 means the bound is violated. (2) the closed loop: two copies of `samples`
 //! evaluation-free training episodes with the same start and target and different noise
 //! and disturbance draws; the spread max_t |p¹_t − p²_t|∞ of the positions.
+//!
+//! At every sample the exact Jacobians of the solve (four IFT backward passes) and their
+//! chains through the parameterisation and the network (autodiff) also give the tight
+//! column ([`super::tight`]) and the local certificate of the flown loop ([`super::local`]),
+//! reported by [`super::tight_report`].
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;

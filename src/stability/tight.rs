@@ -52,7 +52,7 @@
 //! ```text
 //! λ_max(G) ≤ tr(G^m)^{1/m},   m = 2^s (s squarings of G/tr G, log-scaled)
 //! ```
-//! an upper bound for every m that overestimates by at most rank^{1/m} (≤ 1.1 % on σ for
+//! an upper bound for every m that overestimates by at most rank^{1/m} (≤ 1.2 % on σ for
 //! s = 8 and rank ≤ 352). The certificate uses the upper bound.
 //!
 //! *Observations.* The observation depends on the chart state through four groups
