@@ -157,6 +157,13 @@ mod tests {
     }
 
     #[test]
+    fn tanh_matches_burns_tanh_on_wgpu_when_an_adapter_exists() {
+        if let Some(d) = crate::device::wgpu_for_test("tanh op test") {
+            check(d.autodiff());
+        }
+    }
+
+    #[test]
     fn tanh_f32_is_within_a_few_ulp_of_tanh_on_a_dense_grid() {
         let mut worst_ulp = 0.0f64;
         let mut worst_abs = 0.0f64;
