@@ -122,10 +122,10 @@ fn parse_bytes(s: &str) -> Option<f64> {
 
 /// The memory limit and where it came from: `STAC_MEMORY_LIMIT`, else `MemAvailable`.
 pub fn limit() -> Option<(f64, &'static str)> {
-    if let Ok(v) = std::env::var("STAC_MEMORY_LIMIT") {
-        if let Some(b) = parse_bytes(&v) {
-            return Some((b, "STAC_MEMORY_LIMIT"));
-        }
+    if let Ok(v) = std::env::var("STAC_MEMORY_LIMIT")
+        && let Some(b) = parse_bytes(&v)
+    {
+        return Some((b, "STAC_MEMORY_LIMIT"));
     }
     let info = std::fs::read_to_string("/proc/meminfo").ok()?;
     let line = info.lines().find(|l| l.starts_with("MemAvailable:"))?;

@@ -467,7 +467,7 @@ pub fn results_markdown(report: &Report, opts: &Options) -> String {
             r.mpc_state,
             r.policy,
             r.seeds,
-            if r.seeds == 0 { 0 } else { r.episodes / r.seeds },
+            r.episodes.checked_div(r.seeds).unwrap_or(0),
             r.final_err_m.estimate,
             r.final_err_m.lo,
             r.final_err_m.hi,

@@ -241,10 +241,10 @@ impl Ctx<'_> {
         if !x.is_finite() {
             return Some(Termination::NonFinite);
         }
-        if let Some(s) = &slot.obstacle {
-            if (x.p - s.centre).norm() <= s.radius_m {
-                return Some(Termination::Collision);
-            }
+        if let Some(s) = &slot.obstacle
+            && (x.p - s.centre).norm() <= s.radius_m
+        {
+            return Some(Termination::Collision);
         }
         if x.p.x.abs() > cfg.safety_xy_m
             || x.p.y.abs() > cfg.safety_xy_m

@@ -120,8 +120,11 @@ fn band(series: &[Vec<f64>], steps: usize, dt_s: f64) -> Vec<(f64, f64, f64)> {
         .collect()
 }
 
+/// (t, mean, std) points of one band.
+type Band = Vec<(f64, f64, f64)>;
+
 /// A chart of mean ± std bands over time, one per policy.
-fn draw_bands(area: &Area, bands: &[(String, Vec<(f64, f64, f64)>)], y_label: &str, t_max: f64) -> anyhow::Result<()> {
+fn draw_bands(area: &Area, bands: &[(String, Band)], y_label: &str, t_max: f64) -> anyhow::Result<()> {
     let y_max = bands.iter().flat_map(|(_, b)| b.iter()).map(|(_, m, s)| m + s).filter(|v| v.is_finite()).fold(1e-3f64, f64::max) * 1.05;
     let mut chart = ChartBuilder::on(area)
         .margin(12)

@@ -26,6 +26,9 @@
 //!   on the value output, zero biases; so the initial raw outputs are ≈ 0 and the
 //!   initial policy is (to about 1 %) the fixed-weight MPC.
 
+// MlpConfig's √2 default is a literal (see there).
+#![allow(clippy::approx_constant)]
+
 use std::sync::Arc;
 
 use burn::config::Config;
@@ -122,7 +125,7 @@ impl NetConfig {
     /// Checks ranges; the error names the field.
     pub fn validate(&self) -> Result<(), ConfigError> {
         field_check("net.d_model", self.d_model >= 1, "must be at least 1")?;
-        field_check("net.heads", self.heads >= 1 && self.d_model % self.heads == 0, "must be ≥ 1 and divide net.d_model")?;
+        field_check("net.heads", self.heads >= 1 && self.d_model.is_multiple_of(self.heads), "must be ≥ 1 and divide net.d_model")?;
         field_check("net.ffn_dim", self.ffn_dim >= 1, "must be at least 1")?;
         field_check("net.ln_epsilon", self.ln_epsilon > 0.0, "must be > 0")?;
         field_check("net.alpha1", (0.0..1.0).contains(&self.alpha1), "must lie in [0, 1)")?;
@@ -138,8 +141,8 @@ impl NetConfig {
 
 /// A tanh MLP: `widths[0] → … → widths[n]`, tanh after every hidden layer and, when
 /// `out_tanh`, after the last.
-// The derive's default attribute takes a literal: √2 cannot be written as SQRT_2 there.
-#[allow(clippy::approx_constant)]
+// The derive's default attribute takes a literal: √2 cannot be written as SQRT_2 there, and
+// the allow has to sit on the module (the module's first lines), where the derive expands.
 #[derive(Config, Debug)]
 pub struct MlpConfig {
     /// Input, hidden and output widths.
@@ -265,7 +268,7 @@ impl DissBlockConfig {
     /// Builds the block on `device`.
     pub fn init(&self, device: &Device) -> DissBlock {
         let d = self.d_model;
-        assert!(self.heads >= 1 && d % self.heads == 0, "d_model must be divisible by heads");
+        assert!(self.heads >= 1 && d.is_multiple_of(self.heads), "d_model must be divisible by heads");
         DissBlock {
             query: orthogonal_linear(d, d, 1.0, false, device),
             key: orthogonal_linear(d, d, 1.0, false, device),

@@ -352,7 +352,7 @@ impl RunDir {
                 }
             };
             line(&m);
-            let save = trainer.iteration % every == 0 || trainer.iteration == total;
+            let save = trainer.iteration.is_multiple_of(every) || trainer.iteration == total;
             self.record(trainer, m, save)?;
         }
         self.plot_learning()

@@ -196,7 +196,7 @@ mod run_dir {
         for _ in 0..n {
             let m = t.iterate(&mut |_, _, _| {}).unwrap();
             assert!(m.margin_min.is_nan());
-            let save = t.iteration % every == 0;
+            let save = t.iteration.is_multiple_of(every);
             all.push(m.clone());
             run.record(&t, m, save).unwrap();
         }
