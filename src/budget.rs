@@ -120,6 +120,15 @@ fn parse_bytes(s: &str) -> Option<f64> {
     (v.is_finite() && v >= 0.0).then_some(v * mult)
 }
 
+/// The process's peak resident memory so far (`VmHWM` in `/proc/self/status`) [bytes];
+/// none where the kernel does not report it.
+pub fn peak_resident() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024.0)
+}
+
 /// The memory limit and where it came from: `STAC_MEMORY_LIMIT`, else `MemAvailable`.
 pub fn limit() -> Option<(f64, &'static str)> {
     if let Ok(v) = std::env::var("STAC_MEMORY_LIMIT")
@@ -252,6 +261,15 @@ pub fn training(preset: &crate::preset::Preset) -> Estimate {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn peak_resident_is_reported_and_grows_with_a_touched_allocation() {
+        let before = peak_resident().expect("Linux reports VmHWM");
+        let big = vec![1u8; 64 << 20];
+        assert!(big.iter().step_by(4096).all(|b| *b == 1));
+        let after = peak_resident().unwrap();
+        assert!(after >= before && after >= 64.0 * 1024.0 * 1024.0, "{before} → {after}");
+    }
 
     #[test]
     fn the_shipped_training_presets_fit_and_three_billion_environments_do_not() {

@@ -479,6 +479,9 @@ pub fn run() -> anyhow::Result<()> {
                 c.epochs,
                 samples
             );
+            if let Some(peak) = crate::budget::peak_resident() {
+                println!("  peak resident memory {} (the whole process: trainer, rollout buffers, this minibatch's tape)", crate::budget::human(peak));
+            }
             Ok(())
         }
         Command::Bench(BenchCommand::Backends(args)) => {
