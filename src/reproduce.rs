@@ -395,8 +395,10 @@ pub fn reproduce(opts: &Options, device: &Device, say: &mut dyn FnMut(&str)) -> 
                 let run = seed.map(|k| run_dir(&opts.out, policy, *scenario, k));
                 let mut ctrl = controller(run.as_deref(), policy, &base, device)?;
                 let traces = run_episodes(&model, &cfg, ctrl.as_mut(), opts.episodes, opts.eval_seed)?;
-                // One start for every bundle: the first evaluation episode's.
-                bundle_cfg.eval_start_m = Some(traces[0].states[0].p.into());
+                // One start for every bundle: the first evaluation episode's (the same for
+                // every policy: the starts come from the evaluation seed).
+                bundle_cfg.eval_start_m.get_or_insert(traces[0].states[0].p.into());
+                // A fresh controller: nothing carried over from the 100-episode batch.
                 let mut ctrl = controller(run.as_deref(), policy, &base, device)?;
                 let b = run_episodes(&model, &bundle_cfg, ctrl.as_mut(), BUNDLE_ROLLOUTS, opts.eval_seed + 1)?;
                 let spread = crate::eval::bundle_spread(&b);

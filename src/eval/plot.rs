@@ -58,47 +58,19 @@ fn draw(path: &Path, title: &str, policies: &[PolicyTraces], dt_s: f64) -> anyho
     let (top, bottom) = root.split_vertically(470);
     let (left, right) = bottom.split_horizontally(700);
 
-    // Error over time.
-    let steps = policies.iter().flat_map(|p| p.traces.iter().map(|t| t.states.len())).max().unwrap_or(1);
-    let t_max = (steps.max(2) - 1) as f64 * dt_s;
-    let bands: Vec<Vec<(f64, f64, f64)>> = policies.iter().map(|p| error_band(p.traces, steps, dt_s)).collect();
-    let y_max = bands.iter().flatten().map(|(_, m, s)| m + s).fold(0.1f64, f64::max) * 1.05;
-    let mut chart = ChartBuilder::on(&top)
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(60)
-        .build_cartesian_2d(0f64..t_max, 0f64..y_max)
-        .map_err(err)?;
-    chart
-        .configure_mesh()
-        .x_desc("time [s]")
-        .y_desc("position error [m]")
-        .label_style((FONT, 15))
-        .draw()
-        .map_err(err)?;
-    for (k, (p, band)) in policies.iter().zip(&bands).enumerate() {
-        let c = PALETTE[k % PALETTE.len()];
-        let upper = band.iter().map(|(t, m, s)| (*t, m + s));
-        let lower = band.iter().rev().map(|(t, m, s)| (*t, (m - s).max(0.0)));
-        chart.draw_series(std::iter::once(Polygon::new(upper.chain(lower).collect::<Vec<_>>(), c.mix(0.2).filled()))).map_err(err)?;
-        chart
-            .draw_series(LineSeries::new(band.iter().map(|(t, m, _)| (*t, *m)), c.stroke_width(2)))
-            .map_err(err)?
-            .label(format!("{} (mean ± std, {} episodes)", p.label, p.traces.len()))
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
-    }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .label_font((FONT, 15))
-        .draw()
-        .map_err(err)?;
-
+    let (steps, t_max) = time_axis(policies, dt_s);
+    let bands: Vec<_> = policies.iter().map(|p| (format!("{} (mean ± std, {} episodes)", p.label, p.traces.len()), error_band(p.traces, steps, dt_s))).collect();
+    draw_bands(&top, &bands, "position error [m]", t_max)?;
     draw_view(&left, policies, (0, 1), ("x [m]", "y [m]"))?;
     draw_view(&right, policies, (0, 2), ("x [m]", "z [m]"))?;
     root.present().map_err(err)?;
     Ok(())
+}
+
+/// The longest episode's number of recorded states and its duration [s].
+fn time_axis(policies: &[PolicyTraces], dt_s: f64) -> (usize, f64) {
+    let steps = policies.iter().flat_map(|p| p.traces.iter().map(|t| t.states.len())).max().unwrap_or(1);
+    (steps, (steps.max(2) - 1) as f64 * dt_s)
 }
 
 /// (t, mean, std) of the position error over the episodes that are still flying at
@@ -164,8 +136,7 @@ pub fn plot_validation(path: &Path, title: &str, policies: &[PolicyTraces], dt_s
         let root = root.titled(title, (FONT, 24)).map_err(err)?;
         let (top, bottom) = root.split_vertically(460);
         let (left, right) = top.split_horizontally(width / 2);
-        let steps = policies.iter().flat_map(|p| p.traces.iter().map(|t| t.states.len())).max().unwrap_or(1);
-        let t_max = (steps.max(2) - 1) as f64 * dt_s;
+        let (steps, t_max) = time_axis(policies, dt_s);
         let label = |p: &PolicyTraces| format!("{} ({} ep.)", p.label, p.traces.len());
         let pos: Vec<_> = policies.iter().map(|p| (label(p), error_band(p.traces, steps, dt_s))).collect();
         draw_bands(&left, &pos, "position error [m]", t_max)?;
@@ -201,8 +172,7 @@ pub fn plot_bundles(path: &Path, title: &str, policies: &[PolicyTraces], dt_s: f
         let root = root.titled(title, (FONT, 24)).map_err(err)?;
         let (top, bottom) = root.split_vertically(470);
         let (left, right) = bottom.split_horizontally(700);
-        let steps = policies.iter().flat_map(|p| p.traces.iter().map(|t| t.states.len())).max().unwrap_or(1);
-        let t_max = (steps.max(2) - 1) as f64 * dt_s;
+        let (_, t_max) = time_axis(policies, dt_s);
         let spreads: Vec<_> = policies
             .iter()
             .map(|p| {

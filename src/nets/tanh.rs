@@ -33,9 +33,14 @@ pub trait TanhBackend: Backend {
 
     /// g ⊙ (1 − y²): the gradient of tanh at the point where it returned `y`.
     fn tanh_backward(grad: FloatTensor<Self>, y: FloatTensor<Self>) -> FloatTensor<Self> {
-        let slope = Self::float_add_scalar(Self::float_neg(Self::float_mul(y.clone(), y)), 1f32.into());
-        Self::float_mul(grad, slope)
+        backward_by_ops::<Self>(grad, y)
     }
+}
+
+/// g ⊙ (1 − y²) by the backend's own ops (four passes).
+fn backward_by_ops<B: Backend>(grad: FloatTensor<B>, y: FloatTensor<B>) -> FloatTensor<B> {
+    let slope = B::float_add_scalar(B::float_neg(B::float_mul(y.clone(), y)), 1f32.into());
+    B::float_mul(grad, slope)
 }
 
 /// tanh in f32 as a branch-free odd rational function (Eigen's minimax 13/6 form on
@@ -62,7 +67,12 @@ pub fn tanh_f32(x: f32) -> f32 {
 impl TanhBackend for NdArray {
     fn tanh_forward(x: FloatTensor<Self>) -> FloatTensor<Self> {
         match x {
-            NdArrayTensor::F32(s) => NdArrayTensor::from(s.view().mapv(tanh_f32).into_shared()),
+            NdArrayTensor::F32(s) => {
+                // In place when the input is not shared (it is consumed), else on a copy.
+                let mut a = s.into_owned();
+                a.mapv_inplace(tanh_f32);
+                NdArrayTensor::from(a)
+            }
             other => NdArray::float_tanh(other),
         }
     }
@@ -74,10 +84,7 @@ impl TanhBackend for NdArray {
                 out.zip_mut_with(&y.view(), |g, y| *g *= 1.0 - y * y);
                 NdArrayTensor::from(out)
             }
-            (g, y) => {
-                let slope = NdArray::float_add_scalar(NdArray::float_neg(NdArray::float_mul(y.clone(), y)), 1f32.into());
-                NdArray::float_mul(g, slope)
-            }
+            (g, y) => backward_by_ops::<NdArray>(g, y),
         }
     }
 }

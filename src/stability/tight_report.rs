@@ -289,38 +289,22 @@ pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, sampl
     );
     let (sound_rem, rho_sound) = (t.sound_static_orders_remaining, t.sound_rho_max);
     let _ = writeln!(s, "\nbound, local and observed (the flown loop, src/stability/local.rs; {} samples)", l.samples);
-    let _ = writeln!(s, "  {:<40} {:>11}  {:>11}  {:>11}  {:>11}", "quantity (worst sample)", "sound", "tight", "local", "local mean");
-    let _ = writeln!(s, "  {:<40} {:>11}  {:>11}  {:>11}  {:>11}", "1 − ρ (contraction slack)", e(1.0 - rho_sound), e(1.0 - t.rho.max), e(1.0 - l.rho.max), e(1.0 - l.rho.mean));
-    let _ = writeln!(s, "  {:<40} {:>11}  {:>11}  {:>11}  {:>11}", "γ (network → next state, static form)", e(t.sound_static_gamma.max), e(t.static_gamma.max), e(l.gamma.max), e(l.gamma.mean));
-    let _ = writeln!(s, "  {:<40} {:>11}  {:>11}  {:>11}  {:>11}", "s = 1 − ρ − γ", e(t.sound_static_s.min), e(t.static_s.min), e(l.s.min), e(l.s.mean));
-    let _ = writeln!(s, "  {:<40} {:>11}  {:>11}  {:>11}", "orders remaining log₁₀(γ/(1 − ρ))", format!("{sound_rem:.1}"), format!("{:.1}", t.static_orders_remaining), format!("{:.1}", l.orders_remaining));
-    let _ = writeln!(
-        s,
-        "  {:<40} {:>11}  {:>11}  {:>11}  {:>11}",
-        "noise on x̃ → d_M(x⁺), one step",
-        "—",
-        e(t.noise_bound.max),
-        e(l.noise_gain.max),
-        e(l.noise_gain.mean)
+    let row = |s: &mut String, label: &str, cells: [String; 4]| {
+        let _ = writeln!(s, "  {label:<40} {:>11}  {:>11}  {:>11}  {:>11}", cells[0], cells[1], cells[2], cells[3]);
+    };
+    let dash = || "—".to_string();
+    row(&mut s, "quantity (worst sample)", ["sound", "tight", "local", "local mean"].map(String::from));
+    row(&mut s, "1 − ρ (contraction slack)", [e(1.0 - rho_sound), e(1.0 - t.rho.max), e(1.0 - l.rho.max), e(1.0 - l.rho.mean)]);
+    row(&mut s, "γ (network → next state, static form)", [e(t.sound_static_gamma.max), e(t.static_gamma.max), e(l.gamma.max), e(l.gamma.mean)]);
+    row(&mut s, "s = 1 − ρ − γ", [e(t.sound_static_s.min), e(t.static_s.min), e(l.s.min), e(l.s.mean)]);
+    row(
+        &mut s,
+        "orders remaining log₁₀(γ/(1 − ρ))",
+        [format!("{sound_rem:.1}"), format!("{:.1}", t.static_orders_remaining), format!("{:.1}", l.orders_remaining), String::new()],
     );
-    let _ = writeln!(
-        s,
-        "  {:<40} {:>11}  {:>11}  {:>11}  {:>11}",
-        "ρ(A + B J_x), best metric per sample",
-        "—",
-        "—",
-        e(l.spectral_radius.max),
-        e(l.spectral_radius.mean)
-    );
-    let _ = writeln!(
-        s,
-        "  {:<40} {:>11}  {:>11}  {:>11}  {:>11}",
-        "ρ(whole step: state and history)",
-        "—",
-        "—",
-        e(l.loop_spectral_radius.max),
-        e(l.loop_spectral_radius.mean)
-    );
+    row(&mut s, "noise on x̃ → d_M(x⁺), one step", [dash(), e(t.noise_bound.max), e(l.noise_gain.max), e(l.noise_gain.mean)]);
+    row(&mut s, "ρ(A + B J_x), best metric per sample", [dash(), dash(), e(l.spectral_radius.max), e(l.spectral_radius.mean)]);
+    row(&mut s, "ρ(whole step: state and history)", [dash(), dash(), e(l.loop_spectral_radius.max), e(l.loop_spectral_radius.mean)]);
     let _ = writeln!(s, "  whole step stable (ρ < 1) at {} of {} samples", l.loop_stable, l.samples);
     let m = l.unstable_modes;
     let _ = writeln!(s, "  dominant mode of A + B J_x where ρ ≥ 1, by chart block: p {}, v {}, θ {}, ω {}", m[0], m[1], m[2], m[3]);
