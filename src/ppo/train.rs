@@ -47,7 +47,9 @@ use crate::quadrotor::{Input, Quadrotor};
 use crate::rng::EnvRng;
 use crate::stability::bounds::network_bounds;
 use crate::stability::metric::{DareOptions, mpc_bounds};
-use crate::stability::regulariser;
+use crate::stability::tight::{mpc_jacobians, mpc_tight, raw_jacobians};
+use crate::stability::tight_reg::{PairCache, log_network_gain, tight_regulariser};
+use crate::stability::{RegulariserForm, regulariser};
 
 /// Why training stopped early.
 #[derive(Debug, thiserror::Error)]
@@ -486,6 +488,8 @@ struct UpdateAcc {
     margin_min: f64,
     ratio_dev: f64,
     paths: crate::mpc::solver::GradientPathCounts,
+    /// Warm starts of the tight regulariser's spectral norms (one iteration's update).
+    pairs: PairCache,
 }
 
 /// Throughput of the two phases (`stac bench train`).
@@ -554,7 +558,24 @@ impl Trainer {
                 .into_par_iter()
                 .filter_map(|r| mpc_bounds(&self.model, &pm.solutions[r], &stage(&q_host, r), &stage(&p_host, r), &batch.references[r], &dare).ok().map(|c| (r, c)))
                 .collect();
-            if !consts.is_empty() {
+            if stab.form == RegulariserForm::Tight && !consts.is_empty() {
+                // The exact MPC side of the tight column on the same samples (four IFT
+                // backward passes and four VJPs through the parameterisation), held constant.
+                let sub = self.mpc_batch(&goals[..k]);
+                let widen = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
+                let jacs = mpc_jacobians(&sub, &pm.solutions[..k], &widen(&q_host), &widen(&p_host));
+                let raw = host(heads.raw.clone().detach().slice([0..k, 0..stages, 0..32]).reshape([k * stages * 32]));
+                let raw_jacs = raw_jacobians(&self.cost, &raw, &jacs, &self.device);
+                let tight: Vec<_> = consts.iter().map(|(r, c)| mpc_tight(c, &jacs[*r], &raw_jacs[*r])).collect();
+                let log_gain = log_network_gain(&self.net, &self.observation_gains(), &mut acc.pairs);
+                if let Some((reg, s)) = tight_regulariser(log_gain, &tight, stab.coef) {
+                    let s_min = s.iter().copied().fold(f64::INFINITY, f64::min);
+                    acc.margin_min = if acc.reg_count == 0 { s_min } else { acc.margin_min.min(s_min) };
+                    acc.regulariser += host(reg.clone().detach())[0] as f64;
+                    acc.reg_count += 1;
+                    loss = loss + reg;
+                }
+            } else if !consts.is_empty() {
                 let rows: Vec<i64> = consts.iter().map(|(r, _)| *r as i64).collect();
                 let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [consts.len()]), dev);
                 let q_sel = pm.q.clone().select(0, rows);

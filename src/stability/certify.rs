@@ -434,6 +434,9 @@ pub fn certify(
     let paper_scalars = NetScalars::from_bounds(&bounds, BoundForm::Paper);
     let regulariser_value = if mpc.is_empty() {
         f64::NAN
+    } else if stability.form == super::RegulariserForm::Tight {
+        let log_gain = super::tight_reg::log_network_gain(&policy.net, &gains, &mut Default::default());
+        super::tight_reg::tight_regulariser(log_gain, &tight, stability.coef).map_or(f64::NAN, |(r, _)| scalar(&r))
     } else {
         let q = Tensor::<3>::from_data(TensorData::new(q_rows, [mpc.len(), stages, 16]), &device);
         scalar(&regulariser(&bounds, q, &mpc, stability).0)
@@ -550,23 +553,16 @@ pub fn format_report(r: &CertifyReport) -> String {
             );
         }
     }
-    let _ = writeln!(
-        s,
-        "\nregulariser ({}, {} block constants): {} = {}",
-        match r.form {
-            super::RegulariserForm::Margin => "form margin",
-            super::RegulariserForm::LogSpectral => "form log-spectral",
-        },
-        match r.headline {
-            BoundForm::Sound => "sound",
-            BoundForm::Paper => "paper",
-        },
-        match r.form {
-            super::RegulariserForm::Margin => format!("{} · mean max(0, {} − s)", r.coef, r.s_target),
-            super::RegulariserForm::LogSpectral => format!("{} · mean max(0, log λ(M_sg))", r.coef),
-        },
-        e(r.regulariser),
-    );
+    let headline = match r.headline {
+        BoundForm::Sound => "sound",
+        BoundForm::Paper => "paper",
+    };
+    let (label, formula) = match r.form {
+        super::RegulariserForm::Margin => (format!("form margin, {headline} block constants"), format!("{} · mean max(0, {} − s)", r.coef, r.s_target)),
+        super::RegulariserForm::LogSpectral => (format!("form log-spectral, {headline} block constants"), format!("{} · mean max(0, log λ(M_sg))", r.coef)),
+        super::RegulariserForm::Tight => ("form tight, ℓ2 network gain, exact MPC constants".to_string(), format!("{} · mean max(0, log(γ/(1 − ρ)))", r.coef)),
+    };
+    let _ = writeln!(s, "\nregulariser ({label}): {formula} = {}", e(r.regulariser));
     if let Some(c) = &r.block_check {
         let _ = writeln!(s, "\nempirical δISS check of the block, {} random input pairs", c.pairs);
         let _ = writeln!(s, "  max |δf| / (A_δ|δz| + B_δ|δp|), sound     {:>12}   (≤ 1: bound holds)", e(c.max_ratio_sound));

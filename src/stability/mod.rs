@@ -27,7 +27,9 @@
 //! gradients beyond f32 (the authors' code folds unexplained scale factors into it).
 //! `form = "log-spectral"` penalises the same condition scale-free:
 //! coef · mean_b max(0, log λ_b(M_sg)) — zero exactly where the certificate holds.
-//! No other
+//! `form = "tight"` ([`tight_reg`]) is the log-barrier on the tight static-map ratio
+//! γ/(1 − ρ) of the theorem below, with the exact MPC constants held per sample and the
+//! network's ℓ2 gain as tensor code. No other
 //! constant enters: the coefficient, the target, σ_min and the bound form are config
 //! fields of `[stability]` and every one is printed by `stac certify`.
 //!
@@ -69,6 +71,7 @@ pub mod certify;
 pub mod local;
 pub mod metric;
 pub mod tight;
+pub mod tight_reg;
 pub mod tight_report;
 
 use burn::tensor::activation::relu;
@@ -88,6 +91,8 @@ pub enum RegulariserForm {
     Margin,
     /// coef · mean max(0, log λ(M_sg)) (scale-free, same zero set for s_target = 0).
     LogSpectral,
+    /// coef · mean max(0, log(γ/(1 − ρ))) on the tight static-map margin ([`tight_reg`]).
+    Tight,
 }
 
 /// `[stability]` of a model preset.
@@ -96,7 +101,7 @@ pub enum RegulariserForm {
 pub struct StabilityConfig {
     /// Regulariser coefficient (paper: 1e-3 for `stac`; 0 for `vanilla`).
     pub coef: f64,
-    /// Regulariser form: `margin` (paper) or `log-spectral`.
+    /// Regulariser form: `margin` (paper), `log-spectral` or `tight`.
     pub form: RegulariserForm,
     /// Margin the `margin` form asks for.
     pub s_target: f64,
@@ -212,11 +217,15 @@ pub fn regulariser(bounds: &NetworkBounds, q: Tensor<3>, mpc: &[MpcBounds], cfg:
     let loss = match cfg.form {
         RegulariserForm::Margin => relu(margin.clone().neg().add_scalar(cfg.s_target)).mean() * cfg.coef,
         RegulariserForm::LogSpectral => relu(spectral.log()).mean() * cfg.coef,
+        // Needs the exact MPC derivatives; the trainer and `stac certify` call it directly.
+        RegulariserForm::Tight => panic!("the tight form is tight_reg::tight_regulariser, not regulariser()"),
     };
     (loss, margin)
 }
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tight_reg_tests;
 #[cfg(test)]
 mod tight_tests;

@@ -1,0 +1,201 @@
+//! The regulariser on the tight static-map margin (`[stability] form = "tight"`).
+//!
+//! The tight column ([`super::tight`]) certifies the loop when
+//! ```text
+//! r = γ / (1 − ρ) < 1,   γ = S_Y,2 · L_N / √λ_min(M_0),   L_N = L_Ψ,2 (A_δ,2 + B_δ,2) L_Γ,2
+//! ```
+//! (the static-map theorem of [`super`]'s module doc). The MPC side (ρ, S_Y,2, λ_min(M_0))
+//! is evaluated exactly per sample on the host ([`super::tight::mpc_tight`]) and held
+//! constant, as SPEC §7 allows for the metric; the network side L_N is rebuilt here as
+//! tensor code, so that every network weight it depends on receives a gradient:
+//! ```text
+//! loss = coef · mean_b max(0, log r_b),   log r_b = c_b + log L_N,
+//! c_b = log S_Y,2,b − ½ log λ_min(M_0,b) − log(1 − ρ_b)
+//! ```
+//! zero exactly where the tight static-map certificate holds, scale-free (a log-barrier
+//! on the ratio: its gradient is coef · ∇ log L_N on the samples that still fail), and in
+//! f32 without overflow (log L_N is a sum of logarithms of single norms).
+//!
+//! *Spectral norms with gradients.* σ(W) = max_{|u|=|v|=1} uᵀWv, and where the top
+//! singular value is simple its gradient is u vᵀ (Danskin). The pair (u, v) is found on
+//! the host by [`top_pair`] (an SVD, then within one PPO update a few power steps from
+//! the last pair: [`PairCache`]) and σ is formed as the tensor sum(W ⊙ u vᵀ). Its value is
+//! σ (a Rayleigh-type lower estimate after the power steps); the certificate itself always uses the certified
+//! upper end of [`super::tight::spectral_norm`], so the regulariser steers, the
+//! certificate judges. The attention products M_h = W_Q^h W_K^hᵀ are formed as tensors,
+//! so the gradient reaches both factors; ‖c‖∞ of the LayerNorm is a max of |c_i| (its
+//! subgradient). Everything else matches [`super::tight::network_tight`] term by term
+//! (the tests compare the two and check the gradient against finite differences).
+//!
+//! If ρ_b ≥ 1 (no contraction slack at that sample) the ratio is infinite; 1 − ρ is then
+//! floored at [`RHO_SLACK_FLOOR`], which keeps the hinge active with a finite constant.
+
+use burn::tensor::{Tensor, TensorData};
+use nalgebra::{DMatrix, DVector};
+
+use super::tight::{MpcTight, OBS_STATE_GAIN_L2, host_matrix};
+use crate::nets::{ActorCritic, DissBlock, Mlp};
+
+/// Power iterations from a cached pair ([`PairCache`]).
+pub const WARM_ITERATIONS: usize = 4;
+/// Floor of 1 − ρ in c_b (module doc).
+pub const RHO_SLACK_FLOOR: f64 = 1e-12;
+
+/// The top singular pair (u, v) of W, W v = σ u: from an SVD without `start`, else by
+/// `iterations` steps of the power iteration x ← WᵀW x from `start` (matrix–vector
+/// products). Zero vectors for W = 0.
+pub fn top_pair(w: &DMatrix<f64>, start: Option<&DVector<f64>>, iterations: usize) -> (DVector<f64>, DVector<f64>) {
+    let (r, c) = w.shape();
+    let zeros = || (DVector::zeros(r), DVector::zeros(c));
+    let mut v = match start {
+        Some(v) if v.len() == c => v.clone(),
+        _ => {
+            let svd = w.clone().svd(true, true);
+            let (Some(u), Some(vt)) = (svd.u, svd.v_t) else { return zeros() };
+            let k = svd.singular_values.imax();
+            if svd.singular_values[k] <= 0.0 || !svd.singular_values[k].is_finite() {
+                return zeros();
+            }
+            return (u.column(k).into_owned(), vt.row(k).transpose());
+        }
+    };
+    let mut u = DVector::zeros(r);
+    for _ in 0..iterations.max(1) {
+        u = w * &v;
+        let nu = u.norm();
+        if nu == 0.0 || !nu.is_finite() {
+            return zeros();
+        }
+        u /= nu;
+        v = w.tr_mul(&u);
+        let nv = v.norm();
+        if nv == 0.0 {
+            return zeros();
+        }
+        v /= nv;
+    }
+    (u, v)
+}
+
+/// The right singular vectors of the last evaluation, per matrix, to warm-start the next
+/// one: within one PPO update the weights move by one Adam step per minibatch, so
+/// [`WARM_ITERATIONS`] power steps from the last pair replace an SVD. The trainer makes a fresh cache per iteration, so a resumed run (which restarts
+/// at an iteration boundary) computes exactly what the uninterrupted one did.
+#[derive(Debug, Default)]
+pub struct PairCache {
+    right: Vec<Option<DVector<f64>>>,
+    next: usize,
+}
+
+impl PairCache {
+    /// σ(W) as a tensor with gradient u vᵀ: sum(W ⊙ u vᵀ), the pair from W's current value.
+    pub fn spectral(&mut self, w: Tensor<2>) -> Tensor<1> {
+        let [r, c] = w.dims();
+        let slot = self.next;
+        self.next += 1;
+        if self.right.len() <= slot {
+            self.right.resize(slot + 1, None);
+        }
+        let start = self.right[slot].as_ref();
+        let (u, v) = top_pair(&host_matrix(w.clone().detach()), start, WARM_ITERATIONS);
+        let outer: Vec<f32> = (0..r).flat_map(|i| (0..c).map(|j| (u[i] * v[j]) as f32).collect::<Vec<_>>()).collect();
+        self.right[slot] = Some(v);
+        let outer = Tensor::<2>::from_data(TensorData::new(outer, [r, c]), &w.device());
+        (w * outer).sum()
+    }
+
+    /// Starts a new evaluation of the same network (the matrices come in the same order).
+    fn rewind(&mut self) {
+        self.next = 0;
+    }
+}
+
+/// log Π σ(W_i) over an MLP's layers, the first scaled row-wise by `input_gain`.
+fn log_mlp_spectral(mlp: &Mlp, input_gain: Option<&[f32]>, cache: &mut PairCache) -> Tensor<1> {
+    let mut acc: Option<Tensor<1>> = None;
+    for (i, l) in mlp.layers.iter().enumerate() {
+        let mut w = l.weight.val();
+        if let (0, Some(g)) = (i, input_gain) {
+            let [r, _] = w.dims();
+            assert_eq!(g.len(), r, "one gain per input");
+            let g = Tensor::<2>::from_data(TensorData::new(g.to_vec(), [r, 1]), &w.device());
+            w = w * g;
+        }
+        let s = cache.spectral(w).log();
+        acc = Some(match acc {
+            Some(a) => a + s,
+            None => s,
+        });
+    }
+    acc.expect("an MLP has at least one layer")
+}
+
+/// log(A_δ,2 + B_δ,2) of the block as a tensor (rows of z, p of norm ≤ `radius`).
+fn log_block_gain(block: &DissBlock, radius: f64, cache: &mut PairCache) -> Tensor<1> {
+    let d = block.d_model();
+    let h = block.heads;
+    let dh = d / h;
+    let (wq, wk, wv) = (block.query.weight.val(), block.key.weight.val(), block.value.weight.val());
+    let r2 = radius * radius / (dh as f64).sqrt();
+    let mut a2: Option<Tensor<1>> = None;
+    let mut b2: Option<Tensor<1>> = None;
+    for head in 0..h {
+        let cols = head * dh..(head + 1) * dh;
+        let q_h = wq.clone().slice([0..d, cols.clone()]);
+        let k_h = wk.clone().slice([0..d, cols.clone()]);
+        let v_h = wv.clone().slice([0..d, cols]);
+        let sv = cache.spectral(v_h);
+        let sm = cache.spectral(q_h.matmul(k_h.transpose()));
+        let a_h = sv.clone() * sm.clone() * r2;
+        let b_h = sv * (sm * (radius * radius / (dh as f64).sqrt())).add_scalar(1.0);
+        let add = |acc: Option<Tensor<1>>, x: Tensor<1>| Some(match acc {
+            Some(a) => a + x.clone() * x,
+            None => x.clone() * x,
+        });
+        a2 = add(a2, a_h);
+        b2 = add(b2, b_h);
+    }
+    let so = cache.spectral(block.output.weight.val());
+    let mha = (a2.expect("H ≥ 1").sqrt() + b2.expect("H ≥ 1").sqrt()) * so;
+    let ln = block.norm.gamma.val().abs().max() / block.ln_epsilon.sqrt();
+    let ffn = (cache.spectral(block.ffn_in.weight.val()) * cache.spectral(block.ffn_out.weight.val())).add_scalar(block.alpha2);
+    // A_δ + B_δ = ffn · ln · (α₁ + L_z + L_p).
+    ffn.log() + ln.log() + mha.add_scalar(block.alpha1).log()
+}
+
+/// log L_N = log(L_Ψ,2 (A_δ,2 + B_δ,2) L_Γ,2) of `net` as a tensor on the weights' device
+/// (term by term [`super::tight::network_tight`], with estimated spectral norms).
+pub fn log_network_gain(net: &ActorCritic, input_gain: &[f32], cache: &mut PairCache) -> Tensor<1> {
+    cache.rewind();
+    let d = net.actor.layers[0].weight.dims()[0];
+    let radius = (d as f64).sqrt();
+    let l_gamma = log_mlp_spectral(&net.features, Some(input_gain), cache).add_scalar(OBS_STATE_GAIN_L2.ln());
+    let l_psi = log_mlp_spectral(&net.actor, None, cache);
+    match &net.block {
+        Some(b) => l_gamma + l_psi + log_block_gain(b, radius, cache),
+        None => l_gamma + l_psi,
+    }
+}
+
+/// c_b = log S_Y,2 − ½ log λ_min(M_0) − log(1 − ρ) of one sample (module doc).
+pub fn mpc_log_factor(m: &MpcTight) -> f64 {
+    m.s_y.ln() - 0.5 * m.m_min.ln() - (1.0 - m.rho).max(RHO_SLACK_FLOOR).ln()
+}
+
+/// The tight regulariser and the per-sample static margins s_b = 1 − ρ_b − γ_b:
+/// (coef · mean_b max(0, c_b + log L_N), s). Samples with a non-finite c_b are skipped;
+/// None if none is left.
+pub fn tight_regulariser(log_gain: Tensor<1>, mpc: &[MpcTight], coef: f64) -> Option<(Tensor<1>, Vec<f64>)> {
+    let rows: Vec<&MpcTight> = mpc.iter().filter(|m| mpc_log_factor(m).is_finite()).collect();
+    if rows.is_empty() {
+        return None;
+    }
+    let c: Vec<f32> = rows.iter().map(|m| mpc_log_factor(m) as f32).collect();
+    let n = c.len();
+    let c = Tensor::<1>::from_data(TensorData::new(c, [n]), &log_gain.device());
+    let log_ratio = c + log_gain.clone().expand([n]);
+    let loss = burn::tensor::activation::relu(log_ratio).mean() * coef;
+    let l_n = super::bounds::scalar(&log_gain.detach()).exp();
+    let s = rows.iter().map(|m| 1.0 - m.rho - m.s_y * l_n / m.m_min.sqrt()).collect();
+    Some((loss, s))
+}
