@@ -211,6 +211,11 @@ pub struct CertifyArgs {
     /// Also write the report as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Preset override (repeatable), KEY=VALUE with KEY a dotted field: what a preset
+    /// change would do to the certificate, e.g. `--set net.ln_epsilon=1` (initial weights;
+    /// a checkpoint must match the overridden [net]) or `--set mpc.q_floor_fraction=0.9`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub overrides: Vec<String>,
 }
 
 /// Controllers `stac fly` can use.
@@ -616,7 +621,7 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
     use crate::nets::policy::NetPolicy;
     use crate::nets::{ActionScaling, ActorCriticConfig};
     use crate::stability::certify::{CertifyOptions, certify, format_report};
-    let mut preset = Preset::load(&args.model)?;
+    let mut preset = Preset::load(&args.model)?.with_overrides(&args.overrides)?;
     let net_cfg = preset.net.clone().with_context(|| {
         format!("{} has no [net] section: there is no network to certify (fixed-mpc has none)", args.model.display())
     })?;

@@ -67,6 +67,8 @@ pub const SHIPPED: &[(&str, &str)] = &[
     ("vanilla-obstacle.toml", include_str!("../model/vanilla-obstacle.toml")),
     ("acmpc-obstacle.toml", include_str!("../model/acmpc-obstacle.toml")),
     ("fixed-mpc-obstacle.toml", include_str!("../model/fixed-mpc-obstacle.toml")),
+    ("stac-certified.toml", include_str!("../model/stac-certified.toml")),
+    ("stac-certified-obstacle.toml", include_str!("../model/stac-certified-obstacle.toml")),
     ("paper-stac.toml", include_str!("../model/paper-stac.toml")),
     ("paper-vanilla.toml", include_str!("../model/paper-vanilla.toml")),
     ("paper-acmpc.toml", include_str!("../model/paper-acmpc.toml")),

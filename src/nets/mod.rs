@@ -90,6 +90,11 @@ pub struct NetConfig {
     pub feature_hidden: Vec<usize>,
     /// Learned positional embedding (transformer only).
     pub positional: bool,
+    /// Scale s of the tokens: p = s · tanh(Γ(o) + e_pos), rows of norm ≤ s√D. 1 is the
+    /// paper's network; s = 1/√D bounds the attention's sensitivity (its certified gain
+    /// grows with the squared row norm: `src/stability/tight.rs`, item 3) at the price of
+    /// flatter attention scores unless W_Q, W_K grow.
+    pub token_scale: f64,
     /// Actor hidden widths (paper: [256, 256], tanh).
     pub actor_hidden: Vec<usize>,
     /// Critic hidden widths (paper: [256, 256], tanh).
@@ -113,6 +118,7 @@ impl Default for NetConfig {
             alpha2: 0.5,
             feature_hidden: Vec::new(),
             positional: true,
+            token_scale: 1.0,
             actor_hidden: vec![256, 256],
             critic_hidden: vec![256, 256],
             actor_out_gain: 0.01,
@@ -128,6 +134,7 @@ impl NetConfig {
         field_check("net.heads", self.heads >= 1 && self.d_model.is_multiple_of(self.heads), "must be ≥ 1 and divide net.d_model")?;
         field_check("net.ffn_dim", self.ffn_dim >= 1, "must be at least 1")?;
         field_check("net.ln_epsilon", self.ln_epsilon > 0.0, "must be > 0")?;
+        field_check("net.token_scale", self.token_scale > 0.0 && self.token_scale <= 1.0, "must lie in (0, 1]")?;
         field_check("net.alpha1", (0.0..1.0).contains(&self.alpha1), "must lie in [0, 1)")?;
         field_check("net.alpha2", (0.0..1.0).contains(&self.alpha2), "must lie in [0, 1)")?;
         let widths = |w: &[usize]| w.iter().all(|v| *v >= 1);
@@ -434,6 +441,8 @@ pub struct ActorCriticConfig {
     pub block: Option<DissBlockConfig>,
     /// Positional embedding over this many tokens (None: none).
     pub positional: Option<usize>,
+    /// Token scale s ([`NetConfig::token_scale`]).
+    pub token_scale: f64,
     /// Ψ: D → … → (T+1)·32.
     pub actor: MlpConfig,
     /// D → … → 1.
@@ -460,6 +469,7 @@ impl ActorCriticConfig {
                     .with_relu(net.ffn_activation == Activation::Relu)
             }),
             positional: (transformer && net.positional).then_some(history_len),
+            token_scale: net.token_scale,
             actor: MlpConfig::new(chain(d, &net.actor_hidden, (horizon + 1) * 32)).with_out_gain(net.actor_out_gain),
             critic: MlpConfig::new(chain(d, &net.critic_hidden, 1)),
             log_std_init: net.log_std_init,
@@ -498,6 +508,7 @@ impl ActorCriticConfig {
             features,
             positional: self.positional.map(|l| Param::from_tensor(Tensor::zeros([l, d], device))),
             block: self.block.as_ref().map(|b| b.init(device)),
+            token_scale: self.token_scale,
             actor: self.actor.init(device),
             critic: self.critic.init(device),
             log_std: Param::from_tensor(Tensor::full([4], self.log_std_init, device)),
@@ -514,6 +525,8 @@ pub struct ActorCritic {
     pub positional: Option<Param<Tensor<2>>>,
     /// The δISS block (None: memoryless).
     pub block: Option<DissBlock>,
+    /// Token scale s: p = s · tanh(·).
+    pub token_scale: f64,
     /// Ψ.
     pub actor: Mlp,
     /// The value head.
@@ -552,16 +565,17 @@ impl ActorCritic {
         self.positional.as_ref().map(|p| p.dims()[0])
     }
 
-    /// Γ: p = tanh(Γ_pre(o) + e_pos) for o `[B, L, 17]` (already normalised).
+    /// Γ: p = s · tanh(Γ_pre(o) + e_pos) for o `[B, L, 17]` (already normalised).
     pub fn features(&self, obs: Tensor<3>) -> Tensor<3> {
         let pre = self.features.forward(obs);
-        match &self.positional {
+        let p = match &self.positional {
             Some(e) => {
                 let [l, d] = e.dims();
                 tanh::tanh(pre + e.val().reshape([1, l, d]))
             }
             None => tanh::tanh(pre),
-        }
+        };
+        if self.token_scale == 1.0 { p } else { p * self.token_scale }
     }
 
     /// Token, raw actor outputs and value for normalised observation histories

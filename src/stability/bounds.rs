@@ -29,11 +29,12 @@
 //! vᵀ J δS_i = Cov_s(v, δS_i) ≤ ½range(v) · ½range(δS_i) (Popoviciu), with
 //! ½range(v) ≤ |p| ‖W_V^h‖∞. Adding the P δV term (rows of P sum to 1):
 //! ```text
-//! |δH_h|_max ≤ ‖W_V^h‖∞ ‖M_h‖₁/√D_h (|δz| + |z| |δp|) + ‖W_V^h‖∞ |δp|      (|p| ≤ 1)
+//! |δH_h|_max ≤ ‖W_V^h‖∞ ‖M_h‖₁/√D_h (|δz| |p| + |z| |δp|) |p| + ‖W_V^h‖∞ |δp|
 //! |δA|_max   ≤ max_c Σ_h |δH_h|_max Σ_{m ∈ head h} |W_O[m, c]|
-//! L_z,sound = max_c Σ_h a_h ‖W_O^h[:, c]‖₁,   a_h = ‖W_V^h‖∞ ‖M_h‖₁/√D_h
-//! L_p,sound = max_c Σ_h b_h ‖W_O^h[:, c]‖₁,   b_h = ‖W_V^h‖∞ (1 + ‖M_h‖₁ |z|_max/√D_h)
+//! L_z,sound = max_c Σ_h a_h ‖W_O^h[:, c]‖₁,   a_h = ‖W_V^h‖∞ ‖M_h‖₁ r²/√D_h
+//! L_p,sound = max_c Σ_h b_h ‖W_O^h[:, c]‖₁,   b_h = ‖W_V^h‖∞ (1 + ‖M_h‖₁ r²/√D_h)
 //! ```
+//! for |z|, |p| ≤ r (r = 1 for Γ's tanh output; r = s with the token scale s).
 //! *LayerNorm.* Its Jacobian is J = (1/s)(C − u uᵀ/D) with C = I − 11ᵀ/D, s = √(σ² + ε),
 //! u = (x − x̄)/s, |u|₂² = D t, t = σ²/(σ² + ε) ∈ [0, 1). A row's absolute sum is at most
 //! (1/s)(2(1 − 1/D) + |u_i| |u|₁/D), and |u_i||u|₁ ≤ t D (1 + √D)/2 (Cauchy–Schwarz on the
@@ -162,7 +163,8 @@ pub struct BlockBounds {
 }
 
 /// The block's bounds for sequences of `seq_len` tokens, with σ_min for the paper's
-/// LayerNorm term and |z|_max ≤ `z_max` (1 for one layer on Γ's tanh output).
+/// LayerNorm term and |z|_max, |p|_max ≤ `z_max` (the token scale: 1 for one layer on
+/// Γ's tanh output).
 pub fn block_bounds(block: &DissBlock, seq_len: usize, sigma_min: f64, z_max: f64) -> BlockBounds {
     let d = block.d_model();
     let h = block.heads;
@@ -183,8 +185,8 @@ pub fn block_bounds(block: &DissBlock, seq_len: usize, sigma_min: f64, z_max: f6
         z_paper = z_paper + paper_zh.clone();
         p_paper = p_paper + nv.clone() + paper_zh * z_max;
         let m1 = q_h.matmul(k_h.transpose()).abs().sum() / sq; // ‖M_h‖₁/√D_h
-        let a_h = nv.clone() * m1.clone();
-        let b_h = nv * (m1 * z_max + 1.0);
+        let a_h = nv.clone() * m1.clone() * (z_max * z_max);
+        let b_h = nv * (m1 * (z_max * z_max) + 1.0);
         let o_cols = wo.clone().slice([cols.clone(), 0..d]).abs().sum_dim(0); // [1, D]
         a_rows.push(o_cols.clone() * a_h.reshape([1, 1]));
         b_rows.push(o_cols * b_h.reshape([1, 1]));
@@ -266,8 +268,8 @@ pub fn mlp_lipschitz_input_scaled(mlp: &Mlp, g: &[f32]) -> Tensor<1> {
 /// length L the block attends over, `sigma_min` the paper's LayerNorm σ_min.
 pub fn network_bounds(net: &ActorCritic, input_gain: &[f32], cost: &crate::nets::CostParameterisation, seq_len: usize, sigma_min: f64) -> NetworkBounds {
     NetworkBounds {
-        block: net.block.as_ref().map(|b| block_bounds(b, seq_len, sigma_min, 1.0)),
-        l_gamma: mlp_lipschitz_input_scaled(&net.features, input_gain),
+        block: net.block.as_ref().map(|b| block_bounds(b, seq_len, sigma_min, net.token_scale)),
+        l_gamma: mlp_lipschitz_input_scaled(&net.features, input_gain) * net.token_scale,
         l_psi: actor_lipschitz(&net.actor, cost),
     }
 }

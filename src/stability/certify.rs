@@ -278,6 +278,11 @@ pub(super) fn margin_summary(net: &NetScalars, ms: &[Margin], rho: f64) -> Margi
 
 /// Runs the empirical block check (see the module doc) with `a`, `b` in both forms.
 pub fn check_block(block: &DissBlock, seq_len: usize, bounds: [[f64; 2]; 2], pairs: usize, seed: u64, device: &Device) -> BlockCheck {
+    check_block_scaled(block, seq_len, bounds, pairs, seed, 1.0, device)
+}
+
+/// [`check_block`] for inputs with entries in [−r, r] (the token scale r).
+pub fn check_block_scaled(block: &DissBlock, seq_len: usize, bounds: [[f64; 2]; 2], pairs: usize, seed: u64, r_in: f32, device: &Device) -> BlockCheck {
     let d = block.d_model();
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xB10C);
     let n = pairs.max(1);
@@ -303,6 +308,9 @@ pub fn check_block(block: &DissBlock, seq_len: usize, bounds: [[f64; 2]; 2], pai
                 p2[idx] = (p1[idx] + dp).clamp(-1.0, 1.0);
             }
         }
+    }
+    for v in [&mut z1, &mut p1, &mut z2, &mut p2] {
+        v.iter_mut().for_each(|x| *x *= r_in);
     }
     let t = |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v.to_vec(), [n, seq_len, d]), device);
     let f1: Vec<f32> = block.forward(t(&z1), t(&p1)).into_data().iter::<f32>().collect();
@@ -442,7 +450,7 @@ pub fn certify(
         scalar(&regulariser(&bounds, q, &mpc, stability).0)
     };
     let block_check = policy.net.block.as_ref().zip(block.as_ref()).map(|(b, r)| {
-        check_block(b, scenario.history_len, [r.a_delta, r.b_delta], opts.pairs, opts.seed, &device)
+        check_block_scaled(b, scenario.history_len, [r.a_delta, r.b_delta], opts.pairs, opts.seed, policy.net.token_scale as f32, &device)
     });
     let loop_spread = loop_spread(policy, model, scenario, n, opts.steps, opts.seed)?;
     let sound = margin_report(&sound_scalars, &mpc);

@@ -259,10 +259,10 @@ impl NetworkTight {
 /// The ℓ2 network constants of `net` with the normalised observation gains `input_gain`.
 pub fn network_tight(net: &ActorCritic, input_gain: &[f32]) -> NetworkTight {
     let d = net.actor.layers[0].weight.dims()[0];
-    let radius = (d as f64).sqrt(); // rows of tanh outputs in [−1, 1]^D
+    let radius = net.token_scale * (d as f64).sqrt(); // rows of s · tanh in [−s, s]^D
     NetworkTight {
         block: net.block.as_ref().map(|b| block_tight(b, radius, radius)),
-        l_gamma: OBS_STATE_GAIN_L2 * mlp_spectral(&net.features, Some(input_gain)),
+        l_gamma: OBS_STATE_GAIN_L2 * net.token_scale * mlp_spectral(&net.features, Some(input_gain)),
         l_psi: mlp_spectral(&net.actor, None),
     }
 }

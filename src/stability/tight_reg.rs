@@ -168,8 +168,8 @@ fn log_block_gain(block: &DissBlock, radius: f64, cache: &mut PairCache) -> Tens
 pub fn log_network_gain(net: &ActorCritic, input_gain: &[f32], cache: &mut PairCache) -> Tensor<1> {
     cache.rewind();
     let d = net.actor.layers[0].weight.dims()[0];
-    let radius = (d as f64).sqrt();
-    let l_gamma = log_mlp_spectral(&net.features, Some(input_gain), cache).add_scalar(OBS_STATE_GAIN_L2.ln());
+    let radius = net.token_scale * (d as f64).sqrt();
+    let l_gamma = log_mlp_spectral(&net.features, Some(input_gain), cache).add_scalar((OBS_STATE_GAIN_L2 * net.token_scale).ln());
     let l_psi = log_mlp_spectral(&net.actor, None, cache);
     match &net.block {
         Some(b) => l_gamma + l_psi + log_block_gain(b, radius, cache),

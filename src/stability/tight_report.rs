@@ -270,11 +270,15 @@ pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, sampl
     }
     let _ = writeln!(
         s,
-        "  static-map small gain 1 − ρ − γ > 0 (no A_δ < 1 needed): {} ({} of {} samples); γ must shrink by 10^{:.1}",
+        "  static-map small gain 1 − ρ − γ > 0 (no A_δ < 1 needed): {} ({} of {} samples); {}",
         if t.static_certified == samples && samples > 0 { "HOLDS" } else { "FAILS" },
         t.static_certified,
         samples,
-        t.static_orders_remaining
+        if t.static_orders_remaining > 0.0 {
+            format!("γ must shrink by 10^{:.1}", t.static_orders_remaining)
+        } else {
+            format!("γ could grow by 10^{:.1} (worst sample)", -t.static_orders_remaining)
+        }
     );
     let f = t.static_factors;
     let _ = writeln!(

@@ -415,3 +415,49 @@ fn local_step_jacobian_matches_finite_differences_of_the_closed_loop_step() {
         assert!(ls.spectral_radius <= ls.rho * (1.0 + 1e-9), "ρ(F) {} > metric gain {}", ls.spectral_radius, ls.rho);
     }
 }
+
+#[test]
+fn scaled_tokens_never_exceed_the_bounds_at_their_radius_and_the_bounds_shrink() {
+    let d = device();
+    let (n, l, dm) = (1200, 3, 4);
+    let s = 0.25f32;
+    for seed in [21u64, 22] {
+        let block = rand_block(&d, dm, 2, 1.0, seed);
+        let radius = s as f64 * (dm as f64).sqrt();
+        let bt = block_tight(&block, radius, radius);
+        let full = block_tight(&block, (dm as f64).sqrt(), (dm as f64).sqrt());
+        assert!(bt.mha_z < full.mha_z * 0.1 && bt.mha_p < full.mha_p, "the attention bound falls with the radius: {bt:?} vs {full:?}");
+        let sound = super::bounds::block_bounds(&block, l, 0.0, s as f64);
+        let (a_s, b_s) = (super::bounds::scalar(&sound.a_sound), super::bounds::scalar(&sound.b_sound));
+        let [z1, p1, z2, p2] = pairs(n, l, dm, seed + 10, &d).map(|t| t * s);
+        let max_abs = |t: Tensor<3>| t.abs().max().into_data().iter::<f64>().next().unwrap();
+        assert!(max_abs(z1.clone()) <= s as f64 + 1e-6, "inputs lie in [−s, s]");
+        let (f1, f2) = (block.forward(z1.clone(), p1.clone()), block.forward(z2.clone(), p2.clone()));
+        let (dz, dp, df) = (row_norm_max(z1.clone() - z2.clone()), row_norm_max(p1.clone() - p2.clone()), row_norm_max(f1.clone() - f2.clone()));
+        // The sound column's entrywise norms.
+        let ent = |t: Tensor<3>| -> Vec<f64> {
+            let [n, l, w] = t.dims();
+            let v: Vec<f64> = t.into_data().iter::<f64>().collect();
+            (0..n).map(|k| v[k * l * w..(k + 1) * l * w].iter().fold(0.0f64, |m, x| m.max(x.abs()))).collect()
+        };
+        let (ez, ep, ef) = (ent(z1 - z2), ent(p1 - p2), ent(f1 - f2));
+        for k in 0..n {
+            if dz[k] + dp[k] == 0.0 {
+                continue;
+            }
+            let fb = bt.a_delta * dz[k] + bt.b_delta * dp[k];
+            assert!(df[k] <= fb + 1e-5, "tight: pair {k}: {} > {fb}", df[k]);
+            let sb = a_s * ez[k] + b_s * ep[k];
+            assert!(ef[k] <= sb + 1e-5, "sound: pair {k}: {} > {sb}", ef[k]);
+        }
+    }
+    // The features are scaled exactly: p = s · tanh(·).
+    let cfg = NetConfig { d_model: 8, ffn_dim: 8, actor_hidden: vec![16], critic_hidden: vec![16], ..NetConfig::default() };
+    let net1 = ActorCriticConfig::from_net(&cfg, 3, 2).init_seeded(&d, 4);
+    let net_s = ActorCriticConfig::from_net(&NetConfig { token_scale: s as f64, ..cfg }, 3, 2).init_seeded(&d, 4);
+    let obs = Tensor::<3>::from_data(TensorData::new((0..3 * OBS_DIM).map(|i| (i as f32 * 0.37).sin()).collect::<Vec<_>>(), [1, 3, OBS_DIM]), &d);
+    let (a, b): (Vec<f32>, Vec<f32>) = (net1.features(obs.clone()).into_data().iter::<f32>().collect(), net_s.features(obs).into_data().iter::<f32>().collect());
+    assert!(a.iter().zip(&b).all(|(x, y)| (x * s - y).abs() <= 1e-6), "p = s · tanh(·)");
+    let g = [1.0f32; OBS_DIM];
+    assert!(network_tight(&net_s, &g).l_gamma <= network_tight(&net1, &g).l_gamma * s as f64 * (1.0 + 1e-9), "L_Γ scales with s");
+}
