@@ -208,6 +208,10 @@ pub struct CertifyArgs {
     /// Seed of the initial weights, the starts, the noise and the pairs.
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Trajectories (the first sampled environments) along which the variational equation
+    /// gives the multi-step gain ‖∂x_N/∂x_0‖ of the flown loop; 0 skips it.
+    #[arg(long, default_value_t = 8)]
+    pub multistep: usize,
     /// Also write the report as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -653,7 +657,7 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
             (NetPolicy::new(net, device, preset.mpc.clone(), ActionScaling::new(&model.params), "net"), format!("initial weights, seed {}", args.seed))
         }
     };
-    let opts = CertifyOptions { samples: args.samples, steps: args.steps, snapshots: args.snapshots, pairs: args.pairs, seed: args.seed };
+    let opts = CertifyOptions { samples: args.samples, steps: args.steps, snapshots: args.snapshots, pairs: args.pairs, seed: args.seed, multistep: args.multistep };
     let name = format!("{} ({weights}; scenario {}, mpc_state = {})", args.model.display(), preset.scenario.kind.name(), preset.scenario.mpc_state.name());
     let report = certify(&name, &mut policy, &model, &preset.scenario, &preset.stability, &opts)?;
     print!("{}", format_report(&report));

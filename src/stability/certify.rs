@@ -29,16 +29,16 @@ use serde::Serialize;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::bounds::{BlockBounds, BoundForm, network_bounds, scalar};
-use super::local::{SampleStep, history_jacobians, local_sample};
+use super::local::{MultiStep, SampleStep, Variational, history_jacobians, local_sample, whole_step_jacobian};
 use super::metric::{DareOptions, MpcBounds, mpc_bounds};
 use super::tight::{mpc_jacobians, mpc_tight, network_tight, raw_jacobians};
-use super::tight_report::{LocalReport, SoundInputs, TightReport, format_tight, local_report, tight_report};
+use super::tight_report::{LocalReport, SoundInputs, TightReport, format_multistep, format_tight, local_report, tight_report};
 use super::{Margin, NetScalars, StabilityConfig, margin, regulariser};
 use crate::control::Controller;
 use crate::env::{BatchEnv, ResetMode, ScenarioConfig, StepOutcome};
 use crate::mpc::problem::VecW;
 use crate::nets::DissBlock;
-use crate::nets::policy::NetPolicy;
+use crate::nets::policy::{NetPolicy, PolicyStep};
 use crate::quadrotor::{Input, Quadrotor};
 use crate::rng::EnvRng;
 
@@ -55,12 +55,24 @@ pub struct CertifyOptions {
     pub pairs: usize,
     /// Seed of starts, noise and pairs.
     pub seed: u64,
+    /// Trajectories (the first of the sampled environments) followed by the variational
+    /// equation ([`super::local::Variational`]); 0: none.
+    pub multistep: usize,
 }
 
 impl Default for CertifyOptions {
     fn default() -> Self {
-        Self { samples: 32, steps: 100, snapshots: 5, pairs: 2048, seed: 0 }
+        Self { samples: 32, steps: 100, snapshots: 5, pairs: 2048, seed: 0, multistep: 8 }
     }
+}
+
+/// Horizons of the multi-step gain (those up to the flown steps, and the last step).
+fn multistep_horizons(steps: usize) -> Vec<usize> {
+    let mut h: Vec<usize> = [10, 25, 50, 100, 200].into_iter().filter(|v| *v <= steps).collect();
+    if steps > 0 && h.last() != Some(&steps) {
+        h.push(steps);
+    }
+    h
 }
 
 /// mean and worst case of one constant over the samples.
@@ -232,6 +244,8 @@ pub struct CertifyReport {
     pub tight: TightReport,
     /// The local certificate of the flown loop ([`super::local`]).
     pub local: LocalReport,
+    /// The variational equation along flown trajectories (multi-step gains).
+    pub multistep: MultiStep,
 }
 
 fn margin_report(net: &NetScalars, mpc: &[MpcBounds]) -> MarginReport {
@@ -337,6 +351,31 @@ pub fn check_block_scaled(block: &DissBlock, seq_len: usize, bounds: [[f64; 2]; 
     check
 }
 
+/// Advances the variational equation by one step along the first trajectories of `env`
+/// (as many as `variational` follows), with the whole step's Jacobian through the
+/// controller that flies: `eval` is the policy's evaluation on `env` at this step,
+/// `inv_std` the normaliser's 1/σ_j, `observed` whether the MPC sees x̃.
+pub fn variational_step(policy: &NetPolicy, model: &Quadrotor, env: &BatchEnv, eval: &PolicyStep, inv_std: &[f32], observed: bool, variational: &mut Variational) {
+    let k = variational.trajectories();
+    let l = env.history_len();
+    let stages = policy.mpc.horizon + 1;
+    let per = l * crate::env::OBS_DIM;
+    let hist: Vec<f32> = policy.histories(env).into_data().iter::<f32>().take(k * per).collect();
+    let widen = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
+    let span = k * stages * 16;
+    let jacs = mpc_jacobians(&eval.batch, &eval.solutions[..k], &widen(&eval.q[..span]), &widen(&eval.p[..span]));
+    let device = policy.device.clone();
+    let hist_jacs = history_jacobians(&policy.net, &policy.cost, &hist, l, &jacs, &device);
+    for i in 0..k {
+        if !variational.alive(i) {
+            continue;
+        }
+        let u = policy.scaling.denormalise(&eval.mean[i]);
+        let sample = SampleStep { state: env.state(i), noisy: env.observed(i), input: &u, target: env.target(i), obstacle: env.obstacle(i), observed };
+        variational.step(i, &whole_step_jacobian(model, &sample, &jacs[i].du_dx, &hist_jacs[i], inv_std));
+    }
+}
+
 fn inputs_of(policy: &NetPolicy, means: &[[f32; 4]]) -> Vec<Input> {
     means.iter().map(|a| policy.scaling.denormalise(a)).collect()
 }
@@ -395,6 +434,8 @@ pub fn certify(
     let mut skipped = 0;
     let stages = policy.mpc.horizon + 1;
     let mut out = vec![StepOutcome::default(); n];
+    let k_var = opts.multistep.min(n);
+    let mut variational = Variational::new(k_var, scenario.history_len);
     let dare = DareOptions::default();
     let l = scenario.history_len;
     let observed = scenario.mpc_state == crate::env::MpcState::Observed;
@@ -432,9 +473,17 @@ pub fn certify(
                 }
             }
         }
+        if step < opts.steps && k_var > 0 {
+            variational_step(policy, model, &env, &eval, &inv_std, observed, &mut variational);
+        }
         if step < opts.steps {
             let u = inputs_of(policy, &eval.mean);
             env.step(&u, &mut rng, &mut out)?;
+            for (i, o) in out.iter().enumerate().take(k_var) {
+                if o.done() {
+                    variational.stop(i);
+                }
+            }
         }
     }
     let spread = |f: &dyn Fn(&MpcBounds) -> f64| Spread::of(mpc.iter().map(f));
@@ -486,6 +535,7 @@ pub fn certify(
         block_check,
         tight,
         local: local_report(&local),
+        multistep: variational.report(&multistep_horizons(opts.steps)),
         loop_spread,
     })
 }
@@ -583,5 +633,6 @@ pub fn format_report(r: &CertifyReport) -> String {
     let _ = writeln!(s, "  max_t |p¹ − p²|∞ [m]   mean {:.4}  max {:.4}", l.max_spread_m.mean, l.max_spread_m.max);
     let _ = writeln!(s, "  final |p¹ − p²|∞ [m]   mean {:.4}  max {:.4}", l.final_spread_m.mean, l.final_spread_m.max);
     s.push_str(&format_tight(&r.tight, &r.local, &r.loop_spread, r.samples));
+    s.push_str(&format_multistep(&r.multistep));
     s
 }

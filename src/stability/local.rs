@@ -28,6 +28,19 @@
 //! the state's own feedback through the network; γ_loc counts it.) These are the
 //! linearisation's numbers at the samples, not bounds over a region: they say how far the
 //! global constants are from what the trained controller does where it flies.
+//!
+//! ## Many steps: the variational equation ([`Variational`])
+//! One step need not contract for the loop to converge. Along a flown trajectory (its noise
+//! realisation held fixed) the sensitivity of ξ_N = (x_N, h_N) to the start is the product
+//! of the whole-step Jacobians, Φ_N = F_{N−1} ⋯ F_0 [I_12; 0] (a perturbation of the plant
+//! state at k = 0, the history unperturbed), and
+//! ```text
+//! g_N = σ_max(Φ_N[state rows]) = ‖∂x_N/∂x_0‖₂ (chart, ℓ2)
+//! ```
+//! is the gain from an infinitesimal difference of two starts to their difference after N
+//! steps under the same noise: g_N < 1 says the linearised flown loop contracts over N
+//! steps along that trajectory, and g_N^{1/N} is its mean rate per step. A trajectory that
+//! terminates (crash, collision) or times out stops contributing at that step.
 
 use nalgebra::{Cholesky, DMatrix, SMatrix, UnitQuaternion, Vector3};
 use serde::Serialize;
@@ -225,4 +238,91 @@ pub fn local_sample(model: &Quadrotor, step: &SampleStep, m: &MpcBounds, du_dx: 
     let lb = l1.transpose() * b;
     let history_gain = top_singular_value(&(DMatrix::from_column_slice(12, 4, lb.as_slice()) * du_dh));
     Some(LocalSample { rho, gamma, s: 1.0 - rho - gamma, noise_gain, history_gain, spectral_radius, loop_spectral_radius, dominant_block: dominant_block(&f_x) })
+}
+
+/// The whole closed-loop step's Jacobian at a sample, `[12 + 17L]²` ([`loop_jacobian`]).
+pub fn whole_step_jacobian(model: &Quadrotor, step: &SampleStep, du_dx: &SMatrix<f64, 4, 12>, du_dh: &DMatrix<f64>, obs_gain: &[f32]) -> DMatrix<f64> {
+    let (f_x, b, _, ns) = step_parts(model, step, du_dx, du_dh, obs_gain);
+    loop_jacobian(&f_x, &b, du_dh, &ns)
+}
+
+/// The variational equation along several flown trajectories (module doc).
+#[derive(Clone, Debug)]
+pub struct Variational {
+    /// Φ_k per trajectory `[12 + 17L, 12]`; None once the trajectory ended.
+    phi: Vec<Option<DMatrix<f64>>>,
+    /// g_k per trajectory, k = 1, 2, … (as long as it flew).
+    gains: Vec<Vec<f64>>,
+}
+
+/// The multi-step gains of [`Variational`] at a few horizons.
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
+pub struct MultiStep {
+    /// Trajectories followed.
+    pub trajectories: usize,
+    /// Horizons N (steps).
+    pub horizons: Vec<usize>,
+    /// Trajectories that flew N steps.
+    pub reached: Vec<usize>,
+    /// Largest g_N over them.
+    pub gain_max: Vec<f64>,
+    /// Mean g_N over them.
+    pub gain_mean: Vec<f64>,
+    /// Trajectories with g_N < 1.
+    pub contracting: Vec<usize>,
+}
+
+impl Variational {
+    /// Φ_0 = [I_12; 0] for `trajectories` trajectories with a history of `l` rows.
+    pub fn new(trajectories: usize, l: usize) -> Self {
+        let n = 12 + l * OBS_DIM;
+        let phi0 = DMatrix::from_fn(n, 12, |r, c| if r == c { 1.0 } else { 0.0 });
+        Self { phi: vec![Some(phi0); trajectories], gains: vec![Vec::new(); trajectories] }
+    }
+
+    /// Trajectories followed.
+    pub fn trajectories(&self) -> usize {
+        self.phi.len()
+    }
+
+    /// Φ_k of trajectory `i` (None once it ended).
+    pub fn phi(&self, i: usize) -> Option<&DMatrix<f64>> {
+        self.phi[i].as_ref()
+    }
+
+    /// Whether trajectory `i` is still followed.
+    pub fn alive(&self, i: usize) -> bool {
+        self.phi[i].is_some()
+    }
+
+    /// Φ ← F Φ for trajectory `i`, and its gain g.
+    pub fn step(&mut self, i: usize, f: &DMatrix<f64>) {
+        if let Some(phi) = self.phi[i].take() {
+            let next = f * phi;
+            let state = next.rows(0, 12).into_owned();
+            let g = state.singular_values().max();
+            if g.is_finite() {
+                self.gains[i].push(g);
+                self.phi[i] = Some(next);
+            }
+        }
+    }
+
+    /// Trajectory `i` ended.
+    pub fn stop(&mut self, i: usize) {
+        self.phi[i] = None;
+    }
+
+    /// g_N at each horizon over the trajectories that flew N steps.
+    pub fn report(&self, horizons: &[usize]) -> MultiStep {
+        let mut r = MultiStep { trajectories: self.gains.len(), horizons: horizons.to_vec(), ..MultiStep::default() };
+        for &h in horizons {
+            let g: Vec<f64> = self.gains.iter().filter_map(|g| h.checked_sub(1).and_then(|k| g.get(k)).copied()).collect();
+            r.reached.push(g.len());
+            r.gain_max.push(g.iter().copied().fold(f64::NAN, f64::max));
+            r.gain_mean.push(if g.is_empty() { f64::NAN } else { g.iter().sum::<f64>() / g.len() as f64 });
+            r.contracting.push(g.iter().filter(|v| **v < 1.0).count());
+        }
+        r
+    }
 }

@@ -320,3 +320,22 @@ pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, sampl
     );
     s
 }
+
+/// The multi-step section of `stac certify`'s report.
+pub fn format_multistep(m: &super::local::MultiStep) -> String {
+    let mut s = String::new();
+    if m.trajectories == 0 {
+        return s;
+    }
+    let _ = writeln!(
+        s,
+        "\nmany steps: the variational equation along {} flown trajectories (src/stability/local.rs), g_N = ‖∂x_N/∂x_0‖₂ under the same noise",
+        m.trajectories
+    );
+    let _ = writeln!(s, "  {:>6} {:>9} {:>12} {:>12} {:>14} {:>12}", "N", "flew N", "g_N worst", "g_N mean", "rate g^(1/N)", "g_N < 1");
+    for (i, n) in m.horizons.iter().enumerate() {
+        let rate = m.gain_max[i].powf(1.0 / *n as f64);
+        let _ = writeln!(s, "  {:>6} {:>9} {:>12} {:>12} {:>14} {:>12}", n, m.reached[i], e(m.gain_max[i]), e(m.gain_mean[i]), format!("{rate:.5}"), format!("{} of {}", m.contracting[i], m.reached[i]));
+    }
+    s
+}

@@ -461,3 +461,46 @@ fn scaled_tokens_never_exceed_the_bounds_at_their_radius_and_the_bounds_shrink()
     let g = [1.0f32; OBS_DIM];
     assert!(network_tight(&net_s, &g).l_gamma <= network_tight(&net1, &g).l_gamma * s as f64 * (1.0 + 1e-9), "L_Γ scales with s");
 }
+
+#[test]
+fn the_variational_equation_matches_two_flown_trajectories_from_nearby_starts() {
+    use super::certify::variational_step;
+    use super::local::Variational;
+    use crate::control::Controller;
+    use crate::env::{BatchEnv, ResetMode, ScenarioKind};
+    use crate::nets::ActionScaling;
+    use crate::nets::policy::NetPolicy;
+    use crate::quadrotor::Quadrotor;
+    use crate::rng::EnvRng;
+    let d = device();
+    let preset = crate::preset::Preset::builtin(ScenarioKind::Reach);
+    let model = Quadrotor::new(preset.quadrotor.clone()).unwrap();
+    let l = preset.scenario.history_len;
+    let cfg = NetConfig { d_model: 8, ffn_dim: 8, actor_hidden: vec![16], critic_hidden: vec![16], actor_out_gain: 1.0, ..NetConfig::default() };
+    let net = ActorCriticConfig::from_net(&cfg, l, preset.mpc.horizon).init_seeded(&d, 3);
+    let mut policy = NetPolicy::new(net, d.clone(), preset.mpc.clone(), ActionScaling::new(&model.params), "net");
+    let make = || BatchEnv::new(model.clone(), preset.scenario.clone(), ResetMode::Train, 1, false, &mut EnvRng::new(5, 1)).unwrap();
+    let (mut a, mut b) = (make(), make());
+    let (mut ra, mut rb) = (EnvRng::new(6, 1), EnvRng::new(6, 1)); // the same noise for both
+    let dir = Tangent::from_fn(|i, _| [0.3, -0.2, 0.1, 0.5, 0.4, -0.3, 0.2, -0.1, 0.15, 0.6, -0.4, 0.3][i]);
+    let eps = 1e-4;
+    b.set_state(0, boxplus(a.state(0), &(dir * eps)));
+    let mut var = Variational::new(1, l);
+    let mut out = vec![crate::env::StepOutcome::default(); 1];
+    let steps = 12;
+    for _ in 0..steps {
+        let ea = policy.evaluate(&a);
+        variational_step(&policy, &model, &a, &ea, &[1.0; OBS_DIM], false, &mut var);
+        let ua = vec![policy.scaling.denormalise(&ea.mean[0])];
+        let eb = policy.evaluate(&b);
+        let ub = vec![policy.scaling.denormalise(&eb.mean[0])];
+        a.step(&ua, &mut ra, &mut out).unwrap();
+        assert!(!out[0].done(), "the test trajectory must fly {steps} steps");
+        b.step(&ub, &mut rb, &mut out).unwrap();
+    }
+    let fd = boxminus(b.state(0), a.state(0)) / eps;
+    let predicted = var.phi(0).unwrap().rows(0, 12) * DVector::from_column_slice(dir.as_slice());
+    let err = (DVector::from_column_slice(fd.as_slice()) - &predicted).norm();
+    assert!(predicted.norm() > 0.1 * dir.norm(), "the perturbation must survive: {predicted}");
+    assert!(err <= 0.02 * predicted.norm(), "after {steps} steps: finite differences {fd} vs the variational equation {predicted} (error {err})");
+}
