@@ -48,7 +48,7 @@ def main(argv):
             cells.append(fmt(row["tight"]) if row else "—")
         print("| " + " | ".join(cells) + " |")
     orders = ["orders remaining log₁₀(γ/(1 − ρ)), static form", fmt(None), f"{first['tight']['sound_static_orders_remaining']:.1f}"]
-    orders += [f"{rep['tight']['static_orders_remaining']:.1f}" for _, rep in reports]
+    orders += [f"{rep['tight']['static_orders_remaining']:.1f} (sound {rep['tight']['sound_static_orders_remaining']:.1f})" for _, rep in reports]
     print("| " + " | ".join(orders) + " |")
     certified = ["samples certified (static form)", "", ""] + [f"{rep['tight']['static_certified']} / {rep['samples']}" for _, rep in reports]
     print("| " + " | ".join(certified) + " |")

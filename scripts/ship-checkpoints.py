@@ -1,14 +1,16 @@
 #!/usr/bin/env python3
 """Copy the best run of each policy of a `stac reproduce` directory into checkpoints/.
 
-    scripts/ship-checkpoints.py runs/reproduce [checkpoints]
+    scripts/ship-checkpoints.py runs/reproduce [checkpoints] [--tag TAG]
 
 For every (scenario, policy, seed) in results.json's `best_seeds` (the best run by the
 evaluation in the first loop: fewest collisions and crashes, then the smallest mean final
 error), copies <out>/train/<policy>-<scenario>-seed<k>/ to <dest>/<policy>-<scenario>-cpu/
 with its preset (config.toml, checkpoint/preset.toml), command (run.json), metrics and
 learning curve. optim.bpk is left out (evaluation and certification only) except for
-stac-reach-cpu, which stays resumable. An existing destination is replaced only after the
+stac-reach-cpu, which stays resumable. With --tag TAG the directories are named
+<policy>-TAG-<scenario>-cpu (a variant's runs, e.g. `--tag certified` for a reproduce run
+with the certifiable preset fields). An existing destination is replaced only after the
 copy is complete (copy to a temporary directory, then rename).
 """
 import json
@@ -18,11 +20,20 @@ from pathlib import Path
 
 
 def main() -> int:
-    if len(sys.argv) not in (2, 3):
+    args = sys.argv[1:]
+    tag = None
+    if "--tag" in args:
+        i = args.index("--tag")
+        if i + 1 >= len(args):
+            print("error: --tag needs a name", file=sys.stderr)
+            return 2
+        tag = args[i + 1]
+        del args[i : i + 2]
+    if len(args) not in (1, 2):
         print(__doc__.strip(), file=sys.stderr)
         return 2
-    out = Path(sys.argv[1])
-    dest = Path(sys.argv[2]) if len(sys.argv) == 3 else Path("checkpoints")
+    out = Path(args[0])
+    dest = Path(args[1]) if len(args) == 2 else Path("checkpoints")
     results = out / "results.json"
     if not results.is_file():
         print(f"error: {results} not found: run `stac reproduce --out {out}` first", file=sys.stderr)
@@ -30,7 +41,7 @@ def main() -> int:
     report = json.loads(results.read_text())
     for scenario, policy, seed in report["best_seeds"]:
         src = out / "train" / f"{policy}-{scenario}-seed{seed}"
-        name = f"{policy}-{scenario}-cpu"
+        name = f"{policy}-{tag}-{scenario}-cpu" if tag else f"{policy}-{scenario}-cpu"
         target = dest / name
         tmp = dest / f".{name}.tmp"
         shutil.rmtree(tmp, ignore_errors=True)

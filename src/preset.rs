@@ -268,7 +268,8 @@ mod tests {
             if name.contains("vanilla") || name.contains("acmpc") {
                 assert_eq!(p.stability.coef, 0.0, "{name}");
             } else if wants_net {
-                assert_eq!(p.stability.coef, 1e-3, "{name}");
+                // The tight static-map log-barrier (issue 13), a scale-free form: coef 1.
+                assert_eq!((p.stability.coef, p.stability.form), (1.0, crate::stability::RegulariserForm::Tight), "{name}");
             }
         }
         // The obstacle model presets keep the obstacle scenario's own fields.

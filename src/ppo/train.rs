@@ -568,7 +568,7 @@ impl Trainer {
                 let raw_jacs = raw_jacobians(&self.cost, &raw, &jacs, &self.device);
                 let tight: Vec<_> = consts.iter().map(|(r, c)| mpc_tight(c, &jacs[*r], &raw_jacs[*r])).collect();
                 let log_gain = log_network_gain(&self.net, &self.observation_gains(), &mut acc.pairs);
-                if let Some((reg, s)) = tight_regulariser(log_gain, &tight, stab.coef) {
+                if let Some((reg, s)) = tight_regulariser(log_gain, &tight, stab.coef, stab.ratio_target) {
                     let s_min = s.iter().copied().fold(f64::INFINITY, f64::min);
                     acc.margin_min = if acc.reg_count == 0 { s_min } else { acc.margin_min.min(s_min) };
                     acc.regulariser += host(reg.clone().detach())[0] as f64;

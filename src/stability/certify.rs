@@ -194,6 +194,8 @@ pub struct CertifyReport {
     pub coef: f64,
     /// s_target.
     pub s_target: f64,
+    /// ratio_target (the tight form's aim).
+    pub ratio_target: f64,
     /// The form the headline margin uses.
     pub headline: BoundForm,
     /// The regulariser's form.
@@ -493,7 +495,7 @@ pub fn certify(
         f64::NAN
     } else if stability.form == super::RegulariserForm::Tight {
         let log_gain = super::tight_reg::log_network_gain(&policy.net, &gains, &mut Default::default());
-        super::tight_reg::tight_regulariser(log_gain, &tight, stability.coef).map_or(f64::NAN, |(r, _)| scalar(&r))
+        super::tight_reg::tight_regulariser(log_gain, &tight, stability.coef, stability.ratio_target).map_or(f64::NAN, |(r, _)| scalar(&r))
     } else {
         let q = Tensor::<3>::from_data(TensorData::new(q_rows, [mpc.len(), stages, 16]), &device);
         scalar(&regulariser(&bounds, q, &mpc, stability).0)
@@ -511,6 +513,7 @@ pub fn certify(
         sigma_min: stability.sigma_min,
         coef: stability.coef,
         s_target: stability.s_target,
+        ratio_target: stability.ratio_target,
         headline: stability.bounds,
         form: stability.form,
         block,
@@ -618,7 +621,7 @@ pub fn format_report(r: &CertifyReport) -> String {
     let (label, formula) = match r.form {
         super::RegulariserForm::Margin => (format!("form margin, {headline} block constants"), format!("{} · mean max(0, {} − s)", r.coef, r.s_target)),
         super::RegulariserForm::LogSpectral => (format!("form log-spectral, {headline} block constants"), format!("{} · mean max(0, log λ(M_sg))", r.coef)),
-        super::RegulariserForm::Tight => ("form tight, ℓ2 network gain, exact MPC constants".to_string(), format!("{} · mean max(0, log(γ/(1 − ρ)))", r.coef)),
+        super::RegulariserForm::Tight => ("form tight, ℓ2 network gain, exact MPC constants".to_string(), format!("{} · mean max(0, log(γ/(1 − ρ)) − log {})", r.coef, r.ratio_target)),
     };
     let _ = writeln!(s, "\nregulariser ({label}): {formula} = {}", e(r.regulariser));
     if let Some(c) = &r.block_check {

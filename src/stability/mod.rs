@@ -105,6 +105,9 @@ pub struct StabilityConfig {
     pub form: RegulariserForm,
     /// Margin the `margin` form asks for.
     pub s_target: f64,
+    /// The `tight` form's aim: γ ≤ ratio_target · (1 − ρ) (in (0, 1]; below 1 leaves room
+    /// for states the training samples missed).
+    pub ratio_target: f64,
     /// Block constants in the regulariser and the headline margin: `sound` or `paper`.
     pub bounds: BoundForm,
     /// σ_min of the paper's LayerNorm term (0 is the sound default).
@@ -113,7 +116,7 @@ pub struct StabilityConfig {
 
 impl Default for StabilityConfig {
     fn default() -> Self {
-        Self { coef: 1e-3, form: RegulariserForm::LogSpectral, s_target: 0.0, bounds: BoundForm::Sound, sigma_min: 0.0 }
+        Self { coef: 1e-3, form: RegulariserForm::LogSpectral, s_target: 0.0, ratio_target: 0.5, bounds: BoundForm::Sound, sigma_min: 0.0 }
     }
 }
 
@@ -122,6 +125,7 @@ impl StabilityConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         field_check("stability.coef", self.coef >= 0.0 && self.coef.is_finite(), "must be ≥ 0")?;
         field_check("stability.s_target", self.s_target.is_finite(), "must be finite")?;
+        field_check("stability.ratio_target", self.ratio_target > 0.0 && self.ratio_target <= 1.0, "must lie in (0, 1]")?;
         field_check("stability.sigma_min", self.sigma_min >= 0.0, "must be ≥ 0")
     }
 }

@@ -9,10 +9,13 @@
 //! constant, as SPEC §7 allows for the metric; the network side L_N is rebuilt here as
 //! tensor code, so that every network weight it depends on receives a gradient:
 //! ```text
-//! loss = coef · mean_b max(0, log r_b),   log r_b = c_b + log L_N,
+//! loss = coef · mean_b max(0, log r_b − log r*),   log r_b = c_b + log L_N,
 //! c_b = log S_Y,2,b − ½ log λ_min(M_0,b) − log(1 − ρ_b)
 //! ```
-//! zero exactly where the tight static-map certificate holds, scale-free (a log-barrier
+//! zero exactly where the tight static-map certificate holds with the factor r* ≤ 1 to
+//! spare (`ratio_target`, default ½: the network gain is one global number but the MPC
+//! side varies with the state, so a policy trained to r = 1 on its rollout samples
+//! violates it on a few unseen states), scale-free (a log-barrier
 //! on the ratio: its gradient is coef · ∇ log L_N on the samples that still fail), and in
 //! f32 without overflow (log L_N is a sum of logarithms of single norms).
 //!
@@ -183,14 +186,14 @@ pub fn mpc_log_factor(m: &MpcTight) -> f64 {
 }
 
 /// The tight regulariser and the per-sample static margins s_b = 1 − ρ_b − γ_b:
-/// (coef · mean_b max(0, c_b + log L_N), s). Samples with a non-finite c_b are skipped;
-/// None if none is left.
-pub fn tight_regulariser(log_gain: Tensor<1>, mpc: &[MpcTight], coef: f64) -> Option<(Tensor<1>, Vec<f64>)> {
+/// (coef · mean_b max(0, c_b + log L_N − log r*), s) with r* = `ratio_target`. Samples
+/// with a non-finite c_b are skipped; None if none is left.
+pub fn tight_regulariser(log_gain: Tensor<1>, mpc: &[MpcTight], coef: f64, ratio_target: f64) -> Option<(Tensor<1>, Vec<f64>)> {
     let rows: Vec<&MpcTight> = mpc.iter().filter(|m| mpc_log_factor(m).is_finite()).collect();
     if rows.is_empty() {
         return None;
     }
-    let c: Vec<f32> = rows.iter().map(|m| mpc_log_factor(m) as f32).collect();
+    let c: Vec<f32> = rows.iter().map(|m| (mpc_log_factor(m) - ratio_target.ln()) as f32).collect();
     let n = c.len();
     let c = Tensor::<1>::from_data(TensorData::new(c, [n]), &log_gain.device());
     let log_ratio = c + log_gain.clone().expand([n]);

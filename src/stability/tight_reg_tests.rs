@@ -181,15 +181,19 @@ fn the_regulariser_is_the_hinge_on_the_log_ratio_and_its_margins_are_the_static_
     // One sample certified (γ < 1 − ρ), one not: only the second contributes.
     let ok = mpc_sample(0.5, 0.25 * 0.5 * 0.5 / l_n); // γ = S_Y L_N / √λ_min = 0.125
     let bad = mpc_sample(0.99, 10.0 / l_n); // γ = 20, 1 − ρ = 0.01
-    let (loss, s) = tight_regulariser(log_network_gain(&net, &g, &mut PairCache::default()), &[ok, bad], 0.1).unwrap();
+    let (loss, s) = tight_regulariser(log_network_gain(&net, &g, &mut PairCache::default()), &[ok, bad], 0.1, 1.0).unwrap();
     let expect = 0.1 * (20.0f64 / 0.01).ln() / 2.0;
     assert!((value(loss) - expect).abs() < 1e-4 * expect, "loss {expect} expected");
     assert!((s[0] - 0.375).abs() < 1e-4 && (s[1] - (0.01 - 20.0)).abs() < 1e-3, "margins {s:?}");
     // ρ ≥ 1 stays finite; a non-finite sample is skipped; none left gives None.
-    let stuck = tight_regulariser(log_network_gain(&net, &g, &mut PairCache::default()), &[mpc_sample(1.0, 1.0)], 1.0).unwrap();
+    // With r* = 0.1 the certified sample (r = 0.25) contributes too: log(0.25/0.1).
+    let (loss, _) = tight_regulariser(log_network_gain(&net, &g, &mut PairCache::default()), &[ok, bad], 0.1, 0.1).unwrap();
+    let expect = 0.1 * ((0.25f64 / 0.1).ln() + (2000.0f64 / 0.1).ln()) / 2.0;
+    assert!((value(loss) - expect).abs() < 1e-4 * expect, "loss {expect} expected with r* = 0.1");
+    let stuck = tight_regulariser(log_network_gain(&net, &g, &mut PairCache::default()), &[mpc_sample(1.0, 1.0)], 1.0, 1.0).unwrap();
     let stuck = value(stuck.0);
     assert!(stuck.is_finite() && stuck > 20.0, "ρ = 1: {stuck}");
-    assert!(tight_regulariser(log_network_gain(&net, &g, &mut PairCache::default()), &[mpc_sample(0.5, f64::NAN)], 1.0).is_none());
+    assert!(tight_regulariser(log_network_gain(&net, &g, &mut PairCache::default()), &[mpc_sample(0.5, f64::NAN)], 1.0, 1.0).is_none());
 }
 
 #[test]
@@ -206,7 +210,7 @@ fn adam_on_the_tight_regulariser_alone_lowers_the_certified_gain() {
     let mut optim = burn::optim::AdamConfig::new().init();
     let mut cache = PairCache::default();
     for _ in 0..30 {
-        let (loss, _) = tight_regulariser(log_network_gain(&net, &g, &mut cache), &mpc, 1.0).unwrap();
+        let (loss, _) = tight_regulariser(log_network_gain(&net, &g, &mut cache), &mpc, 1.0, 1.0).unwrap();
         let grads = burn::optim::GradientsParams::from_grads(loss.backward(), &net);
         net = optim.step(1e-2, net, grads);
     }

@@ -466,7 +466,6 @@ fn scaled_tokens_never_exceed_the_bounds_at_their_radius_and_the_bounds_shrink()
 fn the_variational_equation_matches_two_flown_trajectories_from_nearby_starts() {
     use super::certify::variational_step;
     use super::local::Variational;
-    use crate::control::Controller;
     use crate::env::{BatchEnv, ResetMode, ScenarioKind};
     use crate::nets::ActionScaling;
     use crate::nets::policy::NetPolicy;
