@@ -180,6 +180,19 @@ fn certify_prints_the_table_on_initial_weights() {
         assert!(row["tight"].as_f64().unwrap().is_finite() && row["sound"].as_f64().is_some(), "{row}");
     }
     assert!(r["local"]["samples"].as_u64().unwrap() > 0 && r["local"]["gamma"]["max"].as_f64().unwrap() > 0.0, "{}", r["local"]);
+    // The multi-step gains: one per horizon up to the flown steps (10 > 4: only the last).
+    let m = &r["multistep"];
+    assert_eq!((m["trajectories"].as_u64(), m["horizons"].as_array().map(|h| h.len())), (Some(2), Some(1)), "{m}");
+    assert!(m["gain_max"][0].as_f64().unwrap() > 0.0, "{m}");
+    // --set reaches the certificate: a 100× larger LayerNorm ε divides its gain by 10.
+    let ln = |r: &serde_json::Value| r["tight"]["rows"].as_array().unwrap().iter().find(|x| x["name"] == "L_g LayerNorm").unwrap()["tight"].as_f64().unwrap();
+    let json10 = dir.path().join("certify-eps.json");
+    let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--pairs", "64", "--set", "net.ln_epsilon=10", "--json", json10.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let r10: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json10).unwrap()).unwrap();
+    assert!((ln(&r) / ln(&r10) - 10.0).abs() < 1e-6, "L_g {} vs {}", ln(&r), ln(&r10));
+    let o = stac(&["certify", "--model", "model/stac.toml", "--set", "net.no_such_field=1"]);
+    assert!(!o.status.success() && text(&o.stderr).contains("no_such_field"), "{}", text(&o.stderr));
     let o = stac(&["certify", "--model", "model/fixed-mpc.toml"]);
     assert!(!o.status.success() && text(&o.stderr).contains("no [net] section"), "{}", text(&o.stderr));
 }
@@ -189,7 +202,8 @@ fn the_shipped_checkpoints_load_and_fly() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     for scenario in ["reach", "obstacle"] {
         let dir = tempfile::tempdir().unwrap();
-        let ck: Vec<String> = ["stac", "vanilla", "acmpc"]
+        let policies: &[&str] = if scenario == "obstacle" { &["stac", "vanilla", "acmpc", "stac-certified"] } else { &["stac", "vanilla", "acmpc"] };
+        let ck: Vec<String> = policies
             .iter()
             .map(|p| root.join("checkpoints").join(format!("{p}-{scenario}-cpu")).to_string_lossy().into_owned())
             .collect();

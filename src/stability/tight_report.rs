@@ -291,6 +291,12 @@ pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, sampl
         e(f[4]),
         e(f[5])
     );
+    if t.static_certified > 0 {
+        let _ = writeln!(
+            s,
+            "    (on the sampled states, for Lemma 3's model of the MPC: the DRE gain's closed loop; the flown controller's own linearisation is below)"
+        );
+    }
     let (sound_rem, rho_sound) = (t.sound_static_orders_remaining, t.sound_rho_max);
     let _ = writeln!(s, "\nbound, local and observed (the flown loop, src/stability/local.rs; {} samples)", l.samples);
     let row = |s: &mut String, label: &str, cells: [String; 4]| {
