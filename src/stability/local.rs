@@ -270,6 +270,17 @@ pub struct MultiStep {
     pub gain_mean: Vec<f64>,
     /// Trajectories with g_N < 1.
     pub contracting: Vec<usize>,
+    /// For the trajectory with the largest gain at the last step it flew to the end: the
+    /// shares (p, v, θ, ω) of the top right singular vector of ∂x_N/∂x_0 (the start
+    /// difference that grows most) …
+    pub worst_from: [f64; 4],
+    /// … and of the top left one (what it grows into).
+    pub worst_into: [f64; 4],
+}
+
+/// The squared shares of the chart blocks (p, v, θ, ω) in a unit 12-vector.
+fn block_shares(v: &[f64]) -> [f64; 4] {
+    std::array::from_fn(|b| v[3 * b..3 * b + 3].iter().map(|x| x * x).sum())
 }
 
 impl Variational {
@@ -322,6 +333,15 @@ impl Variational {
             r.gain_max.push(g.iter().copied().fold(f64::NAN, f64::max));
             r.gain_mean.push(if g.is_empty() { f64::NAN } else { g.iter().sum::<f64>() / g.len() as f64 });
             r.contracting.push(g.iter().filter(|v| **v < 1.0).count());
+        }
+        let worst = self.phi.iter().flatten().map(|phi| phi.rows(0, 12).into_owned()).max_by(|a, b| a.norm().total_cmp(&b.norm()));
+        if let Some(m) = worst {
+            let svd = m.svd(true, true);
+            if let (Some(u), Some(vt)) = (svd.u, svd.v_t) {
+                let k = svd.singular_values.imax();
+                r.worst_from = block_shares(vt.row(k).transpose().as_slice());
+                r.worst_into = block_shares(u.column(k).as_slice());
+            }
         }
         r
     }

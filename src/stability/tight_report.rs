@@ -343,5 +343,9 @@ pub fn format_multistep(m: &super::local::MultiStep) -> String {
         let rate = m.gain_max[i].powf(1.0 / *n as f64);
         let _ = writeln!(s, "  {:>6} {:>9} {:>12} {:>12} {:>14} {:>12}", n, m.reached[i], e(m.gain_max[i]), e(m.gain_mean[i]), format!("{rate:.5}"), format!("{} of {}", m.contracting[i], m.reached[i]));
     }
+    let shares = |b: &[f64; 4]| format!("p {:.2}, v {:.2}, θ {:.2}, ω {:.2}", b[0], b[1], b[2], b[3]);
+    if m.worst_from.iter().sum::<f64>() > 0.0 {
+        let _ = writeln!(s, "  most amplified start difference (worst trajectory, last step): {} → grows into {}", shares(&m.worst_from), shares(&m.worst_into));
+    }
     s
 }
