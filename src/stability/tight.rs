@@ -162,7 +162,14 @@ pub fn spectral_norm(w: &DMatrix<f64>) -> Spectral {
 /// A `[r, c]` tensor as a host matrix (row-major).
 pub fn host_matrix(t: Tensor<2>) -> DMatrix<f64> {
     let [r, c] = t.dims();
-    let v: Vec<f64> = t.into_data().iter::<f64>().collect();
+    // A parameter's buffer is shared, and NdArray copies a shared buffer out element by
+    // element through a boxed iterator (≈ 30 ns each: 2.9 ms for the actor's last layer);
+    // t·1 (exact) is one vectorised pass that leaves an owned buffer, read as a typed slice.
+    let data = (t * 1.0).into_data();
+    let v: Vec<f64> = match data.as_slice::<f32>() {
+        Ok(s) => s.iter().map(|x| *x as f64).collect(),
+        Err(_) => data.iter::<f64>().collect(),
+    };
     DMatrix::from_row_slice(r, c, &v)
 }
 
