@@ -561,9 +561,9 @@ impl Trainer {
             if stab.form == RegulariserForm::Tight && !consts.is_empty() {
                 // The exact MPC side of the tight column on the same samples (four IFT
                 // backward passes and four VJPs through the parameterisation), held constant.
-                let sub = self.mpc_batch(&goals[..k]);
+                // The backward reads problem b of the batch for solution b: the first k.
                 let widen = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
-                let jacs = mpc_jacobians(&sub, &pm.solutions[..k], &widen(&q_host), &widen(&p_host));
+                let jacs = mpc_jacobians(&batch, &pm.solutions[..k], &widen(&q_host), &widen(&p_host));
                 let raw = host(heads.raw.clone().detach().slice([0..k, 0..stages, 0..32]).reshape([k * stages * 32]));
                 let raw_jacs = raw_jacobians(&self.cost, &raw, &jacs, &self.device);
                 let tight: Vec<_> = consts.iter().map(|(r, c)| mpc_tight(c, &jacs[*r], &raw_jacs[*r])).collect();

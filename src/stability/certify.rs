@@ -353,28 +353,42 @@ pub fn check_block_scaled(block: &DissBlock, seq_len: usize, bounds: [[f64; 2]; 
     check
 }
 
-/// Advances the variational equation by one step along the first trajectories of `env`
-/// (as many as `variational` follows), with the whole step's Jacobian through the
-/// controller that flies: `eval` is the policy's evaluation on `env` at this step,
-/// `inv_std` the normaliser's 1/σ_j, `observed` whether the MPC sees x̃.
-pub fn variational_step(policy: &NetPolicy, model: &Quadrotor, env: &BatchEnv, eval: &PolicyStep, inv_std: &[f32], observed: bool, variational: &mut Variational) {
-    let k = variational.trajectories();
+/// The exact Jacobians of the first `k` solves of `eval` (four IFT backward passes) and
+/// their chains through the network ([`history_jacobians`]).
+#[derive(Clone, Debug)]
+pub struct FlownJacobians {
+    /// The normalised histories `[k, L, 17]` the network read.
+    pub hist: Vec<f32>,
+    /// ∂u*₀/∂(Q, P) and ∂u*₀/∂x̃ per solve.
+    pub mpc: Vec<super::tight::MpcJacobian>,
+    /// ∂u*₀/∂h per solve `[4, L·17]`.
+    pub history: Vec<nalgebra::DMatrix<f64>>,
+}
+
+/// [`FlownJacobians`] of the first `k` environments of `env` at the policy's evaluation `eval`.
+pub fn flown_jacobians(policy: &NetPolicy, env: &BatchEnv, eval: &PolicyStep, k: usize) -> FlownJacobians {
     let l = env.history_len();
-    let stages = policy.mpc.horizon + 1;
-    let per = l * crate::env::OBS_DIM;
-    let hist: Vec<f32> = policy.histories(env).into_data().iter::<f32>().take(k * per).collect();
+    let span = k * (policy.mpc.horizon + 1) * 16;
+    let hist: Vec<f32> = policy.histories(env).into_data().iter::<f32>().take(k * l * crate::env::OBS_DIM).collect();
     let widen = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
-    let span = k * stages * 16;
-    let jacs = mpc_jacobians(&eval.batch, &eval.solutions[..k], &widen(&eval.q[..span]), &widen(&eval.p[..span]));
-    let device = policy.device.clone();
-    let hist_jacs = history_jacobians(&policy.net, &policy.cost, &hist, l, &jacs, &device);
-    for i in 0..k {
+    let mpc = mpc_jacobians(&eval.batch, &eval.solutions[..k], &widen(&eval.q[..span]), &widen(&eval.p[..span]));
+    let history = history_jacobians(&policy.net, &policy.cost, &hist, l, &mpc, &policy.device);
+    FlownJacobians { hist, mpc, history }
+}
+
+/// Advances the variational equation by one step along the first trajectories of `env`
+/// (as many as `variational` follows, at most as many as `jac` holds), with the whole
+/// step's Jacobian through the controller that flies: `eval` is the policy's evaluation
+/// on `env` at this step, `inv_std` the normaliser's 1/σ_j.
+pub fn variational_step(policy: &NetPolicy, model: &Quadrotor, env: &BatchEnv, eval: &PolicyStep, jac: &FlownJacobians, inv_std: &[f32], variational: &mut Variational) {
+    let observed = env.config().mpc_state == crate::env::MpcState::Observed;
+    for i in 0..variational.trajectories().min(jac.mpc.len()) {
         if !variational.alive(i) {
             continue;
         }
         let u = policy.scaling.denormalise(&eval.mean[i]);
         let sample = SampleStep { state: env.state(i), noisy: env.observed(i), input: &u, target: env.target(i), obstacle: env.obstacle(i), observed };
-        variational.step(i, &whole_step_jacobian(model, &sample, &jacs[i].du_dx, &hist_jacs[i], inv_std));
+        variational.step(i, &whole_step_jacobian(model, &sample, &jac.mpc[i].du_dx, &jac.history[i], inv_std));
     }
 }
 
@@ -448,16 +462,15 @@ pub fn certify(
     };
     for step in 0..=opts.steps {
         let eval = policy.evaluate(&env);
-        if step % every == 0 && mpc.len() + skipped < n * opts.snapshots {
-            // The exact Jacobians of every solve (four IFT backward passes) and their
-            // chains through the parameterisation and the network (four VJPs each).
-            let hist_t = policy.histories(&env);
-            let hist: Vec<f32> = hist_t.clone().into_data().iter::<f32>().collect();
+        let snapshot = step % every == 0 && mpc.len() + skipped < n * opts.snapshots;
+        let wanted = if snapshot { n } else if step < opts.steps { k_var } else { 0 };
+        // One set of exact Jacobians per step serves the snapshot and the variational step.
+        let jac = (wanted > 0).then(|| flown_jacobians(policy, &env, &eval, wanted));
+        if let (true, Some(jac)) = (snapshot, &jac) {
+            let hist_t = Tensor::<3>::from_data(TensorData::new(jac.hist.clone(), [n, l, crate::env::OBS_DIM]), &device);
             let raw: Vec<f32> = policy.net.heads(hist_t).raw.into_data().iter::<f32>().collect();
-            let widen = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
-            let jacs = mpc_jacobians(&eval.batch, &eval.solutions, &widen(&eval.q), &widen(&eval.p));
-            let raw_jacs = raw_jacobians(&policy.cost, &raw, &jacs, &device);
-            let hist_jacs = history_jacobians(&policy.net, &policy.cost, &hist, l, &jacs, &device);
+            let (jacs, hist_jacs) = (&jac.mpc, &jac.history);
+            let raw_jacs = raw_jacobians(&policy.cost, &raw, jacs, &device);
             for i in 0..n {
                 let stage = |v: &[f32], s: usize| VecW::from_fn(|k, _| v[(i * stages + s) * 16 + k] as f64);
                 let q: Vec<VecW> = (0..stages).map(|s| stage(&eval.q, s)).collect();
@@ -475,8 +488,8 @@ pub fn certify(
                 }
             }
         }
-        if step < opts.steps && k_var > 0 {
-            variational_step(policy, model, &env, &eval, &inv_std, observed, &mut variational);
+        if let (true, Some(jac)) = (step < opts.steps, &jac) {
+            variational_step(policy, model, &env, &eval, jac, &inv_std, &mut variational);
         }
         if step < opts.steps {
             let u = inputs_of(policy, &eval.mean);

@@ -45,10 +45,8 @@
 use nalgebra::{Cholesky, DMatrix, SMatrix, UnitQuaternion, Vector3};
 use serde::Serialize;
 
-use burn::tensor::{Tensor, TensorData};
-
 use super::metric::{Mat12, MpcBounds};
-use super::tight::{MpcJacobian, top_singular_value};
+use super::tight::{MpcJacobian, chain_jacobians, top_singular_value};
 use crate::env::{OBS_DIM, Sphere, Target};
 use crate::nets::{ActorCritic, CostParameterisation};
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, attitude_error, quat_exp, wrap_angle, yaw_of};
@@ -85,29 +83,8 @@ pub fn observation_jacobian(x: &State, target: &Target, obstacle: Option<&Sphere
 /// ∂u*₀/∂h for every sample `[4, L·17]`: the network's (and the parameterisation's)
 /// Jacobian of the normalised histories `hist` `[B, L, 17]` contracted with J_QP by autodiff.
 pub fn history_jacobians(net: &ActorCritic, cost: &CostParameterisation, hist: &[f32], l: usize, jac: &[MpcJacobian], device: &burn::tensor::Device) -> Vec<DMatrix<f64>> {
-    let n = jac.len();
-    let s = cost.horizon + 1;
-    assert_eq!(hist.len(), n * l * OBS_DIM, "histories: expected [{n}, {l}, {OBS_DIM}]");
-    let ad = device.clone().autodiff();
-    let mut out = vec![DMatrix::zeros(4, l * OBS_DIM); n];
-    for k in 0..4 {
-        // The weights stay constants (no autodiff); the history is the only leaf.
-        let leaf = Tensor::<3>::from_data(TensorData::new(hist.to_vec(), [n, l, OBS_DIM]), &ad).require_grad();
-        let (q, p) = cost.apply(net.heads(leaf.clone()).raw);
-        let cot = |off: usize| {
-            let v: Vec<f32> = jac.iter().flat_map(|j| (0..s).flat_map(move |i| (0..16).map(move |c| j.du_dqp[(k, i * 32 + off + c)] as f32))).collect();
-            Tensor::<3>::from_data(TensorData::new(v, [n, s, 16]), &ad)
-        };
-        let loss = (q * cot(0)).sum() + (p * cot(16)).sum();
-        let grads = loss.backward();
-        let g: Vec<f64> = leaf.grad(&grads).expect("history gradient").into_data().iter::<f64>().collect();
-        for (b, o) in out.iter_mut().enumerate() {
-            for c in 0..l * OBS_DIM {
-                o[(k, c)] = g[b * l * OBS_DIM + c];
-            }
-        }
-    }
-    out
+    // The weights stay constants (no autodiff); the history is the only leaf.
+    chain_jacobians(hist, [jac.len(), l, OBS_DIM], jac, |h| cost.apply(net.heads(h).raw), device)
 }
 
 /// What a sample contributes to the local certificate.

@@ -285,7 +285,8 @@ pub struct MpcJacobian {
 
 /// The exact Jacobians of every problem of a solved batch by four IFT backward passes
 /// (`q`, `p` `[B, T+1, 16]` as the forward saw them). A problem that fell back has zero
-/// Jacobians (its output does not depend on the inputs).
+/// Jacobians (its output does not depend on the inputs). `solutions` may be the first few
+/// problems of `batch` (problem b of the batch is read for solution b).
 pub fn mpc_jacobians(batch: &MpcBatch, solutions: &[MpcSolution], q: &[f64], p: &[f64]) -> Vec<MpcJacobian> {
     let n = solutions.len();
     let s = batch.horizon + 1;
@@ -317,31 +318,38 @@ pub fn mpc_jacobians(batch: &MpcBatch, solutions: &[MpcSolution], q: &[f64], p: 
     out
 }
 
-/// ∂u*₀/∂raw = J_QP · ∂(Q, P)/∂raw for every sample: the parameterisation's Jacobian at
-/// `raw` `[B, T+1, 32]` applied by autodiff (VJPs with the rows of J_QP as cotangents).
-pub fn raw_jacobians(cost: &CostParameterisation, raw: &[f32], jac: &[MpcJacobian], device: &burn::tensor::Device) -> Vec<DMatrix<f64>> {
-    let n = jac.len();
-    let s = cost.horizon + 1;
-    assert_eq!(raw.len(), n * s * 32, "raw: expected [{n}, {s}, 32]");
+/// J_QP · ∂(Q, P)/∂x for every sample by autodiff: four VJPs of `qp(x)` at `x` `[n, a, b]`,
+/// with the rows of J_QP as cotangents (one row of each result per component of u*₀).
+/// The result's columns follow `x`'s per-sample layout.
+pub fn chain_jacobians(x: &[f32], dims: [usize; 3], jac: &[MpcJacobian], qp: impl Fn(Tensor<3>) -> (Tensor<3>, Tensor<3>), device: &burn::tensor::Device) -> Vec<DMatrix<f64>> {
+    let [n, a, b] = dims;
+    let per = a * b;
+    assert_eq!((x.len(), jac.len()), (n * per, n), "inputs: expected [{n}, {a}, {b}] and {n} Jacobians");
     let ad = device.clone().autodiff();
-    let mut out = vec![DMatrix::zeros(4, s * 32); n];
+    let mut out = vec![DMatrix::zeros(4, per); n];
     for k in 0..4 {
-        let leaf = Tensor::<3>::from_data(TensorData::new(raw.to_vec(), [n, s, 32]), &ad).require_grad();
-        let (q, p) = cost.apply(leaf.clone());
+        let leaf = Tensor::<3>::from_data(TensorData::new(x.to_vec(), dims), &ad).require_grad();
+        let (q, p) = qp(leaf.clone());
+        let s = q.dims()[1];
         let cot = |off: usize| {
             let v: Vec<f32> = jac.iter().flat_map(|j| (0..s).flat_map(move |i| (0..16).map(move |c| j.du_dqp[(k, i * 32 + off + c)] as f32))).collect();
             Tensor::<3>::from_data(TensorData::new(v, [n, s, 16]), &ad)
         };
-        let loss = (q * cot(0)).sum() + (p * cot(16)).sum();
-        let grads = loss.backward();
-        let g: Vec<f64> = leaf.grad(&grads).expect("raw gradient").into_data().iter::<f64>().collect();
-        for (b, o) in out.iter_mut().enumerate() {
-            for c in 0..s * 32 {
-                o[(k, c)] = g[b * s * 32 + c];
+        let grads = ((q * cot(0)).sum() + (p * cot(16)).sum()).backward();
+        let g: Vec<f64> = leaf.grad(&grads).expect("the input is a leaf").into_data().iter::<f64>().collect();
+        for (r, o) in out.iter_mut().enumerate() {
+            for c in 0..per {
+                o[(k, c)] = g[r * per + c];
             }
         }
     }
     out
+}
+
+/// ∂u*₀/∂raw = J_QP · ∂(Q, P)/∂raw for every sample: the parameterisation's Jacobian at
+/// `raw` `[B, T+1, 32]` ([`chain_jacobians`]).
+pub fn raw_jacobians(cost: &CostParameterisation, raw: &[f32], jac: &[MpcJacobian], device: &burn::tensor::Device) -> Vec<DMatrix<f64>> {
+    chain_jacobians(raw, [jac.len(), cost.horizon + 1, 32], jac, |x| cost.apply(x), device)
 }
 
 /// R with Rᵀ such that ‖M^½ B w‖₂ = ‖Rᵀ w‖₂ (C = BᵀMB = R Rᵀ); None when C is singular.

@@ -115,51 +115,39 @@ impl PairCache {
 
 /// log Π σ(W_i) over an MLP's layers, the first scaled row-wise by `input_gain`.
 fn log_mlp_spectral(mlp: &Mlp, input_gain: Option<&[f32]>, cache: &mut PairCache) -> Tensor<1> {
-    let mut acc: Option<Tensor<1>> = None;
-    for (i, l) in mlp.layers.iter().enumerate() {
-        let mut w = l.weight.val();
-        if let (0, Some(g)) = (i, input_gain) {
-            let [r, _] = w.dims();
-            assert_eq!(g.len(), r, "one gain per input");
-            let g = Tensor::<2>::from_data(TensorData::new(g.to_vec(), [r, 1]), &w.device());
-            w = w * g;
-        }
-        let s = cache.spectral(w).log();
-        acc = Some(match acc {
-            Some(a) => a + s,
-            None => s,
-        });
-    }
-    acc.expect("an MLP has at least one layer")
+    mlp.layers
+        .iter()
+        .enumerate()
+        .map(|(i, l)| {
+            let mut w = l.weight.val();
+            if let (0, Some(g)) = (i, input_gain) {
+                let [r, _] = w.dims();
+                assert_eq!(g.len(), r, "one gain per input");
+                let gain = Tensor::<2>::from_data(TensorData::new(g.to_vec(), [r, 1]), &w.device());
+                w = w * gain;
+            }
+            cache.spectral(w).log()
+        })
+        .reduce(|a, b| a + b)
+        .expect("an MLP has at least one layer")
 }
 
 /// log(A_δ,2 + B_δ,2) of the block as a tensor (rows of z, p of norm ≤ `radius`).
 fn log_block_gain(block: &DissBlock, radius: f64, cache: &mut PairCache) -> Tensor<1> {
     let d = block.d_model();
-    let h = block.heads;
-    let dh = d / h;
+    let dh = d / block.heads;
     let (wq, wk, wv) = (block.query.weight.val(), block.key.weight.val(), block.value.weight.val());
-    let r2 = radius * radius / (dh as f64).sqrt();
-    let mut a2: Option<Tensor<1>> = None;
-    let mut b2: Option<Tensor<1>> = None;
-    for head in 0..h {
+    let r2 = radius * radius / (dh as f64).sqrt(); // R_z R_p / √D_h
+    let (mut a_heads, mut b_heads) = (Vec::new(), Vec::new());
+    for head in 0..block.heads {
         let cols = head * dh..(head + 1) * dh;
-        let q_h = wq.clone().slice([0..d, cols.clone()]);
-        let k_h = wk.clone().slice([0..d, cols.clone()]);
-        let v_h = wv.clone().slice([0..d, cols]);
-        let sv = cache.spectral(v_h);
-        let sm = cache.spectral(q_h.matmul(k_h.transpose()));
-        let a_h = sv.clone() * sm.clone() * r2;
-        let b_h = sv * (sm * (radius * radius / (dh as f64).sqrt())).add_scalar(1.0);
-        let add = |acc: Option<Tensor<1>>, x: Tensor<1>| Some(match acc {
-            Some(a) => a + x.clone() * x,
-            None => x.clone() * x,
-        });
-        a2 = add(a2, a_h);
-        b2 = add(b2, b_h);
+        let sv = cache.spectral(wv.clone().slice([0..d, cols.clone()]));
+        let sm = cache.spectral(wq.clone().slice([0..d, cols.clone()]).matmul(wk.clone().slice([0..d, cols]).transpose()));
+        a_heads.push(sv.clone() * sm.clone() * r2); // a_h
+        b_heads.push(sv * (sm * r2).add_scalar(1.0)); // b_h
     }
-    let so = cache.spectral(block.output.weight.val());
-    let mha = (a2.expect("H ≥ 1").sqrt() + b2.expect("H ≥ 1").sqrt()) * so;
+    let root_sum_sq = |x: Vec<Tensor<1>>| x.into_iter().map(|t| t.clone() * t).reduce(|a, b| a + b).expect("H ≥ 1").sqrt();
+    let mha = (root_sum_sq(a_heads) + root_sum_sq(b_heads)) * cache.spectral(block.output.weight.val());
     let ln = block.norm.gamma.val().abs().max() / block.ln_epsilon.sqrt();
     let ffn = (cache.spectral(block.ffn_in.weight.val()) * cache.spectral(block.ffn_out.weight.val())).add_scalar(block.alpha2);
     // A_δ + B_δ = ffn · ln · (α₁ + L_z + L_p).

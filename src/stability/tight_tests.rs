@@ -464,7 +464,7 @@ fn scaled_tokens_never_exceed_the_bounds_at_their_radius_and_the_bounds_shrink()
 
 #[test]
 fn the_variational_equation_matches_two_flown_trajectories_from_nearby_starts() {
-    use super::certify::variational_step;
+    use super::certify::{flown_jacobians, variational_step};
     use super::local::Variational;
     use crate::env::{BatchEnv, ResetMode, ScenarioKind};
     use crate::nets::ActionScaling;
@@ -489,7 +489,8 @@ fn the_variational_equation_matches_two_flown_trajectories_from_nearby_starts() 
     let steps = 12;
     for _ in 0..steps {
         let ea = policy.evaluate(&a);
-        variational_step(&policy, &model, &a, &ea, &[1.0; OBS_DIM], false, &mut var);
+        let jac = flown_jacobians(&policy, &a, &ea, 1);
+        variational_step(&policy, &model, &a, &ea, &jac, &[1.0; OBS_DIM], &mut var);
         let ua = vec![policy.scaling.denormalise(&ea.mean[0])];
         let eb = policy.evaluate(&b);
         let ub = vec![policy.scaling.denormalise(&eb.mean[0])];
