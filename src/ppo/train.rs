@@ -558,7 +558,9 @@ impl Trainer {
                 .into_par_iter()
                 .filter_map(|r| mpc_bounds(&self.model, &pm.solutions[r], &stage(&q_host, r), &stage(&p_host, r), &batch.references[r], &dare).ok().map(|c| (r, c)))
                 .collect();
-            if stab.form == RegulariserForm::Tight && !consts.is_empty() {
+            let term = if consts.is_empty() {
+                None
+            } else if stab.form == RegulariserForm::Tight {
                 // The exact MPC side of the tight column on the same samples (four IFT
                 // backward passes and four VJPs through the parameterisation), held constant.
                 // The backward reads problem b of the batch for solution b: the first k.
@@ -568,21 +570,18 @@ impl Trainer {
                 let raw_jacs = raw_jacobians(&self.cost, &raw, &jacs, &self.device);
                 let tight: Vec<_> = consts.iter().map(|(r, c)| mpc_tight(c, &jacs[*r], &raw_jacs[*r])).collect();
                 let log_gain = log_network_gain(&self.net, &self.observation_gains(), &mut acc.pairs);
-                if let Some((reg, s)) = tight_regulariser(log_gain, &tight, stab.coef, stab.ratio_target) {
-                    let s_min = s.iter().copied().fold(f64::INFINITY, f64::min);
-                    acc.margin_min = if acc.reg_count == 0 { s_min } else { acc.margin_min.min(s_min) };
-                    acc.regulariser += host(reg.clone().detach())[0] as f64;
-                    acc.reg_count += 1;
-                    loss = loss + reg;
-                }
-            } else if !consts.is_empty() {
+                tight_regulariser(log_gain, &tight, stab.coef, stab.ratio_target).map(|(reg, s)| (reg, s.iter().copied().fold(f64::INFINITY, f64::min)))
+            } else {
                 let rows: Vec<i64> = consts.iter().map(|(r, _)| *r as i64).collect();
                 let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [consts.len()]), dev);
                 let q_sel = pm.q.clone().select(0, rows);
                 let mpc: Vec<_> = consts.into_iter().map(|(_, c)| c).collect();
                 let bounds = network_bounds(&self.net, &self.observation_gains(), &self.cost, l, stab.sigma_min);
                 let (reg, s) = regulariser(&bounds, q_sel, &mpc, &stab);
-                let s_min = host(s.detach().min())[0] as f64;
+                Some((reg, host(s.detach().min())[0] as f64))
+            };
+            // The margin the form targets (static-map for `tight`, Theorem 2's otherwise).
+            if let Some((reg, s_min)) = term {
                 acc.margin_min = if acc.reg_count == 0 { s_min } else { acc.margin_min.min(s_min) };
                 acc.regulariser += host(reg.clone().detach())[0] as f64;
                 acc.reg_count += 1;
