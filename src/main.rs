@@ -20,6 +20,18 @@ fn tune_allocator() {
     }
 }
 
+/// matrixmultiply (Burn's NdArray matmul) splits one product over its own helper thread
+/// unless `MATMUL_NUM_THREADS` says otherwise; the trainer already runs its chunks on
+/// every core (`ppo.parallel_chunks`), and the helper then only competes with them
+/// (measured: update 5.6–5.7 k → 6.0–6.4 k samples/s at the CPU preset, README). A value
+/// the user sets is kept. Only the binary does this.
+fn single_threaded_matmul() {
+    if std::env::var_os("MATMUL_NUM_THREADS").is_none() {
+        // SAFETY: called first thing in main, before any other thread exists.
+        unsafe { std::env::set_var("MATMUL_NUM_THREADS", "1") };
+    }
+}
+
 /// A panic is a bug in stac, not the user's doing: say so in one line (the backtrace only
 /// with `RUST_BACKTRACE` set).
 fn one_line_panics() {
@@ -50,6 +62,7 @@ fn default_sigpipe() {
 
 fn main() -> ExitCode {
     tune_allocator();
+    single_threaded_matmul();
     default_sigpipe();
     one_line_panics();
     match stac_mpc::cli::run() {

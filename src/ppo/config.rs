@@ -50,6 +50,15 @@ pub struct PpoConfig {
     pub reg_samples: usize,
     /// Write a checkpoint every this many iterations (and at the end).
     pub checkpoint_every: usize,
+    /// The rollout's network evaluation and each minibatch's forward and backward run as
+    /// this many chunks of rows, in parallel on the CPU's cores; a minibatch's chunk
+    /// gradients are summed in a fixed order, so any value gives the same update up to
+    /// f32 rounding and one seed still fixes the run. 1: one pass, as on a GPU.
+    pub parallel_chunks: usize,
+    /// At most this many samples per minibatch chunk (more chunks when the minibatch is
+    /// larger): bounds the memory of the autodiff graph (paper size: 16 384-sample
+    /// minibatches in 4 chunks).
+    pub max_chunk_samples: usize,
 }
 
 impl Default for PpoConfig {
@@ -75,6 +84,8 @@ impl Default for PpoConfig {
             clip_value_loss: true,
             reg_samples: 32,
             checkpoint_every: 5,
+            parallel_chunks: 2,
+            max_chunk_samples: 4096,
         }
     }
 }
@@ -98,6 +109,14 @@ impl PpoConfig {
         field_check("ppo.clip_obs", self.clip_obs > 0.0, "must be > 0")?;
         field_check("ppo.clip_reward", self.clip_reward > 0.0, "must be > 0")?;
         field_check("ppo.log_ratio_clamp", self.log_ratio_clamp > 0.0, "must be > 0")?;
+        field_check("ppo.parallel_chunks", self.parallel_chunks >= 1, "must be at least 1")?;
+        field_check("ppo.max_chunk_samples", self.max_chunk_samples >= 1, "must be at least 1")?;
         field_check("ppo.checkpoint_every", self.checkpoint_every >= 1, "must be at least 1")
+    }
+
+    /// The chunks a minibatch of `m` samples is split into: at least `parallel_chunks`,
+    /// at most `max_chunk_samples` each, never more than `m`.
+    pub fn update_chunks(&self, m: usize) -> usize {
+        self.parallel_chunks.max(m.div_ceil(self.max_chunk_samples)).min(m).max(1)
     }
 }

@@ -92,6 +92,45 @@ fn resume_after_an_interruption_matches_the_uninterrupted_run() {
     assert_eq!(strip(&straight), strip(&resumed));
 }
 
+/// A minibatch's gradient does not depend on how many parallel chunks compute it, up to
+/// f32 rounding, parameter by parameter (a chunk weighting, or an entropy or regulariser
+/// counted in more than one chunk, would move some tensors by far more). 40 samples: 3
+/// chunks are uneven.
+#[test]
+fn chunked_gradients_equal_the_one_pass_gradient() {
+    for coef in [0.0, 1.0] {
+        let mut t = Trainer::new(tiny(Variant::Transformer, coef), cpu(), 5).unwrap();
+        t.cfg.minibatches = 8;
+        let g = t.gradients_by_chunks(&[1, 2, 3]);
+        let (loss1, g1) = &g[0];
+        assert!(g1.iter().all(|p| !p.is_empty()), "every parameter has a gradient");
+        for (loss, gc) in &g[1..] {
+            assert!((loss - loss1).abs() <= 1e-5 * loss1.abs().max(1e-3), "coef {coef}: loss {loss} vs {loss1}");
+            for (k, (a, b)) in gc.iter().zip(g1).enumerate() {
+                let norm = b.iter().map(|v| (*v as f64).powi(2)).sum::<f64>().sqrt();
+                let diff = a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum::<f64>().sqrt();
+                assert!(diff <= 1e-4 * norm + 1e-9, "coef {coef}, parameter {k}: |Δg| = {diff:e}, |g| = {norm:e}");
+            }
+        }
+    }
+}
+
+/// The rollout evaluates the policy in chunks without changing a single number: one
+/// iteration from the same checkpoint gives identical rollout metrics with 1 and 3 chunks.
+#[test]
+fn chunked_rollouts_are_bit_identical() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("start");
+    save(&Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 4).unwrap(), &ck, "test").unwrap();
+    let metrics = |chunks: usize| {
+        let mut t = load_trainer(&ck, cpu()).unwrap();
+        t.cfg.parallel_chunks = chunks;
+        run(&mut t, 1).remove(0)
+    };
+    let (one, three) = (metrics(1), metrics(3));
+    assert_eq!((one.episode_return.to_bits(), one.reward_per_step.to_bits(), one.explained_variance.to_bits()), (three.episode_return.to_bits(), three.reward_per_step.to_bits(), three.explained_variance.to_bits()));
+}
+
 fn actions_on(policy: &mut crate::nets::policy::NetPolicy, preset: &Preset) -> Vec<Input> {
     let model = Quadrotor::new(preset.quadrotor.clone()).unwrap();
     let env = BatchEnv::new(model, preset.scenario.clone(), ResetMode::Eval, 4, false, &mut EnvRng::new(11, 4)).unwrap();

@@ -290,11 +290,6 @@ impl Trainer {
         }
     }
 
-    /// The MPC batch data of a list of goals.
-    fn mpc_batch(&self, goals: &[Goal]) -> MpcBatch {
-        mpc_batch(&self.model, &self.preset.mpc, goals)
-    }
-
     /// The input gains of L_Γ ([`crate::nets::policy::observation_gains`]).
     pub fn observation_gains(&self) -> Vec<f32> {
         let norm = self.cfg.normalize_obs.then_some(&self.obs_norm);
@@ -333,17 +328,15 @@ impl Trainer {
             self.normalise(&mut hist);
             let x0 = mpc_start_rows(&self.env);
             let goals = goals(&self.env);
-            let heads = net.heads(Tensor::from_data(TensorData::new(hist.clone(), [n, l, OBS_DIM]), &self.device));
-            let batch = Arc::new(self.mpc_batch(&goals));
-            let x0_t = Tensor::<2>::from_data(TensorData::new(x0.clone(), [n, 13]), &self.device);
-            let pm = net.action_mean(&heads, &self.cost, &self.scaling, x0_t, batch)?;
-            stats.fallbacks += pm.solutions.iter().filter(|s| s.stats.fallback.is_some()).count();
-            let mean = host2(pm.mean.clone());
+            let rows = PolicyRows { cost: &self.cost, scaling: &self.scaling, model: &self.model, mpc: &self.preset.mpc, device: &self.device, history_len: l };
+            let (mean, values, fallbacks) = rows.eval(&net, &hist, &x0, &goals, self.cfg.parallel_chunks)?;
+            stats.fallbacks += fallbacks;
             let actions: Vec<f32> = mean.iter().enumerate().map(|(k, m)| (*m as f64 + std[k % 4] * normal(&mut self.rng)) as f32).collect();
             let a_t = Tensor::<2>::from_data(TensorData::new(actions.clone(), [n, 4]), &self.device);
-            let logp = host(gaussian_log_prob(a_t, pm.mean, net.log_std.val()));
+            let mean_t = Tensor::<2>::from_data(TensorData::new(mean, [n, 4]), &self.device);
+            let logp = host(gaussian_log_prob(a_t, mean_t, net.log_std.val()));
             let inputs: Vec<Input> = actions.chunks(4).map(|a| self.scaling.denormalise(&[a[0], a[1], a[2], a[3]])).collect();
-            b.values.extend(host(heads.value));
+            b.values.extend(values);
             self.env.step(&inputs, &mut self.env_rng, &mut out)?;
             let raw: Vec<f32> = out.iter().map(|o| o.reward as f32).collect();
             let dones: Vec<bool> = out.iter().map(|o| o.done()).collect();
@@ -473,6 +466,219 @@ impl Trainer {
     }
 }
 
+/// The rollout's policy evaluation on the plain device.
+struct PolicyRows<'a> {
+    cost: &'a CostParameterisation,
+    scaling: &'a ActionScaling,
+    model: &'a Quadrotor,
+    mpc: &'a crate::mpc::config::MpcConfig,
+    device: &'a Device,
+    history_len: usize,
+}
+
+impl PolicyRows<'_> {
+    /// The policy mean `[n, 4]`, the value `[n]` and the count of MPC fallbacks for n
+    /// normalised histories, start rows x̃ `[n, 13]` and goals, evaluated as `chunks`
+    /// chunks of rows in parallel. Every row's numbers are those of one pass: each op of
+    /// the network and the MPC works row by row.
+    fn eval(&self, net: &ActorCritic, hist: &[f32], x0: &[f32], goals: &[Goal], chunks: usize) -> anyhow::Result<(Vec<f32>, Vec<f32>, usize)> {
+        let n = goals.len();
+        let chunks = chunks.clamp(1, n.max(1));
+        let (l, per) = (self.history_len, self.history_len * OBS_DIM);
+        let parts: Vec<(ActorCritic, std::ops::Range<usize>)> = (0..chunks).map(|c| (net.clone(), c * n / chunks..(c + 1) * n / chunks)).collect();
+        let outs: Vec<(Vec<f32>, Vec<f32>, usize)> = parts
+            .into_par_iter()
+            .map(|(net, r)| {
+                let k = r.len();
+                let obs = Tensor::<3>::from_data(TensorData::new(hist[r.start * per..r.end * per].to_vec(), [k, l, OBS_DIM]), self.device);
+                let heads = net.heads(obs);
+                let batch = Arc::new(mpc_batch(self.model, self.mpc, &goals[r.clone()]));
+                let x0_t = Tensor::<2>::from_data(TensorData::new(x0[r.start * 13..r.end * 13].to_vec(), [k, 13]), self.device);
+                let pm = net.action_mean(&heads, self.cost, self.scaling, x0_t, batch)?;
+                let fallbacks = pm.solutions.iter().filter(|s| s.stats.fallback.is_some()).count();
+                Ok((host2(pm.mean), host(heads.value), fallbacks))
+            })
+            .collect::<anyhow::Result<_>>()?;
+        let mut all = (Vec::with_capacity(n * 4), Vec::with_capacity(n), 0);
+        for (mean, value, fallbacks) in outs {
+            all.0.extend(mean);
+            all.1.extend(value);
+            all.2 += fallbacks;
+        }
+        Ok(all)
+    }
+}
+
+/// Gives every tracked parameter a fresh autodiff leaf (same [`burn::module::ParamId`],
+/// same values), so that each chunk of a minibatch builds a graph of its own.
+struct FreshLeaves;
+
+impl burn::module::ModuleMapper for FreshLeaves {
+    fn map_float<const D: usize>(&mut self, param: burn::module::Param<Tensor<D>>) -> burn::module::Param<Tensor<D>> {
+        param.map(|t| if t.is_require_grad() { t.detach().require_grad() } else { t })
+    }
+}
+
+/// What every chunk of a minibatch reads (all shared, read-only).
+struct ChunkCtx<'a> {
+    cfg: &'a PpoConfig,
+    cost: &'a CostParameterisation,
+    scaling: &'a ActionScaling,
+    model: &'a Quadrotor,
+    preset: &'a Preset,
+    device: &'a Device,
+    ad_device: &'a Device,
+    obs_gains: Vec<f32>,
+    history_len: usize,
+    /// The rollout's returns R_t `[T, N]`.
+    returns: &'a [f32],
+    /// Samples in the whole minibatch.
+    m: usize,
+    /// The iteration's first minibatch (the ratio check).
+    first: bool,
+}
+
+/// A chunk's share of the minibatch metrics (means weighted by m_c/m).
+#[derive(Default)]
+struct ChunkMetrics {
+    policy_loss: f64,
+    value_loss: f64,
+    entropy: f64,
+    approx_kl: f64,
+    clip_fraction: f64,
+    /// max |ρ − 1| (first minibatch only).
+    ratio_dev: f64,
+}
+
+impl ChunkMetrics {
+    fn add(&mut self, o: &ChunkMetrics) {
+        self.policy_loss += o.policy_loss;
+        self.value_loss += o.value_loss;
+        self.entropy += o.entropy;
+        self.approx_kl += o.approx_kl;
+        self.clip_fraction += o.clip_fraction;
+        self.ratio_dev = self.ratio_dev.max(o.ratio_dev);
+    }
+}
+
+/// A minibatch's summed gradient and what its chunks contributed.
+struct MinibatchGrads {
+    grads: GradientsParams,
+    loss: f64,
+    metrics: ChunkMetrics,
+    paths: crate::mpc::solver::GradientPathCounts,
+    /// The regulariser's value and margin, when it ran.
+    regs: Vec<(f64, f64)>,
+}
+
+/// One chunk's gradients and contributions.
+struct ChunkOut {
+    grads: GradientsParams,
+    /// Its share of the loss.
+    loss: f64,
+    metrics: ChunkMetrics,
+    paths: crate::mpc::solver::GradientPathCounts,
+    /// The regulariser's value and margin (the chunk that carries it).
+    reg: Option<(f64, f64)>,
+}
+
+impl ChunkCtx<'_> {
+    /// Forward and backward of the samples `idx` (normalised advantages `adv`) on `net`, a
+    /// copy with fresh leaves; `pairs` is given to the chunk that carries the entropy and
+    /// the regulariser.
+    fn run(&self, net: ActorCritic, b: &Buffers, idx: &[usize], adv: &[f32], pairs: Option<&mut PairCache>) -> anyhow::Result<ChunkOut> {
+        let cfg = self.cfg;
+        let l = self.history_len;
+        let per = l * OBS_DIM;
+        let mc = idx.len();
+        let w = mc as f64 / self.m as f64;
+        let loss_cfg = PpoLossConfig { clip_range: cfg.clip_range, log_ratio_clamp: cfg.log_ratio_clamp, clip_value_loss: cfg.clip_value_loss };
+        let gather = |src: &[f32], w: usize| idx.iter().flat_map(|&i| src[i * w..(i + 1) * w].iter().copied()).collect::<Vec<f32>>();
+        let dev = self.ad_device;
+        let t1d = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [mc]), dev);
+        let hist = Tensor::<3>::from_data(TensorData::new(gather(&b.hist, per), [mc, l, OBS_DIM]), dev);
+        let x0 = Tensor::<2>::from_data(TensorData::new(gather(&b.x0, 13), [mc, 13]), dev);
+        let actions = Tensor::<2>::from_data(TensorData::new(gather(&b.actions, 4), [mc, 4]), dev);
+        let goals: Vec<Goal> = idx.iter().map(|&i| b.goals[i]).collect();
+        let batch = Arc::new(mpc_batch(self.model, &self.preset.mpc, &goals));
+        let heads = net.heads(hist);
+        let pm = net.action_mean(&heads, self.cost, self.scaling, x0, batch.clone())?;
+        let paths = crate::mpc::solver::gradient_path_counts(&pm.solutions);
+        let new_logp = gaussian_log_prob(actions, pm.mean.clone(), net.log_std.val());
+        let old_logp = t1d(gather(&b.logp, 1));
+        let ratio_dev = if self.first { host((new_logp.clone().detach() - old_logp.clone()).exp().sub_scalar(1.0).abs().max())[0] as f64 } else { 0.0 };
+        let pl = policy_loss(new_logp, old_logp, t1d(adv.to_vec()), &loss_cfg);
+        let vl = value_loss(heads.value.clone(), t1d(gather(&b.values, 1)), t1d(gather(self.returns, 1)), &loss_cfg);
+        let mut loss = (pl.loss.clone() + vl.clone() * cfg.vf_coef) * w;
+        let mut entropy = 0.0;
+        let mut reg = None;
+        if let Some(pairs) = pairs {
+            let ent = gaussian_entropy(net.log_std.val());
+            entropy = host(ent.clone().detach())[0] as f64;
+            loss = loss - ent * cfg.ent_coef;
+            if let Some((term, s_min)) = self.regulariser(&net, &heads, &pm, &batch, pairs) {
+                reg = Some((host(term.clone().detach())[0] as f64, s_min));
+                loss = loss + term;
+            }
+        }
+        let loss_value = host(loss.clone().detach())[0] as f64;
+        let grads = GradientsParams::from_grads(loss.backward(), &net);
+        let metrics = ChunkMetrics {
+            policy_loss: host(pl.loss.detach())[0] as f64 * w,
+            value_loss: host(vl.detach())[0] as f64 * w,
+            entropy,
+            approx_kl: host(pl.approx_kl)[0] as f64 * w,
+            clip_fraction: host(pl.clip_fraction)[0] as f64 * w,
+            ratio_dev,
+        };
+        Ok(ChunkOut { grads, loss: loss_value, metrics, paths, reg })
+    }
+
+    /// The stability regulariser on the chunk's first `reg_samples` samples and the
+    /// margin its form targets (static-map for `tight`, Theorem 2's otherwise); None when
+    /// it is off or no sample has finite MPC constants.
+    fn regulariser(&self, net: &ActorCritic, heads: &crate::nets::Heads, pm: &crate::nets::PolicyMean, batch: &MpcBatch, pairs: &mut PairCache) -> Option<(Tensor<1>, f64)> {
+        let stab = &self.preset.stability;
+        if stab.coef <= 0.0 {
+            return None;
+        }
+        let m = heads.value.dims()[0];
+        let k = self.cfg.reg_samples.min(m);
+        let stages = self.preset.mpc.horizon + 1;
+        let q_host = host(pm.q.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
+        let p_host = host(pm.p.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
+        let stage = |v: &[f32], r: usize| (0..stages).map(|s| VecW::from_fn(|c, _| v[(r * stages + s) * 16 + c] as f64)).collect::<Vec<_>>();
+        let dare = DareOptions::default();
+        let consts: Vec<(usize, _)> = (0..k)
+            .into_par_iter()
+            .filter_map(|r| mpc_bounds(self.model, &pm.solutions[r], &stage(&q_host, r), &stage(&p_host, r), &batch.references[r], &dare).ok().map(|c| (r, c)))
+            .collect();
+        if consts.is_empty() {
+            return None;
+        }
+        if stab.form == RegulariserForm::Tight {
+            // The exact MPC side of the tight column on the same samples (four IFT
+            // backward passes and four VJPs through the parameterisation), held constant.
+            // The backward reads problem b of the batch for solution b: the first k.
+            let widen = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
+            let jacs = mpc_jacobians(batch, &pm.solutions[..k], &widen(&q_host), &widen(&p_host));
+            let raw = host(heads.raw.clone().detach().slice([0..k, 0..stages, 0..32]).reshape([k * stages * 32]));
+            let raw_jacs = raw_jacobians(self.cost, &raw, &jacs, self.device);
+            let tight: Vec<_> = consts.iter().map(|(r, c)| mpc_tight(c, &jacs[*r], &raw_jacs[*r])).collect();
+            let log_gain = log_network_gain(net, &self.obs_gains, pairs);
+            tight_regulariser(log_gain, &tight, stab.coef, stab.ratio_target).map(|(reg, s)| (reg, s.iter().copied().fold(f64::INFINITY, f64::min)))
+        } else {
+            let rows: Vec<i64> = consts.iter().map(|(r, _)| *r as i64).collect();
+            let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [consts.len()]), self.ad_device);
+            let q_sel = pm.q.clone().select(0, rows);
+            let mpc: Vec<_> = consts.into_iter().map(|(_, c)| c).collect();
+            let bounds = network_bounds(net, &self.obs_gains, self.cost, self.history_len, stab.sigma_min);
+            let (reg, s) = regulariser(&bounds, q_sel, &mpc, stab);
+            Some((reg, host(s.detach().min())[0] as f64))
+        }
+    }
+}
+
 /// Sums over the minibatches of one update.
 #[derive(Default)]
 struct UpdateAcc {
@@ -518,94 +724,121 @@ impl Trainer {
         perm
     }
 
-    /// One Adam step on the samples `idx` of a rollout.
+    /// One Adam step on the samples `idx` of a rollout. The minibatch runs as
+    /// [`PpoConfig::update_chunks`] chunks in parallel, each a forward and backward pass on
+    /// its own copy of the parameters' autodiff leaves (Burn merges graphs that share a
+    /// leaf under one lock, which would serialise their backward passes); each chunk's
+    /// loss is its share m_c/m of the minibatch means, the entropy and the regulariser
+    /// enter once (chunk 0, whose first `reg_samples` samples are the minibatch's first),
+    /// and the chunk gradients are summed in chunk order before clipping and Adam.
     fn update_minibatch(&mut self, b: &Buffers, adv: &super::gae::Advantages, idx: &[usize], first: bool, acc: &mut UpdateAcc) -> anyhow::Result<()> {
-        let l = self.env.history_len();
-        let per = l * OBS_DIM;
-        let m = idx.len();
-        let loss_cfg = PpoLossConfig { clip_range: self.cfg.clip_range, log_ratio_clamp: self.cfg.log_ratio_clamp, clip_value_loss: self.cfg.clip_value_loss };
-        let stab = self.preset.stability.clone();
-        let gather = |src: &[f32], w: usize| idx.iter().flat_map(|&i| src[i * w..(i + 1) * w].iter().copied()).collect::<Vec<f32>>();
-        let dev = &self.ad_device;
-        let t1d = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [m]), dev);
-        let hist = Tensor::<3>::from_data(TensorData::new(gather(&b.hist, per), [m, l, OBS_DIM]), dev);
-        let x0 = Tensor::<2>::from_data(TensorData::new(gather(&b.x0, 13), [m, 13]), dev);
-        let actions = Tensor::<2>::from_data(TensorData::new(gather(&b.actions, 4), [m, 4]), dev);
-        let goals: Vec<Goal> = idx.iter().map(|&i| b.goals[i]).collect();
-        let batch = Arc::new(self.mpc_batch(&goals));
-        let heads = self.net.heads(hist);
-        let pm = self.net.action_mean(&heads, &self.cost, &self.scaling, x0, batch.clone())?;
-        acc.paths.add(&crate::mpc::solver::gradient_path_counts(&pm.solutions));
-        let new_logp = gaussian_log_prob(actions, pm.mean, self.net.log_std.val());
-        let old_logp = t1d(gather(&b.logp, 1));
-        if first {
-            let d = (new_logp.clone().detach() - old_logp.clone()).exp().sub_scalar(1.0).abs().max();
-            acc.ratio_dev = host(d)[0] as f64;
+        let mut pairs = std::mem::take(&mut acc.pairs);
+        let mg = self.minibatch_gradients(b, adv, idx, first, &mut pairs, self.cfg.update_chunks(idx.len()));
+        acc.pairs = pairs;
+        let MinibatchGrads { mut grads, loss, metrics, paths, regs } = mg?;
+        if !loss.is_finite() {
+            return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "loss", value: loss }.into());
         }
-        let advantages = normalize_advantages(t1d(gather(&adv.advantages, 1)), 1e-8);
-        let pl = policy_loss(new_logp, old_logp, advantages, &loss_cfg);
-        let vl = value_loss(heads.value, t1d(gather(&b.values, 1)), t1d(gather(&adv.returns, 1)), &loss_cfg);
-        let ent = gaussian_entropy(self.net.log_std.val());
-        let mut loss = pl.loss.clone() + vl.clone() * self.cfg.vf_coef - ent.clone() * self.cfg.ent_coef;
-        if stab.coef > 0.0 {
-            let k = self.cfg.reg_samples.min(m);
-            let stages = self.preset.mpc.horizon + 1;
-            let q_host = host(pm.q.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
-            let p_host = host(pm.p.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
-            let stage = |v: &[f32], r: usize| (0..stages).map(|s| VecW::from_fn(|c, _| v[(r * stages + s) * 16 + c] as f64)).collect::<Vec<_>>();
-            let dare = DareOptions::default();
-            let consts: Vec<(usize, _)> = (0..k)
-                .into_par_iter()
-                .filter_map(|r| mpc_bounds(&self.model, &pm.solutions[r], &stage(&q_host, r), &stage(&p_host, r), &batch.references[r], &dare).ok().map(|c| (r, c)))
-                .collect();
-            let term = if consts.is_empty() {
-                None
-            } else if stab.form == RegulariserForm::Tight {
-                // The exact MPC side of the tight column on the same samples (four IFT
-                // backward passes and four VJPs through the parameterisation), held constant.
-                // The backward reads problem b of the batch for solution b: the first k.
-                let widen = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
-                let jacs = mpc_jacobians(&batch, &pm.solutions[..k], &widen(&q_host), &widen(&p_host));
-                let raw = host(heads.raw.clone().detach().slice([0..k, 0..stages, 0..32]).reshape([k * stages * 32]));
-                let raw_jacs = raw_jacobians(&self.cost, &raw, &jacs, &self.device);
-                let tight: Vec<_> = consts.iter().map(|(r, c)| mpc_tight(c, &jacs[*r], &raw_jacs[*r])).collect();
-                let log_gain = log_network_gain(&self.net, &self.observation_gains(), &mut acc.pairs);
-                tight_regulariser(log_gain, &tight, stab.coef, stab.ratio_target).map(|(reg, s)| (reg, s.iter().copied().fold(f64::INFINITY, f64::min)))
-            } else {
-                let rows: Vec<i64> = consts.iter().map(|(r, _)| *r as i64).collect();
-                let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [consts.len()]), dev);
-                let q_sel = pm.q.clone().select(0, rows);
-                let mpc: Vec<_> = consts.into_iter().map(|(_, c)| c).collect();
-                let bounds = network_bounds(&self.net, &self.observation_gains(), &self.cost, l, stab.sigma_min);
-                let (reg, s) = regulariser(&bounds, q_sel, &mpc, &stab);
-                Some((reg, host(s.detach().min())[0] as f64))
-            };
-            // The margin the form targets (static-map for `tight`, Theorem 2's otherwise).
-            if let Some((reg, s_min)) = term {
-                acc.margin_min = if acc.reg_count == 0 { s_min } else { acc.margin_min.min(s_min) };
-                acc.regulariser += host(reg.clone().detach())[0] as f64;
-                acc.reg_count += 1;
-                loss = loss + reg;
-            }
-        }
-        let loss_value = host(loss.clone().detach())[0] as f64;
-        if !loss_value.is_finite() {
-            return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "loss", value: loss_value }.into());
-        }
-        let mut grads = GradientsParams::from_grads(loss.backward(), &self.net);
         let gnorm = clip_grad_norm(&self.net, &mut grads, self.cfg.max_grad_norm as f32) as f64;
         if !gnorm.is_finite() {
             return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "gradient norm", value: gnorm }.into());
         }
         self.net = self.optim.step(self.cfg.learning_rate, self.net.clone(), grads);
-        acc.policy_loss += host(pl.loss.detach())[0] as f64;
-        acc.value_loss += host(vl.detach())[0] as f64;
-        acc.entropy += host(ent.detach())[0] as f64;
-        acc.approx_kl += host(pl.approx_kl)[0] as f64;
-        acc.clip_fraction += host(pl.clip_fraction)[0] as f64;
+        acc.paths.add(&paths);
+        for (reg, s_min) in regs {
+            acc.margin_min = if acc.reg_count == 0 { s_min } else { acc.margin_min.min(s_min) };
+            acc.regulariser += reg;
+            acc.reg_count += 1;
+        }
+        if first {
+            acc.ratio_dev = metrics.ratio_dev;
+        }
+        acc.policy_loss += metrics.policy_loss;
+        acc.value_loss += metrics.value_loss;
+        acc.entropy += metrics.entropy;
+        acc.approx_kl += metrics.approx_kl;
+        acc.clip_fraction += metrics.clip_fraction;
         acc.grad_norm += gnorm;
         acc.count += 1;
         Ok(())
+    }
+
+    /// The loss gradient of the minibatch `idx`, computed as `chunks` chunks in parallel,
+    /// each a forward and backward pass on its own copy of the parameters' autodiff leaves
+    /// (Burn merges graphs that share a leaf under one lock, which would serialise their
+    /// backward passes). A chunk's loss is its share m_c/m of the minibatch means; the
+    /// entropy and the regulariser enter once (chunk 0, whose first `reg_samples` samples
+    /// are the minibatch's first); advantages are normalised over the whole minibatch; the
+    /// chunk gradients are summed in chunk order.
+    fn minibatch_gradients(&self, b: &Buffers, adv: &super::gae::Advantages, idx: &[usize], first: bool, pairs: &mut PairCache, chunks: usize) -> anyhow::Result<MinibatchGrads> {
+        let m = idx.len();
+        let chunks = chunks.clamp(1, m.max(1));
+        // The same op as the one-pass update, on the plain device (the same values).
+        let adv_mb: Vec<f32> = idx.iter().map(|&i| adv.advantages[i]).collect();
+        let adv_norm = host(normalize_advantages(Tensor::<1>::from_data(TensorData::new(adv_mb, [m]), &self.device), 1e-8));
+        let ctx = ChunkCtx {
+            cfg: &self.cfg,
+            cost: &self.cost,
+            scaling: &self.scaling,
+            model: &self.model,
+            preset: &self.preset,
+            device: &self.device,
+            ad_device: &self.ad_device,
+            obs_gains: self.observation_gains(),
+            history_len: self.env.history_len(),
+            returns: &adv.returns,
+            m,
+            first,
+        };
+        let mut cache = Some(pairs);
+        let jobs: Vec<(ActorCritic, std::ops::Range<usize>, Option<&mut PairCache>)> =
+            (0..chunks).map(|c| (self.net.clone().map(&mut FreshLeaves), c * m / chunks..(c + 1) * m / chunks, cache.take())).collect();
+        let outs: Vec<ChunkOut> = jobs
+            .into_par_iter()
+            .map(|(net, rows, pairs)| ctx.run(net, b, &idx[rows.clone()], &adv_norm[rows], pairs))
+            .collect::<anyhow::Result<_>>()?;
+        let mut sum = burn::optim::GradientsAccumulator::<ActorCritic>::new();
+        let mut total = MinibatchGrads { grads: GradientsParams::new(), loss: 0.0, metrics: ChunkMetrics::default(), paths: Default::default(), regs: Vec::new() };
+        for out in outs {
+            sum.accumulate(&self.net, out.grads);
+            total.loss += out.loss;
+            total.metrics.add(&out.metrics);
+            total.paths.add(&out.paths);
+            total.regs.extend(out.reg);
+        }
+        total.grads = sum.grads();
+        Ok(total)
+    }
+
+    /// For the tests: one rollout of the preset's length, then the gradient of its first
+    /// minibatch computed with each chunk count of `chunks`, as (loss, each parameter's
+    /// gradient flattened, in the module's order).
+    #[cfg(test)]
+    pub(super) fn gradients_by_chunks(&mut self, chunks: &[usize]) -> Vec<(f64, Vec<Vec<f32>>)> {
+        let (n, t) = (self.cfg.n_envs, self.cfg.rollout_steps);
+        let (b, last, _) = self.rollout(t, &mut |_| {}).unwrap();
+        let adv = gae(
+            &GaeConfig { gamma: self.cfg.gamma, lambda: self.cfg.gae_lambda },
+            &Rollout { steps: t, envs: n, rewards: &b.rewards, values: &b.values, terminated: &b.terminated, truncated: &b.truncated, final_values: &b.final_values, last_values: &last },
+        )
+        .unwrap();
+        let perm = self.permutation(n * t);
+        let idx = &perm[..n * t / self.cfg.minibatches];
+        struct Flatten<'a>(&'a GradientsParams, Vec<Vec<f32>>);
+        impl burn::module::ModuleVisitor for Flatten<'_> {
+            fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+                self.1.push(self.0.get::<D>(param.id).map(|g| g.into_data().iter::<f32>().collect()).unwrap_or_default());
+            }
+        }
+        chunks
+            .iter()
+            .map(|&c| {
+                let g = self.minibatch_gradients(&b, &adv, idx, true, &mut PairCache::default(), c).unwrap();
+                let mut flat = Flatten(&g.grads, Vec::new());
+                self.net.visit(&mut flat);
+                (g.loss, flat.1)
+            })
+            .collect()
     }
 
     /// Times `steps` rollout steps and `minibatches` minibatch updates of the preset's
