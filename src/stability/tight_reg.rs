@@ -21,7 +21,7 @@
 //!
 //! *Spectral norms with gradients.* σ(W) = max_{|u|=|v|=1} uᵀWv, and where the top
 //! singular value is simple its gradient is u vᵀ (Danskin). The pair (u, v) is found on
-//! the host by [`top_pair`] (an SVD, then within one PPO update a few power steps from
+//! the host by [`top_pair`] (Lanczos, then within one PPO update a few power steps from
 //! the last pair: [`PairCache`]) and σ is formed as the tensor sum(W ⊙ u vᵀ). Its value is
 //! σ (a Rayleigh-type lower estimate after the power steps); the certificate itself always uses the certified
 //! upper end of [`super::tight::spectral_norm`], so the regulariser steers, the
@@ -41,29 +41,30 @@ use crate::nets::{ActorCritic, DissBlock, Mlp};
 
 /// Power iterations from a cached pair ([`PairCache`]).
 pub const WARM_ITERATIONS: usize = 4;
+/// Krylov dimension of a cold start ([`top_pair`]).
+pub const LANCZOS_STEPS: usize = 64;
 /// Floor of 1 − ρ in c_b (module doc).
 pub const RHO_SLACK_FLOOR: f64 = 1e-12;
 
-/// The top singular pair (u, v) of W, W v = σ u: from an SVD without `start`, else by
-/// `iterations` steps of the power iteration x ← WᵀW x from `start` (matrix–vector
-/// products). Zero vectors for W = 0.
+/// The top singular pair (u, v) of W, W v = σ u: `iterations` steps of the power iteration
+/// x ← WᵀW x (matrix–vector products) from `start`, or without one a cold start: Lanczos
+/// on WᵀW with full reorthogonalisation, [`LANCZOS_STEPS`] steps (exact when W has no
+/// more columns) from W's longest row (whose product with the top right singular vector
+/// is σ u_i: not orthogonal to it unless u_i = 0), then one power step. It agrees with an
+/// SVD to 1e-12 relative on the tests' matrices and costs a few ms where the SVD of the
+/// actor's 256 × 352 layer took a large part of a second. Zero vectors for W = 0.
 pub fn top_pair(w: &DMatrix<f64>, start: Option<&DVector<f64>>, iterations: usize) -> (DVector<f64>, DVector<f64>) {
     let (r, c) = w.shape();
     let zeros = || (DVector::zeros(r), DVector::zeros(c));
-    let mut v = match start {
-        Some(v) if v.len() == c => v.clone(),
-        _ => {
-            let svd = w.clone().svd(true, true);
-            let (Some(u), Some(vt)) = (svd.u, svd.v_t) else { return zeros() };
-            let k = svd.singular_values.imax();
-            if svd.singular_values[k] <= 0.0 || !svd.singular_values[k].is_finite() {
-                return zeros();
-            }
-            return (u.column(k).into_owned(), vt.row(k).transpose());
-        }
+    let (mut v, steps) = match start {
+        Some(v) if v.len() == c => (v.clone(), iterations.max(1)),
+        _ => match lanczos_top_right(w) {
+            Some(v) => (v, 1),
+            None => return zeros(),
+        },
     };
     let mut u = DVector::zeros(r);
-    for _ in 0..iterations.max(1) {
+    for _ in 0..steps {
         u = w * &v;
         let nu = u.norm();
         if nu == 0.0 || !nu.is_finite() {
@@ -80,9 +81,54 @@ pub fn top_pair(w: &DMatrix<f64>, start: Option<&DVector<f64>>, iterations: usiz
     (u, v)
 }
 
+/// The top eigenvector of WᵀW by Lanczos with full reorthogonalisation (None for W = 0 or
+/// non-finite W).
+fn lanczos_top_right(w: &DMatrix<f64>) -> Option<DVector<f64>> {
+    let (r, c) = w.shape();
+    let longest = (0..r).max_by(|&a, &b| w.row(a).norm_squared().total_cmp(&w.row(b).norm_squared()))?;
+    let start = w.row(longest).transpose();
+    let n = start.norm();
+    if n == 0.0 || !n.is_finite() {
+        return None;
+    }
+    let mut basis = vec![start / n];
+    let (mut alpha, mut beta) = (Vec::new(), Vec::new());
+    for j in 0..LANCZOS_STEPS.min(c) {
+        let mut z = w.tr_mul(&(w * &basis[j]));
+        alpha.push(basis[j].dot(&z));
+        // Twice against the whole basis: the three-term recurrence alone loses orthogonality.
+        for _ in 0..2 {
+            for q in &basis {
+                let h = q.dot(&z);
+                z.axpy(-h, q, 1.0);
+            }
+        }
+        let b = z.norm();
+        if !b.is_finite() {
+            return None;
+        }
+        if j + 1 == LANCZOS_STEPS.min(c) || b <= 1e-14 * alpha[0].abs() {
+            break;
+        }
+        beta.push(b);
+        basis.push(z / b);
+    }
+    let k = alpha.len();
+    let t = DMatrix::from_fn(k, k, |i, j| if i == j { alpha[i] } else if i + 1 == j || j + 1 == i { beta[i.min(j)] } else { 0.0 });
+    let eig = nalgebra::SymmetricEigen::new(t);
+    let top = eig.eigenvalues.imax();
+    let y = eig.eigenvectors.column(top);
+    let mut v = DVector::zeros(c);
+    for (q, yj) in basis.iter().zip(y.iter()) {
+        v.axpy(*yj, q, 1.0);
+    }
+    let nv = v.norm();
+    (nv > 0.0 && nv.is_finite()).then(|| v / nv)
+}
+
 /// The right singular vectors of the last evaluation, per matrix, to warm-start the next
 /// one: within one PPO update the weights move by one Adam step per minibatch, so
-/// [`WARM_ITERATIONS`] power steps from the last pair replace an SVD. The trainer makes a fresh cache per iteration, so a resumed run (which restarts
+/// [`WARM_ITERATIONS`] power steps from the last pair replace a cold start. The trainer makes a fresh cache per iteration, so a resumed run (which restarts
 /// at an iteration boundary) computes exactly what the uninterrupted one did.
 #[derive(Debug, Default)]
 pub struct PairCache {

@@ -218,3 +218,28 @@ fn adam_on_the_tight_regulariser_alone_lowers_the_certified_gain() {
     // The certificate's own (upper-bracket) gain fell: by more than a tenth of an order.
     assert!(after < before - 0.1 * std::f64::consts::LN_10, "certified log L_N {before} -> {after}");
 }
+
+/// The cold start (Lanczos) finds σ_max and its pair to SVD accuracy: random matrices of
+/// the network's shapes, one with its top two singular values 1e-6 apart, one rank-1, one
+/// orthogonal (all singular values equal).
+#[test]
+fn the_cold_start_agrees_with_an_svd() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    let mut random = |r: usize, c: usize| DMatrix::<f64>::from_fn(r, c, |_, _| rng.random::<f64>() - 0.5);
+    let near = {
+        let svd = random(40, 30).svd(true, true);
+        let mut s = svd.singular_values.clone();
+        s[0] = 3.0;
+        s[1] = 3.0 - 3e-6;
+        svd.u.unwrap() * DMatrix::from_diagonal(&s) * svd.v_t.unwrap()
+    };
+    let rank1 = random(20, 1) * random(1, 50);
+    let orthogonal = random(64, 64).qr().q();
+    for (name, w) in [("256x352", random(256, 352)), ("128x17", random(128, 17)), ("17x128", random(17, 128)), ("near-degenerate", near), ("rank-1", rank1), ("orthogonal", orthogonal)] {
+        let exact = sigma_exact(&w);
+        let (u, v) = top_pair(&w, None, WARM_ITERATIONS);
+        let got = u.dot(&(&w * &v));
+        assert!((got - exact).abs() <= 1e-12 * exact, "{name}: σ {got} vs SVD {exact}");
+        assert!(((&w * &v) - &u * exact).norm() <= 1e-5 * exact, "{name}: W v ≠ σ u");
+    }
+}
