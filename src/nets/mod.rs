@@ -314,22 +314,48 @@ impl DissBlock {
         self.output.forward(heads.swap_dims(1, 2).reshape([b, lq, d]))
     }
 
-    /// The last token of f(z, p), `[B, D]`, computing only what it depends on: its own
-    /// query and the keys and values of every token (exactly the last row of
-    /// [`DissBlock::forward`], at about a third of the cost).
+    /// The last token of f(z, p), `[B, D]`, computing only what it depends on (the last row
+    /// of [`DissBlock::forward`], equal to f32 rounding), with the attention reassociated so
+    /// that no key or value of the L tokens is formed: per head h, with q_h = z_L W_Q^h,
+    /// ```text
+    /// scores_hj = q_h (p_j W_K^h)ᵀ = (q_h W_K^hᵀ) · p_j,   Σ_j a_hj (p_j W_V^h) = (Σ_j a_hj p_j) W_V^h
+    /// ```
+    /// which costs about 3 D² + 4 H L D multiply-adds per sample instead of 2 L D² + D²
+    /// (D = 128, L = 11: 55 k instead of 377 k).
     pub fn forward_last(&self, z: Tensor<3>, p: Tensor<3>) -> Tensor<2> {
         let [b, l, d] = z.dims();
-        let z_last = z.slice([0..b, l - 1..l, 0..d]);
-        self.forward(z_last, p).reshape([b, d])
+        let z_last = z.slice([0..b, l - 1..l, 0..d]).reshape([b, d]);
+        let a = self.attention_last(z_last.clone(), p);
+        self.ffn_residual(self.norm.forward(z_last * self.alpha1 + a))
+    }
+
+    /// A(z, p) for one query row per sample, z `[B, D]`, p `[B, L, D]` (see
+    /// [`DissBlock::forward_last`]).
+    fn attention_last(&self, z: Tensor<2>, p: Tensor<3>) -> Tensor<2> {
+        let [b, d] = z.dims();
+        let h = self.heads;
+        let dh = d / h;
+        // Weights [D_in, D_out] with each head's D_h output columns together → [H, D_in, D_h].
+        let per_head = |w: Tensor<2>| w.reshape([d, h, dh]).swap_dims(0, 1);
+        let q = self.query.forward(z).reshape([b, h, dh]).swap_dims(0, 1); // [H, B, D_h]
+        let q_keys = q.matmul(per_head(self.key.weight.val()).swap_dims(1, 2)).swap_dims(0, 1); // [B, H, D]
+        let scores = q_keys.matmul(p.clone().swap_dims(1, 2)) / (dh as f64).sqrt(); // [B, H, L]
+        let mixed = softmax(scores, 2).matmul(p).swap_dims(0, 1); // [H, B, D]
+        let heads = mixed.matmul(per_head(self.value.weight.val())).swap_dims(0, 1); // [B, H, D_h]
+        self.output.forward(heads.reshape([b, d]))
+    }
+
+    /// out = α₂ y + FFN(y).
+    fn ffn_residual<const R: usize>(&self, y: Tensor<R>) -> Tensor<R> {
+        let hidden = self.ffn_in.forward(y.clone());
+        let hidden = if self.relu { relu(hidden) } else { tanh::tanh(hidden) };
+        y * self.alpha2 + self.ffn_out.forward(hidden)
     }
 
     /// f(z, p), the block as a map of the layer state z and the input p.
     pub fn forward(&self, z: Tensor<3>, p: Tensor<3>) -> Tensor<3> {
         let a = self.attention(z.clone(), p);
-        let y = self.norm.forward(z * self.alpha1 + a);
-        let hidden = self.ffn_in.forward(y.clone());
-        let hidden = if self.relu { relu(hidden) } else { tanh::tanh(hidden) };
-        y * self.alpha2 + self.ffn_out.forward(hidden)
+        self.ffn_residual(self.norm.forward(z * self.alpha1 + a))
     }
 }
 

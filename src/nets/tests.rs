@@ -20,17 +20,38 @@ fn builds_and_runs_both_variants() {
     }
 }
 
+/// The reassociated last-token block equals the last row of the full block, in value and
+/// in the gradients of every weight and of both inputs (1, 2 and 4 heads: the head layout
+/// of the weights' columns matters from 2 on).
 #[test]
 fn last_token_shortcut_equals_the_full_block() {
-    let d = device();
+    let d = device().autodiff();
     d.seed(2);
-    let block = DissBlockConfig::new(16, 2, 16, 0.1, 0.5, 0.5).init(&d);
-    let z = Tensor::<3>::random([3, 5, 16], burn::tensor::Distribution::Uniform(-1.0, 1.0), &d);
-    let p = Tensor::<3>::random([3, 5, 16], burn::tensor::Distribution::Uniform(-1.0, 1.0), &d);
-    let full: Vec<f32> = block.forward(z.clone(), p.clone()).slice([0..3, 4..5, 0..16]).into_data().iter::<f32>().collect();
-    let last: Vec<f32> = block.forward_last(z, p).into_data().iter::<f32>().collect();
-    let diff = full.iter().zip(&last).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
-    assert!(diff < 1e-5, "max difference {diff}");
+    let flat = |t: Tensor<2>| t.into_data().iter::<f32>().collect::<Vec<f32>>();
+    let close = |what: &str, a: &[f32], b: &[f32]| {
+        assert_eq!(a.len(), b.len());
+        let scale = b.iter().fold(0.0f32, |m, v| m.max(v.abs()));
+        let diff = a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0f32, f32::max);
+        assert!(scale > 0.0 && diff <= 1e-5 * scale.max(1.0), "{what}: max difference {diff} (scale {scale})");
+    };
+    for heads in [1, 2, 4] {
+        let block = DissBlockConfig::new(16, heads, 16, 0.1, 0.5, 0.5).init(&d);
+        let z = Tensor::<3>::random([3, 5, 16], burn::tensor::Distribution::Uniform(-1.0, 1.0), &d).require_grad();
+        let p = Tensor::<3>::random([3, 5, 16], burn::tensor::Distribution::Uniform(-1.0, 1.0), &d).require_grad();
+        let weights = Tensor::<2>::random([3, 16], burn::tensor::Distribution::Uniform(-1.0, 1.0), &d);
+        let full = block.forward(z.clone(), p.clone()).slice([0..3, 4..5, 0..16]).reshape([3, 16]);
+        let last = block.forward_last(z.clone(), p.clone());
+        close(&format!("{heads} heads, value"), &flat(last.clone()), &flat(full.clone()));
+        let g_full = (full * weights.clone()).sum().backward();
+        let g_last = (last * weights).sum().backward();
+        let grad2 = |g: &burn::tensor::Gradients, w: &Param<Tensor<2>>| flat(w.val().grad(g).unwrap());
+        for (name, w) in [("W_Q", &block.query.weight), ("W_K", &block.key.weight), ("W_V", &block.value.weight), ("W_O", &block.output.weight), ("W_1", &block.ffn_in.weight)] {
+            close(&format!("{heads} heads, ∂/∂{name}"), &grad2(&g_last, w), &grad2(&g_full, w));
+        }
+        let grad3 = |g: &burn::tensor::Gradients, x: &Tensor<3>| flat(x.grad(g).unwrap().reshape([15, 16]));
+        close(&format!("{heads} heads, ∂/∂p"), &grad3(&g_last, &p), &grad3(&g_full, &p));
+        close(&format!("{heads} heads, ∂/∂z"), &grad3(&g_last, &z), &grad3(&g_full, &z));
+    }
 }
 
 #[test]
