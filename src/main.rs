@@ -22,7 +22,7 @@ fn tune_allocator() {
 
 /// matrixmultiply (Burn's NdArray matmul) splits one product over its own helper thread
 /// unless `MATMUL_NUM_THREADS` says otherwise; the trainer already runs its chunks on
-/// every core (`ppo.parallel_chunks`), and the helper then only competes with them
+/// every core (`ppo.rollout_chunks`, `ppo.update_chunks`), and the helper then only competes with them
 /// (measured: update 5.6–5.7 k → 6.0–6.4 k samples/s at the CPU preset, README). A value
 /// the user sets is kept. Only the binary does this.
 fn single_threaded_matmul() {

@@ -50,11 +50,15 @@ pub struct PpoConfig {
     pub reg_samples: usize,
     /// Write a checkpoint every this many iterations (and at the end).
     pub checkpoint_every: usize,
-    /// The rollout's network evaluation and each minibatch's forward and backward run as
-    /// this many chunks of rows, in parallel on the CPU's cores; a minibatch's chunk
-    /// gradients are summed in a fixed order, so any value gives the same update up to
-    /// f32 rounding and one seed still fixes the run. 1: one pass, as on a GPU.
-    pub parallel_chunks: usize,
+    /// The rollout's policy evaluation runs as this many chunks of environments in
+    /// parallel on the CPU's cores; every number is the same for any value. 1: one pass,
+    /// as on a GPU.
+    pub rollout_chunks: usize,
+    /// Each minibatch's forward and backward run as at least this many chunks in parallel
+    /// on the CPU's cores; the chunk gradients are summed in a fixed order, so any value
+    /// gives the same update up to f32 rounding and one seed still fixes the run. Twice the
+    /// cores balances them: the first chunk also carries the regulariser. 1: one pass.
+    pub update_chunks: usize,
     /// At most this many samples per minibatch chunk (more chunks when the minibatch is
     /// larger): bounds the memory of the autodiff graph (paper size: 16 384-sample
     /// minibatches in 4 chunks).
@@ -84,7 +88,8 @@ impl Default for PpoConfig {
             clip_value_loss: true,
             reg_samples: 32,
             checkpoint_every: 5,
-            parallel_chunks: 2,
+            rollout_chunks: 2,
+            update_chunks: 4,
             max_chunk_samples: 4096,
         }
     }
@@ -109,14 +114,15 @@ impl PpoConfig {
         field_check("ppo.clip_obs", self.clip_obs > 0.0, "must be > 0")?;
         field_check("ppo.clip_reward", self.clip_reward > 0.0, "must be > 0")?;
         field_check("ppo.log_ratio_clamp", self.log_ratio_clamp > 0.0, "must be > 0")?;
-        field_check("ppo.parallel_chunks", self.parallel_chunks >= 1, "must be at least 1")?;
+        field_check("ppo.rollout_chunks", self.rollout_chunks >= 1, "must be at least 1")?;
+        field_check("ppo.update_chunks", self.update_chunks >= 1, "must be at least 1")?;
         field_check("ppo.max_chunk_samples", self.max_chunk_samples >= 1, "must be at least 1")?;
         field_check("ppo.checkpoint_every", self.checkpoint_every >= 1, "must be at least 1")
     }
 
-    /// The chunks a minibatch of `m` samples is split into: at least `parallel_chunks`,
-    /// at most `max_chunk_samples` each, never more than `m`.
-    pub fn update_chunks(&self, m: usize) -> usize {
-        self.parallel_chunks.max(m.div_ceil(self.max_chunk_samples)).min(m).max(1)
+    /// The chunks a minibatch of `m` samples is split into: at least `update_chunks`, at
+    /// most `max_chunk_samples` each, never more than `m`.
+    pub fn minibatch_chunks(&self, m: usize) -> usize {
+        self.update_chunks.max(m.div_ceil(self.max_chunk_samples)).min(m).max(1)
     }
 }

@@ -124,7 +124,7 @@ fn chunked_rollouts_are_bit_identical() {
     save(&Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 4).unwrap(), &ck, "test").unwrap();
     let metrics = |chunks: usize| {
         let mut t = load_trainer(&ck, cpu()).unwrap();
-        t.cfg.parallel_chunks = chunks;
+        t.cfg.rollout_chunks = chunks;
         run(&mut t, 1).remove(0)
     };
     let (one, three) = (metrics(1), metrics(3));

@@ -329,7 +329,7 @@ impl Trainer {
             let x0 = mpc_start_rows(&self.env);
             let goals = goals(&self.env);
             let rows = PolicyRows { cost: &self.cost, scaling: &self.scaling, model: &self.model, mpc: &self.preset.mpc, device: &self.device, history_len: l };
-            let (mean, values, fallbacks) = rows.eval(&net, &hist, &x0, &goals, self.cfg.parallel_chunks)?;
+            let (mean, values, fallbacks) = rows.eval(&net, &hist, &x0, &goals, self.cfg.rollout_chunks)?;
             stats.fallbacks += fallbacks;
             let actions: Vec<f32> = mean.iter().enumerate().map(|(k, m)| (*m as f64 + std[k % 4] * normal(&mut self.rng)) as f32).collect();
             let a_t = Tensor::<2>::from_data(TensorData::new(actions.clone(), [n, 4]), &self.device);
@@ -733,7 +733,7 @@ impl Trainer {
     /// and the chunk gradients are summed in chunk order before clipping and Adam.
     fn update_minibatch(&mut self, b: &Buffers, adv: &super::gae::Advantages, idx: &[usize], first: bool, acc: &mut UpdateAcc) -> anyhow::Result<()> {
         let mut pairs = std::mem::take(&mut acc.pairs);
-        let mg = self.minibatch_gradients(b, adv, idx, first, &mut pairs, self.cfg.update_chunks(idx.len()));
+        let mg = self.minibatch_gradients(b, adv, idx, first, &mut pairs, self.cfg.minibatch_chunks(idx.len()));
         acc.pairs = pairs;
         let MinibatchGrads { mut grads, loss, metrics, paths, regs } = mg?;
         if !loss.is_finite() {
