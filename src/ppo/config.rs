@@ -56,8 +56,8 @@ pub struct PpoConfig {
     pub rollout_chunks: usize,
     /// Each minibatch's forward and backward run as at least this many chunks in parallel
     /// on the CPU's cores; the chunk gradients are summed in a fixed order, so any value
-    /// gives the same update up to f32 rounding and one seed still fixes the run. Twice the
-    /// cores balances them: the first chunk also carries the regulariser. 1: one pass.
+    /// gives the same update up to f32 rounding and one seed still fixes the run. 1: one
+    /// pass.
     pub update_chunks: usize,
     /// At most this many samples per minibatch chunk (more chunks when the minibatch is
     /// larger): bounds the memory of the autodiff graph (paper size: 16 384-sample
@@ -89,7 +89,7 @@ impl Default for PpoConfig {
             reg_samples: 32,
             checkpoint_every: 5,
             rollout_chunks: 2,
-            update_chunks: 4,
+            update_chunks: 2,
             max_chunk_samples: 4096,
         }
     }
