@@ -477,8 +477,20 @@ pub fn run() -> anyhow::Result<()> {
                 trainer.cfg.n_envs,
                 rayon::current_num_threads()
             );
-            println!("  rollout  {:>10.0} env-steps/s  ({} steps of {} envs)", b.rollout_steps_per_s, b.steps, trainer.cfg.n_envs);
-            println!("  update   {:>10.0} samples/s    ({} minibatches of {} samples: forward, MPC, IFT backward, Adam)", b.update_samples_per_s, b.minibatches, b.minibatch);
+            println!(
+                "  rollout  {:>10.0} env-steps/s  ({} steps of {} envs, {} parallel chunks)",
+                b.rollout_steps_per_s,
+                b.steps,
+                trainer.cfg.n_envs,
+                trainer.cfg.rollout_chunks.min(trainer.cfg.n_envs)
+            );
+            println!(
+                "  update   {:>10.0} samples/s    ({} minibatches of {} samples in {} parallel chunks: forward, MPC, IFT backward, Adam)",
+                b.update_samples_per_s,
+                b.minibatches,
+                b.minibatch,
+                trainer.cfg.minibatch_chunks(b.minibatch)
+            );
             let c = &trainer.cfg;
             let samples = (c.n_envs * c.rollout_steps) as f64;
             println!(
