@@ -485,10 +485,10 @@ impl PolicyRows<'_> {
         let n = goals.len();
         let chunks = chunks.clamp(1, n.max(1));
         let (l, per) = (self.history_len, self.history_len * OBS_DIM);
-        let parts: Vec<(ActorCritic, std::ops::Range<usize>)> = (0..chunks).map(|c| (net.clone(), c * n / chunks..(c + 1) * n / chunks)).collect();
-        let outs: Vec<(Vec<f32>, Vec<f32>, usize)> = parts
+        let outs: Vec<(Vec<f32>, Vec<f32>, usize)> = (0..chunks)
             .into_par_iter()
-            .map(|(net, r)| {
+            .map(|c| {
+                let r = c * n / chunks..(c + 1) * n / chunks;
                 let k = r.len();
                 let obs = Tensor::<3>::from_data(TensorData::new(hist[r.start * per..r.end * per].to_vec(), [k, l, OBS_DIM]), self.device);
                 let heads = net.heads(obs);
@@ -561,17 +561,7 @@ impl ChunkMetrics {
     }
 }
 
-/// A minibatch's summed gradient and what its chunks contributed.
-struct MinibatchGrads {
-    grads: GradientsParams,
-    loss: f64,
-    metrics: ChunkMetrics,
-    paths: crate::mpc::solver::GradientPathCounts,
-    /// The regulariser's value and margin, when it ran.
-    regs: Vec<(f64, f64)>,
-}
-
-/// One chunk's gradients and contributions.
+/// One chunk's gradients and contributions (also their sum over a minibatch's chunks).
 struct ChunkOut {
     grads: GradientsParams,
     /// Its share of the loss.
@@ -724,18 +714,13 @@ impl Trainer {
         perm
     }
 
-    /// One Adam step on the samples `idx` of a rollout. The minibatch runs as
-    /// [`PpoConfig::update_chunks`] chunks in parallel, each a forward and backward pass on
-    /// its own copy of the parameters' autodiff leaves (Burn merges graphs that share a
-    /// leaf under one lock, which would serialise their backward passes); each chunk's
-    /// loss is its share m_c/m of the minibatch means, the entropy and the regulariser
-    /// enter once (chunk 0, whose first `reg_samples` samples are the minibatch's first),
-    /// and the chunk gradients are summed in chunk order before clipping and Adam.
+    /// One Adam step on the samples `idx` of a rollout: the gradient of
+    /// [`Trainer::minibatch_gradients`] in [`PpoConfig::minibatch_chunks`] chunks, clipped.
     fn update_minibatch(&mut self, b: &Buffers, adv: &super::gae::Advantages, idx: &[usize], first: bool, acc: &mut UpdateAcc) -> anyhow::Result<()> {
         let mut pairs = std::mem::take(&mut acc.pairs);
         let mg = self.minibatch_gradients(b, adv, idx, first, &mut pairs, self.cfg.minibatch_chunks(idx.len()));
         acc.pairs = pairs;
-        let MinibatchGrads { mut grads, loss, metrics, paths, regs } = mg?;
+        let ChunkOut { mut grads, loss, metrics, paths, reg } = mg?;
         if !loss.is_finite() {
             return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "loss", value: loss }.into());
         }
@@ -745,7 +730,7 @@ impl Trainer {
         }
         self.net = self.optim.step(self.cfg.learning_rate, self.net.clone(), grads);
         acc.paths.add(&paths);
-        for (reg, s_min) in regs {
+        if let Some((reg, s_min)) = reg {
             acc.margin_min = if acc.reg_count == 0 { s_min } else { acc.margin_min.min(s_min) };
             acc.regulariser += reg;
             acc.reg_count += 1;
@@ -770,7 +755,7 @@ impl Trainer {
     /// entropy and the regulariser enter once (chunk 0, whose first `reg_samples` samples
     /// are the minibatch's first); advantages are normalised over the whole minibatch; the
     /// chunk gradients are summed in chunk order.
-    fn minibatch_gradients(&self, b: &Buffers, adv: &super::gae::Advantages, idx: &[usize], first: bool, pairs: &mut PairCache, chunks: usize) -> anyhow::Result<MinibatchGrads> {
+    fn minibatch_gradients(&self, b: &Buffers, adv: &super::gae::Advantages, idx: &[usize], first: bool, pairs: &mut PairCache, chunks: usize) -> anyhow::Result<ChunkOut> {
         let m = idx.len();
         let chunks = chunks.clamp(1, m.max(1));
         // The same op as the one-pass update, on the plain device (the same values).
@@ -798,13 +783,13 @@ impl Trainer {
             .map(|(net, rows, pairs)| ctx.run(net, b, &idx[rows.clone()], &adv_norm[rows], pairs))
             .collect::<anyhow::Result<_>>()?;
         let mut sum = burn::optim::GradientsAccumulator::<ActorCritic>::new();
-        let mut total = MinibatchGrads { grads: GradientsParams::new(), loss: 0.0, metrics: ChunkMetrics::default(), paths: Default::default(), regs: Vec::new() };
+        let mut total = ChunkOut { grads: GradientsParams::new(), loss: 0.0, metrics: ChunkMetrics::default(), paths: Default::default(), reg: None };
         for out in outs {
             sum.accumulate(&self.net, out.grads);
             total.loss += out.loss;
             total.metrics.add(&out.metrics);
             total.paths.add(&out.paths);
-            total.regs.extend(out.reg);
+            total.reg = total.reg.or(out.reg);
         }
         total.grads = sum.grads();
         Ok(total)

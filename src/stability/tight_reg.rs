@@ -51,8 +51,8 @@ pub const RHO_SLACK_FLOOR: f64 = 1e-12;
 /// on WᵀW with full reorthogonalisation, [`LANCZOS_STEPS`] steps (exact when W has no
 /// more columns) from W's longest row (whose product with the top right singular vector
 /// is σ u_i: not orthogonal to it unless u_i = 0), then one power step. It agrees with an
-/// SVD to 1e-12 relative on the tests' matrices and costs a few ms where the SVD of the
-/// actor's 256 × 352 layer took a large part of a second. Zero vectors for W = 0.
+/// SVD to 1e-12 relative on the tests' matrices; the full SVDs it replaces were 7–9 % of
+/// the update's profile at the CPU preset. Zero vectors for W = 0.
 pub fn top_pair(w: &DMatrix<f64>, start: Option<&DVector<f64>>, iterations: usize) -> (DVector<f64>, DVector<f64>) {
     let (r, c) = w.shape();
     let zeros = || (DVector::zeros(r), DVector::zeros(c));
