@@ -35,7 +35,8 @@ use rayon::prelude::*;
 use super::lq::{LqSolution, VecU, VecX, adjoint_problem, costates, solve_adjoint_inputs};
 use super::pcg::solve_pcg;
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
-use super::solver::{GradientPath, LqSolver, MpcInstance, MpcSolution, SqpOptions, build_lq, solve};
+use super::lq::{LANES, LqProblem, factorize_lanes};
+use super::solver::{GradientPath, LqSolver, MpcInstance, MpcSolution, SqpOptions, Started, build_lq, finish, start};
 use super::pullback::{StageContext, StageCotangent, pullback};
 use super::unroll::step_vjp;
 use crate::quadrotor::{Quadrotor, State};
@@ -85,34 +86,53 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
     assert_eq!(q.len(), n * (t + 1) * NW, "q: expected [{n}, {}, {NW}]", t + 1);
     assert_eq!(p.len(), n * (t + 1) * NW, "p: expected [{n}, {}, {NW}]", t + 1);
     assert_eq!(x0.len(), n * 13, "x0: expected [{n}, 13]");
-    (0..n)
+    // Groups of LANES problems: each problem starts on its own, the group's first LQ
+    // subproblems are factorised together in vector lanes (bit for bit the scalar
+    // factorisation), and each problem finishes on its own.
+    let needs_factor = Started::needs_factor(&batch.opts);
+    let groups: Vec<Vec<MpcSolution>> = (0..n.div_ceil(LANES))
         .into_par_iter()
-        .with_min_len(8)
-        // Q and P of one problem as per-stage vectors, in buffers reused across the problems
-        // of a rayon job.
+        .with_min_len(2)
+        // Q and P of the group's problems as per-stage vectors, in buffers reused across
+        // the groups of a rayon job.
         .map_init(
-            || (Vec::with_capacity(t + 1), Vec::with_capacity(t + 1)),
-            |(qb, pb): &mut (Vec<VecW>, Vec<VecW>), b| {
-                fill_stage_vectors(qb, q, b, t);
-                fill_stage_vectors(pb, p, b, t);
-                let a: [f64; 13] = x0[b * 13..(b + 1) * 13].try_into().unwrap();
-                let state = State::from_array(&a).unwrap_or_else(|| {
-                    let mut s = State::at_rest(Vector3::zeros(), 0.0);
-                    s.p.x = f64::NAN;
-                    s
-                });
-                let inst = MpcInstance {
-                    x0: state,
-                    reference: batch.references[b],
-                    q: qb,
-                    p: pb,
-                    soft: &batch.soft[b],
-                    warm_start: batch.warm_starts.as_ref().map(|w| w[b].as_slice()),
-                };
-                solve(&batch.model, &batch.opts, &inst)
+            || std::array::from_fn::<_, LANES, _>(|_| (Vec::with_capacity(t + 1), Vec::with_capacity(t + 1))),
+            |buffers: &mut [(Vec<VecW>, Vec<VecW>); LANES], g| {
+                let members = g * LANES..((g + 1) * LANES).min(n);
+                let mut insts = Vec::with_capacity(LANES);
+                for (b, (qb, pb)) in members.clone().zip(buffers.iter_mut()) {
+                    fill_stage_vectors(qb, q, b, t);
+                    fill_stage_vectors(pb, p, b, t);
+                    let a: [f64; 13] = x0[b * 13..(b + 1) * 13].try_into().unwrap();
+                    let state = State::from_array(&a).unwrap_or_else(|| {
+                        let mut s = State::at_rest(Vector3::zeros(), 0.0);
+                        s.p.x = f64::NAN;
+                        s
+                    });
+                    insts.push(MpcInstance {
+                        x0: state,
+                        reference: batch.references[b],
+                        q: qb,
+                        p: pb,
+                        soft: &batch.soft[b],
+                        warm_start: batch.warm_starts.as_ref().map(|w| w[b].as_slice()),
+                    });
+                }
+                let starts: Vec<Result<Started, MpcSolution>> = insts.iter().map(|inst| start(&batch.model, &batch.opts, inst)).collect();
+                let ready: Vec<&LqProblem> = starts.iter().filter_map(|s| s.as_ref().ok().map(|s| &s.lq)).collect();
+                let mut factors = if needs_factor && !ready.is_empty() { factorize_lanes(&ready, batch.opts.regularisation) } else { Vec::new() }.into_iter();
+                starts
+                    .into_iter()
+                    .zip(&insts)
+                    .map(|(s, inst)| match s {
+                        Ok(started) => finish(&batch.model, &batch.opts, inst, started, factors.next()),
+                        Err(fallback) => fallback,
+                    })
+                    .collect()
             },
         )
-        .collect()
+        .collect();
+    groups.into_iter().flatten().collect()
 }
 
 fn fill_stage_vectors(out: &mut Vec<VecW>, flat: &[f64], b: usize, t: usize) {

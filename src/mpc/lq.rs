@@ -36,6 +36,9 @@
 
 use nalgebra::{SMatrix, SVector};
 
+mod lanes;
+pub use lanes::{LANES, factorize_lanes};
+
 /// State (tangent) dimension.
 pub const NX: usize = 12;
 /// Input dimension.

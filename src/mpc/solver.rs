@@ -24,7 +24,7 @@
 //! non-finite result → the output is the hover input and `fallback` says why.
 //! Q_uu made positive definite by μI is counted in `regularised_stages`.
 
-use super::lq::{LqProblem, LqSolution, Regularisation, RiccatiFactor, StageDynamics, VecX, factorize, solve_states};
+use super::lq::{LqError, LqProblem, LqSolution, Regularisation, RiccatiFactor, StageDynamics, VecX, factorize, solve_states};
 use super::pcg::{PcgOptions, solve_pcg};
 use super::problem::{Reference, SoftConstraints, VecW, quadratise, stage_cost};
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, boxminus, boxplus};
@@ -282,10 +282,38 @@ fn finite_instance(inst: &MpcInstance) -> bool {
 
 /// Solves one MPC problem (horizon T = `inst.q.len() − 1`).
 pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSolution {
+    match start(model, opts, inst) {
+        Ok(started) => finish(model, opts, inst, started, None),
+        Err(fallback) => fallback,
+    }
+}
+
+/// A solve up to its first factorisation: the initial guess, its rollout, its cost (for
+/// the line search) and the first LQ subproblem.
+pub(crate) struct Started {
+    xs: Vec<State>,
+    us: Vec<Input>,
+    cost: f64,
+    stats: SolveStats,
+    /// The first iteration's LQ subproblem.
+    pub lq: LqProblem,
+}
+
+impl Started {
+    /// Whether the first iteration factorises its LQ subproblem (Riccati, or a line search
+    /// that needs the gains).
+    pub fn needs_factor(opts: &SqpOptions) -> bool {
+        opts.solver == LqSolver::Riccati || opts.iterations > 1
+    }
+}
+
+/// The first part of [`solve`]: everything before the first factorisation, or the
+/// fallback solution of a non-finite instance.
+pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> Result<Started, MpcSolution> {
     let t = inst.q.len() - 1;
     assert!(t >= 1 && inst.p.len() == t + 1, "MPC instance: q and p need T + 1 ≥ 2 stages");
     let hover = model.params.hover_input();
-    let mut us: Vec<Input> = match inst.warm_start {
+    let us: Vec<Input> = match inst.warm_start {
         Some(w) if w.len() == t + 1 => (0..=t).map(|i| w[(i + 1).min(t)]).collect(),
         _ => vec![hover; t + 1],
     };
@@ -299,41 +327,66 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
         pcg_residual: f64::NAN,
         gradient_path: GradientPath::Unrolled,
     };
-    let fail = |xs: Vec<State>, us: Vec<Input>, lq: LqProblem, mut stats: SolveStats, why: Fallback| {
-        stats.fallback = Some(why);
-        stats.gradient_path = GradientPath::Zero;
-        MpcSolution {
-            u0: hover,
-            states: xs.clone(),
-            inputs: us.clone(),
-            nominal_states: xs,
-            nominal_inputs: us,
-            lq,
-            factor: None,
-            lq_solution: None,
-            stats,
-            steps: Vec::new(),
-        }
-    };
-    let empty_lq = LqProblem { costs: Vec::new(), dynamics: Vec::new(), x_init: VecX::zeros() };
     if !finite_instance(inst) {
-        return fail(vec![inst.x0; t + 1], us, empty_lq, stats, Fallback::NonFiniteInput);
+        let empty_lq = LqProblem { costs: Vec::new(), dynamics: Vec::new(), x_init: VecX::zeros() };
+        return Err(fallback(model, vec![inst.x0; t + 1], us, empty_lq, stats, Fallback::NonFiniteInput));
     }
-    let mut xs = rollout(model, &inst.x0, &us);
+    let xs = rollout(model, &inst.x0, &us);
     // The cost is only needed by the line search between iterations.
-    let mut cost = if opts.iterations > 1 { total_cost(model, inst, &xs, &us) } else { f64::NAN };
+    let cost = if opts.iterations > 1 { total_cost(model, inst, &xs, &us) } else { f64::NAN };
+    let lq = build_lq(model, inst, &xs, &us);
+    stats.kkt_residual = reduced_gradient_norm(&lq);
+    stats.initial_kkt_residual = stats.kkt_residual;
+    Ok(Started { xs, us, cost, stats, lq })
+}
+
+/// The hover fallback of a solve that failed for `why`.
+fn fallback(model: &Quadrotor, xs: Vec<State>, us: Vec<Input>, lq: LqProblem, mut stats: SolveStats, why: Fallback) -> MpcSolution {
+    stats.fallback = Some(why);
+    stats.gradient_path = GradientPath::Zero;
+    MpcSolution {
+        u0: model.params.hover_input(),
+        states: xs.clone(),
+        inputs: us.clone(),
+        nominal_states: xs,
+        nominal_inputs: us,
+        lq,
+        factor: None,
+        lq_solution: None,
+        stats,
+        steps: Vec::new(),
+    }
+}
+
+/// The rest of [`solve`] from a [`start`]: the SQP iterations. `first_factor`, when
+/// given, is the factorisation of `started.lq` (by [`super::lq::factorize`] or its lane
+/// form, bit for bit the same), computed by the caller.
+pub(crate) fn finish(
+    model: &Quadrotor,
+    opts: &SqpOptions,
+    inst: &MpcInstance,
+    started: Started,
+    mut first_factor: Option<Result<RiccatiFactor, LqError>>,
+) -> MpcSolution {
+    let t = inst.q.len() - 1;
+    let Started { mut xs, mut us, mut cost, mut stats, lq } = started;
+    let mut first_lq = Some(lq);
+    let fail = |xs: Vec<State>, us: Vec<Input>, lq: LqProblem, stats: SolveStats, why: Fallback| fallback(model, xs, us, lq, stats, why);
     let mut steps: Vec<SqpStep> = Vec::with_capacity(opts.iterations.saturating_sub(1));
     loop {
-        let lq = build_lq(model, inst, &xs, &us);
-        stats.kkt_residual = reduced_gradient_norm(&lq);
-        if stats.iterations == 0 {
-            stats.initial_kkt_residual = stats.kkt_residual;
-        }
+        let lq = match first_lq.take() {
+            Some(lq) => lq,
+            None => {
+                let lq = build_lq(model, inst, &xs, &us);
+                stats.kkt_residual = reduced_gradient_norm(&lq);
+                lq
+            }
+        };
         let last = stats.iterations + 1 >= opts.iterations.max(1);
         // Riccati needs its factorisation; with PCG it is only needed for the feedback
         // gains of the line search between iterations, so the last PCG solve skips it.
         let factor = if opts.solver == LqSolver::Riccati || !last {
-            match factorize(&lq, opts.regularisation) {
+            match first_factor.take().unwrap_or_else(|| factorize(&lq, opts.regularisation)) {
                 Ok(f) => {
                     stats.regularised_stages += f.regularised_stages;
                     Some(f)

@@ -202,3 +202,69 @@ fn indefinite_input_hessian_is_regularised_and_counted() {
     p.costs[2].h_uu[(3, 3)] = f64::NAN;
     assert!(factorize(&p, Regularisation::default()).is_err());
 }
+
+/// Bit patterns of a factorisation: gains, Cholesky factors, regularised count.
+fn factor_bits(f: &RiccatiFactor) -> Vec<u64> {
+    let mut out = vec![f.regularised_stages as u64];
+    for s in &f.stages {
+        out.extend(s.gain.iter().map(|v| v.to_bits()));
+        out.extend(s.chol.l.iter().flatten().chain(&s.chol.inv_diag).map(|v| v.to_bits()));
+    }
+    out
+}
+
+/// Every lane's result equals the scalar `factorize` of its problem bit for bit.
+fn assert_lanes_equal_scalar(problems: &[LqProblem], what: &str) {
+    let reg = Regularisation::default();
+    for group in problems.chunks(LANES) {
+        let refs: Vec<&LqProblem> = group.iter().collect();
+        let lanes = factorize_lanes(&refs, reg);
+        assert_eq!(lanes.len(), group.len(), "{what}: one result per problem");
+        for (k, (lane, p)) in lanes.iter().zip(group).enumerate() {
+            match (lane, factorize(p, reg)) {
+                (Ok(l), Ok(s)) => assert!(factor_bits(l) == factor_bits(&s), "{what}: lane {k} differs from the scalar factor"),
+                (Err(l), Err(s)) => assert_eq!(*l, s, "{what}: lane {k}"),
+                (l, s) => panic!("{what}: lane {k}: {:?} against the scalar {:?}", l.is_ok(), s.is_ok()),
+            }
+        }
+    }
+}
+
+#[test]
+fn lane_factorisation_equals_the_scalar_one_bit_for_bit() {
+    let mut rng = ChaCha8Rng::seed_from_u64(11);
+    // Dense random problems, in full groups and a short one (7 = 4 + 3), T = 10 and 1.
+    let dense: Vec<LqProblem> = (0..7).map(|_| random_problem(&mut rng, 10)).collect();
+    assert_lanes_equal_scalar(&dense, "dense");
+    let short: Vec<LqProblem> = (0..2).map(|_| random_problem(&mut rng, 1)).collect();
+    assert_lanes_equal_scalar(&short, "T = 1");
+    // The plant's block-sparse LQ subproblems (obstacle active), whose lanes' nonzero
+    // patterns differ where an entry happens to vanish in one problem only.
+    let (batch, q, p, x0) = crate::bench::mpc_training_problems(crate::env::ScenarioKind::Obstacle, 9, 1, 3, 2.0, Some(0.3));
+    let plant: Vec<LqProblem> = crate::mpc::batch::solve_batch(&batch, &q, &p, &x0).into_iter().map(|s| s.lq).collect();
+    assert!(plant.iter().all(|p| p.dynamics.len() == 10));
+    assert_lanes_equal_scalar(&plant, "plant");
+    // An entry that vanishes in one lane only: that lane adds 0·v where the scalar code
+    // skips the term.
+    let mut holes = plant[..4].to_vec();
+    let (r, c) = (0, 6); // δp⁺ from δθ: nonzero in every plant A
+    assert!(holes.iter().all(|p| p.dynamics[4].a[(r, c)] != 0.0));
+    holes[1].dynamics[4].a[(r, c)] = 0.0;
+    holes[2].dynamics[7].b[(2, 0)] = 0.0;
+    assert_lanes_equal_scalar(&holes, "holes");
+    // One lane regularised, one failing (at stage 2, and with a NaN): the others are
+    // unaffected and the failures are the scalar ones.
+    let mut mixed: Vec<LqProblem> = (0..4).map(|_| random_problem(&mut rng, 3)).collect();
+    mixed[1].costs[3].h_uu = MatUU::from_diagonal(&VecU::new(1.0, 1.0, 1.0, -1e-3));
+    mixed[1].costs[3].h_ux = MatUX::zeros();
+    mixed[2].costs[2].h_uu[(3, 3)] = -1e6;
+    mixed[2].costs[2].h_ux = MatUX::zeros();
+    mixed[3].costs[0].h_uu[(0, 0)] = f64::NAN;
+    let reg = Regularisation::default();
+    let refs: Vec<&LqProblem> = mixed.iter().collect();
+    let lanes = factorize_lanes(&refs, reg);
+    assert_eq!(lanes[1].as_ref().unwrap().regularised_stages, 1);
+    assert!(matches!(lanes[2], Err(LqError::NotPositiveDefinite { stage: 2, .. })), "{:?}", lanes[2].as_ref().err());
+    assert!(lanes[3].is_err());
+    assert_lanes_equal_scalar(&mixed, "mixed");
+}

@@ -1,0 +1,359 @@
+//! [`factorize`](super::factorize) of [`LANES`] LQ problems at once, structure of arrays:
+//! every scalar of the recursion becomes a vector of one value per problem, so the
+//! products run in the CPU's vector lanes (four f64 with AVX2, selected at run time; two
+//! with the baseline SSE2) instead of one problem at a time.
+//!
+//! Each lane performs the scalar code's operations in the scalar code's order (the sparse
+//! products over the union of the lanes' nonzero patterns: an added term 0·v is ±0 and
+//! leaves every sum unchanged), no multiply-add is fused, and the Cholesky factor of
+//! Q_uu with its regularisation is the scalar one per lane. The factor of each lane is
+//! therefore bit for bit the one [`factorize`](super::factorize) returns for that problem
+//! (tested), whichever instruction set ran.
+
+use super::{Chol4, LqError, LqProblem, MatUU, MatUX, NU, NX, Regularisation, RiccatiFactor, RiccatiStage, cholesky_regularised};
+
+/// Problems per call of [`factorize_lanes`].
+pub const LANES: usize = 4;
+
+/// One value per lane.
+type V = [f64; LANES];
+
+const ZERO: V = [0.0; LANES];
+
+/// acc += a ⊙ b, lane by lane (a multiply and an add, not fused).
+#[inline(always)]
+fn mul_add(acc: &mut V, a: &V, b: &V) {
+    for l in 0..LANES {
+        acc[l] += a[l] * b[l];
+    }
+}
+
+/// A 12×N matrix of the problems, column by column (`cols[c][r]` = entry (r, c)), with the
+/// rows of column c that are nonzero in at least one lane.
+struct LaneCols<const N: usize> {
+    cols: [[V; NX]; N],
+    len: [u8; N],
+    rows: [[u8; NX]; N],
+}
+
+impl<const N: usize> LaneCols<N> {
+    /// Gathers the lanes' column-major 12×N matrices and finds the rows of each column
+    /// that some lane has nonzero (NaN counts as nonzero, as in the scalar code).
+    #[inline(always)]
+    fn gather<const AVX: bool>(&mut self, m: [&[[f64; NX]; N]; LANES]) {
+        let mut masks = [0u16; N];
+        gather::<AVX, NX, N>(m, &mut self.cols, Some(&mut masks));
+        for c in 0..N {
+            let mut n = 0;
+            for r in 0..NX {
+                self.rows[c][n] = r as u8;
+                n += ((masks[c] >> r) & 1) as usize;
+            }
+            self.len[c] = n as u8;
+        }
+    }
+
+    fn zeros() -> Self {
+        Self { cols: [[ZERO; NX]; N], len: [0; N], rows: [[0; NX]; N] }
+    }
+
+    /// The rows (and values) of column c that some lane has nonzero.
+    #[inline(always)]
+    fn col(&self, c: usize) -> impl Iterator<Item = (usize, &V)> + '_ {
+        self.rows[c][..self.len[c] as usize].iter().map(move |&k| (k as usize, &self.cols[c][k as usize]))
+    }
+
+    /// `out` = M S for a 12×12 M (`m[k][r]` = entry (r, k)): column c is Σ_k S[k, c] M[:, k].
+    #[inline(always)]
+    fn right_mul(&self, m: &[[V; NX]; NX], out: &mut [[V; NX]; N]) {
+        for (c, oc) in out.iter_mut().enumerate() {
+            let mut acc = [ZERO; NX];
+            for (k, s) in self.col(c) {
+                for (o, v) in acc.iter_mut().zip(&m[k]) {
+                    mul_add(o, s, v);
+                }
+            }
+            *oc = acc;
+        }
+    }
+
+    /// `out` += Mᵀ S for a 12×12 M (`m[k][r]` = entry (r, k)): column c of the product is
+    /// Σ_k S[k, c] M[k, :], summed in full before it is added.
+    #[inline(always)]
+    fn add_right_mul_tr(&self, m: &[[V; NX]; NX], out: &mut [[V; NX]; N]) {
+        for (c, oc) in out.iter_mut().enumerate() {
+            let mut acc = [ZERO; NX];
+            for (k, s) in self.col(c) {
+                for (r, o) in acc.iter_mut().enumerate() {
+                    mul_add(o, s, &m[r][k]);
+                }
+            }
+            for (o, a) in oc.iter_mut().zip(&acc) {
+                for l in 0..LANES {
+                    o[l] += a[l];
+                }
+            }
+        }
+    }
+
+    /// `out` += Sᵀ M for a 12×K M (`m[c][k]` = entry (k, c)): entry (r, c) of the product
+    /// is Σ_k S[k, r] M[k, c], added to `out[c][r]`. The sums start at −0, as
+    /// `Iterator::sum` does.
+    #[inline(always)]
+    fn add_tr_mul<const K: usize>(&self, m: &[[V; NX]; K], out: &mut [[V; N]; K]) {
+        for (oc, mc) in out.iter_mut().zip(m) {
+            for (r, o) in oc.iter_mut().enumerate() {
+                let mut acc = [-0.0; LANES];
+                for (k, s) in self.col(r) {
+                    mul_add(&mut acc, s, &mc[k]);
+                }
+                for l in 0..LANES {
+                    o[l] += acc[l];
+                }
+            }
+        }
+    }
+}
+
+/// `out[c][r][l] = m[l][c][r]`: the lanes' column-major R×N matrices (R a multiple of 4)
+/// in the lane layout; with `masks`, bit r of `masks[c]` says whether some lane's entry
+/// (r, c) is nonzero. With `AVX` by 4×4 register transposes (the caller must have
+/// checked the CPU), otherwise one scalar at a time.
+#[inline(always)]
+fn gather<const AVX: bool, const R: usize, const N: usize>(m: [&[[f64; R]; N]; LANES], out: &mut [[V; R]; N], masks: Option<&mut [u16; N]>) {
+    #[cfg(target_arch = "x86_64")]
+    if AVX {
+        // SAFETY: AVX is only requested by `factorize_avx2`, after the CPU check.
+        return unsafe { gather_avx(m, out, masks) };
+    }
+    for c in 0..N {
+        for r in 0..R {
+            for l in 0..LANES {
+                out[c][r][l] = m[l][c][r];
+            }
+        }
+    }
+    if let Some(masks) = masks {
+        for c in 0..N {
+            masks[c] = (0..R).map(|r| (out[c][r].iter().any(|v| *v != 0.0) as u16) << r).sum();
+        }
+    }
+}
+
+/// [`gather`] with AVX: each 4×4 block (4 rows of one column, 4 lanes) is loaded as four
+/// registers, transposed in registers and stored as four lane vectors.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn gather_avx<const R: usize, const N: usize>(m: [&[[f64; R]; N]; LANES], out: &mut [[V; R]; N], masks: Option<&mut [u16; N]>) {
+    use std::arch::x86_64::*;
+    const { assert!(R % 4 == 0 && LANES == 4) };
+    let mut bits = [0u16; N];
+    for c in 0..N {
+        for r in (0..R).step_by(4) {
+            // SAFETY: every pointer addresses 4 in-bounds f64 (r + 4 ≤ R); unaligned
+            // loads and stores.
+            unsafe {
+                let r0 = _mm256_loadu_pd(m[0][c][r..].as_ptr());
+                let r1 = _mm256_loadu_pd(m[1][c][r..].as_ptr());
+                let r2 = _mm256_loadu_pd(m[2][c][r..].as_ptr());
+                let r3 = _mm256_loadu_pd(m[3][c][r..].as_ptr());
+                let t0 = _mm256_unpacklo_pd(r0, r1);
+                let t1 = _mm256_unpackhi_pd(r0, r1);
+                let t2 = _mm256_unpacklo_pd(r2, r3);
+                let t3 = _mm256_unpackhi_pd(r2, r3);
+                let rows = [
+                    _mm256_permute2f128_pd(t0, t2, 0x20),
+                    _mm256_permute2f128_pd(t1, t3, 0x20),
+                    _mm256_permute2f128_pd(t0, t2, 0x31),
+                    _mm256_permute2f128_pd(t1, t3, 0x31),
+                ];
+                for (k, v) in rows.into_iter().enumerate() {
+                    _mm256_storeu_pd(out[c][r + k].as_mut_ptr(), v);
+                    let nonzero = _mm256_movemask_pd(_mm256_cmp_pd(v, _mm256_setzero_pd(), _CMP_NEQ_UQ)) != 0;
+                    bits[c] |= (nonzero as u16) << (r + k);
+                }
+            }
+        }
+    }
+    if let Some(masks) = masks {
+        *masks = bits;
+    }
+}
+
+/// The Cholesky factors of the lanes' Q_uu, lane by lane in the vector layout.
+struct LaneChol {
+    l: [[V; NU]; NU],
+    inv_diag: [V; NU],
+}
+
+// The triangular recursions read clearest with explicit indices.
+#[allow(clippy::needless_range_loop)]
+impl LaneChol {
+    fn pack(chols: &[Chol4; LANES]) -> Self {
+        let mut out = Self { l: [[ZERO; NU]; NU], inv_diag: [ZERO; NU] };
+        for (lane, ch) in chols.iter().enumerate() {
+            for r in 0..NU {
+                out.inv_diag[r][lane] = ch.inv_diag[r];
+                for c in 0..NU {
+                    out.l[r][c][lane] = ch.l[r][c];
+                }
+            }
+        }
+        out
+    }
+
+    /// L⁻¹ b, as [`Chol4::solve_lower`].
+    #[inline(always)]
+    fn solve_lower(&self, b: &[V; NU]) -> [V; NU] {
+        let mut y = [ZERO; NU];
+        for i in 0..NU {
+            let mut s = b[i];
+            for k in 0..i {
+                for l in 0..LANES {
+                    s[l] -= self.l[i][k][l] * y[k][l];
+                }
+            }
+            for l in 0..LANES {
+                y[i][l] = s[l] * self.inv_diag[i][l];
+            }
+        }
+        y
+    }
+
+    /// L⁻ᵀ y, as [`Chol4::solve_upper`].
+    #[inline(always)]
+    fn solve_upper(&self, y: &[V; NU]) -> [V; NU] {
+        let mut x = [ZERO; NU];
+        for i in (0..NU).rev() {
+            let mut s = y[i];
+            for k in i + 1..NU {
+                for l in 0..LANES {
+                    s[l] -= self.l[k][i][l] * x[k][l];
+                }
+            }
+            for l in 0..LANES {
+                x[i][l] = s[l] * self.inv_diag[i][l];
+            }
+        }
+        x
+    }
+}
+
+/// [`factorize`](super::factorize) of up to [`LANES`] problems of one horizon, each
+/// result bit for bit the scalar one. A problem whose Q_uu stays indefinite gets its
+/// error without disturbing the other lanes.
+pub fn factorize_lanes(problems: &[&LqProblem], reg: Regularisation) -> Vec<Result<RiccatiFactor, LqError>> {
+    assert!(!problems.is_empty() && problems.len() <= LANES, "factorize_lanes: 1 to {LANES} problems");
+    let t = problems[0].dynamics.len();
+    for p in problems {
+        assert_eq!(p.dynamics.len(), t, "factorize_lanes: every problem needs the same horizon");
+        assert_eq!(p.costs.len(), t + 1, "LqProblem: costs must have one more stage than dynamics");
+    }
+    // Short groups repeat their last problem in the spare lanes (results dropped).
+    let lanes: [&LqProblem; LANES] = std::array::from_fn(|l| problems[l.min(problems.len() - 1)]);
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") {
+        // SAFETY: the CPU has AVX2 (checked above); the function only needs that feature.
+        return unsafe { factorize_avx2(&lanes, problems.len(), t, reg) };
+    }
+    factorize_generic::<false>(&lanes, problems.len(), t, reg)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+fn factorize_avx2(lanes: &[&LqProblem; LANES], n: usize, t: usize, reg: Regularisation) -> Vec<Result<RiccatiFactor, LqError>> {
+    factorize_generic::<true>(lanes, n, t, reg)
+}
+
+/// The body of [`factorize_lanes`] for `n` ≤ [`LANES`] live lanes (inlined into each
+/// instruction-set variant).
+#[inline(always)]
+fn factorize_generic<const AVX: bool>(lanes: &[&LqProblem; LANES], n: usize, t: usize, reg: Regularisation) -> Vec<Result<RiccatiFactor, LqError>> {
+    let lane = |l: usize| lanes[l];
+    let zero_stage = RiccatiStage { gain: MatUX::zeros(), chol: Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] } };
+    let mut stages: Vec<Vec<RiccatiStage>> = (0..n).map(|_| vec![zero_stage; t + 1]).collect();
+    let mut regularised = [0usize; LANES];
+    let mut failed: [Option<LqError>; LANES] = Default::default();
+    // V_{i+1} while stage i is factorised, `value[col][row]`; the stage's Q blocks
+    // (`q_ux[c][r]` = entry (r, c)); A, B; VA, VB. Every stage overwrites them.
+    let mut value = [[ZERO; NX]; NX];
+    let mut q_xx = [[ZERO; NX]; NX];
+    let mut q_ux = [[ZERO; NU]; NX];
+    let mut q_uu = [[ZERO; NU]; NU];
+    let (mut a, mut b) = (LaneCols::<NX>::zeros(), LaneCols::<NU>::zeros());
+    let (mut va, mut vb) = ([[ZERO; NX]; NX], [[ZERO; NX]; NU]);
+    let mut y = [[ZERO; NU]; NX];
+    for i in (0..=t).rev() {
+        gather::<AVX, NX, NX>(std::array::from_fn(|l| &lane(l).costs[i].h_xx.data.0), &mut q_xx, None);
+        gather::<AVX, NU, NX>(std::array::from_fn(|l| &lane(l).costs[i].h_ux.data.0), &mut q_ux, None);
+        gather::<AVX, NU, NU>(std::array::from_fn(|l| &lane(l).costs[i].h_uu.data.0), &mut q_uu, None);
+        if i < t {
+            a.gather::<AVX>(std::array::from_fn(|l| &lane(l).dynamics[i].a.data.0));
+            b.gather::<AVX>(std::array::from_fn(|l| &lane(l).dynamics[i].b.data.0));
+            a.right_mul(&value, &mut va);
+            b.right_mul(&value, &mut vb);
+            // Q = H + (AᵀVA = (VA)ᵀA, BᵀVA, BᵀVB), as the scalar code forms them.
+            a.add_right_mul_tr(&va, &mut q_xx);
+            b.add_tr_mul(&va, &mut q_ux);
+            b.add_tr_mul(&vb, &mut q_uu);
+        }
+        // Symmetrise Q_uu and factorise it lane by lane (with the scalar regularisation).
+        let mut chols = [Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] }; LANES];
+        for (l, chol) in chols.iter_mut().enumerate() {
+            let m = MatUU::from_fn(|r, c| (q_uu[c][r][l] + q_uu[r][c][l]) * 0.5);
+            match cholesky_regularised(&m, reg) {
+                Some((ch, was_reg)) => {
+                    *chol = ch;
+                    regularised[l] += was_reg as usize;
+                }
+                None => {
+                    if failed[l].is_none() {
+                        failed[l] = Some(LqError::NotPositiveDefinite { stage: i, mu: reg.mu_max });
+                    }
+                    // A failed lane goes on with the identity (its result is the error).
+                    *chol = Chol4::new(&MatUU::identity()).expect("the identity is positive definite");
+                }
+            }
+        }
+        let lc = LaneChol::pack(&chols);
+        // Y = L⁻¹ Q_ux and K = −L⁻ᵀ Y, column by column.
+        for c in 0..NX {
+            y[c] = lc.solve_lower(&q_ux[c]);
+            let k = lc.solve_upper(&y[c]);
+            for (l, st) in stages.iter_mut().enumerate() {
+                for r in 0..NU {
+                    st[i].gain.data.0[c][r] = -k[r][l];
+                }
+            }
+        }
+        for (l, st) in stages.iter_mut().enumerate() {
+            st[i].chol = chols[l];
+        }
+        // V_i = sym(Q_xx) − YᵀY (upper triangle, mirrored).
+        for col in 0..NX {
+            for row in 0..=col {
+                let mut yty = [-0.0; LANES];
+                for k in 0..NU {
+                    for l in 0..LANES {
+                        yty[l] += y[row][k][l] * y[col][k][l];
+                    }
+                }
+                let mut v = ZERO;
+                for l in 0..LANES {
+                    v[l] = 0.5 * (q_xx[col][row][l] + q_xx[row][col][l]) - yty[l];
+                }
+                value[col][row] = v;
+                value[row][col] = v;
+            }
+        }
+    }
+    stages
+        .into_iter()
+        .enumerate()
+        .map(|(l, stages)| match failed[l].take() {
+            Some(e) => Err(e),
+            None => Ok(RiccatiFactor { stages, regularised_stages: regularised[l] }),
+        })
+        .collect()
+}
