@@ -1,13 +1,16 @@
 //! Issue 12's MPC profile: one SQP iteration of `stac bench mpc`'s reach problems, timed
 //! phase by phase on one core, so that the phases add up to a solve: the rollout of the
 //! initial guess, the quadratisation of the cost, the chart Jacobians, the Riccati
-//! factorisation, the state solve, the whole `solve` (the phases plus what they leave out:
+//! factorisation (four problems at a time in vector lanes, as `solve_batch` runs it; the
+//! scalar one-at-a-time factorisation is timed too), the state solve, the whole `solve` (the phases plus what they leave out:
 //! the KKT residual, the solution's assembly and its allocations) and the IFT backward of
 //! the first input.
 //!
 //! ```text
 //! cargo run --release --example mpc_phases [problems = 2048] [repetitions = 20]
 //! ```
+//!
+//! With `ONLY_LANES=1` it runs the lane factorisation alone (for `perf record`).
 
 use std::hint::black_box;
 use std::time::Instant;
@@ -17,7 +20,7 @@ use stac_mpc::mpc::batch::{backward_batch, solve_batch};
 use stac_mpc::mpc::config::MpcConfig;
 use stac_mpc::mpc::lq::{LANES, LqProblem, StageDynamics, VecX, factorize, factorize_lanes, solve_states};
 use stac_mpc::mpc::problem::{VecW, quadratise};
-use stac_mpc::quadrotor::{Input, Quadrotor, QuadrotorParams, State, boxminus};
+use stac_mpc::quadrotor::{Quadrotor, QuadrotorParams, State, boxminus};
 
 fn arg(i: usize, default: usize) -> usize {
     std::env::args().nth(i).map(|s| s.parse().expect("a positive integer")).unwrap_or(default)
@@ -86,28 +89,33 @@ fn run(n: usize, reps: usize) -> anyhow::Result<()> {
         }
         return Ok(());
     }
-    let mut rows: Vec<(&str, f64)> = Vec::new();
-    rows.push(("rollout (T model steps)", per_solve(&mut || starts.iter().for_each(|x| drop(black_box(rollout(x)))))));
-    rows.push(("quadratise (T+1 stages)", per_solve(&mut || (0..n).for_each(|b| drop(black_box(costs(b)))))));
-    rows.push(("jacobians (T stages)", per_solve(&mut || (0..n).for_each(|b| drop(black_box(dynamics(b)))))));
-    rows.push(("factorize", per_solve(&mut || lqs.iter().for_each(|lq| drop(black_box(factorize(lq, batch.opts.regularisation)))))));
-    let lanes_us = per_solve(&mut || {
+    let lanes = per_solve(&mut || {
         lqs.chunks(LANES).for_each(|g| drop(black_box(factorize_lanes(&g.iter().collect::<Vec<_>>(), batch.opts.regularisation))))
     });
-    rows.push(("solve_states", per_solve(&mut || lqs.iter().zip(&factors).for_each(|(lq, f)| drop(black_box(solve_states(f, lq)))))));
+    let rows = [
+        ("rollout (T model steps)", per_solve(&mut || starts.iter().for_each(|x| drop(black_box(rollout(x)))))),
+        ("quadratise (T+1 stages)", per_solve(&mut || (0..n).for_each(|b| drop(black_box(costs(b)))))),
+        ("jacobians (T stages)", per_solve(&mut || (0..n).for_each(|b| drop(black_box(dynamics(b)))))),
+        ("factorize_lanes", lanes),
+        ("solve_states", per_solve(&mut || lqs.iter().zip(&factors).for_each(|(lq, f)| drop(black_box(solve_states(f, lq)))))),
+    ];
+    let scalar = per_solve(&mut || lqs.iter().for_each(|lq| drop(black_box(factorize(lq, batch.opts.regularisation)))));
     let sum: f64 = rows.iter().map(|r| r.1).sum();
     let whole = per_solve(&mut || drop(black_box(solve_batch(&batch, &q, &p, &x0))));
     let solutions = solve_batch(&batch, &q, &p, &x0);
     let grad: Vec<f64> = (0..n * 4).map(|i| ((i % 5) as f64 - 2.0) * 0.1).collect();
     let bwd = per_solve(&mut || drop(black_box(backward_batch(&batch, &solutions, &q, &p, &grad, false))));
-    let _ = Input::zeros();
-    println!("  (factorize_lanes, {LANES} problems per call: {lanes_us:.2} µs per problem)");
     println!("MPC forward phases, one SQP iteration, {n} problems × {reps} reps, one core (µs per solve):");
     for (name, us) in &rows {
         println!("  {name:<28} {us:>7.2}  {:>5.1} %", 100.0 * us / whole);
     }
-    println!("  {:<28} {:>7.2}  {:>5.1} %", "rest of solve_batch", whole - sum, 100.0 * (whole - sum) / whole);
+    if whole > sum {
+        println!("  {:<28} {:>7.2}  {:>5.1} %", "rest of solve_batch", whole - sum, 100.0 * (whole - sum) / whole);
+    } else {
+        println!("  (the phases, timed alone on stored data, read it from memory: at this size they add up to more than solve_batch)");
+    }
     println!("  {:<28} {whole:>7.2}  ({:.0} solves/s on one core)", "solve_batch", 1e6 / whole);
     println!("  {:<28} {bwd:>7.2}  ({:.0} solves/s fwd + bwd on one core)", "backward_batch (u₀ only)", 1e6 / (whole + bwd));
+    println!("  {:<28} {scalar:>7.2}  (the scalar factorisation, {:.1}× the {LANES}-lane one)", "factorize (one at a time)", scalar / lanes);
     Ok(())
 }

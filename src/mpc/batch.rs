@@ -36,7 +36,7 @@ use super::lq::{LqSolution, VecU, VecX, adjoint_problem, costates, solve_adjoint
 use super::pcg::solve_pcg;
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
 use super::lq::{LANES, LqProblem, factorize_lanes};
-use super::solver::{GradientPath, LqSolver, MpcInstance, MpcSolution, SqpOptions, Started, build_lq, finish, start};
+use super::solver::{GradientPath, LqSolver, MpcInstance, MpcSolution, SqpOptions, Started, build_costs, build_lq, finish, start};
 use super::pullback::{StageContext, StageCotangent, pullback};
 use super::unroll::step_vjp;
 use crate::quadrotor::{Quadrotor, State};
@@ -118,15 +118,23 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
                         warm_start: batch.warm_starts.as_ref().map(|w| w[b].as_slice()),
                     });
                 }
-                let starts: Vec<Result<Started, MpcSolution>> = insts.iter().map(|inst| start(&batch.model, &batch.opts, inst)).collect();
+                let starts: Vec<Result<Started, Box<MpcSolution>>> = insts.iter().map(|inst| start(&batch.model, &batch.opts, inst)).collect();
                 let ready: Vec<&LqProblem> = starts.iter().filter_map(|s| s.as_ref().ok().map(|s| &s.lq)).collect();
                 let mut factors = if needs_factor && !ready.is_empty() { factorize_lanes(&ready, batch.opts.regularisation) } else { Vec::new() }.into_iter();
                 starts
                     .into_iter()
                     .zip(&insts)
                     .map(|(s, inst)| match s {
-                        Ok(started) => finish(&batch.model, &batch.opts, inst, started, factors.next()),
-                        Err(fallback) => fallback,
+                        Ok(started) => {
+                            let mut sol = finish(&batch.model, &batch.opts, inst, started, factors.next());
+                            // The backward rebuilds the stage costs where it needs them
+                            // (`MpcSolution::lq`); PCG's adjoint solve needs them always.
+                            if batch.opts.solver == LqSolver::Riccati {
+                                sol.lq.costs = Vec::new();
+                            }
+                            sol
+                        }
+                        Err(fallback) => *fallback,
                     })
                     .collect()
             },
@@ -180,17 +188,28 @@ fn problem_vjp(
 ) -> Option<Vjp> {
     let t = batch.horizon;
     let sol = s.lq_solution.as_ref()?;
+    let reference = &batch.references[b];
+    // The x̃ and ū paths read the stage costs, which `solve_batch` does not keep with the
+    // Riccati solver: rebuilt from the nominal, the same numbers.
+    let rebuilt;
+    let lq = if (want_x || want_u) && s.lq.costs.is_empty() {
+        let inst = MpcInstance { x0: s.nominal_states[0], reference: *reference, q: qb, p: pb, soft: &batch.soft[b], warm_start: None };
+        let costs = build_costs(&batch.model, &inst, &s.nominal_states, &s.nominal_inputs);
+        rebuilt = LqProblem { costs, dynamics: s.lq.dynamics.clone(), x_init: s.lq.x_init };
+        &rebuilt
+    } else {
+        &s.lq
+    };
     // The adjoint solve uses the forward's solver: the Riccati factorisation again, or PCG
     // on the adjoint system. Its costates λ̂ are only read by the x̃ and ū paths.
     let adj = match (batch.opts.solver, &s.factor) {
-        (LqSolver::Riccati, Some(f)) => solve_adjoint_inputs(f, &s.lq, dl_du, want_x || want_u),
+        (LqSolver::Riccati, Some(f)) => solve_adjoint_inputs(f, lq, dl_du, want_x || want_u),
         (LqSolver::Riccati, None) => return None,
         (LqSolver::Pcg, _) => {
             let dl_dx = vec![VecX::zeros(); t + 1];
-            solve_pcg(&adjoint_problem(&s.lq, &dl_dx, dl_du), &batch.opts.pcg).ok()?.0
+            solve_pcg(&adjoint_problem(lq, &dl_dx, dl_du), &batch.opts.pcg).ok()?.0
         }
     };
-    let reference = &batch.references[b];
     let params = &batch.model.params;
     for i in 0..=t {
         let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
@@ -219,7 +238,7 @@ fn problem_vjp(
     // μ_i = c_i + A_iᵀ μ_{i+1}; the ū_i cotangent is c^u_i + B_iᵀ μ_{i+1}.
     let with_costates;
     let sol = if sol.lambda.is_empty() {
-        let lambda = costates(&s.lq, &sol.x, &sol.u, |i| s.lq.costs[i].g_x);
+        let lambda = costates(lq, &sol.x, &sol.u, |i| lq.costs[i].g_x);
         with_costates = LqSolution { x: sol.x.clone(), u: sol.u.clone(), lambda };
         &with_costates
     } else {
@@ -240,12 +259,12 @@ fn problem_vjp(
             cot.sub_outer_b(&adj.lambda[i + 1], &sol.u[i]);
             cot.sub_outer_b(&sol.lambda[i + 1], &adj.u[i]);
         }
-        let (c, cu) = pullback(&ctx, xn, un, &qb[i], &pb[i], &s.lq.costs[i].h_uu, &cot, last, want_u);
+        let (c, cu) = pullback(&ctx, xn, un, &qb[i], &pb[i], &lq.costs[i].h_uu, &cot, last, want_u);
         if want_u {
-            let bt_mu = if last { VecU::zeros() } else { s.lq.dynamics[i].b.tr_mul(&mu) };
+            let bt_mu = if last { VecU::zeros() } else { lq.dynamics[i].b.tr_mul(&mu) };
             out.u_nominal[i] = cu + bt_mu;
         }
-        mu = if last { c } else { c + s.lq.dynamics[i].a.tr_mul(&mu) };
+        mu = if last { c } else { c + lq.dynamics[i].a.tr_mul(&mu) };
     }
     out.x0 = mu;
     Some(out)

@@ -24,7 +24,7 @@
 //! non-finite result → the output is the hover input and `fallback` says why.
 //! Q_uu made positive definite by μI is counted in `regularised_stages`.
 
-use super::lq::{LqError, LqProblem, LqSolution, Regularisation, RiccatiFactor, StageDynamics, VecX, factorize, solve_states};
+use super::lq::{LqError, LqProblem, LqSolution, Regularisation, RiccatiFactor, StageCost, StageDynamics, VecX, factorize, solve_states};
 use super::pcg::{PcgOptions, solve_pcg};
 use super::problem::{Reference, SoftConstraints, VecW, quadratise, stage_cost};
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, boxminus, boxplus};
@@ -196,7 +196,10 @@ pub struct MpcSolution {
     pub nominal_states: Vec<State>,
     /// Its inputs.
     pub nominal_inputs: Vec<Input>,
-    /// The last LQ subproblem (A_i, B_i, H_i, g_i).
+    /// The last LQ subproblem (A_i, B_i, H_i, g_i). [`super::batch::solve_batch`] with the
+    /// Riccati solver leaves `lq.costs` empty: they are 40 % of a solution's memory and
+    /// only the x̃ and multi-iteration gradients read them, which rebuild them from the
+    /// nominal ([`build_costs`], the same numbers).
     pub lq: LqProblem,
     /// Its Riccati factorisation, reused by the backward (None with the PCG solver, whose
     /// backward runs PCG on the adjoint problem, and after a fallback).
@@ -251,9 +254,7 @@ fn total_cost(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input])
 /// rebuilds the one of an [`SqpStep`] from its nominal).
 pub(crate) fn build_lq(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> LqProblem {
     let t = xs.len() - 1;
-    let costs = (0..=t)
-        .map(|i| quadratise(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params))
-        .collect();
+    let costs = build_costs(model, inst, xs, us);
     let dynamics = (0..t)
         .map(|i| {
             let (a, b): (MatA, MatB) = model.jacobians(&xs[i], &us[i]);
@@ -261,6 +262,12 @@ pub(crate) fn build_lq(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: 
         })
         .collect();
     LqProblem { costs, dynamics, x_init: boxminus(&inst.x0, &xs[0]) }
+}
+
+/// The stage costs of [`build_lq`] alone (only `inst`'s Q, P, reference and soft
+/// constraints are read).
+pub(crate) fn build_costs(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> Vec<StageCost> {
+    (0..xs.len()).map(|i| quadratise(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)).collect()
 }
 
 fn reduced_gradient_norm(lq: &LqProblem) -> f64 {
@@ -284,7 +291,7 @@ fn finite_instance(inst: &MpcInstance) -> bool {
 pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSolution {
     match start(model, opts, inst) {
         Ok(started) => finish(model, opts, inst, started, None),
-        Err(fallback) => fallback,
+        Err(fallback) => *fallback,
     }
 }
 
@@ -309,7 +316,7 @@ impl Started {
 
 /// The first part of [`solve`]: everything before the first factorisation, or the
 /// fallback solution of a non-finite instance.
-pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> Result<Started, MpcSolution> {
+pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> Result<Started, Box<MpcSolution>> {
     let t = inst.q.len() - 1;
     assert!(t >= 1 && inst.p.len() == t + 1, "MPC instance: q and p need T + 1 ≥ 2 stages");
     let hover = model.params.hover_input();
@@ -329,7 +336,7 @@ pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) ->
     };
     if !finite_instance(inst) {
         let empty_lq = LqProblem { costs: Vec::new(), dynamics: Vec::new(), x_init: VecX::zeros() };
-        return Err(fallback(model, vec![inst.x0; t + 1], us, empty_lq, stats, Fallback::NonFiniteInput));
+        return Err(Box::new(fallback(model, vec![inst.x0; t + 1], us, empty_lq, stats, Fallback::NonFiniteInput)));
     }
     let xs = rollout(model, &inst.x0, &us);
     // The cost is only needed by the line search between iterations.

@@ -36,6 +36,8 @@ struct LaneCols<const N: usize> {
     rows: [[u8; NX]; N],
 }
 
+// The column and row loops read clearest with explicit indices.
+#[allow(clippy::needless_range_loop)]
 impl<const N: usize> LaneCols<N> {
     /// Gathers the lanes' column-major 12×N matrices and finds the rows of each column
     /// that some lane has nonzero (NaN counts as nonzero, as in the scalar code).
@@ -147,7 +149,7 @@ fn gather<const AVX: bool, const R: usize, const N: usize>(m: [&[[f64; R]; N]; L
 #[inline]
 fn gather_avx<const R: usize, const N: usize>(m: [&[[f64; R]; N]; LANES], out: &mut [[V; R]; N], masks: Option<&mut [u16; N]>) {
     use std::arch::x86_64::*;
-    const { assert!(R % 4 == 0 && LANES == 4) };
+    const { assert!(R.is_multiple_of(4) && LANES == 4) };
     let mut bits = [0u16; N];
     for c in 0..N {
         for r in (0..R).step_by(4) {
@@ -268,6 +270,8 @@ fn factorize_avx2(lanes: &[&LqProblem; LANES], n: usize, t: usize, reg: Regulari
 
 /// The body of [`factorize_lanes`] for `n` ≤ [`LANES`] live lanes (inlined into each
 /// instruction-set variant).
+// The recursion reads clearest with explicit indices, as the scalar code's.
+#[allow(clippy::needless_range_loop)]
 #[inline(always)]
 fn factorize_generic<const AVX: bool>(lanes: &[&LqProblem; LANES], n: usize, t: usize, reg: Regularisation) -> Vec<Result<RiccatiFactor, LqError>> {
     let lane = |l: usize| lanes[l];

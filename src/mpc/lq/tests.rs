@@ -240,7 +240,9 @@ fn lane_factorisation_equals_the_scalar_one_bit_for_bit() {
     assert_lanes_equal_scalar(&short, "T = 1");
     // The plant's block-sparse LQ subproblems (obstacle active), whose lanes' nonzero
     // patterns differ where an entry happens to vanish in one problem only.
-    let (batch, q, p, x0) = crate::bench::mpc_training_problems(crate::env::ScenarioKind::Obstacle, 9, 1, 3, 2.0, Some(0.3));
+    let (mut batch, q, p, x0) = crate::bench::mpc_training_problems(crate::env::ScenarioKind::Obstacle, 9, 1, 3, 2.0, Some(0.3));
+    // With PCG the solutions keep their LQ subproblems' costs (the same subproblems).
+    batch.opts.solver = crate::mpc::solver::LqSolver::Pcg;
     let plant: Vec<LqProblem> = crate::mpc::batch::solve_batch(&batch, &q, &p, &x0).into_iter().map(|s| s.lq).collect();
     assert!(plant.iter().all(|p| p.dynamics.len() == 10));
     assert_lanes_equal_scalar(&plant, "plant");
