@@ -183,6 +183,54 @@ fn gather_avx<const R: usize, const N: usize>(m: [&[[f64; R]; N]; LANES], out: &
     }
 }
 
+/// The inverse of [`gather`]: `m[l][c][r] = src[c][r][l]`.
+#[inline(always)]
+fn scatter<const AVX: bool, const R: usize, const N: usize>(src: &[[V; R]; N], m: [&mut [[f64; R]; N]; LANES]) {
+    #[cfg(target_arch = "x86_64")]
+    if AVX {
+        // SAFETY: AVX is only requested by `factorize_avx2`, after the CPU check.
+        return unsafe { scatter_avx(src, m) };
+    }
+    let mut m = m;
+    for c in 0..N {
+        for r in 0..R {
+            for (l, ml) in m.iter_mut().enumerate() {
+                ml[c][r] = src[c][r][l];
+            }
+        }
+    }
+}
+
+/// [`scatter`] with AVX, by the 4×4 register transposes of [`gather_avx`].
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn scatter_avx<const R: usize, const N: usize>(src: &[[V; R]; N], m: [&mut [[f64; R]; N]; LANES]) {
+    use std::arch::x86_64::*;
+    const { assert!(R.is_multiple_of(4) && LANES == 4) };
+    let [m0, m1, m2, m3] = m;
+    for c in 0..N {
+        for r in (0..R).step_by(4) {
+            // SAFETY: every pointer addresses 4 in-bounds f64 (r + 4 ≤ R); unaligned
+            // loads and stores.
+            unsafe {
+                let r0 = _mm256_loadu_pd(src[c][r].as_ptr());
+                let r1 = _mm256_loadu_pd(src[c][r + 1].as_ptr());
+                let r2 = _mm256_loadu_pd(src[c][r + 2].as_ptr());
+                let r3 = _mm256_loadu_pd(src[c][r + 3].as_ptr());
+                let t0 = _mm256_unpacklo_pd(r0, r1);
+                let t1 = _mm256_unpackhi_pd(r0, r1);
+                let t2 = _mm256_unpacklo_pd(r2, r3);
+                let t3 = _mm256_unpackhi_pd(r2, r3);
+                _mm256_storeu_pd(m0[c][r..].as_mut_ptr(), _mm256_permute2f128_pd(t0, t2, 0x20));
+                _mm256_storeu_pd(m1[c][r..].as_mut_ptr(), _mm256_permute2f128_pd(t1, t3, 0x20));
+                _mm256_storeu_pd(m2[c][r..].as_mut_ptr(), _mm256_permute2f128_pd(t0, t2, 0x31));
+                _mm256_storeu_pd(m3[c][r..].as_mut_ptr(), _mm256_permute2f128_pd(t1, t3, 0x31));
+            }
+        }
+    }
+}
+
 /// The Cholesky factors of the lanes' Q_uu, lane by lane in the vector layout.
 struct LaneChol {
     l: [[V; NU]; NU],
@@ -203,6 +251,58 @@ impl LaneChol {
             }
         }
         out
+    }
+
+    /// [`Chol4::new`] of every lane's symmetric `m` (`m[c][r]` = entry (r, c)) with the
+    /// scalar code's operations, or None when some entry is not finite or some lane's
+    /// pivot is not positive (that lane needs the regularisation: the caller goes lane by
+    /// lane).
+    #[inline(always)]
+    fn new(m: &[[V; NU]; NU]) -> Option<Self> {
+        if m.iter().flatten().flatten().any(|v| !v.is_finite()) {
+            return None;
+        }
+        let mut out = Self { l: [[ZERO; NU]; NU], inv_diag: [ZERO; NU] };
+        for j in 0..NU {
+            let mut d = m[j][j];
+            for k in 0..j {
+                for l in 0..LANES {
+                    d[l] -= out.l[j][k][l] * out.l[j][k][l];
+                }
+            }
+            if d.iter().any(|v| v.is_nan() || *v <= 0.0) {
+                return None;
+            }
+            for l in 0..LANES {
+                let dl = d[l].sqrt();
+                out.l[j][j][l] = dl;
+                out.inv_diag[j][l] = 1.0 / dl;
+            }
+            for i in j + 1..NU {
+                let mut s = m[j][i];
+                for k in 0..j {
+                    for l in 0..LANES {
+                        s[l] -= out.l[i][k][l] * out.l[j][k][l];
+                    }
+                }
+                for l in 0..LANES {
+                    out.l[i][j][l] = s[l] * out.inv_diag[j][l];
+                }
+            }
+        }
+        Some(out)
+    }
+
+    /// The lanes' factors as scalar [`Chol4`]s.
+    fn unpack(&self, chols: &mut [Chol4; LANES]) {
+        for (lane, ch) in chols.iter_mut().enumerate() {
+            for r in 0..NU {
+                ch.inv_diag[r] = self.inv_diag[r][lane];
+                for c in 0..NU {
+                    ch.l[r][c] = self.l[r][c][lane];
+                }
+            }
+        }
     }
 
     /// L⁻¹ b, as [`Chol4::solve_lower`].
@@ -288,6 +388,11 @@ fn factorize_generic<const AVX: bool>(lanes: &[&LqProblem; LANES], n: usize, t: 
     let (mut a, mut b) = (LaneCols::<NX>::zeros(), LaneCols::<NU>::zeros());
     let (mut va, mut vb) = ([[ZERO; NX]; NX], [[ZERO; NX]; NU]);
     let mut y = [[ZERO; NU]; NX];
+    // Q_uu symmetrised, its factors, the gains K (and somewhere to put the spare lanes').
+    let mut sym = [[ZERO; NU]; NU];
+    let mut chols = [Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] }; LANES];
+    let mut gain = [[ZERO; NU]; NX];
+    let mut spare = [MatUX::zeros(); LANES];
     for i in (0..=t).rev() {
         gather::<AVX, NX, NX>(std::array::from_fn(|l| &lane(l).costs[i].h_xx.data.0), &mut q_xx, None);
         gather::<AVX, NU, NX>(std::array::from_fn(|l| &lane(l).costs[i].h_ux.data.0), &mut q_ux, None);
@@ -302,35 +407,57 @@ fn factorize_generic<const AVX: bool>(lanes: &[&LqProblem; LANES], n: usize, t: 
             b.add_tr_mul(&va, &mut q_ux);
             b.add_tr_mul(&vb, &mut q_uu);
         }
-        // Symmetrise Q_uu and factorise it lane by lane (with the scalar regularisation).
-        let mut chols = [Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] }; LANES];
-        for (l, chol) in chols.iter_mut().enumerate() {
-            let m = MatUU::from_fn(|r, c| (q_uu[c][r][l] + q_uu[r][c][l]) * 0.5);
-            match cholesky_regularised(&m, reg) {
-                Some((ch, was_reg)) => {
-                    *chol = ch;
-                    regularised[l] += was_reg as usize;
-                }
-                None => {
-                    if failed[l].is_none() {
-                        failed[l] = Some(LqError::NotPositiveDefinite { stage: i, mu: reg.mu_max });
-                    }
-                    // A failed lane goes on with the identity (its result is the error).
-                    *chol = Chol4::new(&MatUU::identity()).expect("the identity is positive definite");
+        // Symmetrise Q_uu and factorise it: in lanes when every lane's Q_uu is finite and
+        // positive definite as it is, otherwise lane by lane with the scalar
+        // regularisation.
+        for c in 0..NU {
+            for r in 0..NU {
+                for l in 0..LANES {
+                    sym[c][r][l] = (q_uu[c][r][l] + q_uu[r][c][l]) * 0.5;
                 }
             }
         }
-        let lc = LaneChol::pack(&chols);
+        let lc = match LaneChol::new(&sym) {
+            Some(lc) => {
+                lc.unpack(&mut chols);
+                lc
+            }
+            None => {
+                for (l, chol) in chols.iter_mut().enumerate() {
+                    let m = MatUU::from_fn(|r, c| sym[c][r][l]);
+                    match cholesky_regularised(&m, reg) {
+                        Some((ch, was_reg)) => {
+                            *chol = ch;
+                            regularised[l] += was_reg as usize;
+                        }
+                        None => {
+                            if failed[l].is_none() {
+                                failed[l] = Some(LqError::NotPositiveDefinite { stage: i, mu: reg.mu_max });
+                            }
+                            // A failed lane goes on with the identity (its result is the error).
+                            *chol = Chol4::new(&MatUU::identity()).expect("the identity is positive definite");
+                        }
+                    }
+                }
+                LaneChol::pack(&chols)
+            }
+        };
         // Y = L⁻¹ Q_ux and K = −L⁻ᵀ Y, column by column.
         for c in 0..NX {
             y[c] = lc.solve_lower(&q_ux[c]);
             let k = lc.solve_upper(&y[c]);
-            for (l, st) in stages.iter_mut().enumerate() {
-                for r in 0..NU {
-                    st[i].gain.data.0[c][r] = -k[r][l];
+            for r in 0..NU {
+                for l in 0..LANES {
+                    gain[c][r][l] = -k[r][l];
                 }
             }
         }
+        let mut dst = spare.iter_mut().map(|m| &mut m.data.0);
+        let targets: [&mut [[f64; NU]; NX]; LANES] = {
+            let mut it = stages.iter_mut().map(|st| &mut st[i].gain.data.0);
+            std::array::from_fn(|_| it.next().unwrap_or_else(|| dst.next().expect("LANES spare gains")))
+        };
+        scatter::<AVX, NU, NX>(&gain, targets);
         for (l, st) in stages.iter_mut().enumerate() {
             st[i].chol = chols[l];
         }
