@@ -35,7 +35,7 @@ use rayon::prelude::*;
 use super::lq::{LqSolution, VecU, VecX, adjoint_problem, costates, solve_adjoint_inputs};
 use super::pcg::solve_pcg;
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
-use super::lq::{LANES, LqProblem, factorize_lanes};
+use super::lq::{LANES, LqProblem, StageCost, factorize_lanes};
 use super::solver::{GradientPath, LqSolver, MpcInstance, MpcSolution, SqpOptions, Started, build_costs, build_lq, finish, start};
 use super::pullback::{StageContext, StageCotangent, pullback};
 use super::unroll::step_vjp;
@@ -96,8 +96,11 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
         // Q and P of the group's problems as per-stage vectors, in buffers reused across
         // the groups of a rayon job.
         .map_init(
-            || std::array::from_fn::<_, LANES, _>(|_| (Vec::with_capacity(t + 1), Vec::with_capacity(t + 1))),
-            |buffers: &mut [(Vec<VecW>, Vec<VecW>); LANES], g| {
+            || {
+                let stage_vectors = std::array::from_fn::<_, LANES, _>(|_| (Vec::with_capacity(t + 1), Vec::with_capacity(t + 1)));
+                (stage_vectors, std::array::from_fn::<_, LANES, _>(|_| Vec::new()))
+            },
+            |(buffers, spare_costs): &mut ([(Vec<VecW>, Vec<VecW>); LANES], [Vec<StageCost>; LANES]), g| {
                 let members = g * LANES..((g + 1) * LANES).min(n);
                 let mut insts = Vec::with_capacity(LANES);
                 for (b, (qb, pb)) in members.clone().zip(buffers.iter_mut()) {
@@ -118,19 +121,22 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
                         warm_start: batch.warm_starts.as_ref().map(|w| w[b].as_slice()),
                     });
                 }
-                let starts: Vec<Result<Started, Box<MpcSolution>>> = insts.iter().map(|inst| start(&batch.model, &batch.opts, inst)).collect();
+                let starts: Vec<Result<Started, Box<MpcSolution>>> =
+                    insts.iter().zip(spare_costs.iter_mut()).map(|(inst, costs)| start(&batch.model, &batch.opts, inst, std::mem::take(costs))).collect();
                 let ready: Vec<&LqProblem> = starts.iter().filter_map(|s| s.as_ref().ok().map(|s| &s.lq)).collect();
                 let mut factors = if needs_factor && !ready.is_empty() { factorize_lanes(&ready, batch.opts.regularisation) } else { Vec::new() }.into_iter();
                 starts
                     .into_iter()
                     .zip(&insts)
-                    .map(|(s, inst)| match s {
+                    .zip(spare_costs.iter_mut())
+                    .map(|((s, inst), spare)| match s {
                         Ok(started) => {
                             let mut sol = finish(&batch.model, &batch.opts, inst, started, factors.next());
                             // The backward rebuilds the stage costs where it needs them
                             // (`MpcSolution::lq`); PCG's adjoint solve needs them always.
+                            // Their buffer serves the job's next group.
                             if batch.opts.solver == LqSolver::Riccati {
-                                sol.lq.costs = Vec::new();
+                                *spare = std::mem::take(&mut sol.lq.costs);
                             }
                             sol
                         }

@@ -253,8 +253,15 @@ fn total_cost(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input])
 /// The LQ subproblem of the iteration at the nominal (xs, us) (deterministic: the backward
 /// rebuilds the one of an [`SqpStep`] from its nominal).
 pub(crate) fn build_lq(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> LqProblem {
+    build_lq_reusing(model, inst, xs, us, Vec::new())
+}
+
+/// [`build_lq`] with the stage costs written into `costs` (cleared first; its capacity is
+/// reused, so a caller that recycles it allocates nothing for them).
+fn build_lq_reusing(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input], mut costs: Vec<StageCost>) -> LqProblem {
     let t = xs.len() - 1;
-    let costs = build_costs(model, inst, xs, us);
+    costs.clear();
+    costs.extend((0..=t).map(|i| quadratise(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)));
     let dynamics = (0..t)
         .map(|i| {
             let (a, b): (MatA, MatB) = model.jacobians(&xs[i], &us[i]);
@@ -289,7 +296,7 @@ fn finite_instance(inst: &MpcInstance) -> bool {
 
 /// Solves one MPC problem (horizon T = `inst.q.len() − 1`).
 pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSolution {
-    match start(model, opts, inst) {
+    match start(model, opts, inst, Vec::new()) {
         Ok(started) => finish(model, opts, inst, started, None),
         Err(fallback) => *fallback,
     }
@@ -315,8 +322,9 @@ impl Started {
 }
 
 /// The first part of [`solve`]: everything before the first factorisation, or the
-/// fallback solution of a non-finite instance.
-pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> Result<Started, Box<MpcSolution>> {
+/// fallback solution of a non-finite instance. The first LQ subproblem's stage costs go
+/// into `costs` (its capacity reused: [`super::batch::solve_batch`] recycles them).
+pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance, costs: Vec<StageCost>) -> Result<Started, Box<MpcSolution>> {
     let t = inst.q.len() - 1;
     assert!(t >= 1 && inst.p.len() == t + 1, "MPC instance: q and p need T + 1 ≥ 2 stages");
     let hover = model.params.hover_input();
@@ -341,7 +349,7 @@ pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) ->
     let xs = rollout(model, &inst.x0, &us);
     // The cost is only needed by the line search between iterations.
     let cost = if opts.iterations > 1 { total_cost(model, inst, &xs, &us) } else { f64::NAN };
-    let lq = build_lq(model, inst, &xs, &us);
+    let lq = build_lq_reusing(model, inst, &xs, &us, costs);
     stats.kkt_residual = reduced_gradient_norm(&lq);
     stats.initial_kkt_residual = stats.kkt_residual;
     Ok(Started { xs, us, cost, stats, lq })
