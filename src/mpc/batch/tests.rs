@@ -193,3 +193,41 @@ fn fallback_problems_get_zero_gradients() {
     assert!(g.q[per..].iter().all(|v| *v == 0.0));
     assert!(g.q[..per].iter().any(|v| *v != 0.0));
 }
+
+#[test]
+fn the_batch_equals_one_solve_at_a_time_bit_for_bit() {
+    // solve_batch factorises its problems' first LQ four at a time in vector lanes and
+    // recycles their cost buffers: its solutions must be those of `solve`, one problem at a
+    // time, bit for bit (7 problems: a short group; 1 and 3 SQP iterations; a sphere in
+    // the way; one non-finite start that falls back).
+    for iterations in [1, 3] {
+        let (batch, q, p, mut x0) = crate::bench::mpc_training_problems(crate::env::ScenarioKind::Obstacle, 7, iterations, 5, 2.0, Some(0.3));
+        x0[5 * 13 + 3] = f64::NAN;
+        let t = batch.horizon;
+        let sols = solve_batch(&batch, &q, &p, &x0);
+        for (b, s) in sols.iter().enumerate() {
+            let (qb, pb) = (stage_vectors(&q, b, t), stage_vectors(&p, b, t));
+            let a: [f64; 13] = x0[b * 13..(b + 1) * 13].try_into().unwrap();
+            let state = State::from_array(&a).unwrap_or_else(|| {
+                let mut s = State::at_rest(Vector3::zeros(), 0.0);
+                s.p.x = f64::NAN;
+                s
+            });
+            let inst = MpcInstance { x0: state, reference: batch.references[b], q: &qb, p: &pb, soft: &batch.soft[b], warm_start: None };
+            let one = super::super::solver::solve(&batch.model, &batch.opts, &inst);
+            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+            let what = format!("K = {iterations}, problem {b}");
+            assert_eq!(bits(s.u0.as_slice()), bits(one.u0.as_slice()), "{what}: u0");
+            assert_eq!(format!("{:?}", s.stats), format!("{:?}", one.stats), "{what}: stats (NaN fields compared as text)");
+            let traj = |x: &MpcSolution| x.states.iter().flat_map(|s| s.to_array()).chain(x.inputs.iter().flat_map(|u| u.iter().copied())).collect::<Vec<_>>();
+            assert_eq!(bits(&traj(s)), bits(&traj(&one)), "{what}: predicted trajectory");
+            let gains = |x: &MpcSolution| x.factor.iter().flat_map(|f| f.stages.iter().flat_map(|st| st.gain.iter().copied())).collect::<Vec<_>>();
+            assert_eq!(bits(&gains(s)), bits(&gains(&one)), "{what}: gains");
+            assert_eq!(s.lq.dynamics, one.lq.dynamics, "{what}: dynamics");
+            if s.stats.fallback.is_none() {
+                assert!(s.lq.costs.is_empty() && one.lq.costs.len() == t + 1, "{what}: the batch keeps no stage costs (Riccati)");
+            }
+        }
+        assert_eq!(sols[5].stats.fallback, Some(super::super::solver::Fallback::NonFiniteInput));
+    }
+}
