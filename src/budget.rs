@@ -16,7 +16,8 @@
 use std::fmt;
 
 /// Bytes one MPC solution keeps per horizon stage (trajectory, factorisation, duals):
-/// about 46 KB for T = 10 (measured, `src/mpc/lq.rs`), taken as 5 KB per stage.
+/// about 46 KB for T = 10 from `solve` and 27 KB from `solve_batch`, which keeps no stage
+/// costs (`src/mpc/solver.rs`), taken as 5 KB per stage (an upper bound).
 pub const MPC_BYTES_PER_STAGE: f64 = 5.0e3;
 
 /// Bytes of one environment step of an evaluation trace (state, input, reward, errors).

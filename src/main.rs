@@ -3,10 +3,11 @@
 use std::process::ExitCode;
 
 /// glibc's malloc returns freed memory at the top of the heap to the system (trim) and
-/// serves blocks above 128 KiB by mmap; a batch of MPC solutions (about 46 KB each, 2048
+/// serves blocks above 128 KiB by mmap; a batch of MPC solutions (about 27 KB each, 2048
 /// of them) is allocated and freed every step, so both make every batch fault its pages in
 /// again. Keeping the memory (no trim, no mmap for mid-sized blocks) measured 10–20 %
-/// faster `stac bench mpc` (README). Only the binary does this; the library leaves the
+/// faster `stac bench mpc` when it was added, and about twice as fast since the MPC's
+/// lane factorisation made the rest cheaper (README). Only the binary does this; the library leaves the
 /// allocator alone.
 fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
