@@ -32,10 +32,9 @@
 use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;
 
-use super::lq::{LqSolution, VecU, VecX, adjoint_problem, costates, solve_adjoint_inputs};
+use super::lq::{LANES, LqProblem, LqSolution, StageCost, VecU, VecX, adjoint_problem, costates, factorize_lanes, solve_adjoint_inputs};
 use super::pcg::solve_pcg;
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
-use super::lq::{LANES, LqProblem, StageCost, factorize_lanes};
 use super::solver::{GradientPath, LqSolver, MpcInstance, MpcSolution, SqpOptions, Started, build_costs, build_lq, finish, start};
 use super::pullback::{StageContext, StageCotangent, pullback};
 use super::unroll::step_vjp;
@@ -93,8 +92,8 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
     let groups: Vec<Vec<MpcSolution>> = (0..n.div_ceil(LANES))
         .into_par_iter()
         .with_min_len(2)
-        // Q and P of the group's problems as per-stage vectors, in buffers reused across
-        // the groups of a rayon job.
+        // Q and P of the group's problems as per-stage vectors, and the stage-cost buffers
+        // of its first LQ subproblems, reused across the groups of a rayon job.
         .map_init(
             || {
                 let stage_vectors = std::array::from_fn::<_, LANES, _>(|_| (Vec::with_capacity(t + 1), Vec::with_capacity(t + 1)));
@@ -103,7 +102,7 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
             |(buffers, spare_costs): &mut ([(Vec<VecW>, Vec<VecW>); LANES], [Vec<StageCost>; LANES]), g| {
                 let members = g * LANES..((g + 1) * LANES).min(n);
                 let mut insts = Vec::with_capacity(LANES);
-                for (b, (qb, pb)) in members.clone().zip(buffers.iter_mut()) {
+                for (b, (qb, pb)) in members.zip(buffers.iter_mut()) {
                     fill_stage_vectors(qb, q, b, t);
                     fill_stage_vectors(pb, p, b, t);
                     let a: [f64; 13] = x0[b * 13..(b + 1) * 13].try_into().unwrap();

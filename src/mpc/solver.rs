@@ -260,8 +260,7 @@ pub(crate) fn build_lq(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: 
 /// reused, so a caller that recycles it allocates nothing for them).
 fn build_lq_reusing(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input], mut costs: Vec<StageCost>) -> LqProblem {
     let t = xs.len() - 1;
-    costs.clear();
-    costs.extend((0..=t).map(|i| quadratise(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)));
+    fill_costs(model, inst, xs, us, &mut costs);
     let dynamics = (0..t)
         .map(|i| {
             let (a, b): (MatA, MatB) = model.jacobians(&xs[i], &us[i]);
@@ -274,7 +273,15 @@ fn build_lq_reusing(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[I
 /// The stage costs of [`build_lq`] alone (only `inst`'s Q, P, reference and soft
 /// constraints are read).
 pub(crate) fn build_costs(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> Vec<StageCost> {
-    (0..xs.len()).map(|i| quadratise(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)).collect()
+    let mut costs = Vec::new();
+    fill_costs(model, inst, xs, us, &mut costs);
+    costs
+}
+
+/// Replaces `costs` by the stage costs at the nominal (xs, us).
+fn fill_costs(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input], costs: &mut Vec<StageCost>) {
+    costs.clear();
+    costs.extend((0..xs.len()).map(|i| quadratise(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)));
 }
 
 fn reduced_gradient_norm(lq: &LqProblem) -> f64 {
@@ -386,7 +393,6 @@ pub(crate) fn finish(
     let t = inst.q.len() - 1;
     let Started { mut xs, mut us, mut cost, mut stats, lq } = started;
     let mut first_lq = Some(lq);
-    let fail = |xs: Vec<State>, us: Vec<Input>, lq: LqProblem, stats: SolveStats, why: Fallback| fallback(model, xs, us, lq, stats, why);
     let mut steps: Vec<SqpStep> = Vec::with_capacity(opts.iterations.saturating_sub(1));
     loop {
         let lq = match first_lq.take() {
@@ -406,7 +412,7 @@ pub(crate) fn finish(
                     stats.regularised_stages += f.regularised_stages;
                     Some(f)
                 }
-                Err(_) => return fail(xs, us, lq, stats, Fallback::Indefinite),
+                Err(_) => return fallback(model, xs, us, lq, stats, Fallback::Indefinite),
             }
         } else {
             None
@@ -418,7 +424,7 @@ pub(crate) fn finish(
                     stats.pcg_residual = pcg_stats.relative_residual;
                     sol
                 }
-                Err(_) => return fail(xs, us, lq, stats, Fallback::Indefinite),
+                Err(_) => return fallback(model, xs, us, lq, stats, Fallback::Indefinite),
             },
         };
         stats.iterations += 1;
@@ -427,7 +433,7 @@ pub(crate) fn finish(
             let inputs: Vec<Input> = (0..=t).map(|i| us[i] + sol.u[i]).collect();
             let u0 = inputs[0];
             if !u0.iter().all(|v| v.is_finite()) {
-                return fail(xs, us, lq, stats, Fallback::NonFiniteOutput);
+                return fallback(model, xs, us, lq, stats, Fallback::NonFiniteOutput);
             }
             // A converged solve needs only its last LQ step (fixed-point IFT).
             if stats.iterations > 1 && stats.kkt_residual <= opts.fixed_point_tol * stats.initial_kkt_residual {
