@@ -99,7 +99,7 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
                 let stage_vectors = std::array::from_fn::<_, LANES, _>(|_| (Vec::with_capacity(t + 1), Vec::with_capacity(t + 1)));
                 (stage_vectors, std::array::from_fn::<_, LANES, _>(|_| Vec::new()))
             },
-            |(buffers, spare_costs): &mut ([(Vec<VecW>, Vec<VecW>); LANES], [Vec<StageCost>; LANES]), g| {
+            |(buffers, spare_costs): &mut GroupBuffers, g| {
                 let members = g * LANES..((g + 1) * LANES).min(n);
                 let mut insts = Vec::with_capacity(LANES);
                 for (b, (qb, pb)) in members.zip(buffers.iter_mut()) {
@@ -147,6 +147,10 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
         .collect();
     groups.into_iter().flatten().collect()
 }
+
+/// One rayon job's buffers in `solve_batch`: per lane, Q and P as per-stage vectors and
+/// the spare stage costs of the first LQ subproblem.
+type GroupBuffers = ([(Vec<VecW>, Vec<VecW>); LANES], [Vec<StageCost>; LANES]);
 
 fn fill_stage_vectors(out: &mut Vec<VecW>, flat: &[f64], b: usize, t: usize) {
     out.clear();
