@@ -7,8 +7,8 @@ use std::process::ExitCode;
 /// of them) is allocated and freed every step, so both make every batch fault its pages in
 /// again. Keeping the memory (no trim, no mmap for mid-sized blocks) measured 10–20 %
 /// faster `stac bench mpc` when it was added, and about twice as fast since the MPC's
-/// lane factorisation made the rest cheaper (README). Only the binary does this; the library leaves the
-/// allocator alone.
+/// lane factorisation made the rest cheaper (README). Only the binary does this; the
+/// library leaves the allocator alone.
 fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; called before any threads start.

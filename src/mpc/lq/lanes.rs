@@ -143,7 +143,7 @@ fn gather<const AVX: bool, const R: usize, const N: usize>(m: [&[[f64; R]; N]; L
 }
 
 /// [`gather`] with AVX: each 4×4 block (4 rows of one column, 4 lanes) is loaded as four
-/// registers, transposed in registers and stored as four lane vectors.
+/// registers, transposed in registers ([`transpose4`]) and stored as four lane vectors.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
@@ -156,20 +156,7 @@ fn gather_avx<const R: usize, const N: usize>(m: [&[[f64; R]; N]; LANES], out: &
             // SAFETY: every pointer addresses 4 in-bounds f64 (r + 4 ≤ R); unaligned
             // loads and stores.
             unsafe {
-                let r0 = _mm256_loadu_pd(m[0][c][r..].as_ptr());
-                let r1 = _mm256_loadu_pd(m[1][c][r..].as_ptr());
-                let r2 = _mm256_loadu_pd(m[2][c][r..].as_ptr());
-                let r3 = _mm256_loadu_pd(m[3][c][r..].as_ptr());
-                let t0 = _mm256_unpacklo_pd(r0, r1);
-                let t1 = _mm256_unpackhi_pd(r0, r1);
-                let t2 = _mm256_unpacklo_pd(r2, r3);
-                let t3 = _mm256_unpackhi_pd(r2, r3);
-                let rows = [
-                    _mm256_permute2f128_pd(t0, t2, 0x20),
-                    _mm256_permute2f128_pd(t1, t3, 0x20),
-                    _mm256_permute2f128_pd(t0, t2, 0x31),
-                    _mm256_permute2f128_pd(t1, t3, 0x31),
-                ];
+                let rows = transpose4(std::array::from_fn(|l| _mm256_loadu_pd(m[l][c][r..].as_ptr())));
                 for (k, v) in rows.into_iter().enumerate() {
                     _mm256_storeu_pd(out[c][r + k].as_mut_ptr(), v);
                     let nonzero = _mm256_movemask_pd(_mm256_cmp_pd(v, _mm256_setzero_pd(), _CMP_NEQ_UQ)) != 0;
@@ -181,6 +168,24 @@ fn gather_avx<const R: usize, const N: usize>(m: [&[[f64; R]; N]; LANES], out: &
     if let Some(masks) = masks {
         *masks = bits;
     }
+}
+
+/// The 4×4 transpose of four registers (rows in, columns out).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+#[inline]
+fn transpose4(r: [std::arch::x86_64::__m256d; 4]) -> [std::arch::x86_64::__m256d; 4] {
+    use std::arch::x86_64::*;
+    let t0 = _mm256_unpacklo_pd(r[0], r[1]);
+    let t1 = _mm256_unpackhi_pd(r[0], r[1]);
+    let t2 = _mm256_unpacklo_pd(r[2], r[3]);
+    let t3 = _mm256_unpackhi_pd(r[2], r[3]);
+    [
+        _mm256_permute2f128_pd(t0, t2, 0x20),
+        _mm256_permute2f128_pd(t1, t3, 0x20),
+        _mm256_permute2f128_pd(t0, t2, 0x31),
+        _mm256_permute2f128_pd(t1, t3, 0x31),
+    ]
 }
 
 /// The inverse of [`gather`]: `m[l][c][r] = src[c][r][l]`.
@@ -201,7 +206,7 @@ fn scatter<const AVX: bool, const R: usize, const N: usize>(src: &[[V; R]; N], m
     }
 }
 
-/// [`scatter`] with AVX, by the 4×4 register transposes of [`gather_avx`].
+/// [`scatter`] with AVX, by the 4×4 register transposes of [`gather_avx`] ([`transpose4`]).
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
@@ -214,18 +219,11 @@ fn scatter_avx<const R: usize, const N: usize>(src: &[[V; R]; N], m: [&mut [[f64
             // SAFETY: every pointer addresses 4 in-bounds f64 (r + 4 ≤ R); unaligned
             // loads and stores.
             unsafe {
-                let r0 = _mm256_loadu_pd(src[c][r].as_ptr());
-                let r1 = _mm256_loadu_pd(src[c][r + 1].as_ptr());
-                let r2 = _mm256_loadu_pd(src[c][r + 2].as_ptr());
-                let r3 = _mm256_loadu_pd(src[c][r + 3].as_ptr());
-                let t0 = _mm256_unpacklo_pd(r0, r1);
-                let t1 = _mm256_unpackhi_pd(r0, r1);
-                let t2 = _mm256_unpacklo_pd(r2, r3);
-                let t3 = _mm256_unpackhi_pd(r2, r3);
-                _mm256_storeu_pd(m0[c][r..].as_mut_ptr(), _mm256_permute2f128_pd(t0, t2, 0x20));
-                _mm256_storeu_pd(m1[c][r..].as_mut_ptr(), _mm256_permute2f128_pd(t1, t3, 0x20));
-                _mm256_storeu_pd(m2[c][r..].as_mut_ptr(), _mm256_permute2f128_pd(t0, t2, 0x31));
-                _mm256_storeu_pd(m3[c][r..].as_mut_ptr(), _mm256_permute2f128_pd(t1, t3, 0x31));
+                let [v0, v1, v2, v3] = transpose4(std::array::from_fn(|k| _mm256_loadu_pd(src[c][r + k].as_ptr())));
+                _mm256_storeu_pd(m0[c][r..].as_mut_ptr(), v0);
+                _mm256_storeu_pd(m1[c][r..].as_mut_ptr(), v1);
+                _mm256_storeu_pd(m2[c][r..].as_mut_ptr(), v2);
+                _mm256_storeu_pd(m3[c][r..].as_mut_ptr(), v3);
             }
         }
     }
