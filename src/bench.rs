@@ -255,14 +255,16 @@ pub fn bench_mpc(
     n: usize,
     reps: usize,
 ) -> anyhow::Result<MpcBench> {
-    use crate::mpc::batch::{backward_batch, solve_batch};
+    use crate::mpc::batch::{backward_batch, solve_batch, solve_batch_for_gradients};
     use crate::mpc::op::mpc_first_input;
     use burn::tensor::TensorData;
     use std::sync::Arc;
     let (batch, q, p, x0) = mpc_bench_problem(model, cfg, n, 0);
     let grad: Vec<f64> = (0..n * 4).map(|i| ((i % 5) as f64 - 2.0) * 0.1).collect();
     let reps = reps.max(1);
-    let warm = solve_batch(&batch, &q, &p, &x0);
+    // The solutions a backward reads are the lean ones of `solve_batch_for_gradients`, as
+    // under the op's autodiff; the forward alone is the rollout's `solve_batch`.
+    let warm = solve_batch_for_gradients(&batch, &q, &p, &x0);
     let paths = crate::mpc::solver::gradient_path_counts(&warm);
     let rate = |f: &dyn Fn()| {
         let t0 = Instant::now();
@@ -276,11 +278,11 @@ pub fn bench_mpc(
     });
     let residual = warm.iter().map(|s| s.stats.pcg_residual).sum::<f64>() / n as f64;
     let fwd_bwd = rate(&|| {
-        let s = solve_batch(&batch, &q, &p, &x0);
+        let s = solve_batch_for_gradients(&batch, &q, &p, &x0);
         let _ = backward_batch(&batch, &s, &q, &p, &grad, false);
     });
     let fwd_bwd_x0 = rate(&|| {
-        let s = solve_batch(&batch, &q, &p, &x0);
+        let s = solve_batch_for_gradients(&batch, &q, &p, &x0);
         let _ = backward_batch(&batch, &s, &q, &p, &grad, true);
     });
     let bwd = rate(&|| {

@@ -32,10 +32,10 @@
 use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;
 
-use super::lq::{LANES, LqProblem, LqSolution, StageCost, VecU, VecX, adjoint_problem, costates, factorize_lanes, solve_adjoint_inputs};
+use super::lq::{LANES, LqProblem, LqSolution, VecU, VecX, adjoint_problem, costates, factorize, factorize_lanes, first_input_response, solve_adjoint_inputs, solve_states};
 use super::pcg::solve_pcg;
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
-use super::solver::{GradientPath, LqSolver, MpcInstance, MpcSolution, SqpOptions, Started, build_costs, build_lq, finish, start};
+use super::solver::{GradientPath, LqBuffers, LqSolver, MpcInstance, MpcSolution, SqpOptions, Started, build_costs, build_lq, finish, start};
 use super::pullback::{StageContext, StageCotangent, pullback};
 use super::unroll::step_vjp;
 use crate::quadrotor::{Quadrotor, State};
@@ -80,6 +80,48 @@ fn stage_vectors(flat: &[f64], b: usize, t: usize) -> Vec<VecW> {
 /// A state that is not a valid 13-vector (non-finite, zero quaternion) is passed on as
 /// non-finite so that the solver's fallback policy handles and counts it.
 pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<MpcSolution> {
+    solve_batch_with(batch, q, p, x0, false)
+}
+
+/// [`solve_batch`] for a backward to follow (what the op does under autodiff): each
+/// one-iteration Riccati solve also forms its [`FirstInputSensitivity`], which
+/// [`backward_batch`] reads instead of the factorisation and the dynamics, and keeps only
+/// its trajectories, statistics and sensitivity: a *lean* solution, without `lq.dynamics`,
+/// `factor` and `lq_solution`. [`with_linearisation`] rebuilds those, bit for bit, for
+/// the callers that read them (the x̃ backward, the stability bounds). Every other solve
+/// (fallbacks, more iterations, PCG) is kept whole.
+///
+/// The reason is memory traffic: a batch of 2048 whole solutions is 55 MB, more than the
+/// last-level cache, and reading it back was most of the backward's time.
+pub fn solve_batch_for_gradients(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<MpcSolution> {
+    solve_batch_with(batch, q, p, x0, true)
+}
+
+/// True for a lean solution of [`solve_batch_for_gradients`] (no linearisation kept).
+pub fn is_lean(s: &MpcSolution) -> bool {
+    s.sensitivity.is_some() && s.factor.is_none()
+}
+
+/// Problem `b`'s solution with its last LQ subproblem (stage costs included), its
+/// factorisation and its LQ solution: `s` itself unless it is lean ([`is_lean`]), then
+/// rebuilt from its nominal trajectory with `q`, `p` `[B, T+1, 16]` the forward's. The
+/// rebuild repeats the forward's operations (the linearisation at the same nominal, the
+/// scalar factorisation, which equals the lane one bit for bit, and the state solve), so
+/// the numbers are the forward's.
+pub fn with_linearisation<'a>(batch: &MpcBatch, b: usize, s: &'a MpcSolution, q: &[f64], p: &[f64]) -> std::borrow::Cow<'a, MpcSolution> {
+    if !is_lean(s) {
+        return std::borrow::Cow::Borrowed(s);
+    }
+    let t = batch.horizon;
+    let (qb, pb) = (stage_vectors(q, b, t), stage_vectors(p, b, t));
+    let inst = MpcInstance { x0: s.nominal_states[0], reference: batch.references[b], q: &qb, p: &pb, soft: &batch.soft[b], warm_start: None };
+    let lq = build_lq(&batch.model, &inst, &s.nominal_states, &s.nominal_inputs);
+    let factor = factorize(&lq, batch.opts.regularisation).expect("the forward factorised this LQ subproblem");
+    let lq_solution = solve_states(&factor, &lq);
+    std::borrow::Cow::Owned(MpcSolution { lq, factor: Some(factor), lq_solution: Some(lq_solution), ..s.clone() })
+}
+
+fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitivities: bool) -> Vec<MpcSolution> {
     let n = batch.len();
     let t = batch.horizon;
     assert_eq!(q.len(), n * (t + 1) * NW, "q: expected [{n}, {}, {NW}]", t + 1);
@@ -97,9 +139,9 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
         .map_init(
             || {
                 let stage_vectors = std::array::from_fn::<_, LANES, _>(|_| (Vec::with_capacity(t + 1), Vec::with_capacity(t + 1)));
-                (stage_vectors, std::array::from_fn::<_, LANES, _>(|_| Vec::new()))
+                (stage_vectors, std::array::from_fn::<_, LANES, _>(|_| Default::default()))
             },
-            |(buffers, spare_costs): &mut GroupBuffers, g| {
+            |(buffers, spare_lq): &mut GroupBuffers, g| {
                 let members = g * LANES..((g + 1) * LANES).min(n);
                 let mut insts = Vec::with_capacity(LANES);
                 for (b, (qb, pb)) in members.zip(buffers.iter_mut()) {
@@ -121,21 +163,34 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
                     });
                 }
                 let starts: Vec<Result<Started, Box<MpcSolution>>> =
-                    insts.iter().zip(spare_costs.iter_mut()).map(|(inst, costs)| start(&batch.model, &batch.opts, inst, std::mem::take(costs))).collect();
+                    insts.iter().zip(spare_lq.iter_mut()).map(|(inst, spare)| start(&batch.model, &batch.opts, inst, std::mem::take(spare))).collect();
                 let ready: Vec<&LqProblem> = starts.iter().filter_map(|s| s.as_ref().ok().map(|s| &s.lq)).collect();
                 let mut factors = if needs_factor && !ready.is_empty() { factorize_lanes(&ready, batch.opts.regularisation) } else { Vec::new() }.into_iter();
                 starts
                     .into_iter()
                     .zip(&insts)
-                    .zip(spare_costs.iter_mut())
+                    .zip(spare_lq.iter_mut())
                     .map(|((s, inst), spare)| match s {
                         Ok(started) => {
                             let mut sol = finish(&batch.model, &batch.opts, inst, started, factors.next());
+                            if sensitivities {
+                                sol.sensitivity = FirstInputSensitivity::of(batch, &inst.reference, &sol);
+                                // A lean solution: what the backward of a loss on u*_0 reads
+                                // is in the sensitivity; the rest is rebuilt on demand
+                                // (`with_linearisation`), so that the batch keeps 10 kB per
+                                // problem instead of 27 kB. The dynamics' buffer serves the
+                                // job's next group.
+                                if sol.sensitivity.is_some() {
+                                    spare.1 = std::mem::take(&mut sol.lq.dynamics);
+                                    sol.factor = None;
+                                    sol.lq_solution = None;
+                                }
+                            }
                             // The backward rebuilds the stage costs where it needs them
                             // (`MpcSolution::lq`); PCG's adjoint solve needs them always.
                             // Their buffer serves the job's next group.
                             if batch.opts.solver == LqSolver::Riccati {
-                                *spare = std::mem::take(&mut sol.lq.costs);
+                                spare.0 = std::mem::take(&mut sol.lq.costs);
                             }
                             sol
                         }
@@ -149,12 +204,68 @@ pub fn solve_batch(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Mp
 }
 
 /// One rayon job's buffers in `solve_batch`: per lane, Q and P as per-stage vectors and
-/// the spare stage costs of the first LQ subproblem.
-type GroupBuffers = ([(Vec<VecW>, Vec<VecW>); LANES], [Vec<StageCost>; LANES]);
+/// the spare buffers of the first LQ subproblem (its stage costs; its dynamics too where
+/// the solution is lean).
+type GroupBuffers = ([(Vec<VecW>, Vec<VecW>); LANES], [LqBuffers; LANES]);
 
 fn fill_stage_vectors(out: &mut Vec<VecW>, flat: &[f64], b: usize, t: usize) {
     out.clear();
     out.extend(flat[b * (t + 1) * NW..(b + 1) * (t + 1) * NW].chunks_exact(NW).map(VecW::from_column_slice));
+}
+
+/// The backward of a one-iteration Riccati solve for a loss on u*_0 alone, formed by the
+/// forward while its factorisation and dynamics are in cache. With Ẑ_i = (X_i; U_i) the
+/// adjoint's response to ḡ = ∂ℓ/∂u*_0 ([`first_input_response`]) and W_i the chart-to-
+/// decision map, entry i·16 + k holds the row ∂(∂ℓ/∂P_i,k)/∂ḡ = −(W_i Ẑ_i)_k and the
+/// decision w*_i,k = (ω̄_i + W_i z*_i)_k, so that (module doc)
+/// ```text
+/// ∂ℓ/∂P_i,k = −(W_i Ẑ_i ḡ)_k        ∂ℓ/∂Q_i,k = 2 (∂ℓ/∂P_i,k) w*_i,k
+/// ```
+/// The backward then reads 7 kB per problem (T = 10) instead of the 25 kB of the
+/// factorisation, the dynamics and the trajectories.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FirstInputSensitivity {
+    /// Per (stage, coordinate): the row of ∂(∂ℓ/∂P)/∂ḡ and w*.
+    pub entries: Vec<([f64; 4], f64)>,
+}
+
+impl FirstInputSensitivity {
+    /// The sensitivity of a solve whose backward is the one-iteration VJP (one SQP
+    /// iteration, Riccati, no fallback); None for any other solve.
+    fn of(batch: &MpcBatch, reference: &Reference, s: &MpcSolution) -> Option<Self> {
+        let (Some(factor), Some(sol)) = (&s.factor, &s.lq_solution) else { return None };
+        if batch.opts.solver != LqSolver::Riccati || s.stats.gradient_path != GradientPath::Unrolled || !s.steps.is_empty() || s.stats.fallback.is_some() {
+            return None;
+        }
+        let response = first_input_response(factor, &s.lq);
+        let mut entries = Vec::with_capacity(response.len() * NW);
+        for (i, z) in response.iter().enumerate() {
+            let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
+            let theta = attitude_error_jacobian(xn, reference);
+            let w_star = decision(xn, un, reference, &batch.model.params) + chart_to_decision(&theta, &sol.x[i], &sol.u[i]);
+            // Row k of W_i Ẑ_i: the identity except the attitude rows 6..9, θ times Ẑ's.
+            for k in 0..NW {
+                let row = if (6..9).contains(&k) {
+                    std::array::from_fn(|j| (0..3).fold(0.0, |acc, c| acc + theta[(k - 6, c)] * z[6 + c][j]))
+                } else {
+                    z[k]
+                };
+                entries.push((row.map(|v| -v), w_star[k]));
+            }
+        }
+        Some(Self { entries })
+    }
+}
+
+/// W (δx, δu): a chart step in decision coordinates, with `theta` the attitude error's
+/// Jacobian at the nominal.
+fn chart_to_decision(theta: &nalgebra::Matrix3<f64>, dx: &VecX, du: &VecU) -> VecW {
+    let mut w = VecW::zeros();
+    w.fixed_rows_mut::<12>(0).copy_from(dx);
+    let th = theta * dx.fixed_rows::<3>(6);
+    w.fixed_rows_mut::<3>(6).copy_from(&th);
+    w.fixed_rows_mut::<4>(12).copy_from(du);
+    w
 }
 
 /// The first inputs u*_0 of solved problems, `[B, 4]`.
@@ -223,16 +334,8 @@ fn problem_vjp(
     for i in 0..=t {
         let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
         let theta = attitude_error_jacobian(xn, reference);
-        let to_w = |dx: &VecX, du: &VecU| {
-            let mut w = VecW::zeros();
-            w.fixed_rows_mut::<12>(0).copy_from(dx);
-            let th = theta * dx.fixed_rows::<3>(6);
-            w.fixed_rows_mut::<3>(6).copy_from(&th);
-            w.fixed_rows_mut::<4>(12).copy_from(du);
-            w
-        };
-        let w_hat = to_w(&adj.x[i], &adj.u[i]);
-        let w_star = decision(xn, un, reference, params) + to_w(&sol.x[i], &sol.u[i]);
+        let w_hat = chart_to_decision(&theta, &adj.x[i], &adj.u[i]);
+        let w_star = decision(xn, un, reference, params) + chart_to_decision(&theta, &sol.x[i], &sol.u[i]);
         for k in 0..NW {
             gq[i * NW + k] = -2.0 * w_hat[k] * w_star[k];
             gp[i * NW + k] = -w_hat[k];
@@ -389,6 +492,17 @@ pub(crate) fn backward_batch_with(
             if path == GradientPath::Zero || s.stats.fallback.is_some() {
                 return zero(gq, gp);
             }
+            if let (Some(sens), false) = (&s.sensitivity, want_x0) {
+                // ∂ℓ/∂P = −Ŵ ḡ and ∂ℓ/∂Q = 2 (∂ℓ/∂P) ⊙ w* ([`FirstInputSensitivity`]).
+                for ((a, b), (row, w_star)) in gq.iter_mut().zip(gp.iter_mut()).zip(&sens.entries) {
+                    *b = row[0] * g0[0] + row[1] * g0[1] + row[2] * g0[2] + row[3] * g0[3];
+                    *a = 2.0 * *b * w_star;
+                }
+                return;
+            }
+            // The x̃ gradient needs the linearisation that a lean solution does not keep.
+            let full = with_linearisation(batch, b, s, q, p);
+            let s = &*full;
             let unrolled = path == GradientPath::Unrolled && !s.steps.is_empty();
             // Q and P per stage are only read by the directional derivatives (x̃, ū paths).
             let needs_stages = want_x0 || unrolled || path == GradientPath::FixedPoint;

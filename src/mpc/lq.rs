@@ -38,6 +38,8 @@ use nalgebra::{SMatrix, SVector};
 
 mod lanes;
 pub use lanes::{LANES, factorize_lanes};
+mod response;
+pub use response::{StageResponse, first_input_response};
 
 /// State (tangent) dimension.
 pub const NX: usize = 12;

@@ -21,7 +21,7 @@ use burn::backend::tensor::FloatTensor;
 use burn::backend::{Autodiff, Backend, Cube, Dispatch, Flex, NdArray, TensorMetadata, backend_extension};
 use burn::tensor::{DType, Tensor, TensorData, try_read_sync};
 
-use super::batch::{MpcBatch, backward_batch, first_inputs, solve_batch};
+use super::batch::{MpcBatch, backward_batch, first_inputs, solve_batch, solve_batch_for_gradients};
 use super::solver::MpcSolution;
 
 /// Where the op leaves its solutions for the caller.
@@ -57,18 +57,23 @@ fn to_device<B: Backend>(values: Vec<f64>, shape: Vec<usize>, dtype: DType, devi
 
 /// The host solve shared by every backend: reads the inputs, solves, leaves the solutions
 /// in `slot` and returns u*_0 on the inputs' device, with the host copies of Q and P.
+/// `for_gradients`: a backward follows, so the solutions are the lean ones of
+/// [`solve_batch_for_gradients`].
 fn host_forward<B: Backend>(
     q_diag: FloatTensor<B>,
     p: FloatTensor<B>,
     x0: FloatTensor<B>,
     batch: &MpcBatch,
     slot: &SolutionSlot,
+    for_gradients: bool,
 ) -> (FloatTensor<B>, Arc<Vec<MpcSolution>>, Vec<f64>, Vec<f64>) {
     let dtype = q_diag.dtype();
     let device = q_diag.device();
     let q_host = read_host::<B>(q_diag);
     let p_host = read_host::<B>(p);
-    let solutions = Arc::new(solve_batch(batch, &q_host, &p_host, &read_host::<B>(x0)));
+    let x0_host = read_host::<B>(x0);
+    let solve = if for_gradients { solve_batch_for_gradients } else { solve_batch };
+    let solutions = Arc::new(solve(batch, &q_host, &p_host, &x0_host));
     *slot.lock().expect("MPC solution slot poisoned") = solutions.clone();
     let out = to_device::<B>(first_inputs(&solutions), vec![batch.len(), 4], dtype, &device);
     (out, solutions, q_host, p_host)
@@ -85,7 +90,7 @@ pub trait MpcBackend: Backend {
         batch: Arc<MpcBatch>,
         slot: SolutionSlot,
     ) -> FloatTensor<Self> {
-        host_forward::<Self>(q_diag, p, x0, &batch, &slot).0
+        host_forward::<Self>(q_diag, p, x0, &batch, &slot, false).0
     }
 }
 
@@ -139,14 +144,15 @@ impl<B: Backend + MpcBackend, C: CheckpointStrategy> MpcBackend for Autodiff<B, 
     ) -> FloatTensor<Self> {
         let dtype = q_diag.dtype();
         let guards = [q_diag.node(), p.node(), x0.node()];
-        // The same host solve as the inner backend's, keeping Q and P for the backward.
-        let (out, solutions, q_host, p_host) =
-            host_forward::<B>(q_diag.into_primitive(), p.into_primitive(), x0.into_primitive(), &batch, &slot);
+        let (q_diag, p, x0) = (q_diag.into_primitive(), p.into_primitive(), x0.into_primitive());
+        // The same host solve as the inner backend's, keeping Q and P for the backward; a
+        // tracked solve keeps the lean solutions that the backward reads fastest.
         match MpcBackward.prepare::<C>(guards).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
+                let (out, solutions, q_host, p_host) = host_forward::<B>(q_diag, p, x0, &batch, &slot, true);
                 prep.finish(MpcState { batch, solutions, q: Arc::new(q_host), p: Arc::new(p_host), dtype }, out)
             }
-            OpsKind::UnTracked(prep) => prep.finish(out),
+            OpsKind::UnTracked(prep) => prep.finish(host_forward::<B>(q_diag, p, x0, &batch, &slot, false).0),
         }
     }
 }

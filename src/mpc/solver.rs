@@ -212,6 +212,9 @@ pub struct MpcSolution {
     /// The iterations before the last, in order, for the unrolled backward (empty with one
     /// iteration, for a converged solve and after a fallback).
     pub steps: Vec<SqpStep>,
+    /// The backward's data for a loss on u*_0, formed in the forward when asked for
+    /// ([`super::batch::solve_batch_for_gradients`]; None otherwise).
+    pub sensitivity: Option<super::batch::FirstInputSensitivity>,
 }
 
 /// One SQP iteration that another followed: what its derivative needs.
@@ -253,22 +256,26 @@ fn total_cost(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input])
 /// The LQ subproblem of the iteration at the nominal (xs, us) (deterministic: the backward
 /// rebuilds the one of an [`SqpStep`] from its nominal).
 pub(crate) fn build_lq(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> LqProblem {
-    build_lq_reusing(model, inst, xs, us, Vec::new())
+    build_lq_reusing(model, inst, xs, us, (Vec::new(), Vec::new()))
 }
 
-/// [`build_lq`] with the stage costs written into `costs` (cleared first; its capacity is
-/// reused, so a caller that recycles it allocates nothing for them).
-fn build_lq_reusing(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input], mut costs: Vec<StageCost>) -> LqProblem {
+/// [`build_lq`] written into the buffers of `spare` (cleared first; their capacity is
+/// reused, so a caller that recycles them allocates nothing for the LQ data).
+fn build_lq_reusing(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input], spare: LqBuffers) -> LqProblem {
     let t = xs.len() - 1;
+    let (mut costs, mut dynamics) = spare;
     fill_costs(model, inst, xs, us, &mut costs);
-    let dynamics = (0..t)
-        .map(|i| {
-            let (a, b): (MatA, MatB) = model.jacobians(&xs[i], &us[i]);
-            StageDynamics { a, b, c: VecX::zeros() }
-        })
-        .collect();
+    dynamics.clear();
+    dynamics.extend((0..t).map(|i| {
+        let (a, b): (MatA, MatB) = model.jacobians(&xs[i], &us[i]);
+        StageDynamics { a, b, c: VecX::zeros() }
+    }));
     LqProblem { costs, dynamics, x_init: boxminus(&inst.x0, &xs[0]) }
 }
+
+/// Buffers for an LQ subproblem's stage costs and dynamics, recycled by
+/// [`super::batch::solve_batch`] (empty ones allocate as needed).
+pub(crate) type LqBuffers = (Vec<StageCost>, Vec<StageDynamics>);
 
 /// The stage costs of [`build_lq`] alone (only `inst`'s Q, P, reference and soft
 /// constraints are read).
@@ -303,7 +310,7 @@ fn finite_instance(inst: &MpcInstance) -> bool {
 
 /// Solves one MPC problem (horizon T = `inst.q.len() − 1`).
 pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSolution {
-    match start(model, opts, inst, Vec::new()) {
+    match start(model, opts, inst, Default::default()) {
         Ok(started) => finish(model, opts, inst, started, None),
         Err(fallback) => *fallback,
     }
@@ -329,9 +336,9 @@ impl Started {
 }
 
 /// The first part of [`solve`]: everything before the first factorisation, or the
-/// fallback solution of a non-finite instance. The first LQ subproblem's stage costs go
-/// into `costs` (its capacity reused: [`super::batch::solve_batch`] recycles them).
-pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance, costs: Vec<StageCost>) -> Result<Started, Box<MpcSolution>> {
+/// fallback solution of a non-finite instance. The first LQ subproblem goes into the
+/// buffers `spare` (their capacity reused: [`super::batch::solve_batch`] recycles them).
+pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance, spare: LqBuffers) -> Result<Started, Box<MpcSolution>> {
     let t = inst.q.len() - 1;
     assert!(t >= 1 && inst.p.len() == t + 1, "MPC instance: q and p need T + 1 ≥ 2 stages");
     let hover = model.params.hover_input();
@@ -356,7 +363,7 @@ pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance, co
     let xs = rollout(model, &inst.x0, &us);
     // The cost is only needed by the line search between iterations.
     let cost = if opts.iterations > 1 { total_cost(model, inst, &xs, &us) } else { f64::NAN };
-    let lq = build_lq_reusing(model, inst, &xs, &us, costs);
+    let lq = build_lq_reusing(model, inst, &xs, &us, spare);
     stats.kkt_residual = reduced_gradient_norm(&lq);
     stats.initial_kkt_residual = stats.kkt_residual;
     Ok(Started { xs, us, cost, stats, lq })
@@ -377,6 +384,7 @@ fn fallback(model: &Quadrotor, xs: Vec<State>, us: Vec<Input>, lq: LqProblem, mu
         lq_solution: None,
         stats,
         steps: Vec::new(),
+        sensitivity: None,
     }
 }
 
@@ -451,6 +459,7 @@ pub(crate) fn finish(
                 lq_solution: Some(sol),
                 stats,
                 steps,
+                sensitivity: None,
             };
         }
         // Line search on the rollout of the feedback update.

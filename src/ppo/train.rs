@@ -38,7 +38,8 @@ use super::gae::{GaeConfig, Rollout, gae};
 use super::loss::{PpoLossConfig, explained_variance, gaussian_entropy, gaussian_log_prob, normalize_advantages, policy_loss, value_loss};
 use super::normalize::{ObsNormConfig, ObsNormalizer, ReturnNormConfig, ReturnNormalizer};
 use crate::env::{BatchEnv, OBS_DIM, ResetMode, StepOutcome, Termination};
-use crate::mpc::batch::MpcBatch;
+use crate::mpc::batch::{MpcBatch, with_linearisation};
+use crate::mpc::solver::MpcSolution;
 use crate::mpc::problem::VecW;
 use crate::nets::policy::{Goal, goals, mpc_batch, mpc_start_rows};
 use crate::nets::{ActionScaling, ActorCritic, ActorCriticConfig, CostParameterisation};
@@ -639,9 +640,15 @@ impl ChunkCtx<'_> {
         let p_host = host(pm.p.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
         let stage = |v: &[f32], r: usize| (0..stages).map(|s| VecW::from_fn(|c, _| v[(r * stages + s) * 16 + c] as f64)).collect::<Vec<_>>();
         let dare = DareOptions::default();
+        let widen = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
+        let (q_wide, p_wide) = (widen(&q_host), widen(&p_host));
+        // The op's solutions under autodiff are lean: their linearisation, rebuilt (the
+        // forward's numbers), for the k samples.
+        let solutions: Vec<MpcSolution> =
+            (0..k).into_par_iter().map(|r| with_linearisation(batch, r, &pm.solutions[r], &q_wide, &p_wide).into_owned()).collect();
         let consts: Vec<(usize, _)> = (0..k)
             .into_par_iter()
-            .filter_map(|r| mpc_bounds(self.model, &pm.solutions[r], &stage(&q_host, r), &stage(&p_host, r), &batch.references[r], &dare).ok().map(|c| (r, c)))
+            .filter_map(|r| mpc_bounds(self.model, &solutions[r], &stage(&q_host, r), &stage(&p_host, r), &batch.references[r], &dare).ok().map(|c| (r, c)))
             .collect();
         if consts.is_empty() {
             return None;
@@ -650,8 +657,7 @@ impl ChunkCtx<'_> {
             // The exact MPC side of the tight column on the same samples (four IFT
             // backward passes and four VJPs through the parameterisation), held constant.
             // The backward reads problem b of the batch for solution b: the first k.
-            let widen = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
-            let jacs = mpc_jacobians(batch, &pm.solutions[..k], &widen(&q_host), &widen(&p_host));
+            let jacs = mpc_jacobians(batch, &solutions, &q_wide, &p_wide);
             let raw = host(heads.raw.clone().detach().slice([0..k, 0..stages, 0..32]).reshape([k * stages * 32]));
             let raw_jacs = raw_jacobians(self.cost, &raw, &jacs, self.device);
             let tight: Vec<_> = consts.iter().map(|(r, c)| mpc_tight(c, &jacs[*r], &raw_jacs[*r])).collect();

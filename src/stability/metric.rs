@@ -188,6 +188,9 @@ pub fn mpc_bounds(
     if let Some(f) = &sol.stats.fallback {
         return Err(MetricError::Solve(format!("{f:?}")));
     }
+    if crate::mpc::batch::is_lean(sol) {
+        return Err(MetricError::Solve("a lean solution of solve_batch_for_gradients keeps no dynamics: rebuild them with batch::with_linearisation".into()));
+    }
     let dynamics = &sol.lq.dynamics;
     if dynamics.len() != t {
         return Err(MetricError::Solve(format!("{} stages of dynamics for T = {t}", dynamics.len())));

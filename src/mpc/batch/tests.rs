@@ -37,9 +37,14 @@ fn check_qp_gradients_of(batch: MpcBatch, with_obstacle: bool) {
         assert!(active, "obstacle constraint not active");
     }
     let g = backward_batch(&batch, &sols, &q, &p, &w, false);
+    // The op's path under autodiff: lean solutions, the backward from their sensitivities.
+    let lean = solve_batch_for_gradients(&batch, &q, &p, &x0);
+    assert!(lean.iter().all(is_lean), "one-iteration Riccati solves are lean");
+    let g_lean = backward_batch(&batch, &lean, &q, &p, &w, false);
     let h = 1e-6;
     let stride = 7; // a spread of entries over stages and components
-    for (which, base, grad) in [("Q", &q, &g.q), ("P", &p, &g.p)] {
+    for (which, base, grad) in [("Q", &q, &g.q), ("P", &p, &g.p), ("Q (lean)", &q, &g_lean.q), ("P (lean)", &p, &g_lean.p)] {
+        let which = if which.starts_with('Q') { "Q" } else { "P" };
         let mut ift = Vec::new();
         let mut fds = Vec::new();
         for idx in (0..q.len()).step_by(stride) {
@@ -229,5 +234,56 @@ fn the_batch_equals_one_solve_at_a_time_bit_for_bit() {
             }
         }
         assert_eq!(sols[5].stats.fallback, Some(super::super::solver::Fallback::NonFiniteInput));
+    }
+}
+
+#[test]
+fn lean_solutions_give_the_full_solutions_gradients_and_linearisation() {
+    // solve_batch_for_gradients keeps per problem only the trajectories and the first-input
+    // sensitivity: the same forward bit for bit, the same Q/P gradients up to the rounding
+    // of a different summation order, and a rebuilt linearisation (hence the x̃ gradient
+    // and the stability bounds) bit for bit the full one. 7 obstacle problems with one
+    // non-finite start; K = 3 solves are kept whole.
+    for iterations in [1, 3] {
+        let (batch, q, p, mut x0) = crate::bench::mpc_training_problems(crate::env::ScenarioKind::Obstacle, 7, iterations, 5, 2.0, Some(0.3));
+        x0[5 * 13 + 3] = f64::NAN;
+        let t = batch.horizon;
+        let full = solve_batch(&batch, &q, &p, &x0);
+        let lean = solve_batch_for_gradients(&batch, &q, &p, &x0);
+        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
+        assert_eq!(bits(&first_inputs(&lean)), bits(&first_inputs(&full)), "K = {iterations}: u0");
+        for (b, (l, f)) in lean.iter().zip(&full).enumerate() {
+            let expect_lean = iterations == 1 && b != 5;
+            assert_eq!(is_lean(l), expect_lean, "K = {iterations}, problem {b}: lean");
+            assert!(f.sensitivity.is_none() && !is_lean(f));
+            if expect_lean {
+                assert!(l.lq.dynamics.is_empty() && l.factor.is_none() && l.lq_solution.is_none());
+                let r = with_linearisation(&batch, b, l, &q, &p);
+                assert_eq!(r.lq.dynamics, f.lq.dynamics, "problem {b}: rebuilt dynamics");
+                let gains = |x: &MpcSolution| x.factor.iter().flat_map(|f| f.stages.iter().flat_map(|st| st.gain.iter().copied())).collect::<Vec<_>>();
+                assert_eq!(bits(&gains(&r)), bits(&gains(f)), "problem {b}: rebuilt gains");
+                let lq_sol = |x: &MpcSolution| x.lq_solution.iter().flat_map(|s| s.x.iter().flat_map(|v| v.iter().copied()).chain(s.u.iter().flat_map(|v| v.iter().copied()))).collect::<Vec<_>>();
+                assert_eq!(bits(&lq_sol(&r)), bits(&lq_sol(f)), "problem {b}: rebuilt LQ solution");
+                let err = crate::stability::metric::mpc_bounds(&batch.model, l, &stage_vectors(&q, b, t), &stage_vectors(&p, b, t), &batch.references[b], &Default::default()).unwrap_err();
+                assert!(err.to_string().contains("with_linearisation"), "{err}");
+            } else {
+                assert!(matches!(with_linearisation(&batch, b, l, &q, &p), std::borrow::Cow::Borrowed(_)));
+            }
+        }
+        let w: Vec<f64> = (0..7 * 4).map(|i| ((i as f64) * 0.7).sin()).collect();
+        // ∂/∂Q, ∂/∂P from the sensitivities against the adjoint solve of the full solutions.
+        let (gl, gf) = (backward_batch(&batch, &lean, &q, &p, &w, false), backward_batch(&batch, &full, &q, &p, &w, false));
+        for (name, a, e) in [("Q", &gl.q, &gf.q), ("P", &gl.p, &gf.p)] {
+            let scale = e.iter().fold(0.0f64, |m, v| m.max(v.abs()));
+            assert!(scale > 1e-3, "{name}: gradients vanish");
+            for (k, (x, y)) in a.iter().zip(e.iter()).enumerate() {
+                assert!((x - y).abs() <= 1e-12 * scale, "K = {iterations}, {name} entry {k}: lean {x} vs full {y}");
+            }
+        }
+        // With ∂/∂x̃ the lean solutions are rebuilt: the full backward, bit for bit.
+        let (gl, gf) = (backward_batch(&batch, &lean, &q, &p, &w, true), backward_batch(&batch, &full, &q, &p, &w, true));
+        assert_eq!((bits(&gl.q), bits(&gl.p), bits(&gl.x0)), (bits(&gf.q), bits(&gf.p), bits(&gf.x0)), "K = {iterations}: backward with x̃");
+        let per = (t + 1) * NW;
+        assert!(gl.q[5 * per..6 * per].iter().all(|v| *v == 0.0), "the fallback's gradient is zero");
     }
 }
