@@ -262,9 +262,11 @@ pub fn bench_mpc(
     let (batch, q, p, x0) = mpc_bench_problem(model, cfg, n, 0);
     let grad: Vec<f64> = (0..n * 4).map(|i| ((i % 5) as f64 - 2.0) * 0.1).collect();
     let reps = reps.max(1);
-    // The solutions a backward reads are the lean ones of `solve_batch_for_gradients`, as
-    // under the op's autodiff; the forward alone is the rollout's `solve_batch`.
-    let warm = solve_batch_for_gradients(&batch, &q, &p, &x0);
+    // As under the op's autodiff: the backward of Q and P reads the lean solutions of
+    // `solve_batch_for_gradients`, the backward with x̃ the whole ones of `solve_batch`
+    // (also the rollout's forward).
+    let warm = solve_batch(&batch, &q, &p, &x0);
+    let warm_lean = solve_batch_for_gradients(&batch, &q, &p, &x0);
     let paths = crate::mpc::solver::gradient_path_counts(&warm);
     let rate = |f: &dyn Fn()| {
         let t0 = Instant::now();
@@ -282,11 +284,11 @@ pub fn bench_mpc(
         let _ = backward_batch(&batch, &s, &q, &p, &grad, false);
     });
     let fwd_bwd_x0 = rate(&|| {
-        let s = solve_batch_for_gradients(&batch, &q, &p, &x0);
+        let s = solve_batch(&batch, &q, &p, &x0);
         let _ = backward_batch(&batch, &s, &q, &p, &grad, true);
     });
     let bwd = rate(&|| {
-        let _ = backward_batch(&batch, &warm, &q, &p, &grad, false);
+        let _ = backward_batch(&batch, &warm_lean, &q, &p, &grad, false);
     });
     let bwd_x0 = rate(&|| {
         let _ = backward_batch(&batch, &warm, &q, &p, &grad, true);

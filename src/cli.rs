@@ -455,7 +455,7 @@ pub fn run() -> anyhow::Result<()> {
                     println!("       mean PCG relative residual {:.2e}", b.mean_pcg_residual);
                 }
             }
-            println!("  (solves/s; bwd only: the backward on stored solutions; op: the Burn op on --device; paths: gradient path per problem)");
+            println!("  (solves/s; fwd+bwd and bwd only: the lean solutions of a Q, P backward (the op's under autodiff), +∂/∂x̃: whole ones; op: the Burn op on --device; paths: gradient path per problem)");
             Ok(())
         }
         Command::Bench(BenchCommand::Train(args)) => {

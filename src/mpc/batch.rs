@@ -477,8 +477,14 @@ pub(crate) fn backward_batch_with(
     assert_eq!(grad_u0.len(), n * 4, "grad_u0: expected [{n}, 4]");
     let nu = (t + 1) * 4;
     let per = (t + 1) * NW;
-    // Each problem writes its rows of the outputs in place (zeros where it fell back).
-    let mut out = BatchGradients { q: vec![0.0; n * per], p: vec![0.0; n * per], x0: vec![0.0; n * 13] };
+    // Each problem writes its rows of the outputs in place (zeros where it fell back). The
+    // rows start zeroed, in parallel.
+    let zeros = |len: usize| {
+        let mut v = Vec::with_capacity(len);
+        v.par_extend(rayon::iter::repeat_n(0.0, len));
+        v
+    };
+    let mut out = BatchGradients { q: zeros(n * per), p: zeros(n * per), x0: vec![0.0; n * 13] };
     out.q
         .par_chunks_mut(per)
         .zip(out.p.par_chunks_mut(per))

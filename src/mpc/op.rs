@@ -6,12 +6,18 @@
 //! its inputs from the device, solves, and writes u*_0 back in the input's dtype. The
 //! solutions (predicted trajectory, linearisation A_i, B_i, solver statistics) are left in
 //! a [`SolutionSlot`] for the caller, without gradient; the backward reuses them (the
-//! forward factorisation), so nothing is solved twice.
+//! forward factorisation), so nothing is solved twice. Under autodiff, unless x̃ is a leaf
+//! that requires its gradient, they are the lean solutions of
+//! [`super::batch::solve_batch_for_gradients`]: no linearisation kept, the backward read
+//! from each solve's first-input sensitivity ([`super::batch::with_linearisation`]
+//! rebuilds the rest for a caller that needs it).
 
 // NdArray is deprecated upstream in Burn 0.22; it stays one of our supported backends.
 #![allow(deprecated)]
 
 use std::sync::{Arc, Mutex};
+
+use rayon::prelude::*;
 
 use burn::backend::autodiff::checkpoint::base::Checkpointer;
 use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
@@ -27,6 +33,9 @@ use super::solver::MpcSolution;
 /// Where the op leaves its solutions for the caller.
 pub type SolutionSlot = Arc<Mutex<Arc<Vec<MpcSolution>>>>;
 
+/// Elements per rayon task in the host↔device conversions.
+const CONVERT_CHUNK: usize = 1 << 14;
+
 fn read_host<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
     // A tensor whose buffer is shared (a leaf the caller keeps to read its gradient) is
     // copied out by NdArray element by element through a dynamic-rank iterator, ~10× slower
@@ -38,8 +47,10 @@ fn read_host<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
         .expect("reading an MPC op input from the device failed");
     // A typed slice converts in one tight loop; `iter` goes through a boxed iterator per
     // element (several times slower on a batch of 2048 × 11 × 16 weights).
+    // In parallel, as the conversions back (`to_device`): the op's serial part is what the
+    // second core waits on.
     if let Ok(v) = data.as_slice::<f32>() {
-        return v.iter().map(|x| *x as f64).collect();
+        return v.par_iter().with_min_len(CONVERT_CHUNK).map(|x| *x as f64).collect();
     }
     if let Ok(v) = data.as_slice::<f64>() {
         return v.to_vec();
@@ -49,7 +60,7 @@ fn read_host<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
 
 fn to_device<B: Backend>(values: Vec<f64>, shape: Vec<usize>, dtype: DType, device: &B::Device) -> FloatTensor<B> {
     let data = match dtype {
-        DType::F32 => TensorData::new(values.iter().map(|x| *x as f32).collect::<Vec<f32>>(), shape),
+        DType::F32 => TensorData::new(values.par_iter().with_min_len(CONVERT_CHUNK).map(|x| *x as f32).collect::<Vec<f32>>(), shape),
         _ => TensorData::new(values, shape).convert_dtype(dtype),
     };
     B::float_from_data(data, device)
@@ -108,6 +119,17 @@ struct MpcState {
     dtype: DType,
 }
 
+impl Drop for MpcState {
+    /// The last holder of the solutions frees them in parallel: a batch of 2048 is ten
+    /// thousand allocations, which freed one by one on the thread that ran the backward
+    /// left the other core idle.
+    fn drop(&mut self) {
+        if let Some(solutions) = Arc::get_mut(&mut self.solutions) {
+            std::mem::take(solutions).into_par_iter().with_min_len(64).for_each(drop);
+        }
+    }
+}
+
 #[derive(Debug)]
 struct MpcBackward;
 
@@ -144,12 +166,16 @@ impl<B: Backend + MpcBackend, C: CheckpointStrategy> MpcBackend for Autodiff<B, 
     ) -> FloatTensor<Self> {
         let dtype = q_diag.dtype();
         let guards = [q_diag.node(), p.node(), x0.node()];
+        // A leaf x̃ that requires its gradient needs the whole solutions (the x̃ backward
+        // reads their linearisation); otherwise a tracked solve keeps the lean ones, which
+        // the backward reads fastest. (An x̃ computed from tracked tensors is not seen here:
+        // its backward rebuilds the linearisation, the same numbers, more slowly.)
+        let lean = !<Self as burn::backend::ops::FloatTensorOps<Self>>::float_is_require_grad(&x0);
         let (q_diag, p, x0) = (q_diag.into_primitive(), p.into_primitive(), x0.into_primitive());
-        // The same host solve as the inner backend's, keeping Q and P for the backward; a
-        // tracked solve keeps the lean solutions that the backward reads fastest.
+        // The same host solve as the inner backend's, keeping Q and P for the backward.
         match MpcBackward.prepare::<C>(guards).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
-                let (out, solutions, q_host, p_host) = host_forward::<B>(q_diag, p, x0, &batch, &slot, true);
+                let (out, solutions, q_host, p_host) = host_forward::<B>(q_diag, p, x0, &batch, &slot, lean);
                 prep.finish(MpcState { batch, solutions, q: Arc::new(q_host), p: Arc::new(p_host), dtype }, out)
             }
             OpsKind::UnTracked(prep) => prep.finish(host_forward::<B>(q_diag, p, x0, &batch, &slot, false).0),
@@ -168,7 +194,8 @@ pub struct ShapeError {
 
 /// The differentiable MPC on tensors: u*_0 `[B, 4]` for `q_diag` `[B, T+1, 16]` (already ≥
 /// its floor), `p` `[B, T+1, 16]` and `x0` `[B, 13]`. Gradients flow to every input that
-/// requires them. The solutions (trajectory, linearisation, statistics) are returned too.
+/// requires them. The solutions (trajectory, linearisation, statistics) are returned too;
+/// under autodiff they may be lean ([`super::batch::is_lean`]).
 pub fn mpc_first_input(
     q_diag: Tensor<3>,
     p: Tensor<3>,
@@ -217,20 +244,26 @@ mod tests {
     }
 
     /// Gradients through the op on `device` equal the host IFT gradients (on the same
-    /// f32-rounded inputs).
+    /// f32-rounded inputs), with and without ∂/∂x̃ (whole and lean solutions).
     fn check_backend(device: Device) {
+        check_backend_with(device.clone(), true);
+        check_backend_with(device, false);
+    }
+
+    fn check_backend_with(device: Device, x0_grad: bool) {
         let device = device.autodiff();
         let batch = Arc::new(test_batch(3, 1, true));
         let (q, p, x0) = test_inputs(&batch, 11);
         let (n, s) = (batch.len(), batch.horizon + 1);
         let tq = tensor3(&q, [n, s, 16], &device).require_grad();
         let tp = tensor3(&p, [n, s, 16], &device).require_grad();
-        let tx = Tensor::<2>::from_data(TensorData::new(x0.iter().map(|x| *x as f32).collect::<Vec<_>>(), [n, 13]), &device)
-            .require_grad();
+        let tx = Tensor::<2>::from_data(TensorData::new(x0.iter().map(|x| *x as f32).collect::<Vec<_>>(), [n, 13]), &device);
+        let tx = if x0_grad { tx.require_grad() } else { tx };
         let w: Vec<f32> = (0..n * 4).map(|i| ((i as f32) * 0.7).sin()).collect();
         let tw = Tensor::<2>::from_data(TensorData::new(w.clone(), [n, 4]), &device);
         let (u0, sols) = mpc_first_input(tq.clone(), tp.clone(), tx.clone(), batch.clone()).unwrap();
         assert_eq!(sols.len(), n);
+        assert!(sols.iter().all(|s| crate::mpc::batch::is_lean(s) != x0_grad), "lean exactly when x̃ needs no gradient");
         let grads = (u0.clone() * tw).sum().backward();
         let host_sols = solve_batch(&batch, &rounded(&q), &rounded(&p), &rounded(&x0));
         let host_u0 = first_inputs(&host_sols);
@@ -247,6 +280,10 @@ mod tests {
             for (a, b) in got.iter().zip(want.iter()) {
                 assert!((a - b).abs() <= 1e-4 * scale, "{name}: {a} vs host {b}");
             }
+        }
+        if !x0_grad {
+            assert!(tx.grad(&grads).is_none());
+            return;
         }
         let gx: Vec<f64> = tx.grad(&grads).expect("x0 gradient").into_data().iter::<f64>().collect();
         let scale = host.x0.iter().fold(0.0f64, |m, v| m.max(v.abs()));
