@@ -318,6 +318,7 @@ impl Quadrotor {
 
     /// Chart Jacobians (A, B) of Φ at (x, u): A = ∂(Φ(x ⊞ δx, u) ⊟ Φ(x, u))/∂δx and
     /// B = ∂(Φ(x, u + δu) ⊟ Φ(x, u))/∂δu at zero.
+    #[inline]
     pub fn jacobians(&self, x: &State, u: &Input) -> (MatA, MatB) {
         let dt = self.params.dt_s;
         let m = self.params.mass_kg;

@@ -117,6 +117,7 @@ fn soft_terms<'a>(x: &'a State, u: &'a Input, soft: &'a SoftConstraints) -> impl
 }
 
 /// Gauss-Newton quadratisation of stage i's cost at (x̄, ū) in (δx, δu).
+#[inline]
 pub fn quadratise(x: &State, u: &Input, q: &VecW, p: &VecW, r: &Reference, soft: &SoftConstraints, params: &QuadrotorParams) -> StageCost {
     let w = decision(x, u, r, params);
     let theta_jac = attitude_error_jacobian(x, r);
