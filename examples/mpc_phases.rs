@@ -4,7 +4,8 @@
 //! factorisation (four problems at a time in vector lanes, as `solve_batch` runs it; the
 //! scalar one-at-a-time factorisation is timed too), the state solve, the whole `solve` (the phases plus what they leave out:
 //! the KKT residual, the solution's assembly and its allocations) and the IFT backward of
-//! the first input.
+//! the first input; then the lean forward of a backward (with the first-input response)
+//! and its backward.
 //!
 //! ```text
 //! cargo run --release --example mpc_phases [problems = 2048] [repetitions = 20]
@@ -16,9 +17,9 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use stac_mpc::bench::mpc_bench_problem;
-use stac_mpc::mpc::batch::{backward_batch, solve_batch};
+use stac_mpc::mpc::batch::{backward_batch, solve_batch, solve_batch_for_gradients};
 use stac_mpc::mpc::config::MpcConfig;
-use stac_mpc::mpc::lq::{LANES, LqProblem, StageDynamics, VecX, factorize, factorize_lanes, solve_states};
+use stac_mpc::mpc::lq::{LANES, LqProblem, StageDynamics, VecX, factorize, factorize_lanes, first_input_response, solve_states};
 use stac_mpc::mpc::problem::{VecW, quadratise};
 use stac_mpc::quadrotor::{Quadrotor, QuadrotorParams, State, boxminus};
 
@@ -99,12 +100,16 @@ fn run(n: usize, reps: usize) -> anyhow::Result<()> {
         ("factorize_lanes", lanes),
         ("solve_states", per_solve(&mut || lqs.iter().zip(&factors).for_each(|(lq, f)| drop(black_box(solve_states(f, lq)))))),
     ];
+    let response = per_solve(&mut || lqs.iter().zip(&factors).for_each(|(lq, f)| drop(black_box(first_input_response(f, lq)))));
     let scalar = per_solve(&mut || lqs.iter().for_each(|lq| drop(black_box(factorize(lq, batch.opts.regularisation)))));
     let sum: f64 = rows.iter().map(|r| r.1).sum();
     let whole = per_solve(&mut || drop(black_box(solve_batch(&batch, &q, &p, &x0))));
     let solutions = solve_batch(&batch, &q, &p, &x0);
     let grad: Vec<f64> = (0..n * 4).map(|i| ((i % 5) as f64 - 2.0) * 0.1).collect();
     let bwd = per_solve(&mut || drop(black_box(backward_batch(&batch, &solutions, &q, &p, &grad, false))));
+    let lean_whole = per_solve(&mut || drop(black_box(solve_batch_for_gradients(&batch, &q, &p, &x0))));
+    let lean = solve_batch_for_gradients(&batch, &q, &p, &x0);
+    let lean_bwd = per_solve(&mut || drop(black_box(backward_batch(&batch, &lean, &q, &p, &grad, false))));
     println!("MPC forward phases, one SQP iteration, {n} problems × {reps} reps, one core (µs per solve):");
     for (name, us) in &rows {
         println!("  {name:<28} {us:>7.2}  {:>5.1} %", 100.0 * us / whole);
@@ -116,6 +121,10 @@ fn run(n: usize, reps: usize) -> anyhow::Result<()> {
     }
     println!("  {:<28} {whole:>7.2}  ({:.0} solves/s on one core)", "solve_batch", 1e6 / whole);
     println!("  {:<28} {bwd:>7.2}  ({:.0} solves/s fwd + bwd on one core)", "backward_batch (u₀ only)", 1e6 / (whole + bwd));
+    println!("A backward to follow (the op under autodiff): lean solutions");
+    println!("  {:<28} {response:>7.2}  (the adjoint's response to the four directions of ∂ℓ/∂u₀)", "first_input_response");
+    println!("  {:<28} {lean_whole:>7.2}  ({:.0} solves/s on one core)", "solve_batch_for_gradients", 1e6 / lean_whole);
+    println!("  {:<28} {lean_bwd:>7.2}  ({:.0} solves/s fwd + bwd on one core)", "backward_batch (lean)", 1e6 / (lean_whole + lean_bwd));
     println!("  {:<28} {scalar:>7.2}  (the scalar factorisation, {:.1}× the {LANES}-lane one)", "factorize (one at a time)", scalar / lanes);
     Ok(())
 }
