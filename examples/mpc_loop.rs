@@ -63,7 +63,10 @@ fn main() -> anyhow::Result<()> {
                 let grads = u.powi_scalar(2).sum().backward();
                 let _ = tq.grad(&grads).map(|g| g.sum().into_scalar::<f32>());
             }
-            "pattern" => return Ok(pattern(&solve_batch(&batch, &q, &p, &x0))),
+            "pattern" => {
+                pattern(&solve_batch(&batch, &q, &p, &x0));
+                return Ok(());
+            }
             other => anyhow::bail!("unknown mode {other}: f, fl, b, fb, op or pattern"),
         }
     }

@@ -37,8 +37,8 @@ pub fn first_input_response(f: &RiccatiFactor, p: &LqProblem) -> Vec<StageRespon
     // (û_0 = −Q_uu⁻¹ q_u with q_u = −e_j).
     for j in 0..NU {
         let col = -f.solve_uu(0, &-VecU::ith(j, 1.0));
-        for k in 0..NU {
-            out[0][NX + k][j] = col[k];
+        for (row, v) in out[0][NX..].iter_mut().zip(col.iter()) {
+            row[j] = *v;
         }
     }
     #[cfg(target_arch = "x86_64")]
