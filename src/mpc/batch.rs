@@ -28,6 +28,12 @@
 //! The x̃ gradient of one iteration pulls every stage's data cotangent back to its
 //! linearisation point (`pullback`) and is computed only when asked for; with more
 //! iterations the chain needs those pullbacks anyway.
+//!
+//! For the op under autodiff, [`solve_batch_for_gradients`] moves the one-iteration VJP of
+//! ∂/∂Q, ∂/∂P into the forward: the adjoint is linear in ḡ, so its response to the four
+//! directions of ∂ℓ/∂u_0 is formed while the factorisation is in cache
+//! ([`FirstInputSensitivity`]), and the solution keeps that instead of its linearisation
+//! (a lean solution; [`with_linearisation`] rebuilds the rest, bit for bit).
 
 use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;
