@@ -33,7 +33,8 @@ use super::solver::MpcSolution;
 /// Where the op leaves its solutions for the caller.
 pub type SolutionSlot = Arc<Mutex<Arc<Vec<MpcSolution>>>>;
 
-/// Elements per rayon task in the host↔device conversions.
+/// Elements per rayon task in the host↔device conversions (smaller ones stay serial: the
+/// rollout's 32-env batches).
 const CONVERT_CHUNK: usize = 1 << 14;
 
 fn read_host<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
@@ -50,6 +51,9 @@ fn read_host<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
     // In parallel, as the conversions back (`to_device`): the op's serial part is what the
     // second core waits on.
     if let Ok(v) = data.as_slice::<f32>() {
+        if v.len() < CONVERT_CHUNK {
+            return v.iter().map(|x| *x as f64).collect();
+        }
         return v.par_iter().with_min_len(CONVERT_CHUNK).map(|x| *x as f64).collect();
     }
     if let Ok(v) = data.as_slice::<f64>() {
@@ -60,6 +64,7 @@ fn read_host<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
 
 fn to_device<B: Backend>(values: Vec<f64>, shape: Vec<usize>, dtype: DType, device: &B::Device) -> FloatTensor<B> {
     let data = match dtype {
+        DType::F32 if values.len() < CONVERT_CHUNK => TensorData::new(values.iter().map(|x| *x as f32).collect::<Vec<f32>>(), shape),
         DType::F32 => TensorData::new(values.par_iter().with_min_len(CONVERT_CHUNK).map(|x| *x as f32).collect::<Vec<f32>>(), shape),
         _ => TensorData::new(values, shape).convert_dtype(dtype),
     };
