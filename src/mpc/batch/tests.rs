@@ -199,6 +199,23 @@ fn fallback_problems_get_zero_gradients() {
     assert!(g.q[..per].iter().any(|v| *v != 0.0));
 }
 
+/// 7 obstacle training problems (a short group of lanes) at `iterations` SQP iterations,
+/// problem 5 with a non-finite start (a fallback).
+fn obstacle_problems_with_a_fallback(iterations: usize) -> (MpcBatch, Vec<f64>, Vec<f64>, Vec<f64>) {
+    let (batch, q, p, mut x0) = crate::bench::mpc_training_problems(crate::env::ScenarioKind::Obstacle, 7, iterations, 5, 2.0, Some(0.3));
+    x0[5 * 13 + 3] = f64::NAN;
+    (batch, q, p, x0)
+}
+
+fn bits(v: &[f64]) -> Vec<u64> {
+    v.iter().map(|x| x.to_bits()).collect()
+}
+
+/// Every stage's feedback gain of a solution's factorisation (empty without one).
+fn gains(s: &MpcSolution) -> Vec<f64> {
+    s.factor.iter().flat_map(|f| f.stages.iter().flat_map(|st| st.gain.iter().copied())).collect()
+}
+
 #[test]
 fn the_batch_equals_one_solve_at_a_time_bit_for_bit() {
     // solve_batch factorises its problems' first LQ four at a time in vector lanes and
@@ -206,8 +223,7 @@ fn the_batch_equals_one_solve_at_a_time_bit_for_bit() {
     // time, bit for bit (7 problems: a short group; 1 and 3 SQP iterations; a sphere in
     // the way; one non-finite start that falls back).
     for iterations in [1, 3] {
-        let (batch, q, p, mut x0) = crate::bench::mpc_training_problems(crate::env::ScenarioKind::Obstacle, 7, iterations, 5, 2.0, Some(0.3));
-        x0[5 * 13 + 3] = f64::NAN;
+        let (batch, q, p, x0) = obstacle_problems_with_a_fallback(iterations);
         let t = batch.horizon;
         let sols = solve_batch(&batch, &q, &p, &x0);
         for (b, s) in sols.iter().enumerate() {
@@ -220,13 +236,11 @@ fn the_batch_equals_one_solve_at_a_time_bit_for_bit() {
             });
             let inst = MpcInstance { x0: state, reference: batch.references[b], q: &qb, p: &pb, soft: &batch.soft[b], warm_start: None };
             let one = super::super::solver::solve(&batch.model, &batch.opts, &inst);
-            let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
             let what = format!("K = {iterations}, problem {b}");
             assert_eq!(bits(s.u0.as_slice()), bits(one.u0.as_slice()), "{what}: u0");
             assert_eq!(format!("{:?}", s.stats), format!("{:?}", one.stats), "{what}: stats (NaN fields compared as text)");
             let traj = |x: &MpcSolution| x.states.iter().flat_map(|s| s.to_array()).chain(x.inputs.iter().flat_map(|u| u.iter().copied())).collect::<Vec<_>>();
             assert_eq!(bits(&traj(s)), bits(&traj(&one)), "{what}: predicted trajectory");
-            let gains = |x: &MpcSolution| x.factor.iter().flat_map(|f| f.stages.iter().flat_map(|st| st.gain.iter().copied())).collect::<Vec<_>>();
             assert_eq!(bits(&gains(s)), bits(&gains(&one)), "{what}: gains");
             assert_eq!(s.lq.dynamics, one.lq.dynamics, "{what}: dynamics");
             if s.stats.fallback.is_none() {
@@ -245,12 +259,10 @@ fn lean_solutions_give_the_full_solutions_gradients_and_linearisation() {
     // and the stability bounds) bit for bit the full one. 7 obstacle problems with one
     // non-finite start; K = 3 solves are kept whole.
     for iterations in [1, 3] {
-        let (batch, q, p, mut x0) = crate::bench::mpc_training_problems(crate::env::ScenarioKind::Obstacle, 7, iterations, 5, 2.0, Some(0.3));
-        x0[5 * 13 + 3] = f64::NAN;
+        let (batch, q, p, x0) = obstacle_problems_with_a_fallback(iterations);
         let t = batch.horizon;
         let full = solve_batch(&batch, &q, &p, &x0);
         let lean = solve_batch_for_gradients(&batch, &q, &p, &x0);
-        let bits = |v: &[f64]| v.iter().map(|x| x.to_bits()).collect::<Vec<_>>();
         assert_eq!(bits(&first_inputs(&lean)), bits(&first_inputs(&full)), "K = {iterations}: u0");
         for (b, (l, f)) in lean.iter().zip(&full).enumerate() {
             let expect_lean = iterations == 1 && b != 5;
@@ -260,8 +272,7 @@ fn lean_solutions_give_the_full_solutions_gradients_and_linearisation() {
                 assert!(l.lq.dynamics.is_empty() && l.factor.is_none() && l.lq_solution.is_none());
                 let r = with_linearisation(&batch, b, l, &q, &p);
                 assert_eq!(r.lq.dynamics, f.lq.dynamics, "problem {b}: rebuilt dynamics");
-                let gains = |x: &MpcSolution| x.factor.iter().flat_map(|f| f.stages.iter().flat_map(|st| st.gain.iter().copied())).collect::<Vec<_>>();
-                assert_eq!(bits(&gains(&r)), bits(&gains(f)), "problem {b}: rebuilt gains");
+                    assert_eq!(bits(&gains(&r)), bits(&gains(f)), "problem {b}: rebuilt gains");
                 let lq_sol = |x: &MpcSolution| x.lq_solution.iter().flat_map(|s| s.x.iter().flat_map(|v| v.iter().copied()).chain(s.u.iter().flat_map(|v| v.iter().copied()))).collect::<Vec<_>>();
                 assert_eq!(bits(&lq_sol(&r)), bits(&lq_sol(f)), "problem {b}: rebuilt LQ solution");
                 let err = crate::stability::metric::mpc_bounds(&batch.model, l, &stage_vectors(&q, b, t), &stage_vectors(&p, b, t), &batch.references[b], &Default::default()).unwrap_err();
