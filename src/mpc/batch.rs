@@ -239,8 +239,10 @@ impl FirstInputSensitivity {
     /// The sensitivity of a solve whose backward is the one-iteration VJP (one SQP
     /// iteration, Riccati, no fallback); None for any other solve.
     fn of(batch: &MpcBatch, reference: &Reference, s: &MpcSolution) -> Option<Self> {
+        // A factorisation at the end means Riccati without a fallback (PCG's last solve and
+        // the fallbacks keep none); no earlier steps and the unrolled path mean one iteration.
         let (Some(factor), Some(sol)) = (&s.factor, &s.lq_solution) else { return None };
-        if batch.opts.solver != LqSolver::Riccati || s.stats.gradient_path != GradientPath::Unrolled || !s.steps.is_empty() || s.stats.fallback.is_some() {
+        if s.stats.gradient_path != GradientPath::Unrolled || !s.steps.is_empty() {
             return None;
         }
         let response = first_input_response(factor, &s.lq);
