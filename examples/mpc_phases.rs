@@ -19,7 +19,7 @@ use std::time::Instant;
 use stac_mpc::bench::mpc_bench_problem;
 use stac_mpc::mpc::batch::{backward_batch, solve_batch, solve_batch_for_gradients};
 use stac_mpc::mpc::config::MpcConfig;
-use stac_mpc::mpc::lq::{LANES, LqProblem, StageDynamics, VecX, factorize, factorize_lanes, first_input_response, solve_states};
+use stac_mpc::mpc::lq::{LANES, LqProblem, StageDynamics, VecX, factorize, factorize_lanes, first_input_response_into, solve_states};
 use stac_mpc::mpc::problem::{VecW, quadratise};
 use stac_mpc::quadrotor::{Quadrotor, QuadrotorParams, State, boxminus};
 
@@ -100,7 +100,9 @@ fn run(n: usize, reps: usize) -> anyhow::Result<()> {
         ("factorize_lanes", lanes),
         ("solve_states", per_solve(&mut || lqs.iter().zip(&factors).for_each(|(lq, f)| drop(black_box(solve_states(f, lq)))))),
     ];
-    let response = per_solve(&mut || lqs.iter().zip(&factors).for_each(|(lq, f)| drop(black_box(first_input_response(f, lq)))));
+    // Into one buffer, as the batch does.
+    let mut buffer = Vec::new();
+    let response = per_solve(&mut || lqs.iter().zip(&factors).for_each(|(lq, f)| black_box(first_input_response_into(f, lq, &mut buffer))));
     let scalar = per_solve(&mut || lqs.iter().for_each(|lq| drop(black_box(factorize(lq, batch.opts.regularisation)))));
     let sum: f64 = rows.iter().map(|r| r.1).sum();
     let whole = per_solve(&mut || drop(black_box(solve_batch(&batch, &q, &p, &x0))));
@@ -122,7 +124,7 @@ fn run(n: usize, reps: usize) -> anyhow::Result<()> {
     println!("  {:<28} {whole:>7.2}  ({:.0} solves/s on one core)", "solve_batch", 1e6 / whole);
     println!("  {:<28} {bwd:>7.2}  ({:.0} solves/s fwd + bwd on one core)", "backward_batch (u₀ only)", 1e6 / (whole + bwd));
     println!("A backward to follow (the op under autodiff): lean solutions");
-    println!("  {:<28} {response:>7.2}  (the adjoint's response to the four directions of ∂ℓ/∂u₀)", "first_input_response");
+    println!("  {:<28} {response:>7.2}  (the adjoint's response to the four directions of ∂ℓ/∂u₀)", "first_input_response_into");
     println!("  {:<28} {lean_whole:>7.2}  ({:.0} solves/s on one core)", "solve_batch_for_gradients", 1e6 / lean_whole);
     println!("  {:<28} {lean_bwd:>7.2}  ({:.0} solves/s fwd + bwd on one core)", "backward_batch (lean)", 1e6 / (lean_whole + lean_bwd));
     println!("  {:<28} {scalar:>7.2}  (the scalar factorisation, {:.1}× the {LANES}-lane one)", "factorize (one at a time)", scalar / lanes);

@@ -38,7 +38,10 @@
 use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;
 
-use super::lq::{LANES, LqProblem, LqSolution, VecU, VecX, adjoint_problem, costates, factorize, factorize_lanes, first_input_response, solve_adjoint_inputs, solve_states};
+use super::lq::{
+    LANES, LqProblem, LqSolution, RiccatiStage, StageResponse, VecU, VecX, adjoint_problem, costates, factorize, factorize_lanes_reusing, first_input_response_into,
+    solve_adjoint_inputs, solve_states,
+};
 use super::pcg::solve_pcg;
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
 use super::solver::{GradientPath, LqBuffers, LqSolver, MpcInstance, MpcSolution, SqpOptions, Started, build_costs, build_lq, finish, start};
@@ -143,14 +146,16 @@ fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitiv
         // Q and P of the group's problems as per-stage vectors, and the stage-cost buffers
         // of its first LQ subproblems, reused across the groups of a rayon job.
         .map_init(
-            || {
-                let stage_vectors = std::array::from_fn::<_, LANES, _>(|_| (Vec::with_capacity(t + 1), Vec::with_capacity(t + 1)));
-                (stage_vectors, std::array::from_fn::<_, LANES, _>(|_| Default::default()))
+            || GroupBuffers {
+                stage_vectors: std::array::from_fn(|_| (Vec::with_capacity(t + 1), Vec::with_capacity(t + 1))),
+                lq: Default::default(),
+                factors: Default::default(),
+                response: Vec::new(),
             },
-            |(buffers, spare_lq): &mut GroupBuffers, g| {
+            |GroupBuffers { stage_vectors, lq: spare_lq, factors: spare_factors, response }, g| {
                 let members = g * LANES..((g + 1) * LANES).min(n);
                 let mut insts = Vec::with_capacity(LANES);
-                for (b, (qb, pb)) in members.zip(buffers.iter_mut()) {
+                for (b, (qb, pb)) in members.zip(stage_vectors.iter_mut()) {
                     fill_stage_vectors(qb, q, b, t);
                     fill_stage_vectors(pb, p, b, t);
                     let a: [f64; 13] = x0[b * 13..(b + 1) * 13].try_into().unwrap();
@@ -171,7 +176,13 @@ fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitiv
                 let starts: Vec<Result<Started, Box<MpcSolution>>> =
                     insts.iter().zip(spare_lq.iter_mut()).map(|(inst, spare)| start(&batch.model, &batch.opts, inst, std::mem::take(spare))).collect();
                 let ready: Vec<&LqProblem> = starts.iter().filter_map(|s| s.as_ref().ok().map(|s| &s.lq)).collect();
-                let mut factors = if needs_factor && !ready.is_empty() { factorize_lanes(&ready, batch.opts.regularisation) } else { Vec::new() }.into_iter();
+                let mut factors = if needs_factor && !ready.is_empty() {
+                    factorize_lanes_reusing(&ready, batch.opts.regularisation, spare_factors)
+                } else {
+                    Vec::new()
+                }
+                .into_iter();
+                let mut next_factor = 0;
                 starts
                     .into_iter()
                     .zip(&insts)
@@ -180,15 +191,18 @@ fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitiv
                         Ok(started) => {
                             let mut sol = finish(&batch.model, &batch.opts, inst, started, factors.next());
                             if sensitivities {
-                                sol.sensitivity = FirstInputSensitivity::of(batch, &inst.reference, &sol);
+                                sol.sensitivity = FirstInputSensitivity::of(batch, &inst.reference, &sol, response);
                                 // A lean solution: what the backward of a loss on u*_0 reads
                                 // is in the sensitivity; the rest is rebuilt on demand
                                 // (`with_linearisation`), so that the batch keeps 10 kB per
-                                // problem instead of 27 kB. The dynamics' buffer serves the
-                                // job's next group.
+                                // problem instead of 27 kB. The buffers of the dynamics and
+                                // the factorisation serve the job's next group.
                                 if sol.sensitivity.is_some() {
                                     spare.1 = std::mem::take(&mut sol.lq.dynamics);
-                                    sol.factor = None;
+                                    if let Some(f) = sol.factor.take() {
+                                        spare_factors[next_factor] = f.stages;
+                                        next_factor += 1;
+                                    }
                                     sol.lq_solution = None;
                                 }
                             }
@@ -209,10 +223,18 @@ fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitiv
     groups.into_iter().flatten().collect()
 }
 
-/// One rayon job's buffers in `solve_batch`: per lane, Q and P as per-stage vectors and
-/// the spare buffers of the first LQ subproblem (its stage costs; its dynamics too where
-/// the solution is lean).
-type GroupBuffers = ([(Vec<VecW>, Vec<VecW>); LANES], [LqBuffers; LANES]);
+/// One rayon job's buffers in `solve_batch`, reused by its groups.
+struct GroupBuffers {
+    /// Per lane, Q and P as per-stage vectors.
+    stage_vectors: [(Vec<VecW>, Vec<VecW>); LANES],
+    /// Per lane, the spare buffers of the first LQ subproblem (its stage costs; its
+    /// dynamics too where the solution is lean).
+    lq: [LqBuffers; LANES],
+    /// The stages of the lean solutions' factorisations, for the next group's.
+    factors: [Vec<RiccatiStage>; LANES],
+    /// The adjoint's response of the lean solution being formed.
+    response: Vec<StageResponse>,
+}
 
 fn fill_stage_vectors(out: &mut Vec<VecW>, flat: &[f64], b: usize, t: usize) {
     out.clear();
@@ -221,7 +243,7 @@ fn fill_stage_vectors(out: &mut Vec<VecW>, flat: &[f64], b: usize, t: usize) {
 
 /// The backward of a one-iteration Riccati solve for a loss on u*_0 alone, formed by the
 /// forward while its factorisation and dynamics are in cache. With Ẑ_i = (X_i; U_i) the
-/// adjoint's response to ḡ = ∂ℓ/∂u*_0 ([`first_input_response`]) and W_i the chart-to-
+/// adjoint's response to ḡ = ∂ℓ/∂u*_0 ([`first_input_response_into`]) and W_i the chart-to-
 /// decision map, entry i·16 + k holds the row ∂(∂ℓ/∂P_i,k)/∂ḡ = −(W_i Ẑ_i)_k and the
 /// decision w*_i,k = (ω̄_i + W_i z*_i)_k, so that (module doc)
 /// ```text
@@ -238,14 +260,15 @@ pub struct FirstInputSensitivity {
 impl FirstInputSensitivity {
     /// The sensitivity of a solve whose backward is the one-iteration VJP (one SQP
     /// iteration, Riccati, no fallback); None for any other solve.
-    fn of(batch: &MpcBatch, reference: &Reference, s: &MpcSolution) -> Option<Self> {
+    /// `response` is a buffer for the adjoint's response (its values are replaced).
+    fn of(batch: &MpcBatch, reference: &Reference, s: &MpcSolution, response: &mut Vec<StageResponse>) -> Option<Self> {
         // A factorisation at the end means Riccati without a fallback (PCG's last solve and
         // the fallbacks keep none); no earlier steps and the unrolled path mean one iteration.
         let (Some(factor), Some(sol)) = (&s.factor, &s.lq_solution) else { return None };
         if s.stats.gradient_path != GradientPath::Unrolled || !s.steps.is_empty() {
             return None;
         }
-        let response = first_input_response(factor, &s.lq);
+        first_input_response_into(factor, &s.lq, response);
         let mut entries = Vec::with_capacity(response.len() * NW);
         for (i, z) in response.iter().enumerate() {
             let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);

@@ -37,9 +37,9 @@
 use nalgebra::{SMatrix, SVector};
 
 mod lanes;
-pub use lanes::{LANES, factorize_lanes};
+pub use lanes::{LANES, factorize_lanes, factorize_lanes_reusing};
 mod response;
-pub use response::{StageResponse, first_input_response};
+pub use response::{StageResponse, first_input_response_into};
 
 /// State (tangent) dimension.
 pub const NX: usize = 12;

@@ -270,6 +270,11 @@ fn lean_solutions_give_the_full_solutions_gradients_and_linearisation() {
             assert!(f.sensitivity.is_none() && !is_lean(f));
             if expect_lean {
                 assert!(l.lq.dynamics.is_empty() && l.factor.is_none() && l.lq_solution.is_none());
+                // Formed in the batch's recycled buffers (the second group's in the first's):
+                // the sensitivity of the whole solution, formed afresh.
+                let fresh = FirstInputSensitivity::of(&batch, &batch.references[b], f, &mut Vec::new()).expect("a one-iteration Riccati solve");
+                let entry_bits = |s: &FirstInputSensitivity| bits(&s.entries.iter().flat_map(|(row, w)| row.iter().chain([w]).copied()).collect::<Vec<_>>());
+                assert_eq!(entry_bits(l.sensitivity.as_ref().unwrap()), entry_bits(&fresh), "problem {b}: sensitivity");
                 let r = with_linearisation(&batch, b, l, &q, &p);
                 assert_eq!(r.lq.dynamics, f.lq.dynamics, "problem {b}: rebuilt dynamics");
                     assert_eq!(bits(&gains(&r)), bits(&gains(f)), "problem {b}: rebuilt gains");

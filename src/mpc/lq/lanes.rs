@@ -344,6 +344,13 @@ impl LaneChol {
 /// result bit for bit the scalar one. A problem whose Q_uu stays indefinite gets its
 /// error without disturbing the other lanes.
 pub fn factorize_lanes(problems: &[&LqProblem], reg: Regularisation) -> Vec<Result<RiccatiFactor, LqError>> {
+    factorize_lanes_reusing(problems, reg, &mut [])
+}
+
+/// [`factorize_lanes`] that builds problem l's stages in `spare[l]`'s allocation where
+/// there is one (taken; the values do not matter): a batch recycles the stages of the
+/// factorisations it has done with ([`crate::mpc::batch`]'s lean solutions).
+pub fn factorize_lanes_reusing(problems: &[&LqProblem], reg: Regularisation, spare: &mut [Vec<RiccatiStage>]) -> Vec<Result<RiccatiFactor, LqError>> {
     assert!(!problems.is_empty() && problems.len() <= LANES, "factorize_lanes: 1 to {LANES} problems");
     let t = problems[0].dynamics.len();
     for p in problems {
@@ -355,15 +362,15 @@ pub fn factorize_lanes(problems: &[&LqProblem], reg: Regularisation) -> Vec<Resu
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2 (checked above); the function only needs that feature.
-        return unsafe { factorize_avx2(&lanes, problems.len(), t, reg) };
+        return unsafe { factorize_avx2(&lanes, problems.len(), t, reg, spare) };
     }
-    factorize_generic::<false>(&lanes, problems.len(), t, reg)
+    factorize_generic::<false>(&lanes, problems.len(), t, reg, spare)
 }
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn factorize_avx2(lanes: &[&LqProblem; LANES], n: usize, t: usize, reg: Regularisation) -> Vec<Result<RiccatiFactor, LqError>> {
-    factorize_generic::<true>(lanes, n, t, reg)
+fn factorize_avx2(lanes: &[&LqProblem; LANES], n: usize, t: usize, reg: Regularisation, spare: &mut [Vec<RiccatiStage>]) -> Vec<Result<RiccatiFactor, LqError>> {
+    factorize_generic::<true>(lanes, n, t, reg, spare)
 }
 
 /// The body of [`factorize_lanes`] for `n` ≤ [`LANES`] live lanes (inlined into each
@@ -371,10 +378,23 @@ fn factorize_avx2(lanes: &[&LqProblem; LANES], n: usize, t: usize, reg: Regulari
 // The recursion reads clearest with explicit indices, as the scalar code's.
 #[allow(clippy::needless_range_loop)]
 #[inline(always)]
-fn factorize_generic<const AVX: bool>(lanes: &[&LqProblem; LANES], n: usize, t: usize, reg: Regularisation) -> Vec<Result<RiccatiFactor, LqError>> {
+fn factorize_generic<const AVX: bool>(
+    lanes: &[&LqProblem; LANES],
+    n: usize,
+    t: usize,
+    reg: Regularisation,
+    spare: &mut [Vec<RiccatiStage>],
+) -> Vec<Result<RiccatiFactor, LqError>> {
     let lane = |l: usize| lanes[l];
     let zero_stage = RiccatiStage { gain: MatUX::zeros(), chol: Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] } };
-    let mut stages: Vec<Vec<RiccatiStage>> = (0..n).map(|_| vec![zero_stage; t + 1]).collect();
+    let mut stages: Vec<Vec<RiccatiStage>> = (0..n)
+        .map(|l| {
+            let mut st = spare.get_mut(l).map(std::mem::take).unwrap_or_default();
+            st.clear();
+            st.resize(t + 1, zero_stage);
+            st
+        })
+        .collect();
     let mut regularised = [0usize; LANES];
     let mut failed: [Option<LqError>; LANES] = Default::default();
     // V_{i+1} while stage i is factorised, `value[col][row]`; the stage's Q blocks

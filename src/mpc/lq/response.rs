@@ -28,11 +28,13 @@ pub type Row = [f64; NU];
 pub type StageResponse = [Row; NX + NU];
 
 /// The responses (X_i; U_i) of every stage of `p` with its factorisation `f` (see the
-/// module text).
-pub fn first_input_response(f: &RiccatiFactor, p: &LqProblem) -> Vec<StageResponse> {
+/// module text), written into `out` (its values replaced, its allocation reused: the
+/// batch forms one problem's response after another in one buffer).
+pub fn first_input_response_into(f: &RiccatiFactor, p: &LqProblem, out: &mut Vec<StageResponse>) {
     let t = p.dynamics.len();
-    assert_eq!(f.stages.len(), t + 1, "first_input_response: the factorisation has {} stages, the problem {}", f.stages.len(), t + 1);
-    let mut out = vec![[[0.0; NU]; NX + NU]; t + 1];
+    assert_eq!(f.stages.len(), t + 1, "first_input_response_into: the factorisation has {} stages, the problem {}", f.stages.len(), t + 1);
+    out.clear();
+    out.resize(t + 1, [[0.0; NU]; NX + NU]);
     // U_0 = Q_uu,0⁻¹, column by column, with the adjoint solve's own operations
     // (û_0 = −Q_uu⁻¹ q_u with q_u = −e_j).
     for j in 0..NU {
@@ -44,11 +46,10 @@ pub fn first_input_response(f: &RiccatiFactor, p: &LqProblem) -> Vec<StageRespon
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2 (checked above); the function only needs that feature.
-        unsafe { propagate_avx2(f, p, &mut out) };
-        return out;
+        unsafe { propagate_avx2(f, p, out) };
+        return;
     }
-    propagate(f, p, &mut out);
-    out
+    propagate(f, p, out);
 }
 
 #[cfg(target_arch = "x86_64")]

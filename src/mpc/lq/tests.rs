@@ -213,18 +213,22 @@ fn factor_bits(f: &RiccatiFactor) -> Vec<u64> {
     out
 }
 
-/// Every lane's result equals the scalar `factorize` of its problem bit for bit.
+/// Every lane's result equals the scalar `factorize` of its problem bit for bit, also
+/// when the stages are built in recycled buffers (of other lengths, holding NaN, or none).
 fn assert_lanes_equal_scalar(problems: &[LqProblem], what: &str) {
     let reg = Regularisation::default();
+    let nan_stage = RiccatiStage { gain: MatUX::repeat(f64::NAN), chol: Chol4 { l: [[f64::NAN; NU]; NU], inv_diag: [f64::NAN; NU] } };
     for group in problems.chunks(LANES) {
         let refs: Vec<&LqProblem> = group.iter().collect();
-        let lanes = factorize_lanes(&refs, reg);
-        assert_eq!(lanes.len(), group.len(), "{what}: one result per problem");
-        for (k, (lane, p)) in lanes.iter().zip(group).enumerate() {
-            match (lane, factorize(p, reg)) {
-                (Ok(l), Ok(s)) => assert!(factor_bits(l) == factor_bits(&s), "{what}: lane {k} differs from the scalar factor"),
-                (Err(l), Err(s)) => assert_eq!(*l, s, "{what}: lane {k}"),
-                (l, s) => panic!("{what}: lane {k}: {:?} against the scalar {:?}", l.is_ok(), s.is_ok()),
+        let mut spare = vec![vec![nan_stage; 3], Vec::new(), vec![nan_stage; 40]];
+        for (how, lanes) in [("fresh", factorize_lanes(&refs, reg)), ("recycled", factorize_lanes_reusing(&refs, reg, &mut spare))] {
+            assert_eq!(lanes.len(), group.len(), "{what}: one result per problem");
+            for (k, (lane, p)) in lanes.iter().zip(group).enumerate() {
+                match (lane, factorize(p, reg)) {
+                    (Ok(l), Ok(s)) => assert!(factor_bits(l) == factor_bits(&s), "{what}, {how}: lane {k} differs from the scalar factor"),
+                    (Err(l), Err(s)) => assert_eq!(*l, s, "{what}, {how}: lane {k}"),
+                    (l, s) => panic!("{what}, {how}: lane {k}: {:?} against the scalar {:?}", l.is_ok(), s.is_ok()),
+                }
             }
         }
     }
