@@ -102,7 +102,10 @@ fn run(n: usize, reps: usize) -> anyhow::Result<()> {
     ];
     // Into one buffer, as the batch does.
     let mut buffer = Vec::new();
-    let response = per_solve(&mut || lqs.iter().zip(&factors).for_each(|(lq, f)| black_box(first_input_response_into(f, lq, &mut buffer))));
+    let response = per_solve(&mut || lqs.iter().zip(&factors).for_each(|(lq, f)| {
+        first_input_response_into(f, lq, &mut buffer);
+        black_box(&buffer);
+    }));
     let scalar = per_solve(&mut || lqs.iter().for_each(|lq| drop(black_box(factorize(lq, batch.opts.regularisation)))));
     let sum: f64 = rows.iter().map(|r| r.1).sum();
     let whole = per_solve(&mut || drop(black_box(solve_batch(&batch, &q, &p, &x0))));
