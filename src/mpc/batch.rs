@@ -143,8 +143,9 @@ fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitiv
     let groups: Vec<Vec<MpcSolution>> = (0..n.div_ceil(LANES))
         .into_par_iter()
         .with_min_len(2)
-        // Q and P of the group's problems as per-stage vectors, and the stage-cost buffers
-        // of its first LQ subproblems, reused across the groups of a rayon job.
+        // Q and P of the group's problems as per-stage vectors, and the buffers of its first
+        // LQ subproblems (and of a lean solve's factorisations and response), reused across
+        // the groups of a rayon job (`GroupBuffers`).
         .map_init(
             || GroupBuffers {
                 stage_vectors: std::array::from_fn(|_| (Vec::with_capacity(t + 1), Vec::with_capacity(t + 1))),
