@@ -246,8 +246,8 @@ pub fn mpc_training_problems(
 }
 
 /// Times `reps` batches of `n` problems on the host and through the op on `device`, at
-/// `cfg.iterations` SQP iterations (each figure: the mean rate over `reps` batches after
-/// one untimed warm-up solve).
+/// `cfg.iterations` SQP iterations (each figure: the mean rate over `reps` batches; the
+/// host's after one untimed solve, each of the op's after one untimed batch of its own).
 pub fn bench_mpc(
     model: &Quadrotor,
     cfg: &crate::mpc::config::MpcConfig,
@@ -304,24 +304,35 @@ pub fn bench_mpc(
             Tensor::<2>::from_data(TensorData::new(to32(&x0), [n, 13]), device),
         )
     };
-    let t0 = Instant::now();
-    for _ in 0..reps {
+    // The op's figures, like the host's, follow one untimed batch of their own.
+    let op_forward = || -> anyhow::Result<()> {
         let (tq, tp, tx) = make(device);
         let (u, _) = mpc_first_input(tq, tp, tx, batch.clone())?;
         let _ = u.sum().into_scalar::<f32>();
+        Ok(())
+    };
+    op_forward()?;
+    let t0 = Instant::now();
+    for _ in 0..reps {
+        op_forward()?;
     }
     let op_fwd = (n * reps) as f64 / t0.elapsed().as_secs_f64();
     let ad = device.clone().autodiff();
+    let op_forward_backward = |with_x0: bool| -> anyhow::Result<()> {
+        let (tq, tp, tx) = make(&ad);
+        let tq = tq.require_grad();
+        let tp = tp.require_grad();
+        let tx = if with_x0 { tx.require_grad() } else { tx };
+        let (u, _) = mpc_first_input(tq.clone(), tp, tx, batch.clone())?;
+        let grads = u.powi_scalar(2).sum().backward();
+        let _ = tq.grad(&grads).map(|g| g.sum().into_scalar::<f32>());
+        Ok(())
+    };
     let timed_backward = |with_x0: bool| -> anyhow::Result<f64> {
+        op_forward_backward(with_x0)?;
         let t0 = Instant::now();
         for _ in 0..reps {
-            let (tq, tp, tx) = make(&ad);
-            let tq = tq.require_grad();
-            let tp = tp.require_grad();
-            let tx = if with_x0 { tx.require_grad() } else { tx };
-            let (u, _) = mpc_first_input(tq.clone(), tp, tx, batch.clone())?;
-            let grads = u.powi_scalar(2).sum().backward();
-            let _ = tq.grad(&grads).map(|g| g.sum().into_scalar::<f32>());
+            op_forward_backward(with_x0)?;
         }
         Ok((n * reps) as f64 / t0.elapsed().as_secs_f64())
     };
