@@ -277,7 +277,7 @@ fn lean_solutions_give_the_full_solutions_gradients_and_linearisation() {
                 assert_eq!(entry_bits(l.sensitivity.as_ref().unwrap()), entry_bits(&fresh), "problem {b}: sensitivity");
                 let r = with_linearisation(&batch, b, l, &q, &p);
                 assert_eq!(r.lq.dynamics, f.lq.dynamics, "problem {b}: rebuilt dynamics");
-                    assert_eq!(bits(&gains(&r)), bits(&gains(f)), "problem {b}: rebuilt gains");
+                assert_eq!(bits(&gains(&r)), bits(&gains(f)), "problem {b}: rebuilt gains");
                 let lq_sol = |x: &MpcSolution| x.lq_solution.iter().flat_map(|s| s.x.iter().flat_map(|v| v.iter().copied()).chain(s.u.iter().flat_map(|v| v.iter().copied()))).collect::<Vec<_>>();
                 assert_eq!(bits(&lq_sol(&r)), bits(&lq_sol(f)), "problem {b}: rebuilt LQ solution");
                 let err = crate::stability::metric::mpc_bounds(&batch.model, l, &stage_vectors(&q, b, t), &stage_vectors(&p, b, t), &batch.references[b], &Default::default()).unwrap_err();
