@@ -39,7 +39,7 @@ use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;
 
 use super::lq::{
-    LANES, LqProblem, LqSolution, RiccatiStage, StageResponse, VecU, VecX, adjoint_problem, costates, factorize, factorize_lanes_reusing, first_input_response_into,
+    LANES, LaneSolveBuffers, LqError, LqProblem, LqSolution, RiccatiFactor, RiccatiStage, StageResponse, VecU, VecX, adjoint_problem, costates, factorize, factorize_lanes_reusing, factorize_solve_lanes, first_input_response_into,
     solve_adjoint_inputs, solve_states,
 };
 use super::pcg::solve_pcg;
@@ -152,8 +152,9 @@ fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitiv
                 lq: Default::default(),
                 factors: Default::default(),
                 response: Vec::new(),
+                lanes: Default::default(),
             },
-            |GroupBuffers { stage_vectors, lq: spare_lq, factors: spare_factors, response }, g| {
+            |GroupBuffers { stage_vectors, lq: spare_lq, factors: spare_factors, response, lanes }, g| {
                 let members = g * LANES..((g + 1) * LANES).min(n);
                 let mut insts = Vec::with_capacity(LANES);
                 for (b, (qb, pb)) in members.zip(stage_vectors.iter_mut()) {
@@ -177,10 +178,13 @@ fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitiv
                 let starts: Vec<Result<Started, Box<MpcSolution>>> =
                     insts.iter().zip(spare_lq.iter_mut()).map(|(inst, spare)| start(&batch.model, &batch.opts, inst, std::mem::take(spare))).collect();
                 let ready: Vec<&LqProblem> = starts.iter().filter_map(|s| s.as_ref().ok().map(|s| &s.lq)).collect();
-                let mut factors = if needs_factor && !ready.is_empty() {
-                    factorize_lanes_reusing(&ready, batch.opts.regularisation, spare_factors)
-                } else {
+                // With Riccati the lanes also solve the first LQ subproblems.
+                let mut firsts: std::vec::IntoIter<Result<(RiccatiFactor, Option<LqSolution>), LqError>> = if !needs_factor || ready.is_empty() {
                     Vec::new()
+                } else if batch.opts.solver == LqSolver::Riccati {
+                    factorize_solve_lanes(&ready, batch.opts.regularisation, spare_factors, lanes).into_iter().map(|r| r.map(|(f, s)| (f, Some(s)))).collect()
+                } else {
+                    factorize_lanes_reusing(&ready, batch.opts.regularisation, spare_factors).into_iter().map(|r| r.map(|f| (f, None))).collect()
                 }
                 .into_iter();
                 let mut next_factor = 0;
@@ -190,7 +194,12 @@ fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitiv
                     .zip(spare_lq.iter_mut())
                     .map(|((s, inst), spare)| match s {
                         Ok(started) => {
-                            let mut sol = finish(&batch.model, &batch.opts, inst, started, factors.next());
+                            let (factor, solution) = match firsts.next() {
+                                Some(Ok((f, s))) => (Some(Ok(f)), s),
+                                Some(Err(e)) => (Some(Err(e)), None),
+                                None => (None, None),
+                            };
+                            let mut sol = finish(&batch.model, &batch.opts, inst, started, factor, solution);
                             if sensitivities {
                                 sol.sensitivity = FirstInputSensitivity::of(batch, &inst.reference, &sol, response);
                                 // A lean solution: what the backward of a loss on u*_0 reads
@@ -235,6 +244,8 @@ struct GroupBuffers {
     factors: [Vec<RiccatiStage>; LANES],
     /// The adjoint's response of the lean solution being formed.
     response: Vec<StageResponse>,
+    /// The lanes' per-stage data of their solves.
+    lanes: LaneSolveBuffers,
 }
 
 fn fill_stage_vectors(out: &mut Vec<VecW>, flat: &[f64], b: usize, t: usize) {

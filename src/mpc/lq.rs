@@ -37,7 +37,7 @@
 use nalgebra::{SMatrix, SVector};
 
 mod lanes;
-pub use lanes::{LANES, factorize_lanes, factorize_lanes_reusing};
+pub use lanes::{LANES, LaneSolveBuffers, factorize_lanes, factorize_lanes_reusing, factorize_solve_lanes};
 mod response;
 pub use response::{StageResponse, first_input_response_into};
 
@@ -280,7 +280,41 @@ impl<const N: usize> SparseCols<N> {
         }
         out
     }
+}
 
+/// Sᵀ v for a 12×N S: entry c is Σ_k S[k, c] v_k over S's nonzeros in k order, a sum
+/// from −0 as `Iterator::sum`'s ([`solve_states`]'s order, which the lanes repeat).
+fn tr_mul_nonzeros<const N: usize>(s: &SMatrix<f64, NX, N>, v: &VecX) -> SVector<f64, N> {
+    SVector::from(s.data.0.map(|col| col.iter().zip(v.iter()).map(|(a, x)| if *a != 0.0 { a * x } else { -0.0 }).sum()))
+}
+
+/// S x = Σ_c x_c S[:, c] over S's nonzeros, column by column from +0.
+fn mul_nonzeros<const N: usize>(s: &SMatrix<f64, NX, N>, x: &SVector<f64, N>) -> VecX {
+    let mut out = VecX::zeros();
+    for (col, xc) in s.data.0.iter().zip(x.iter()) {
+        for (o, a) in out.iter_mut().zip(col) {
+            if *a != 0.0 {
+                *o += a * xc;
+            }
+        }
+    }
+    out
+}
+
+/// Kᵀ q for a gain K: entry c is Σ_r K[r, c] q_r, a sum from −0.
+fn gain_tr_mul(k: &MatUX, q: &VecU) -> VecX {
+    VecX::from(k.data.0.map(|col| (0..NU).map(|r| col[r] * q[r]).sum()))
+}
+
+/// K x = Σ_c x_c K[:, c], column by column from +0.
+fn gain_mul(k: &MatUX, x: &VecX) -> VecU {
+    let mut out = VecU::zeros();
+    for (col, xc) in k.data.0.iter().zip(x.iter()) {
+        for r in 0..NU {
+            out[r] += col[r] * xc;
+        }
+    }
+    out
 }
 
 /// Backward Riccati pass: the factorisation of the KKT matrix.
@@ -415,7 +449,9 @@ pub fn costates(p: &LqProblem, x: &[VecX], u: &[VecU], g_x: impl Fn(usize) -> Ve
 
 /// Backward affine pass and forward rollout of the defect-free LQ problem with the H, A, B
 /// of `p`, linear terms `g(i)` and the initial state `x_init`; the costates only with
-/// `costates` (otherwise `lambda` is empty).
+/// `costates` (otherwise `lambda` is empty). The products with A and B skip their exact
+/// zeros and every sum runs in a fixed order, which the lanes' solve
+/// ([`factorize_solve_lanes`]) repeats bit for bit.
 fn solve_rhs(f: &RiccatiFactor, p: &LqProblem, g: impl Fn(usize) -> (VecX, VecU), x_init: &VecX, costates_too: bool) -> LqSolution {
     let dynamics = &p.dynamics;
     let t = dynamics.len();
@@ -438,10 +474,10 @@ fn solve_rhs(f: &RiccatiFactor, p: &LqProblem, g: impl Fn(usize) -> (VecX, VecU)
             (g_x, g_u)
         } else {
             let d = &dynamics[i];
-            (g_x + d.a.tr_mul(&v_next), g_u + d.b.tr_mul(&v_next))
+            (g_x + tr_mul_nonzeros(&d.a, &v_next), g_u + tr_mul_nonzeros(&d.b, &v_next))
         };
         // v = q_x + Q_uxᵀ k = q_x + Kᵀ q_u (K = −Q_uu⁻¹Q_ux, k = −Q_uu⁻¹q_u).
-        v_next = q_x + st[i].gain.tr_mul(&q_u);
+        v_next = q_x + gain_tr_mul(&st[i].gain, &q_u);
         u[i] = -st[i].chol.solve(&q_u);
     }
     // Forward.
@@ -449,10 +485,10 @@ fn solve_rhs(f: &RiccatiFactor, p: &LqProblem, g: impl Fn(usize) -> (VecX, VecU)
     x.push(*x_init);
     for i in 0..=t {
         let xi = x[i];
-        u[i] += st[i].gain * xi;
+        u[i] += gain_mul(&st[i].gain, &xi);
         if i < t {
             let d = &dynamics[i];
-            x.push(d.a * xi + d.b * u[i]);
+            x.push(mul_nonzeros(&d.a, &xi) + mul_nonzeros(&d.b, &u[i]));
         }
     }
     let lambda = if costates_too { costates(p, &x, &u, |i| g(i).0) } else { Vec::new() };

@@ -311,7 +311,7 @@ fn finite_instance(inst: &MpcInstance) -> bool {
 /// Solves one MPC problem (horizon T = `inst.q.len() − 1`).
 pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSolution {
     match start(model, opts, inst, Default::default()) {
-        Ok(started) => finish(model, opts, inst, started, None),
+        Ok(started) => finish(model, opts, inst, started, None, None),
         Err(fallback) => *fallback,
     }
 }
@@ -390,13 +390,15 @@ fn fallback(model: &Quadrotor, xs: Vec<State>, us: Vec<Input>, lq: LqProblem, mu
 
 /// The rest of [`solve`] from a [`start`]: the SQP iterations. `first_factor`, when
 /// given, is the factorisation of `started.lq` (by [`super::lq::factorize`] or its lane
-/// form, bit for bit the same), computed by the caller.
+/// form, bit for bit the same), computed by the caller; `first_solution`, when given, is
+/// [`solve_states`] of `started.lq` with that factor (or its lane form, the same bits).
 pub(crate) fn finish(
     model: &Quadrotor,
     opts: &SqpOptions,
     inst: &MpcInstance,
     started: Started,
     mut first_factor: Option<Result<RiccatiFactor, LqError>>,
+    mut first_solution: Option<LqSolution>,
 ) -> MpcSolution {
     let t = inst.q.len() - 1;
     let Started { mut xs, mut us, mut cost, mut stats, lq } = started;
@@ -426,7 +428,7 @@ pub(crate) fn finish(
             None
         };
         let sol = match (opts.solver, &factor) {
-            (LqSolver::Riccati, Some(f)) => solve_states(f, &lq),
+            (LqSolver::Riccati, Some(f)) => first_solution.take().unwrap_or_else(|| solve_states(f, &lq)),
             _ => match solve_pcg(&lq, &opts.pcg) {
                 Ok((sol, pcg_stats)) => {
                     stats.pcg_residual = pcg_stats.relative_residual;

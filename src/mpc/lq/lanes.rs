@@ -10,7 +10,7 @@
 //! therefore bit for bit the one [`factorize`](super::factorize) returns for that problem
 //! (tested), whichever instruction set ran.
 
-use super::{Chol4, LqError, LqProblem, MatUU, MatUX, NU, NX, Regularisation, RiccatiFactor, RiccatiStage, cholesky_regularised};
+use super::{Chol4, LqError, LqProblem, LqSolution, MatUU, MatUX, NU, NX, Regularisation, RiccatiFactor, RiccatiStage, VecU, VecX, cholesky_regularised, solve_states};
 
 /// Problems per call of [`factorize_lanes`].
 pub const LANES: usize = 4;
@@ -30,6 +30,7 @@ fn mul_add(acc: &mut V, a: &V, b: &V) {
 
 /// A 12×N matrix of the problems, column by column (`cols[c][r]` = entry (r, c)), with the
 /// rows of column c that are nonzero in at least one lane.
+#[derive(Clone, Copy)]
 struct LaneCols<const N: usize> {
     cols: [[V; NX]; N],
     len: [u8; N],
@@ -94,6 +95,32 @@ impl<const N: usize> LaneCols<N> {
                 for l in 0..LANES {
                     o[l] += a[l];
                 }
+            }
+        }
+    }
+
+    /// `out` += Sᵀ v: entry c of the product is Σ_k S[k, c] v_k, a sum from −0 added in
+    /// full (the scalar `tr_mul_nonzeros`).
+    #[inline(always)]
+    fn add_tr_mul_vec(&self, v: &[V; NX], out: &mut [V; N]) {
+        for (c, o) in out.iter_mut().enumerate() {
+            let mut acc = [-0.0; LANES];
+            for (k, s) in self.col(c) {
+                mul_add(&mut acc, s, &v[k]);
+            }
+            for l in 0..LANES {
+                o[l] += acc[l];
+            }
+        }
+    }
+
+    /// `out` += S x = Σ_c x_c S[:, c], column by column (the scalar `mul_nonzeros`
+    /// with `out` at +0).
+    #[inline(always)]
+    fn add_mul_vec(&self, x: &[V; N], out: &mut [V; NX]) {
+        for (c, xc) in x.iter().enumerate() {
+            for (k, s) in self.col(c) {
+                mul_add(&mut out[k], s, xc);
             }
         }
     }
@@ -351,6 +378,66 @@ pub fn factorize_lanes(problems: &[&LqProblem], reg: Regularisation) -> Vec<Resu
 /// there is one (taken; the values do not matter): a batch recycles the stages of the
 /// factorisations it has done with ([`crate::mpc::batch`]'s lean solutions).
 pub fn factorize_lanes_reusing(problems: &[&LqProblem], reg: Regularisation, spare: &mut [Vec<RiccatiStage>]) -> Vec<Result<RiccatiFactor, LqError>> {
+    factorize_lanes_with(problems, reg, spare, &mut LaneSolveBuffers::default(), false).0
+}
+
+/// The lanes' stage data that the forward pass of [`factorize_solve_lanes`] reads again.
+#[derive(Clone, Copy)]
+struct LaneStage {
+    a: LaneCols<NX>,
+    b: LaneCols<NU>,
+    /// K_i, `gain[c][r]` = entry (r, c).
+    gain: [[V; NU]; NX],
+    /// k_i = −Q_uu⁻¹ q_u.
+    k: [V; NU],
+}
+
+/// The per-stage buffers of [`factorize_solve_lanes`] (about 8 kB a stage), reused from
+/// one call to the next.
+#[derive(Default)]
+pub struct LaneSolveBuffers {
+    stages: Vec<LaneStage>,
+}
+
+/// [`factorize_lanes_reusing`] and, with each problem's factor, its
+/// [`solve_states`](super::solve_states): the affine backward pass runs in the lanes
+/// beside the factorisation, and the forward rollout after it, both with the scalar
+/// code's operations in its order (the sparse products over the lanes' union pattern, as
+/// the factorisation's). Each solution is therefore bit for bit the scalar one (tested). A
+/// lane with defects (c_i ≠ 0) or whose lane solution is not finite is solved by the
+/// scalar code instead (the union pattern could carry another lane's NaN position into a
+/// product the scalar code skips).
+pub fn factorize_solve_lanes(
+    problems: &[&LqProblem],
+    reg: Regularisation,
+    spare: &mut [Vec<RiccatiStage>],
+    buffers: &mut LaneSolveBuffers,
+) -> Vec<Result<(RiccatiFactor, LqSolution), LqError>> {
+    let (factors, solutions) = factorize_lanes_with(problems, reg, spare, buffers, true);
+    factors
+        .into_iter()
+        .zip(solutions)
+        .zip(problems)
+        .map(|((f, sol), p)| {
+            f.map(|f| {
+                let finite = sol.x.iter().all(|x| x.iter().all(|v| v.is_finite())) && sol.u.iter().all(|u| u.iter().all(|v| v.is_finite()));
+                let defect_free = p.dynamics.iter().all(|d| d.c.iter().all(|v| *v == 0.0));
+                let sol = if finite && defect_free { sol } else { solve_states(&f, p) };
+                (f, sol)
+            })
+        })
+        .collect()
+}
+
+/// The factorisations of [`factorize_lanes_reusing`] and, with `solve`, the lanes'
+/// defect-free solutions (empty otherwise).
+fn factorize_lanes_with(
+    problems: &[&LqProblem],
+    reg: Regularisation,
+    spare: &mut [Vec<RiccatiStage>],
+    buffers: &mut LaneSolveBuffers,
+    solve: bool,
+) -> (Vec<Result<RiccatiFactor, LqError>>, Vec<LqSolution>) {
     assert!(!problems.is_empty() && problems.len() <= LANES, "factorize_lanes: 1 to {LANES} problems");
     let t = problems[0].dynamics.len();
     for p in problems {
@@ -362,15 +449,25 @@ pub fn factorize_lanes_reusing(problems: &[&LqProblem], reg: Regularisation, spa
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2 (checked above); the function only needs that feature.
-        return unsafe { factorize_avx2(&lanes, problems.len(), t, reg, spare) };
+        return unsafe { factorize_avx2(&lanes, problems.len(), t, reg, spare, buffers, solve) };
     }
-    factorize_generic::<false>(&lanes, problems.len(), t, reg, spare)
+    factorize_generic::<false>(&lanes, problems.len(), t, reg, spare, buffers, solve)
 }
+
+type LaneResults = (Vec<Result<RiccatiFactor, LqError>>, Vec<LqSolution>);
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn factorize_avx2(lanes: &[&LqProblem; LANES], n: usize, t: usize, reg: Regularisation, spare: &mut [Vec<RiccatiStage>]) -> Vec<Result<RiccatiFactor, LqError>> {
-    factorize_generic::<true>(lanes, n, t, reg, spare)
+fn factorize_avx2(
+    lanes: &[&LqProblem; LANES],
+    n: usize,
+    t: usize,
+    reg: Regularisation,
+    spare: &mut [Vec<RiccatiStage>],
+    buffers: &mut LaneSolveBuffers,
+    solve: bool,
+) -> LaneResults {
+    factorize_generic::<true>(lanes, n, t, reg, spare, buffers, solve)
 }
 
 /// The body of [`factorize_lanes`] for `n` ≤ [`LANES`] live lanes (inlined into each
@@ -384,7 +481,9 @@ fn factorize_generic<const AVX: bool>(
     t: usize,
     reg: Regularisation,
     spare: &mut [Vec<RiccatiStage>],
-) -> Vec<Result<RiccatiFactor, LqError>> {
+    buffers: &mut LaneSolveBuffers,
+    solve: bool,
+) -> LaneResults {
     let lane = |l: usize| lanes[l];
     let zero_stage = RiccatiStage { gain: MatUX::zeros(), chol: Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] } };
     let mut stages: Vec<Vec<RiccatiStage>> = (0..n)
@@ -403,15 +502,26 @@ fn factorize_generic<const AVX: bool>(
     let mut q_xx = [[ZERO; NX]; NX];
     let mut q_ux = [[ZERO; NU]; NX];
     let mut q_uu = [[ZERO; NU]; NU];
-    let (mut a, mut b) = (LaneCols::<NX>::zeros(), LaneCols::<NU>::zeros());
     let (mut va, mut vb) = ([[ZERO; NX]; NX], [[ZERO; NX]; NU]);
     let mut y = [[ZERO; NU]; NX];
-    // Q_uu symmetrised, its factors, the gains K (and somewhere to put the spare lanes').
+    // Q_uu symmetrised, its factors (and somewhere to put the spare lanes' gains).
     let mut sym = [[ZERO; NU]; NU];
     let mut chols = [Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] }; LANES];
-    let mut gain = [[ZERO; NU]; NX];
     let mut spare = [MatUX::zeros(); LANES];
+    // A, B and K of stage i, in `buffers.stages[i]` when the forward pass reads them again
+    // (`solve`), otherwise in one slot that every stage overwrites.
+    // Every stage overwrites what it reads, so the slots keep their old values.
+    let slots = if solve { t + 1 } else { 1 };
+    if buffers.stages.len() < slots {
+        buffers.stages.resize(slots, LaneStage { a: LaneCols::zeros(), b: LaneCols::zeros(), gain: [[ZERO; NU]; NX], k: [ZERO; NU] });
+    }
+    // The affine pass (`solve`): v_{i+1}, and per lane whether every stage from i on has
+    // zero g (k_i = 0 and v_i = 0 there, as the scalar code skips such a tail).
+    let mut v_next = [ZERO; NX];
+    let mut zero_tail = [true; LANES];
+    let (mut g_x, mut g_u) = ([[ZERO; NX]; 1], [[ZERO; NU]; 1]);
     for i in (0..=t).rev() {
+        let LaneStage { a, b, gain, k: k_aff } = &mut buffers.stages[if solve { i } else { 0 }];
         gather::<AVX, NX, NX>(std::array::from_fn(|l| &lane(l).costs[i].h_xx.data.0), &mut q_xx, None);
         gather::<AVX, NU, NX>(std::array::from_fn(|l| &lane(l).costs[i].h_ux.data.0), &mut q_ux, None);
         gather::<AVX, NU, NU>(std::array::from_fn(|l| &lane(l).costs[i].h_uu.data.0), &mut q_uu, None);
@@ -475,7 +585,35 @@ fn factorize_generic<const AVX: bool>(
             let mut it = stages.iter_mut().map(|st| &mut st[i].gain.data.0);
             std::array::from_fn(|_| it.next().unwrap_or_else(|| dst.next().expect("LANES spare gains")))
         };
-        scatter::<AVX, NU, NX>(&gain, targets);
+        scatter::<AVX, NU, NX>(gain, targets);
+        if solve {
+            // q = g + (Aᵀ v, Bᵀ v) (sums from −0), v_i = q_x + Kᵀ q_u, k_i = −Q_uu⁻¹ q_u.
+            gather::<AVX, NX, 1>(std::array::from_fn(|l| &lane(l).costs[i].g_x.data.0), &mut g_x, None);
+            gather::<AVX, NU, 1>(std::array::from_fn(|l| &lane(l).costs[i].g_u.data.0), &mut g_u, None);
+            let (mut q_x, mut q_u) = (g_x[0], g_u[0]);
+            if i < t {
+                a.add_tr_mul_vec(&v_next, &mut q_x);
+                b.add_tr_mul_vec(&v_next, &mut q_u);
+            }
+            for (c, v) in v_next.iter_mut().enumerate() {
+                let mut acc = [-0.0; LANES];
+                for r in 0..NU {
+                    mul_add(&mut acc, &gain[c][r], &q_u[r]);
+                }
+                for l in 0..LANES {
+                    v[l] = q_x[c][l] + acc[l];
+                }
+            }
+            *k_aff = lc.solve_upper(&lc.solve_lower(&q_u)).map(|k| k.map(|v| -v));
+            for l in 0..LANES {
+                zero_tail[l] = zero_tail[l] && g_x[0].iter().chain(&g_u[0]).all(|v| v[l] == 0.0);
+                if zero_tail[l] {
+                    for v in v_next.iter_mut().chain(k_aff.iter_mut()) {
+                        v[l] = 0.0;
+                    }
+                }
+            }
+        }
         for (l, st) in stages.iter_mut().enumerate() {
             st[i].chol = chols[l];
         }
@@ -497,12 +635,40 @@ fn factorize_generic<const AVX: bool>(
             }
         }
     }
-    stages
+    // The forward rollout (`solve`): u_i = k_i + K_i x_i, x_{i+1} = A_i x_i + B_i u_i.
+    let mut solutions: Vec<LqSolution> = Vec::new();
+    if solve {
+        solutions = (0..n).map(|_| LqSolution { x: Vec::with_capacity(t + 1), u: Vec::with_capacity(t + 1), lambda: Vec::new() }).collect();
+        let mut x = [[ZERO; NX]; 1];
+        gather::<AVX, NX, 1>(std::array::from_fn(|l| &lane(l).x_init.data.0), &mut x, None);
+        let [mut x] = x;
+        for (i, st) in buffers.stages[..=t].iter().enumerate() {
+            let mut kx = [ZERO; NU];
+            for c in 0..NX {
+                for r in 0..NU {
+                    mul_add(&mut kx[r], &st.gain[c][r], &x[c]);
+                }
+            }
+            let u: [V; NU] = std::array::from_fn(|r| std::array::from_fn(|l| st.k[r][l] + kx[r][l]));
+            for (l, sol) in solutions.iter_mut().enumerate() {
+                sol.x.push(VecX::from_fn(|r, _| x[r][l]));
+                sol.u.push(VecU::from_fn(|r, _| u[r][l]));
+            }
+            if i < t {
+                let (mut ax, mut bu) = ([ZERO; NX], [ZERO; NX]);
+                st.a.add_mul_vec(&x, &mut ax);
+                st.b.add_mul_vec(&u, &mut bu);
+                x = std::array::from_fn(|r| std::array::from_fn(|l| ax[r][l] + bu[r][l]));
+            }
+        }
+    }
+    let factors = stages
         .into_iter()
         .enumerate()
         .map(|(l, stages)| match failed[l].take() {
             Some(e) => Err(e),
             None => Ok(RiccatiFactor { stages, regularised_stages: regularised[l] }),
         })
-        .collect()
+        .collect();
+    (factors, solutions)
 }

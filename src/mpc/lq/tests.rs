@@ -231,7 +231,30 @@ fn assert_lanes_equal_scalar(problems: &[LqProblem], what: &str) {
                 }
             }
         }
+        // With the solve: the same factors, and each solution the scalar `solve_states`
+        // of its problem (buffers reused from a call on other problems).
+        let mut buffers = LaneSolveBuffers::default();
+        let _ = factorize_solve_lanes(&[&random_problem(&mut ChaCha8Rng::seed_from_u64(1), 13)], reg, &mut [], &mut buffers);
+        let solved = factorize_solve_lanes(&refs, reg, &mut spare, &mut buffers);
+        assert_eq!(solved.len(), group.len(), "{what}: one solve per problem");
+        for (k, (lane, p)) in solved.iter().zip(group).enumerate() {
+            match (lane, factorize(p, reg)) {
+                (Ok((lf, ls)), Ok(s)) => {
+                    assert!(factor_bits(lf) == factor_bits(&s), "{what}, solved: lane {k} differs from the scalar factor");
+                    let scalar = solve_states(&s, p);
+                    assert!(ls.lambda.is_empty() && ls.x.len() == scalar.x.len() && ls.u.len() == scalar.u.len(), "{what}: lane {k}'s solution shape");
+                    assert!(solution_bits(ls) == solution_bits(&scalar), "{what}: lane {k}'s solution differs from the scalar solve_states");
+                }
+                (Err(l), Err(s)) => assert_eq!(*l, s, "{what}, solved: lane {k}"),
+                (l, s) => panic!("{what}, solved: lane {k}: {:?} against the scalar {:?}", l.is_ok(), s.is_ok()),
+            }
+        }
     }
+}
+
+/// Bit patterns of an LQ solution's x and u.
+fn solution_bits(s: &LqSolution) -> Vec<u64> {
+    s.x.iter().flat_map(|v| v.iter()).chain(s.u.iter().flat_map(|v| v.iter())).map(|v| v.to_bits()).collect()
 }
 
 #[test]
@@ -242,6 +265,20 @@ fn lane_factorisation_equals_the_scalar_one_bit_for_bit() {
     assert_lanes_equal_scalar(&dense, "dense");
     let short: Vec<LqProblem> = (0..2).map(|_| random_problem(&mut rng, 1)).collect();
     assert_lanes_equal_scalar(&short, "T = 1");
+    // Without defects (the lanes solve them; with defects the scalar code does), one
+    // lane's g zero from stage 6 on (the tail the scalar solve skips), one lane's last g
+    // all zero, and one lane whose g holds a NaN (solved by the scalar code).
+    let mut free = dense[..4].to_vec();
+    for p in free.iter_mut() {
+        p.dynamics.iter_mut().for_each(|d| d.c = VecX::zeros());
+    }
+    assert_lanes_equal_scalar(&free, "defect-free");
+    for c in &mut free[1].costs[6..] {
+        (c.g_x, c.g_u) = (VecX::zeros(), VecU::zeros());
+    }
+    (free[2].costs[10].g_x, free[2].costs[10].g_u) = (VecX::zeros(), VecU::zeros());
+    free[3].costs[4].g_u[2] = f64::NAN;
+    assert_lanes_equal_scalar(&free, "zero tails and a NaN");
     // The plant's block-sparse LQ subproblems (obstacle active), whose lanes' nonzero
     // patterns differ where an entry happens to vanish in one problem only.
     let (mut batch, q, p, x0) = crate::bench::mpc_training_problems(crate::env::ScenarioKind::Obstacle, 9, 1, 3, 2.0, Some(0.3));
