@@ -151,10 +151,10 @@ fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitiv
                 stage_vectors: std::array::from_fn(|_| (Vec::with_capacity(t + 1), Vec::with_capacity(t + 1))),
                 lq: Default::default(),
                 factors: Default::default(),
-                response: Vec::new(),
+                responses: Default::default(),
                 lanes: Default::default(),
             },
-            |GroupBuffers { stage_vectors, lq: spare_lq, factors: spare_factors, response, lanes }, g| {
+            |GroupBuffers { stage_vectors, lq: spare_lq, factors: spare_factors, responses, lanes }, g| {
                 let members = g * LANES..((g + 1) * LANES).min(n);
                 let mut insts = Vec::with_capacity(LANES);
                 for (b, (qb, pb)) in members.zip(stage_vectors.iter_mut()) {
@@ -175,33 +175,55 @@ fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitiv
                         warm_start: batch.warm_starts.as_ref().map(|w| w[b].as_slice()),
                     });
                 }
+                // With Riccati the lanes solve the first LQ subproblems and form their KKT
+                // residuals beside the factorisation, and with one iteration the adjoint's
+                // responses of the sensitivities.
+                let in_lanes = batch.opts.solver == LqSolver::Riccati;
+                let lane_responses = in_lanes && sensitivities && batch.opts.iterations == 1;
                 let starts: Vec<Result<Started, Box<MpcSolution>>> =
-                    insts.iter().zip(spare_lq.iter_mut()).map(|(inst, spare)| start(&batch.model, &batch.opts, inst, std::mem::take(spare))).collect();
+                    insts.iter().zip(spare_lq.iter_mut()).map(|(inst, spare)| start(&batch.model, &batch.opts, inst, std::mem::take(spare), !in_lanes)).collect();
                 let ready: Vec<&LqProblem> = starts.iter().filter_map(|s| s.as_ref().ok().map(|s| &s.lq)).collect();
-                // With Riccati the lanes also solve the first LQ subproblems.
-                let mut firsts: std::vec::IntoIter<Result<(RiccatiFactor, Option<LqSolution>), LqError>> = if !needs_factor || ready.is_empty() {
+                type First = (Result<(RiccatiFactor, Option<LqSolution>), LqError>, Option<f64>);
+                let mut firsts: std::vec::IntoIter<First> = if !needs_factor || ready.is_empty() {
                     Vec::new()
-                } else if batch.opts.solver == LqSolver::Riccati {
-                    factorize_solve_lanes(&ready, batch.opts.regularisation, spare_factors, lanes).into_iter().map(|r| r.map(|(f, s)| (f, Some(s)))).collect()
+                } else if in_lanes {
+                    factorize_solve_lanes(&ready, batch.opts.regularisation, spare_factors, lanes, lane_responses.then_some(&mut responses[..]))
+                        .into_iter()
+                        .map(|r| (r.first.map(|(f, s)| (f, Some(s))), Some(r.kkt_residual)))
+                        .collect()
                 } else {
-                    factorize_lanes_reusing(&ready, batch.opts.regularisation, spare_factors).into_iter().map(|r| r.map(|f| (f, None))).collect()
+                    factorize_lanes_reusing(&ready, batch.opts.regularisation, spare_factors).into_iter().map(|r| (r.map(|f| (f, None)), None)).collect()
                 }
                 .into_iter();
                 let mut next_factor = 0;
+                let mut lane = 0;
                 starts
                     .into_iter()
                     .zip(&insts)
                     .zip(spare_lq.iter_mut())
                     .map(|((s, inst), spare)| match s {
-                        Ok(started) => {
+                        Ok(mut started) => {
+                            let response = lane;
+                            lane += 1;
                             let (factor, solution) = match firsts.next() {
-                                Some(Ok((f, s))) => (Some(Ok(f)), s),
-                                Some(Err(e)) => (Some(Err(e)), None),
+                                Some((first, residual)) => {
+                                    if let Some(r) = residual {
+                                        started.set_kkt_residual(r);
+                                    }
+                                    match first {
+                                        Ok((f, s)) => (Some(Ok(f)), s),
+                                        Err(e) => (Some(Err(e)), None),
+                                    }
+                                }
                                 None => (None, None),
                             };
                             let mut sol = finish(&batch.model, &batch.opts, inst, started, factor, solution);
                             if sensitivities {
-                                sol.sensitivity = FirstInputSensitivity::of(batch, &inst.reference, &sol, response);
+                                sol.sensitivity = if lane_responses {
+                                    FirstInputSensitivity::from_response(batch, &inst.reference, &sol, &responses[response])
+                                } else {
+                                    FirstInputSensitivity::of(batch, &inst.reference, &sol, &mut responses[0])
+                                };
                                 // A lean solution: what the backward of a loss on u*_0 reads
                                 // is in the sensitivity; the rest is rebuilt on demand
                                 // (`with_linearisation`), so that the batch keeps 10 kB per
@@ -242,8 +264,8 @@ struct GroupBuffers {
     lq: [LqBuffers; LANES],
     /// The stages of the lean solutions' factorisations, for the next group's.
     factors: [Vec<RiccatiStage>; LANES],
-    /// The adjoint's response of the lean solution being formed.
-    response: Vec<StageResponse>,
+    /// Per lane, the adjoint's response of the lean solution being formed.
+    responses: [Vec<StageResponse>; LANES],
     /// The lanes' per-stage data of their solves.
     lanes: LaneSolveBuffers,
 }
@@ -274,13 +296,23 @@ impl FirstInputSensitivity {
     /// iteration, Riccati, no fallback); None for any other solve.
     /// `response` is a buffer for the adjoint's response (its values are replaced).
     fn of(batch: &MpcBatch, reference: &Reference, s: &MpcSolution, response: &mut Vec<StageResponse>) -> Option<Self> {
+        first_input_response_into(Self::one_iteration(s)?, &s.lq, response);
+        Self::from_response(batch, reference, s, response)
+    }
+
+    /// The factorisation of a solve whose backward is the one-iteration VJP.
+    fn one_iteration(s: &MpcSolution) -> Option<&RiccatiFactor> {
         // A factorisation at the end means Riccati without a fallback (PCG's last solve and
         // the fallbacks keep none); no earlier steps and the unrolled path mean one iteration.
-        let (Some(factor), Some(sol)) = (&s.factor, &s.lq_solution) else { return None };
-        if s.stats.gradient_path != GradientPath::Unrolled || !s.steps.is_empty() {
-            return None;
-        }
-        first_input_response_into(factor, &s.lq, response);
+        let (Some(factor), Some(_)) = (&s.factor, &s.lq_solution) else { return None };
+        (s.stats.gradient_path == GradientPath::Unrolled && s.steps.is_empty()).then_some(factor)
+    }
+
+    /// [`Self::of`] with `response`, the [`first_input_response_into`] of `s`'s
+    /// factorisation (formed by the caller: the batch's lanes).
+    fn from_response(batch: &MpcBatch, reference: &Reference, s: &MpcSolution, response: &[StageResponse]) -> Option<Self> {
+        Self::one_iteration(s)?;
+        let sol = s.lq_solution.as_ref()?;
         let mut entries = Vec::with_capacity(response.len() * NW);
         for (i, z) in response.iter().enumerate() {
             let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);

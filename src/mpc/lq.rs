@@ -37,7 +37,7 @@
 use nalgebra::{SMatrix, SVector};
 
 mod lanes;
-pub use lanes::{LANES, LaneSolveBuffers, factorize_lanes, factorize_lanes_reusing, factorize_solve_lanes};
+pub use lanes::{LANES, LaneSolve, LaneSolveBuffers, factorize_lanes, factorize_lanes_reusing, factorize_solve_lanes};
 mod response;
 pub use response::{StageResponse, first_input_response_into};
 
@@ -280,6 +280,23 @@ impl<const N: usize> SparseCols<N> {
         }
         out
     }
+}
+
+/// The largest |entry| of the reduced gradient ∂J/∂u at the LQ subproblem's zero step (its
+/// KKT residual there): with λ_T = g_x,T and λ_i = g_x,i + A_iᵀλ_{i+1}, the entries of
+/// g_u,i + B_iᵀλ_{i+1} (and of g_u,T). The products skip the exact zeros, in the order the
+/// lanes repeat ([`factorize_solve_lanes`]).
+pub fn reduced_gradient_norm(lq: &LqProblem) -> f64 {
+    let t = lq.dynamics.len();
+    let mut lambda = lq.costs[t].g_x;
+    let mut worst = lq.costs[t].g_u.amax();
+    for i in (0..t).rev() {
+        let d = &lq.dynamics[i];
+        let gu = lq.costs[i].g_u + tr_mul_nonzeros(&d.b, &lambda);
+        worst = worst.max(gu.amax());
+        lambda = lq.costs[i].g_x + tr_mul_nonzeros(&d.a, &lambda);
+    }
+    worst
 }
 
 /// Sᵀ v for a 12×N S: entry c is Σ_k S[k, c] v_k over S's nonzeros in k order, a sum

@@ -24,7 +24,7 @@
 //! non-finite result → the output is the hover input and `fallback` says why.
 //! Q_uu made positive definite by μI is counted in `regularised_stages`.
 
-use super::lq::{LqError, LqProblem, LqSolution, Regularisation, RiccatiFactor, StageCost, StageDynamics, VecX, factorize, solve_states};
+use super::lq::{LqError, LqProblem, LqSolution, Regularisation, RiccatiFactor, StageCost, StageDynamics, VecX, factorize, reduced_gradient_norm, solve_states};
 use super::pcg::{PcgOptions, solve_pcg};
 use super::problem::{Reference, SoftConstraints, VecW, quadratise, stage_cost};
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, boxminus, boxplus};
@@ -291,26 +291,13 @@ fn fill_costs(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input],
     costs.extend((0..xs.len()).map(|i| quadratise(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)));
 }
 
-fn reduced_gradient_norm(lq: &LqProblem) -> f64 {
-    let t = lq.dynamics.len();
-    let mut lambda = lq.costs[t].g_x;
-    let mut worst = lq.costs[t].g_u.amax();
-    for i in (0..t).rev() {
-        let d = &lq.dynamics[i];
-        let gu = lq.costs[i].g_u + d.b.tr_mul(&lambda);
-        worst = worst.max(gu.amax());
-        lambda = lq.costs[i].g_x + d.a.tr_mul(&lambda);
-    }
-    worst
-}
-
 fn finite_instance(inst: &MpcInstance) -> bool {
     inst.x0.is_finite() && inst.q.iter().chain(inst.p).all(|v| v.iter().all(|x| x.is_finite()))
 }
 
 /// Solves one MPC problem (horizon T = `inst.q.len() − 1`).
 pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSolution {
-    match start(model, opts, inst, Default::default()) {
+    match start(model, opts, inst, Default::default(), true) {
         Ok(started) => finish(model, opts, inst, started, None, None),
         Err(fallback) => *fallback,
     }
@@ -328,6 +315,13 @@ pub(crate) struct Started {
 }
 
 impl Started {
+    /// The residual of the first LQ subproblem, [`reduced_gradient_norm`] of `lq` (the
+    /// statistics' kkt_residual and initial_kkt_residual).
+    pub fn set_kkt_residual(&mut self, r: f64) {
+        self.stats.kkt_residual = r;
+        self.stats.initial_kkt_residual = r;
+    }
+
     /// Whether the first iteration factorises its LQ subproblem (Riccati, or a line search
     /// that needs the gains).
     pub fn needs_factor(opts: &SqpOptions) -> bool {
@@ -338,7 +332,9 @@ impl Started {
 /// The first part of [`solve`]: everything before the first factorisation, or the
 /// fallback solution of a non-finite instance. The first LQ subproblem goes into the
 /// buffers `spare` (their capacity reused: [`super::batch::solve_batch`] recycles them).
-pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance, spare: LqBuffers) -> Result<Started, Box<MpcSolution>> {
+/// Without `kkt_residual` its residual is left to the caller ([`Started::set_kkt_residual`]:
+/// the batch's lanes form it beside the factorisation).
+pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance, spare: LqBuffers, kkt_residual: bool) -> Result<Started, Box<MpcSolution>> {
     let t = inst.q.len() - 1;
     assert!(t >= 1 && inst.p.len() == t + 1, "MPC instance: q and p need T + 1 ≥ 2 stages");
     let hover = model.params.hover_input();
@@ -346,7 +342,7 @@ pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance, sp
         Some(w) if w.len() == t + 1 => (0..=t).map(|i| w[(i + 1).min(t)]).collect(),
         _ => vec![hover; t + 1],
     };
-    let mut stats = SolveStats {
+    let stats = SolveStats {
         iterations: 0,
         kkt_residual: f64::NAN,
         initial_kkt_residual: f64::NAN,
@@ -364,9 +360,11 @@ pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance, sp
     // The cost is only needed by the line search between iterations.
     let cost = if opts.iterations > 1 { total_cost(model, inst, &xs, &us) } else { f64::NAN };
     let lq = build_lq_reusing(model, inst, &xs, &us, spare);
-    stats.kkt_residual = reduced_gradient_norm(&lq);
-    stats.initial_kkt_residual = stats.kkt_residual;
-    Ok(Started { xs, us, cost, stats, lq })
+    let mut started = Started { xs, us, cost, stats, lq };
+    if kkt_residual {
+        started.set_kkt_residual(reduced_gradient_norm(&started.lq));
+    }
+    Ok(started)
 }
 
 /// The hover fallback of a solve that failed for `why`.

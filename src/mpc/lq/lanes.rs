@@ -10,7 +10,8 @@
 //! therefore bit for bit the one [`factorize`](super::factorize) returns for that problem
 //! (tested), whichever instruction set ran.
 
-use super::{Chol4, LqError, LqProblem, LqSolution, MatUU, MatUX, NU, NX, Regularisation, RiccatiFactor, RiccatiStage, VecU, VecX, cholesky_regularised, solve_states};
+use super::response::{StageResponse, first_input_response_into};
+use super::{Chol4, LqError, LqProblem, LqSolution, MatUU, MatUX, NU, NX, Regularisation, RiccatiFactor, RiccatiStage, VecU, VecX, cholesky_regularised, reduced_gradient_norm, solve_states};
 
 /// Problems per call of [`factorize_lanes`].
 pub const LANES: usize = 4;
@@ -257,6 +258,7 @@ fn scatter_avx<const R: usize, const N: usize>(src: &[[V; R]; N], m: [&mut [[f64
 }
 
 /// The Cholesky factors of the lanes' Q_uu, lane by lane in the vector layout.
+#[derive(Clone, Copy)]
 struct LaneChol {
     l: [[V; NU]; NU],
     inv_diag: [V; NU],
@@ -397,47 +399,178 @@ struct LaneStage {
 #[derive(Default)]
 pub struct LaneSolveBuffers {
     stages: Vec<LaneStage>,
+    /// Stage 0's Cholesky factors (the response's U_0).
+    chol0: Option<LaneChol>,
 }
 
-/// [`factorize_lanes_reusing`] and, with each problem's factor, its
-/// [`solve_states`](super::solve_states): the affine backward pass runs in the lanes
-/// beside the factorisation, and the forward rollout after it, both with the scalar
-/// code's operations in its order (the sparse products over the lanes' union pattern, as
-/// the factorisation's). Each solution is therefore bit for bit the scalar one (tested). A
-/// lane with defects (c_i ≠ 0) or whose lane solution is not finite is solved by the
-/// scalar code instead (the union pattern could carry another lane's NaN position into a
+// The response's recursions read clearest with explicit indices, as the scalar code's.
+#[allow(clippy::needless_range_loop)]
+impl LaneSolveBuffers {
+    /// [`first_input_response_into`] of every lane from the last call's stages (horizon
+    /// `t`), written into `out[l]` for the live lanes: the same operations in the same
+    /// order per lane, the products with A and B over the lanes' union pattern (an added
+    /// 0·v is ±0 and leaves these sums from +0 unchanged). Rows are (X_i; U_i), one entry
+    /// per direction j. Returns per lane whether every entry is finite (where one is not,
+    /// a product the scalar code forms and the lanes skip could differ: 0·∞).
+    fn responses(&self, t: usize, out: &mut [Vec<StageResponse>]) -> [bool; LANES] {
+        #[cfg(target_arch = "x86_64")]
+        if std::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2 (checked above); the function only needs that feature.
+            return unsafe { self.responses_avx2(t, out) };
+        }
+        self.responses_generic::<false>(t, out)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    fn responses_avx2(&self, t: usize, out: &mut [Vec<StageResponse>]) -> [bool; LANES] {
+        self.responses_generic::<true>(t, out)
+    }
+
+    /// The body of [`Self::responses`] (inlined into each instruction-set variant).
+    #[inline(always)]
+    fn responses_generic<const AVX: bool>(&self, t: usize, out: &mut [Vec<StageResponse>]) -> [bool; LANES] {
+        let lc = self.chol0.as_ref().expect("responses follow a solve");
+        // U_0 = Q_uu,0⁻¹ column by column, as the scalar −Q_uu⁻¹(−e_j).
+        let mut cur = [[ZERO; NU]; NX + NU];
+        for j in 0..NU {
+            let mut e = [ZERO; NU];
+            e[j] = [-1.0; LANES];
+            let col = lc.solve_upper(&lc.solve_lower(&e));
+            for r in 0..NU {
+                cur[NX + r][j] = col[r].map(|v| -v);
+            }
+        }
+        for o in out.iter_mut() {
+            o.clear();
+            o.resize(t + 1, [[0.0; NU]; NX + NU]);
+        }
+        let n = out.len().min(LANES);
+        // The sum of every entry: finite where they all are (short of an overflow, which
+        // only sends the lane to the scalar code).
+        let mut sum = ZERO;
+        // Where the short group's spare lanes go.
+        let mut spare = [[[0.0; NU]; NX + NU]; LANES];
+        for i in 0..=t {
+            for row in &cur {
+                for v in row {
+                    for l in 0..LANES {
+                        sum[l] += v[l];
+                    }
+                }
+            }
+            {
+                let mut dst = spare.iter_mut();
+                let mut live = out[..n].iter_mut().map(|o| &mut o[i]);
+                let targets: [&mut StageResponse; LANES] = std::array::from_fn(|_| live.next().unwrap_or_else(|| dst.next().expect("LANES spare rows")));
+                scatter::<AVX, NU, { NX + NU }>(&cur, targets);
+            }
+            if i == t {
+                break;
+            }
+            // X_{i+1} = A_i X_i + B_i U_i (A's columns, then B's), U_{i+1} = K_{i+1} X_{i+1}.
+            let (st, next) = (&self.stages[i], &self.stages[i + 1]);
+            let mut x = [[ZERO; NU]; NX];
+            for c in 0..NX {
+                for (k, s) in st.a.col(c) {
+                    for j in 0..NU {
+                        mul_add(&mut x[k][j], s, &cur[c][j]);
+                    }
+                }
+            }
+            for c in 0..NU {
+                for (k, s) in st.b.col(c) {
+                    for j in 0..NU {
+                        mul_add(&mut x[k][j], s, &cur[NX + c][j]);
+                    }
+                }
+            }
+            for r in 0..NU {
+                for j in 0..NU {
+                    let mut acc = ZERO;
+                    for c in 0..NX {
+                        mul_add(&mut acc, &next.gain[c][r], &x[c][j]);
+                    }
+                    cur[NX + r][j] = acc;
+                }
+            }
+            cur[..NX].copy_from_slice(&x);
+        }
+        sum.map(f64::is_finite)
+    }
+}
+
+
+/// One problem's result of [`factorize_solve_lanes`].
+#[derive(Debug)]
+pub struct LaneSolve {
+    /// Its factorisation and [`solve_states`](super::solve_states) with it.
+    pub first: Result<(RiccatiFactor, LqSolution), LqError>,
+    /// Its [`reduced_gradient_norm`](super::reduced_gradient_norm) (also when the
+    /// factorisation failed).
+    pub kkt_residual: f64,
+}
+
+/// [`factorize_lanes_reusing`] and, per problem, its KKT residual and its
+/// [`solve_states`](super::solve_states) with its factor: the residual's pass and the
+/// affine backward pass run in the lanes beside the factorisation, and the forward rollout
+/// after it, all with the scalar code's operations in its order (the sparse products over
+/// the lanes' union pattern, as the factorisation's). Each result is therefore bit for
+/// bit the scalar one (tested). A lane with defects (c_i ≠ 0), or whose lane results are
+/// not finite, gets the scalar code's instead (the union pattern could carry a NaN into a
 /// product the scalar code skips).
+///
+/// With `responses` (one buffer per problem), the lanes also form each problem's
+/// [`first_input_response_into`] in its buffer after the rollout, bit for bit the scalar
+/// one too (a lane whose response is not finite gets the scalar one; a failed lane's
+/// buffer holds no meaning).
 pub fn factorize_solve_lanes(
     problems: &[&LqProblem],
     reg: Regularisation,
     spare: &mut [Vec<RiccatiStage>],
     buffers: &mut LaneSolveBuffers,
-) -> Vec<Result<(RiccatiFactor, LqSolution), LqError>> {
-    let (factors, solutions) = factorize_lanes_with(problems, reg, spare, buffers, true);
+    mut responses: Option<&mut [Vec<StageResponse>]>,
+) -> Vec<LaneSolve> {
+    if let Some(r) = &responses {
+        assert!(r.len() >= problems.len(), "factorize_solve_lanes: one response buffer per problem");
+    }
+    let (factors, solutions, residuals) = factorize_lanes_with(problems, reg, spare, buffers, true);
+    let responses_finite = match responses.as_deref_mut() {
+        Some(r) => buffers.responses(problems[0].dynamics.len(), &mut r[..problems.len()]),
+        None => [true; LANES],
+    };
     factors
         .into_iter()
         .zip(solutions)
+        .zip(residuals)
         .zip(problems)
-        .map(|((f, sol), p)| {
-            f.map(|f| {
+        .enumerate()
+        .map(|(l, (((f, sol), r), p))| {
+            let first = f.map(|f| {
                 let finite = sol.x.iter().all(|x| x.iter().all(|v| v.is_finite())) && sol.u.iter().all(|u| u.iter().all(|v| v.is_finite()));
                 let defect_free = p.dynamics.iter().all(|d| d.c.iter().all(|v| *v == 0.0));
                 let sol = if finite && defect_free { sol } else { solve_states(&f, p) };
+                if let Some(out) = responses.as_deref_mut().map(|r| &mut r[l])
+                    && !responses_finite[l]
+                {
+                    first_input_response_into(&f, p, out);
+                }
                 (f, sol)
-            })
+            });
+            LaneSolve { first, kkt_residual: if r.is_finite() { r } else { reduced_gradient_norm(p) } }
         })
         .collect()
 }
 
 /// The factorisations of [`factorize_lanes_reusing`] and, with `solve`, the lanes'
-/// defect-free solutions (empty otherwise).
+/// defect-free solutions and KKT residuals (empty otherwise).
 fn factorize_lanes_with(
     problems: &[&LqProblem],
     reg: Regularisation,
     spare: &mut [Vec<RiccatiStage>],
     buffers: &mut LaneSolveBuffers,
     solve: bool,
-) -> (Vec<Result<RiccatiFactor, LqError>>, Vec<LqSolution>) {
+) -> LaneResults {
     assert!(!problems.is_empty() && problems.len() <= LANES, "factorize_lanes: 1 to {LANES} problems");
     let t = problems[0].dynamics.len();
     for p in problems {
@@ -454,7 +587,7 @@ fn factorize_lanes_with(
     factorize_generic::<false>(&lanes, problems.len(), t, reg, spare, buffers, solve)
 }
 
-type LaneResults = (Vec<Result<RiccatiFactor, LqError>>, Vec<LqSolution>);
+type LaneResults = (Vec<Result<RiccatiFactor, LqError>>, Vec<LqSolution>, Vec<f64>);
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
@@ -520,6 +653,11 @@ fn factorize_generic<const AVX: bool>(
     let mut v_next = [ZERO; NX];
     let mut zero_tail = [true; LANES];
     let (mut g_x, mut g_u) = ([[ZERO; NX]; 1], [[ZERO; NU]; 1]);
+    // The KKT residual's pass (`solve`): λ_{i+1} and the largest |g_u + Bᵀλ| so far.
+    // `finite` stays ±0 in a lane while every λ and g_u + Bᵀλ there is finite (the max
+    // would hide a NaN that the scalar code's skipped products might not have).
+    let mut lambda = [ZERO; NX];
+    let (mut worst, mut finite) = ([0.0f64; LANES], ZERO);
     for i in (0..=t).rev() {
         let LaneStage { a, b, gain, k: k_aff } = &mut buffers.stages[if solve { i } else { 0 }];
         gather::<AVX, NX, NX>(std::array::from_fn(|l| &lane(l).costs[i].h_xx.data.0), &mut q_xx, None);
@@ -570,6 +708,9 @@ fn factorize_generic<const AVX: bool>(
                 LaneChol::pack(&chols)
             }
         };
+        if solve && i == 0 {
+            buffers.chol0 = Some(lc);
+        }
         // Y = L⁻¹ Q_ux and K = −L⁻ᵀ Y, column by column.
         for c in 0..NX {
             y[c] = lc.solve_lower(&q_ux[c]);
@@ -594,6 +735,21 @@ fn factorize_generic<const AVX: bool>(
             if i < t {
                 a.add_tr_mul_vec(&v_next, &mut q_x);
                 b.add_tr_mul_vec(&v_next, &mut q_u);
+                let (mut gu, mut next) = (g_u[0], g_x[0]);
+                b.add_tr_mul_vec(&lambda, &mut gu);
+                for (l, w) in worst.iter_mut().enumerate() {
+                    *w = w.max(VecU::from_fn(|r, _| gu[r][l]).amax());
+                }
+                a.add_tr_mul_vec(&lambda, &mut next);
+                lambda = next;
+                for v in gu.iter().chain(&lambda) {
+                    mul_add(&mut finite, v, &ZERO);
+                }
+            } else {
+                lambda = g_x[0];
+                for (l, w) in worst.iter_mut().enumerate() {
+                    *w = VecU::from_fn(|r, _| g_u[0][r][l]).amax();
+                }
             }
             for (c, v) in v_next.iter_mut().enumerate() {
                 let mut acc = [-0.0; LANES];
@@ -670,5 +826,6 @@ fn factorize_generic<const AVX: bool>(
             None => Ok(RiccatiFactor { stages, regularised_stages: regularised[l] }),
         })
         .collect();
-    (factors, solutions)
+    let residuals = if solve { (0..n).map(|l| if finite[l] == 0.0 { worst[l] } else { f64::NAN }).collect() } else { Vec::new() };
+    (factors, solutions, residuals)
 }

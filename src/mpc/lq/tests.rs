@@ -231,19 +231,27 @@ fn assert_lanes_equal_scalar(problems: &[LqProblem], what: &str) {
                 }
             }
         }
-        // With the solve: the same factors, and each solution the scalar `solve_states`
-        // of its problem (buffers reused from a call on other problems).
+        // With the solve: the same factors, each solution the scalar `solve_states` of its
+        // problem, each KKT residual its `reduced_gradient_norm` and each first-input
+        // response the scalar one (buffers reused from a call on other problems, response
+        // buffers of other lengths holding NaN).
         let mut buffers = LaneSolveBuffers::default();
-        let _ = factorize_solve_lanes(&[&random_problem(&mut ChaCha8Rng::seed_from_u64(1), 13)], reg, &mut [], &mut buffers);
-        let solved = factorize_solve_lanes(&refs, reg, &mut spare, &mut buffers);
+        let _ = factorize_solve_lanes(&[&random_problem(&mut ChaCha8Rng::seed_from_u64(1), 13)], reg, &mut [], &mut buffers, None);
+        let mut responses: Vec<Vec<StageResponse>> = (0..group.len()).map(|l| vec![[[f64::NAN; NU]; NX + NU]; 3 * l]).collect();
+        let solved = factorize_solve_lanes(&refs, reg, &mut spare, &mut buffers, Some(&mut responses));
         assert_eq!(solved.len(), group.len(), "{what}: one solve per problem");
         for (k, (lane, p)) in solved.iter().zip(group).enumerate() {
-            match (lane, factorize(p, reg)) {
+            assert_eq!(lane.kkt_residual.to_bits(), reduced_gradient_norm(p).to_bits(), "{what}: lane {k}'s KKT residual");
+            match (&lane.first, factorize(p, reg)) {
                 (Ok((lf, ls)), Ok(s)) => {
                     assert!(factor_bits(lf) == factor_bits(&s), "{what}, solved: lane {k} differs from the scalar factor");
                     let scalar = solve_states(&s, p);
                     assert!(ls.lambda.is_empty() && ls.x.len() == scalar.x.len() && ls.u.len() == scalar.u.len(), "{what}: lane {k}'s solution shape");
                     assert!(solution_bits(ls) == solution_bits(&scalar), "{what}: lane {k}'s solution differs from the scalar solve_states");
+                    let mut response = Vec::new();
+                    first_input_response_into(&s, p, &mut response);
+                    let bits = |r: &[StageResponse]| r.iter().flatten().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
+                    assert!(bits(&responses[k]) == bits(&response), "{what}: lane {k}'s response differs from the scalar one");
                 }
                 (Err(l), Err(s)) => assert_eq!(*l, s, "{what}, solved: lane {k}"),
                 (l, s) => panic!("{what}, solved: lane {k}: {:?} against the scalar {:?}", l.is_ok(), s.is_ok()),
