@@ -196,15 +196,16 @@ fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitiv
                 }
                 .into_iter();
                 let mut next_factor = 0;
-                let mut lane = 0;
+                // A started problem's place among `ready` (its lane).
+                let mut ready_index = 0;
                 starts
                     .into_iter()
                     .zip(&insts)
                     .zip(spare_lq.iter_mut())
                     .map(|((s, inst), spare)| match s {
                         Ok(mut started) => {
-                            let response = lane;
-                            lane += 1;
+                            let lane = ready_index;
+                            ready_index += 1;
                             let (factor, solution) = match firsts.next() {
                                 Some((first, residual)) => {
                                     if let Some(r) = residual {
@@ -220,7 +221,7 @@ fn solve_batch_with(batch: &MpcBatch, q: &[f64], p: &[f64], x0: &[f64], sensitiv
                             let mut sol = finish(&batch.model, &batch.opts, inst, started, factor, solution);
                             if sensitivities {
                                 sol.sensitivity = if lane_responses {
-                                    FirstInputSensitivity::from_response(batch, &inst.reference, &sol, &responses[response])
+                                    FirstInputSensitivity::from_response(batch, &inst.reference, &sol, &responses[lane])
                                 } else {
                                     FirstInputSensitivity::of(batch, &inst.reference, &sol, &mut responses[0])
                                 };

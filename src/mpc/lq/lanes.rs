@@ -431,10 +431,10 @@ impl LaneSolveBuffers {
     #[inline(always)]
     fn responses_generic<const AVX: bool>(&self, t: usize, out: &mut [Vec<StageResponse>]) -> [bool; LANES] {
         let lc = self.chol0.as_ref().expect("responses follow a solve");
-        // U_0 = Q_uu,0⁻¹ column by column, as the scalar −Q_uu⁻¹(−e_j).
+        // U_0 = Q_uu,0⁻¹ column by column, as the scalar −Q_uu⁻¹(−e_j) (−e_j's zeros are −0).
         let mut cur = [[ZERO; NU]; NX + NU];
         for j in 0..NU {
-            let mut e = [ZERO; NU];
+            let mut e = [[-0.0; LANES]; NU];
             e[j] = [-1.0; LANES];
             let col = lc.solve_upper(&lc.solve_lower(&e));
             for r in 0..NU {
@@ -499,7 +499,6 @@ impl LaneSolveBuffers {
         sum.map(f64::is_finite)
     }
 }
-
 
 /// One problem's result of [`factorize_solve_lanes`].
 #[derive(Debug)]
@@ -642,8 +641,8 @@ fn factorize_generic<const AVX: bool>(
     let mut chols = [Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] }; LANES];
     let mut spare = [MatUX::zeros(); LANES];
     // A, B and K of stage i, in `buffers.stages[i]` when the forward pass reads them again
-    // (`solve`), otherwise in one slot that every stage overwrites.
-    // Every stage overwrites what it reads, so the slots keep their old values.
+    // (`solve`), otherwise in one slot. Every stage writes its slot before anything reads
+    // it, so the slots keep the last call's values until then.
     let slots = if solve { t + 1 } else { 1 };
     if buffers.stages.len() < slots {
         buffers.stages.resize(slots, LaneStage { a: LaneCols::zeros(), b: LaneCols::zeros(), gain: [[ZERO; NU]; NX], k: [ZERO; NU] });
