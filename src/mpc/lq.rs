@@ -416,7 +416,7 @@ pub fn solve_with(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
 /// g_x + H_xx d, g_u + H_ux d.
 pub fn solve_states(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
     if p.dynamics.iter().all(|d| d.c.iter().all(|v| *v == 0.0)) {
-        return solve_rhs(f, p, |i| (p.costs[i].g_x, p.costs[i].g_u), &p.x_init, false);
+        return solve_rhs::<true>(f, p, |i| (p.costs[i].g_x, p.costs[i].g_u), &p.x_init, false);
     }
     let t = p.dynamics.len();
     let mut shift = Vec::with_capacity(t + 1);
@@ -428,7 +428,7 @@ pub fn solve_states(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
         let c = &p.costs[i];
         (c.g_x + c.h_xx * shift[i], c.g_u + c.h_ux * shift[i])
     };
-    let mut sol = solve_rhs(f, p, g_shifted, &p.x_init, false);
+    let mut sol = solve_rhs::<true>(f, p, g_shifted, &p.x_init, false);
     for (x, d) in sol.x.iter_mut().zip(&shift) {
         *x += d;
     }
@@ -438,13 +438,13 @@ pub fn solve_states(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
 /// The adjoint solution η̂ = K⁻¹ ∂ℓ/∂η of `p` (the solution of [`adjoint_problem`]) from
 /// the factorisation `f`, without building the adjoint problem.
 pub fn solve_adjoint(f: &RiccatiFactor, p: &LqProblem, dl_dx: &[VecX], dl_du: &[VecU]) -> LqSolution {
-    solve_rhs(f, p, |i| (-dl_dx[i], -dl_du[i]), &VecX::zeros(), true)
+    solve_rhs::<false>(f, p, |i| (-dl_dx[i], -dl_du[i]), &VecX::zeros(), true)
 }
 
 /// [`solve_adjoint`] for a loss on the inputs only (∂ℓ/∂x = 0). Without `costates` the
 /// returned `lambda` is empty (saves a pass when only x̂, û are needed).
 pub fn solve_adjoint_inputs(f: &RiccatiFactor, p: &LqProblem, dl_du: &[VecU], costates: bool) -> LqSolution {
-    solve_rhs(f, p, |i| (VecX::zeros(), -dl_du[i]), &VecX::zeros(), costates)
+    solve_rhs::<false>(f, p, |i| (VecX::zeros(), -dl_du[i]), &VecX::zeros(), costates)
 }
 
 /// The costates λ_0..λ_T of `p` at its solution (x, u) (with the linear terms `g_x(i)`),
@@ -466,10 +466,11 @@ pub fn costates(p: &LqProblem, x: &[VecX], u: &[VecU], g_x: impl Fn(usize) -> Ve
 
 /// Backward affine pass and forward rollout of the defect-free LQ problem with the H, A, B
 /// of `p`, linear terms `g(i)` and the initial state `x_init`; the costates only with
-/// `costates` (otherwise `lambda` is empty). The products with A and B skip their exact
-/// zeros and every sum runs in a fixed order, which the lanes' solve
-/// ([`factorize_solve_lanes`]) repeats bit for bit.
-fn solve_rhs(f: &RiccatiFactor, p: &LqProblem, g: impl Fn(usize) -> (VecX, VecU), x_init: &VecX, costates_too: bool) -> LqSolution {
+/// `costates` (otherwise `lambda` is empty). With `NONZEROS` (the state solve) the products
+/// with A, B and K skip A's and B's exact zeros and every sum runs in a fixed order, which
+/// the lanes' solve ([`factorize_solve_lanes`]) repeats bit for bit; without (the adjoint
+/// solves, which no lane repeats) they are nalgebra's, whose vectorised sums are faster.
+fn solve_rhs<const NONZEROS: bool>(f: &RiccatiFactor, p: &LqProblem, g: impl Fn(usize) -> (VecX, VecU), x_init: &VecX, costates_too: bool) -> LqSolution {
     let dynamics = &p.dynamics;
     let t = dynamics.len();
     let st = &f.stages;
@@ -491,10 +492,14 @@ fn solve_rhs(f: &RiccatiFactor, p: &LqProblem, g: impl Fn(usize) -> (VecX, VecU)
             (g_x, g_u)
         } else {
             let d = &dynamics[i];
-            (g_x + tr_mul_nonzeros(&d.a, &v_next), g_u + tr_mul_nonzeros(&d.b, &v_next))
+            if NONZEROS {
+                (g_x + tr_mul_nonzeros(&d.a, &v_next), g_u + tr_mul_nonzeros(&d.b, &v_next))
+            } else {
+                (g_x + d.a.tr_mul(&v_next), g_u + d.b.tr_mul(&v_next))
+            }
         };
         // v = q_x + Q_uxᵀ k = q_x + Kᵀ q_u (K = −Q_uu⁻¹Q_ux, k = −Q_uu⁻¹q_u).
-        v_next = q_x + gain_tr_mul(&st[i].gain, &q_u);
+        v_next = q_x + if NONZEROS { gain_tr_mul(&st[i].gain, &q_u) } else { st[i].gain.tr_mul(&q_u) };
         u[i] = -st[i].chol.solve(&q_u);
     }
     // Forward.
@@ -502,10 +507,10 @@ fn solve_rhs(f: &RiccatiFactor, p: &LqProblem, g: impl Fn(usize) -> (VecX, VecU)
     x.push(*x_init);
     for i in 0..=t {
         let xi = x[i];
-        u[i] += gain_mul(&st[i].gain, &xi);
+        u[i] += if NONZEROS { gain_mul(&st[i].gain, &xi) } else { st[i].gain * xi };
         if i < t {
             let d = &dynamics[i];
-            x.push(mul_nonzeros(&d.a, &xi) + mul_nonzeros(&d.b, &u[i]));
+            x.push(if NONZEROS { mul_nonzeros(&d.a, &xi) + mul_nonzeros(&d.b, &u[i]) } else { d.a * xi + d.b * u[i] });
         }
     }
     let lambda = if costates_too { costates(p, &x, &u, |i| g(i).0) } else { Vec::new() };
