@@ -104,15 +104,7 @@ impl<const N: usize> LaneCols<N> {
     /// full (the scalar `tr_mul_nonzeros`).
     #[inline(always)]
     fn add_tr_mul_vec(&self, v: &[V; NX], out: &mut [V; N]) {
-        for (c, o) in out.iter_mut().enumerate() {
-            let mut acc = [-0.0; LANES];
-            for (k, s) in self.col(c) {
-                mul_add(&mut acc, s, &v[k]);
-            }
-            for l in 0..LANES {
-                o[l] += acc[l];
-            }
-        }
+        self.add_tr_mul::<1>(std::array::from_ref(v), std::array::from_mut(out));
     }
 
     /// `out` += S x = Σ_c x_c S[:, c], column by column (the scalar `mul_nonzeros`
