@@ -23,8 +23,10 @@ use crate::quadrotor::Quadrotor;
 pub struct Cli {
     /// Backend for tensor work: `ndarray` (default: the faster CPU backend as measured by
     /// `stac bench backends`), `flex`, or `wgpu` (GPU; fails with a clear message when no
-    /// adapter is usable). Simulation, controllers and MPC solves run on the host in f64;
-    /// the device carries the tensor work (the networks and the MPC op's tensors).
+    /// adapter is usable). `flex` and `wgpu` need a binary built with that Cargo feature
+    /// (`cargo build --release --features wgpu`). Simulation, controllers and MPC solves
+    /// run on the host in f64; the device carries the tensor work (the networks and the MPC
+    /// op's tensors).
     #[arg(long, global = true, value_enum, default_value_t = DEFAULT_DEVICE)]
     pub device: DeviceChoice,
     #[command(subcommand)]
@@ -506,7 +508,8 @@ pub fn run() -> anyhow::Result<()> {
             Ok(())
         }
         Command::Bench(BenchCommand::Backends(args)) => {
-            let mut choices = vec![DeviceChoice::Ndarray, DeviceChoice::Flex];
+            // The CPU backends this binary was built with (Flex is the `flex` feature).
+            let mut choices: Vec<DeviceChoice> = DeviceChoice::built().into_iter().filter(|c| *c != DeviceChoice::Wgpu).collect();
             if args.wgpu {
                 choices.push(DeviceChoice::Wgpu);
             }

@@ -3,8 +3,11 @@
 //! In Burn 0.22 the backend is picked at run time by the [`Device`]; modules and tensors
 //! carry no backend type. The default CPU device is the one `stac bench backends`
 //! measured faster on a representative workload (see [`DEFAULT_DEVICE`]).
-
-use std::sync::OnceLock;
+//!
+//! Only NdArray is always compiled. Flex and wgpu are Cargo features (`--features flex`,
+//! `--features wgpu`): the GPU stack alone is about 110 crates a CPU user need not build.
+//! Every [`DeviceChoice`] stays on the command line and in saved metadata; picking one this
+//! binary was built without is [`DeviceError::NotBuilt`], which says how to rebuild.
 
 use burn::tensor::Device;
 use serde::{Deserialize, Serialize};
@@ -17,10 +20,11 @@ use crate::error::DeviceError;
 pub enum DeviceChoice {
     /// Burn's NdArray CPU backend (deprecated upstream in 0.22, still supported here).
     Ndarray,
-    /// Burn's Flex backend: pure-Rust CPU, Burn's recommendation in 0.22.
+    /// Burn's Flex backend: pure-Rust CPU, Burn's recommendation in 0.22 (Cargo feature
+    /// `flex`).
     Flex,
     /// Burn's wgpu backend: a GPU through Vulkan/Metal/DX12 (or a software Vulkan driver
-    /// such as Mesa's lavapipe).
+    /// such as Mesa's lavapipe; Cargo feature `wgpu`).
     Wgpu,
 }
 
@@ -40,6 +44,20 @@ impl DeviceChoice {
             DeviceChoice::Wgpu => "wgpu",
         }
     }
+
+    /// Whether this binary was built with the backend's Cargo feature.
+    pub fn is_built(self) -> bool {
+        match self {
+            DeviceChoice::Ndarray => true,
+            DeviceChoice::Flex => cfg!(feature = "flex"),
+            DeviceChoice::Wgpu => cfg!(feature = "wgpu"),
+        }
+    }
+
+    /// The backends this binary was built with, NdArray first.
+    pub fn built() -> Vec<DeviceChoice> {
+        [DeviceChoice::Ndarray, DeviceChoice::Flex, DeviceChoice::Wgpu].into_iter().filter(|c| c.is_built()).collect()
+    }
 }
 
 /// Initialises the chosen backend's device (without autodiff; call `.autodiff()` on it
@@ -49,12 +67,18 @@ pub fn init_device(choice: DeviceChoice) -> Result<Device, DeviceError> {
     match choice {
         #[allow(deprecated)] // NdArray is deprecated upstream but one of our supported backends.
         DeviceChoice::Ndarray => Ok(Device::ndarray()),
+        #[cfg(feature = "flex")]
         DeviceChoice::Flex => Ok(Device::flex()),
+        #[cfg(feature = "wgpu")]
         DeviceChoice::Wgpu => wgpu_device(),
+        #[allow(unreachable_patterns)] // reachable when a feature is off
+        other => Err(DeviceError::NotBuilt { name: other.name() }),
     }
 }
 
+#[cfg(feature = "wgpu")]
 fn wgpu_device() -> Result<Device, DeviceError> {
+    use std::sync::OnceLock;
     static WGPU: OnceLock<Result<Device, String>> = OnceLock::new();
     WGPU.get_or_init(|| {
         // Adapter acquisition can panic inside the driver stack on broken setups; turn
@@ -80,8 +104,9 @@ fn wgpu_device() -> Result<Device, DeviceError> {
 }
 
 /// For tests: the wgpu device, or None (with the reason printed past the test harness's
-/// capture) when no adapter exists. With STAC_REQUIRE_WGPU=1 (set by `.ci/run`) a missing
-/// adapter is a failure, so CI cannot skip the wgpu tests silently.
+/// capture) when no adapter exists or the `wgpu` feature is off. With STAC_REQUIRE_WGPU=1
+/// (set by `.ci/run`, which builds with `--features wgpu`) either is a failure, so CI cannot
+/// skip the wgpu tests silently.
 #[cfg(test)]
 pub(crate) fn wgpu_for_test(what: &str) -> Option<Device> {
     use std::io::Write;
@@ -121,9 +146,21 @@ mod tests {
 
     #[test]
     fn cpu_backends_compute_correctly() {
-        for c in [DeviceChoice::Ndarray, DeviceChoice::Flex] {
+        for c in DeviceChoice::built().into_iter().filter(|c| *c != DeviceChoice::Wgpu) {
             check_device(&init_device(c).unwrap());
         }
+    }
+
+    /// A backend left out of the build is a clear error naming the feature, not a panic.
+    #[test]
+    fn a_backend_left_out_of_the_build_says_how_to_rebuild() {
+        for c in [DeviceChoice::Flex, DeviceChoice::Wgpu] {
+            if !c.is_built() {
+                let e = init_device(c).unwrap_err().to_string();
+                assert!(e.contains(&format!("--features {}", c.name())), "{e}");
+            }
+        }
+        assert!(DeviceChoice::Ndarray.is_built() && DeviceChoice::built()[0] == DeviceChoice::Ndarray);
     }
 
     /// Runs when a wgpu adapter exists (CI installs Mesa's lavapipe); otherwise prints

@@ -40,7 +40,14 @@ pub enum DeviceError {
         "the wgpu backend has no usable adapter: {reason}\n\
          Install a GPU driver with Vulkan support, or a software Vulkan driver \
          (Debian/Ubuntu: `apt-get install mesa-vulkan-drivers libvulkan1`), \
-         or choose a CPU backend with `--device flex` or `--device ndarray`."
+         or choose the CPU backend with `--device ndarray`."
     )]
     NoAdapter { reason: String },
+    /// The backend exists as a choice but this binary was built without its Cargo feature.
+    #[error(
+        "this build of stac has no {name} backend: it is behind the Cargo feature `{name}`.\n\
+         Rebuild with it (`cargo build --release --features {name}`, or \
+         `cargo run --release --features {name} -- ...`), or use the default `--device ndarray`."
+    )]
+    NotBuilt { name: &'static str },
 }

@@ -86,8 +86,9 @@ fn bench_env_prints_figures() {
 }
 
 #[test]
-fn wgpu_without_an_adapter_is_a_clear_error() {
-    // Hide every Vulkan and EGL driver from the loader: wgpu then finds no adapter.
+fn wgpu_without_an_adapter_or_its_feature_is_a_clear_error() {
+    // Hide every Vulkan and EGL driver from the loader: wgpu then finds no adapter (and a
+    // build without the `wgpu` feature has none to look for).
     let dir = tempfile::tempdir().unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_stac"))
         .args(["fly", "--device", "wgpu", "--episodes", "1", "--out", dir.path().to_str().unwrap()])
@@ -98,7 +99,11 @@ fn wgpu_without_an_adapter_is_a_clear_error() {
         .expect("stac runs");
     assert!(!o.status.success(), "wgpu without drivers should fail");
     let err = text(&o.stderr);
-    assert!(err.contains("no usable adapter") && err.contains("--device flex"), "{err}");
+    if cfg!(feature = "wgpu") {
+        assert!(err.contains("no usable adapter") && err.contains("--device ndarray"), "{err}");
+    } else {
+        assert!(err.contains("no wgpu backend") && err.contains("--features wgpu"), "{err}");
+    }
     assert!(!dir.path().join("metrics.json").exists());
 }
 

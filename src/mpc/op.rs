@@ -24,7 +24,11 @@ use burn::backend::autodiff::checkpoint::strategy::CheckpointStrategy;
 use burn::backend::autodiff::grads::Gradients;
 use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Autodiff, Backend, Cube, Dispatch, Flex, NdArray, TensorMetadata, backend_extension};
+#[cfg(feature = "wgpu")]
+use burn::backend::Cube;
+#[cfg(feature = "flex")]
+use burn::backend::Flex;
+use burn::backend::{Autodiff, Backend, Dispatch, NdArray, TensorMetadata, backend_extension};
 use burn::tensor::{DType, Tensor, TensorData, try_read_sync};
 
 use super::batch::{MpcBatch, backward_batch, first_inputs, solve_batch, solve_batch_for_gradients};
@@ -96,7 +100,7 @@ fn host_forward<B: Backend>(
 }
 
 /// Backends that can run the MPC op.
-#[backend_extension(NdArray, Flex, Cube, Autodiff)]
+#[backend_extension(NdArray, Flex: cfg(feature = "flex"), Cube: cfg(feature = "wgpu"), Autodiff)]
 pub trait MpcBackend: Backend {
     /// u*_0 `[B, 4]` of the batch for `q_diag`, `p` `[B, T+1, 16]` and `x0` `[B, 13]`.
     fn mpc_first_input(
@@ -111,7 +115,9 @@ pub trait MpcBackend: Backend {
 }
 
 impl MpcBackend for NdArray {}
+#[cfg(feature = "flex")]
 impl MpcBackend for Flex {}
+#[cfg(feature = "wgpu")]
 impl MpcBackend for Cube {}
 
 /// State kept for the backward: the batch, its solutions and the host copies of Q, P.
@@ -298,8 +304,9 @@ mod tests {
     }
 
     #[test]
-    fn op_gradient_equals_host_gradient_on_ndarray_and_flex() {
+    fn op_gradient_equals_host_gradient_on_the_cpu_backends() {
         check_backend(init_device(DeviceChoice::Ndarray).unwrap());
+        #[cfg(feature = "flex")]
         check_backend(init_device(DeviceChoice::Flex).unwrap());
     }
 
@@ -312,7 +319,8 @@ mod tests {
 
     #[test]
     fn op_runs_on_untracked_tensors_and_checks_shapes() {
-        let device = init_device(DeviceChoice::Flex).unwrap();
+        // Flex where it is built (a second backend beside the gradient tests' NdArray).
+        let device = init_device(if cfg!(feature = "flex") { DeviceChoice::Flex } else { DeviceChoice::Ndarray }).unwrap();
         let batch = Arc::new(test_batch(2, 1, false));
         let (q, p, x0) = test_inputs(&batch, 2);
         let (n, s) = (batch.len(), batch.horizon + 1);

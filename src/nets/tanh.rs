@@ -20,11 +20,15 @@ use burn::backend::autodiff::ops::{Backward, Ops, OpsKind};
 use burn::backend::ndarray::NdArrayTensor;
 use burn::backend::ops::FloatTensorOps;
 use burn::backend::tensor::FloatTensor;
-use burn::backend::{Autodiff, Backend, Cube, Dispatch, Flex, NdArray, backend_extension};
+#[cfg(feature = "wgpu")]
+use burn::backend::Cube;
+#[cfg(feature = "flex")]
+use burn::backend::Flex;
+use burn::backend::{Autodiff, Backend, Dispatch, NdArray, backend_extension};
 use burn::tensor::Tensor;
 
 /// Backends with the stored-output tanh.
-#[backend_extension(NdArray, Flex, Cube, Autodiff)]
+#[backend_extension(NdArray, Flex: cfg(feature = "flex"), Cube: cfg(feature = "wgpu"), Autodiff)]
 pub trait TanhBackend: Backend {
     /// tanh(x), elementwise.
     fn tanh_forward(x: FloatTensor<Self>) -> FloatTensor<Self> {
@@ -88,7 +92,9 @@ impl TanhBackend for NdArray {
         }
     }
 }
+#[cfg(feature = "flex")]
 impl TanhBackend for Flex {}
+#[cfg(feature = "wgpu")]
 impl TanhBackend for Cube {}
 
 #[derive(Debug)]
@@ -158,8 +164,9 @@ mod tests {
     }
 
     #[test]
-    fn tanh_matches_burns_tanh_and_finite_differences_on_ndarray_and_flex() {
+    fn tanh_matches_burns_tanh_and_finite_differences_on_the_cpu_backends() {
         check(Device::ndarray().autodiff());
+        #[cfg(feature = "flex")]
         check(Device::flex().autodiff());
     }
 

@@ -161,7 +161,10 @@ fn save_then_load_gives_the_same_actions_on_every_backend() {
     let (mut same, _, meta) = load_policy(&ck, &cpu(), "loaded").unwrap();
     assert_eq!(meta.iteration, 1);
     assert_eq!(actions_on(&mut same, &preset), reference, "ndarray save → load must be bit-identical");
-    let mut devices = vec![("flex", init_device(DeviceChoice::Flex).unwrap())];
+    let mut devices = Vec::new();
+    if cfg!(feature = "flex") {
+        devices.push(("flex", init_device(DeviceChoice::Flex).unwrap()));
+    }
     if let Some(d) = crate::device::wgpu_for_test("checkpoint test") {
         devices.push(("wgpu", d));
     }
