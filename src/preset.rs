@@ -171,6 +171,7 @@ impl Preset {
         self.scenario.validate()?;
         self.pd.validate()?;
         self.mpc.validate()?;
+        self.mpc.terminal_metric(&self.quadrotor)?;
         if let Some(net) = &self.net {
             net.validate()?;
         }

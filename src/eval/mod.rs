@@ -32,6 +32,22 @@ pub struct EpisodeTrace {
     pub obstacle: Option<Sphere>,
     /// How the episode ended early, if it did.
     pub termination: Option<Termination>,
+    /// The simulation step [s].
+    pub dt_s: f64,
+}
+
+/// The window at the end of an episode over which settling is measured [s].
+pub const SETTLE_WINDOW_S: f64 = 1.0;
+
+/// How well one episode settled over its last [`SETTLE_WINDOW_S`].
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Settling {
+    /// max − min of the tilt (the angle between body z and world z) [rad].
+    pub tilt_swing_rad: f64,
+    /// Largest tilt [rad].
+    pub tilt_peak_rad: f64,
+    /// Largest ‖p − p_d‖ [m].
+    pub pos_err_peak_m: f64,
 }
 
 impl EpisodeTrace {
@@ -43,6 +59,26 @@ impl EpisodeTrace {
     /// |θ(q_k; q_d)|, the attitude error's angle, for every recorded state [rad].
     pub fn attitude_errors(&self) -> Vec<f64> {
         self.states.iter().map(|x| crate::quadrotor::attitude_error(&x.q, &self.target.q_d).norm()).collect()
+    }
+
+    /// The tilt, the angle between body z and world z, for every recorded state [rad].
+    pub fn tilts(&self) -> Vec<f64> {
+        self.states.iter().map(|x| (x.q * nalgebra::Vector3::z()).z.clamp(-1.0, 1.0).acos()).collect()
+    }
+
+    /// Settling over the last [`SETTLE_WINDOW_S`]; None for an episode that ended early or
+    /// is shorter than the window.
+    pub fn settling(&self) -> Option<Settling> {
+        let n = (SETTLE_WINDOW_S / self.dt_s).round() as usize + 1;
+        if self.termination.is_some() || self.states.len() < n {
+            return None;
+        }
+        let tilts = self.tilts();
+        let tail = &tilts[tilts.len() - n..];
+        let (lo, hi) = tail.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), t| (lo.min(*t), hi.max(*t)));
+        let errs = self.position_errors();
+        let pos_err_peak_m = errs[errs.len() - n..].iter().cloned().fold(0.0, f64::max);
+        Some(Settling { tilt_swing_rad: hi - lo, tilt_peak_rad: hi, pos_err_peak_m })
     }
 
     /// |wrap(ψ_k − ψ_d)| for every recorded state [rad].
@@ -83,6 +119,7 @@ pub fn run_episodes_with(
             target: *env.target(i),
             obstacle: env.obstacle(i).copied(),
             termination: None,
+            dt_s: model.params.dt_s,
         })
         .collect();
     let mut u = vec![Input::zeros(); episodes];
@@ -172,6 +209,15 @@ pub struct Metrics {
     pub crash_rate_ci: stats::Interval,
     /// 95 % Wilson interval of the collision rate.
     pub collision_rate_ci: stats::Interval,
+    /// Tilt swing (max − min) over the last second, mean over the episodes that ran to the
+    /// end [rad] (NaN when none did).
+    pub settle_tilt_swing_rad: f64,
+    /// ... and its largest value over those episodes [rad].
+    pub settle_tilt_swing_max_rad: f64,
+    /// Peak position error over the last second, mean over those episodes [m].
+    pub settle_pos_err_peak_m: f64,
+    /// ... and its largest value [m].
+    pub settle_pos_err_peak_max_m: f64,
 }
 
 /// Reduces traces to [`Metrics`].
@@ -186,7 +232,15 @@ pub fn metrics(controller: &str, traces: &[EpisodeTrace], success_radius_m: f64)
     let crashes = count(&|t| matches!(t.termination, Some(Termination::LeftSafetyBox | Termination::Tilt | Termination::NonFinite)));
     let collisions = count(&|t| t.termination == Some(Termination::Collision));
     let n = traces.len();
+    let settled: Vec<Settling> = traces.iter().filter_map(EpisodeTrace::settling).collect();
+    let swings: Vec<f64> = settled.iter().map(|s| s.tilt_swing_rad).collect();
+    let peaks: Vec<f64> = settled.iter().map(|s| s.pos_err_peak_m).collect();
+    let max = |xs: &[f64]| xs.iter().cloned().fold(f64::NAN, f64::max);
     Metrics {
+        settle_tilt_swing_rad: mean_std(&swings).0,
+        settle_tilt_swing_max_rad: max(&swings),
+        settle_pos_err_peak_m: mean_std(&peaks).0,
+        settle_pos_err_peak_max_m: max(&peaks),
         controller: controller.to_string(),
         episodes: traces.len(),
         final_pos_err_mean_m: fm,
@@ -235,6 +289,8 @@ pub fn metrics_table(rows: &[Metrics]) -> String {
     s += &line("mean tracking err [m]", &|m| format!("{:.3}", m.mean_tracking_err_m));
     s += &line("final yaw err [rad]", &|m| format!("{:.3}", m.final_yaw_err_mean_rad));
     s += &line("attitude err std [rad]", &|m| format!("{:.3}", m.attitude_err_std_rad));
+    s += &line("last 1 s tilt swing mean/max", &|m| format!("{:.4}/{:.4}", m.settle_tilt_swing_rad, m.settle_tilt_swing_max_rad));
+    s += &line("last 1 s peak err mean/max", &|m| format!("{:.4}/{:.4}", m.settle_pos_err_peak_m, m.settle_pos_err_peak_max_m));
     s += &line("successes", &|m| format!("{}/{}", m.successes, m.episodes));
     s += &line("  95% CI (Wilson)", &|m| format!("[{:.1}, {:.1}] %", 100.0 * m.success_rate_ci.lo, 100.0 * m.success_rate_ci.hi));
     s += &line("crashes", &|m| format!("{}/{}", m.crashes, m.episodes));
@@ -339,6 +395,52 @@ mod tests {
         let m = metrics("fixed-mpc", &traces, cfg.success_radius_m);
         assert_eq!((m.crashes, m.collisions), (0, 0), "{m:?}");
         assert!(m.final_pos_err_max_m < 0.1, "obstacle final error {:.4} m", m.final_pos_err_max_m);
+    }
+
+    /// Issue 29: noise-free, the default fixed MPC (T = 10, one SQP iteration, the DARE
+    /// terminal cost) settles at every evaluation start of both scenarios: over the last
+    /// second the tilt swings by at most 5 mrad and the position error stays under 2 mm
+    /// (measured: 0.5 mrad and 0.5 mm on `reach`, 2.0 mrad and 0.9 mm on `obstacle`). The
+    /// paper's diagonal terminal cost alone, same weights otherwise, limit-cycles.
+    #[test]
+    fn the_default_fixed_mpc_settles_without_noise_and_the_diagonal_terminal_does_not() {
+        use crate::control::FixedMpcController;
+        use crate::mpc::config::TerminalCost;
+        for (kind, episodes) in [(ScenarioKind::Reach, 12), (ScenarioKind::Obstacle, 1)] {
+            let (model, cfg, _) = quiet(kind);
+            let mpc = Preset::builtin(kind).mpc;
+            assert_eq!(mpc.terminal_cost, TerminalCost::Dare, "the shipped preset's default");
+            let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(mpc.clone()), episodes, 0).unwrap();
+            let m = metrics("fixed-mpc", &traces, cfg.success_radius_m);
+            assert_eq!((m.crashes, m.collisions), (0, 0), "{kind:?}: {m:?}");
+            assert!(m.settle_tilt_swing_max_rad <= 5e-3, "{kind:?}: last-second tilt swing {:.4} rad", m.settle_tilt_swing_max_rad);
+            assert!(m.settle_pos_err_peak_max_m <= 2e-3, "{kind:?}: last-second position error {:.4} m", m.settle_pos_err_peak_max_m);
+            let diagonal = crate::mpc::config::MpcConfig { terminal_cost: TerminalCost::Diagonal, ..mpc };
+            let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(diagonal), episodes, 0).unwrap();
+            let swing = traces.iter().filter_map(EpisodeTrace::settling).map(|s| s.tilt_swing_rad).fold(0.0, f64::max);
+            assert!(!(swing <= 0.02), "{kind:?}: the diagonal terminal cost settled too (swing {swing:.4} rad)");
+        }
+    }
+
+    #[test]
+    fn settling_measures_the_last_second_and_skips_early_ends() {
+        let (model, cfg, _) = quiet(ScenarioKind::Reach);
+        let mut t = run_episodes(&model, &cfg, &mut HoverController, 1, 2).unwrap().remove(0);
+        // Tilt the last state only: the swing is that tilt, the peak error the last one.
+        let n = t.states.len();
+        t.states[n - 1].q = crate::quadrotor::quat_exp(&Vector3::new(0.1, 0.0, 0.0)) * t.states[n - 1].q;
+        t.states[n - 1].p += Vector3::new(0.0, 0.0, 0.3);
+        let s = t.settling().unwrap();
+        assert!((s.tilt_swing_rad - 0.1).abs() < 1e-9 && (s.tilt_peak_rad - 0.1).abs() < 1e-9, "{s:?}");
+        let errs = t.position_errors();
+        assert!((s.pos_err_peak_m - errs[n - 1].max(errs[n - 2])).abs() < 1e-12, "{s:?}");
+        // A state just outside the window does not count.
+        t.states[n - 1] = t.states[n - 2];
+        let before = n - 1 - (SETTLE_WINDOW_S / t.dt_s).round() as usize - 1;
+        t.states[before].q = crate::quadrotor::quat_exp(&Vector3::new(0.5, 0.0, 0.0)) * t.states[before].q;
+        assert!(t.settling().unwrap().tilt_swing_rad < 1e-9);
+        t.termination = Some(Termination::Tilt);
+        assert_eq!(t.settling(), None);
     }
 
     #[test]

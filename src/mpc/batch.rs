@@ -653,12 +653,15 @@ pub(crate) fn test_batch(n: usize, iterations: usize, with_obstacle: bool) -> Mp
             Vec::new()
         },
         margin_m: 0.1,
+        terminal: None,
     };
+    // Even problems carry the default DARE terminal cost, odd ones the diagonal one alone.
+    let dare = crate::mpc::config::MpcConfig::default().terminal_metric(&model.params).unwrap();
     MpcBatch {
         opts: SqpOptions { iterations, ..SqpOptions::default() },
         horizon: 10,
         references: (0..n).map(|b| Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.1 * b as f64) }).collect(),
-        soft: vec![soft; n],
+        soft: (0..n).map(|b| SoftConstraints { terminal: if b % 2 == 0 { dare.clone() } else { None }, ..soft.clone() }).collect(),
         warm_starts: None,
         model,
     }

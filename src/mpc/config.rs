@@ -28,17 +28,22 @@ pub type Weights = [f64; 16];
 
 /// Default weights at raw = 0 for the running stages (and [`TERMINAL_Q`] for the last).
 ///
-/// Chosen by sweeps of `stac fly --controller fixed-mpc` without noise (`reach`: 50
-/// episodes each for seeds 1–2; `obstacle`: the evaluation episode), with
-/// `soft_weight` = 1000 and `input_sharpness` = 1: among the settings with no crash and
-/// no collision, the one with the smallest worst final error (0.037 m over 250 `reach`
-/// episodes, seeds 1–5). The terminal roll/pitch weight of 80 is what settles it.
+/// Chosen with the DARE terminal cost ([`TerminalCost::Dare`], issue 29) by sweeps of
+/// `stac fly --controller fixed-mpc` over the position, altitude and velocity weights
+/// ({40…600} × {90, 180} × {4…32}), with `soft_weight` = 1000 and `input_sharpness` = 1,
+/// on two criteria: noise-free settling (last second of every episode: tilt swing
+/// ≤ 0.5 mrad and position error ≤ 0.5 mm over 250 `reach` episodes, seeds 1–5) and, with
+/// the paper's noise in Fig. 1's loop, no collision on `obstacle` (0 of 300 episodes,
+/// seeds 11–13; the neighbours with a position/velocity ratio near 19 flip at the 2 m
+/// start, those near 5–10 with lighter weights collide in 1–3 %). The weights of the
+/// diagonal terminal cost before issue 29 were [75, 75, 90, 4, 4, 6, …]: with them the
+/// T = 10 MPC limit-cycled at hover (tilt swing 0.195 rad).
 ///
 /// With one Gauss-Newton iteration linearised at the hover input, the softplus input box
 /// acts mostly through its curvature there: γβσ(1 − σ) ≈ 45 per N m² per torque bound,
 /// 90 for both. With a weak box (γ = 20) stiffer weights ask for torques far beyond
 /// ±3 N m and flip the vehicle from the 2 m start of the obstacle evaluation.
-const STAGE_Q: Weights = [75.0, 75.0, 90.0, 4.0, 4.0, 6.0, 4.0, 4.0, 1.0, 0.1, 0.1, 0.1, 0.01, 0.5, 0.5, 0.3];
+const STAGE_Q: Weights = [300.0, 300.0, 180.0, 32.0, 32.0, 6.0, 4.0, 4.0, 1.0, 0.1, 0.1, 0.1, 0.01, 0.5, 0.5, 0.3];
 /// ... and for the terminal stage.
 const TERMINAL_Q: Weights =
     [2600.0, 2600.0, 2600.0, 150.0, 150.0, 150.0, 80.0, 80.0, 10.0, 2.0, 2.0, 2.0, 0.01, 0.5, 0.5, 0.3];
@@ -59,6 +64,21 @@ pub enum PForm {
 /// Default δ_max of the target-offset form: 1 m of position (the scale of the arena),
 /// 0.5 m/s, 0.3 rad, 1 rad/s, 2 N of thrust and 0.3 / 0.3 / 0.1 N m of torque.
 const TARGET_OFFSET_MAX: Weights = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.3, 0.3, 0.3, 1.0, 1.0, 1.0, 2.0, 0.3, 0.3, 0.1];
+
+/// The terminal stage's cost.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TerminalCost {
+    /// ω_Tᵀ diag(Q_T) ω_T + P_Tᵀ ω_T + e_Tᵀ M e_T, with M the DARE solution at hover for
+    /// the running weights `q_stage` ([`super::problem::terminal_metric`]): the cost-to-go
+    /// of the infinite-horizon LQR, so the horizon's end stands in for the rest of the
+    /// flight. M is a constant; the network's Q_T and P_T act on top of it.
+    #[default]
+    Dare,
+    /// ω_Tᵀ diag(Q_T) ω_T + P_Tᵀ ω_T alone, the paper's form (and every checkpoint
+    /// trained before issue 29).
+    Diagonal,
+}
 
 /// Initial guess of the SQP iterate.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
@@ -102,6 +122,11 @@ pub struct MpcConfig {
     pub q_stage: Weights,
     /// diag(Q_T) at raw = 0 for the terminal stage.
     pub q_terminal: Weights,
+    /// Terminal cost: `dare` (the diagonal terms plus the LQR cost-to-go at hover) or
+    /// `diagonal` (the diagonal terms alone).
+    pub terminal_cost: TerminalCost,
+    /// s > 0: the DARE terminal term is s·e_Tᵀ M e_T (`terminal_cost = "dare"` only).
+    pub terminal_scale: f64,
     /// φ: q_floor = φ q₀ (0 < φ < 1).
     pub q_floor_fraction: f64,
     /// How P is formed: `scaled` (p_scale ⊙ tanh) or `target-offset` (−2 Q ⊙ δ).
@@ -139,6 +164,8 @@ impl Default for MpcConfig {
             safety_margin_m: 0.1,
             q_stage: STAGE_Q,
             q_terminal: TERMINAL_Q,
+            terminal_cost: TerminalCost::Dare,
+            terminal_scale: 1.0,
             q_floor_fraction: FLOOR_FRACTION,
             p_form: PForm::Scaled,
             p_scale: [1.0; 16],
@@ -172,6 +199,7 @@ impl MpcConfig {
         )?;
         field_check("mpc.p_scale", nonneg(&self.p_scale), "entries must be ≥ 0")?;
         field_check("mpc.target_offset_max", nonneg(&self.target_offset_max), "entries must be finite and ≥ 0")?;
+        field_check("mpc.terminal_scale", self.terminal_scale > 0.0 && self.terminal_scale.is_finite(), "must be finite and > 0")?;
         field_check("mpc.soft_weight", self.soft_weight >= 0.0, "must be ≥ 0")?;
         field_check("mpc.input_sharpness", self.input_sharpness > 0.0, "must be > 0")?;
         field_check("mpc.obstacle_sharpness", self.obstacle_sharpness > 0.0, "must be > 0")?;
@@ -179,10 +207,25 @@ impl MpcConfig {
         field_check("mpc.fixed_point_tol", self.fixed_point_tol >= 0.0 && self.fixed_point_tol.is_finite(), "must be finite and ≥ 0")
     }
 
+    /// The DARE terminal metric of this configuration (None for `terminal_cost =
+    /// "diagonal"`); an error says why the DARE has no solution.
+    pub fn terminal_metric(&self, params: &QuadrotorParams) -> Result<Option<std::sync::Arc<super::lq::MatXX>>, ConfigError> {
+        match self.terminal_cost {
+            TerminalCost::Diagonal => Ok(None),
+            TerminalCost::Dare => super::problem::terminal_metric(params, &self.q_stage, self.terminal_scale)
+                .map(Some)
+                .map_err(|reason| ConfigError::InvalidField { field: "mpc.terminal_cost".into(), reason }),
+        }
+    }
+
     /// The soft constraints of one problem: this configuration's weights with the
-    /// vehicle's input box and the given obstacle spheres.
+    /// vehicle's input box and the given obstacle spheres (and the terminal metric, which
+    /// travels with them). Panics if the DARE has no solution, which
+    /// [`crate::preset::Preset::validate`] rules out first.
     pub fn soft_constraints(&self, params: &QuadrotorParams, spheres: Vec<Sphere>) -> SoftConstraints {
+        let terminal = self.terminal_metric(params).unwrap_or_else(|e| panic!("{e}"));
         SoftConstraints {
+            terminal,
             weight: self.soft_weight,
             sharpness: self.input_sharpness,
             obstacle_sharpness: self.obstacle_sharpness,

@@ -21,6 +21,23 @@
 //! ```
 //! Gauss-Newton keeps the PSD part of the curvature: the second derivative of θ and the
 //! (negative semidefinite) curvature of −‖p − c‖ are dropped.
+//!
+//! The terminal stage may add the cost-to-go of the infinite-horizon LQR at hover
+//! (`[mpc] terminal_cost = "dare"`, the default; issue 29): e_Tᵀ M e_T with M the DARE
+//! solution of the hover linearisation (A_h, B_h) and the running weights at raw = 0
+//! ([`terminal_metric`]), so that the horizon's end stands in for the rest of the flight.
+//! M is computed once in the yaw-0 frame; for a reference of yaw ψ the term is
+//! (T e)ᵀ M (T e) with T = blockdiag(R_ψᵀ, R_ψᵀ, I, I), the error in the reference's own
+//! frame (the dynamics are equivariant under yaw, so this is the DARE at yaw ψ whenever the
+//! x and y weights are equal, as in every shipped preset). Its quadratisation, in the same
+//! Gauss-Newton form as the rest:
+//! ```text
+//! g_x += Eᵀ 2 M e,   H_xx += Eᵀ 2 M E
+//! ```
+//! M is a constant of the problem: it adds no gradient with respect to Q or P, and moves the
+//! x̃ gradient only through e and Θ ([`super::pullback`]).
+
+use std::sync::{Arc, Mutex};
 
 use nalgebra::{Matrix3, SVector, Vector3};
 
@@ -59,6 +76,85 @@ pub struct SoftConstraints {
     pub spheres: Vec<Sphere>,
     /// Safety margin added to every sphere radius [m].
     pub margin_m: f64,
+    /// Not a constraint: the DARE terminal cost's M in the yaw-0 frame (module doc), carried
+    /// with the problem's other constants; None for the diagonal terminal cost alone.
+    pub terminal: Option<Arc<MatXX>>,
+}
+
+/// The terminal metric of a reference: Tᵀ M₀ T with T = blockdiag(R_ψᵀ, R_ψᵀ, I, I)
+/// (module doc), as blocks: the p and v rows and columns rotate.
+pub fn rotated_terminal(m0: &MatXX, r: &Reference) -> MatXX {
+    let rz = r.q_d.to_rotation_matrix().into_inner();
+    let mut m = *m0;
+    for a in 0..4 {
+        for b in 0..4 {
+            let mut blk = m0.fixed_view::<3, 3>(3 * a, 3 * b).into_owned();
+            if a < 2 {
+                blk = rz * blk;
+            }
+            if b < 2 {
+                blk *= rz.transpose();
+            }
+            m.fixed_view_mut::<3, 3>(3 * a, 3 * b).copy_from(&blk);
+        }
+    }
+    m
+}
+
+/// The terminal term's value e_Tᵀ M e_T (zero without a metric).
+pub fn terminal_value(x: &State, r: &Reference, soft: &SoftConstraints) -> f64 {
+    match &soft.terminal {
+        Some(m0) => {
+            let e = error(x, r);
+            e.dot(&(rotated_terminal(m0, r) * e))
+        }
+        None => 0.0,
+    }
+}
+
+/// Adds the terminal term's Gauss-Newton quadratisation at x̄ to `sc` (module doc).
+pub fn add_terminal(sc: &mut StageCost, x: &State, r: &Reference, soft: &SoftConstraints) {
+    let Some(m0) = &soft.terminal else { return };
+    let m2 = rotated_terminal(m0, r) * 2.0;
+    let e = error(x, r);
+    let theta = attitude_error_jacobian(x, r);
+    let me = m2 * e;
+    let mut g = me;
+    g.fixed_rows_mut::<3>(6).copy_from(&(theta.transpose() * me.fixed_rows::<3>(6)));
+    sc.g_x += g;
+    // Y = 2 M E (columns θ times Θ), then Eᵀ Y (rows θ times Θᵀ).
+    let mut y = m2;
+    let cols = y.fixed_columns::<3>(6) * theta;
+    y.fixed_columns_mut::<3>(6).copy_from(&cols);
+    let rows = theta.transpose() * y.fixed_rows::<3>(6);
+    y.fixed_rows_mut::<3>(6).copy_from(&rows);
+    sc.h_xx += y;
+}
+
+/// M₀ of the DARE terminal cost (module doc): `scale` times the stabilising solution of the
+/// DARE at hover (yaw 0) with state weights diag(`q[..12]`) and input weights
+/// diag(`q[12..]`). Computed once per (vehicle, weights, scale) in the process and shared.
+pub fn terminal_metric(params: &QuadrotorParams, q: &[f64; NW], scale: f64) -> Result<Arc<MatXX>, String> {
+    type Cached = (QuadrotorParams, [f64; NW], f64, Arc<MatXX>);
+    static CACHE: Mutex<Vec<Cached>> = Mutex::new(Vec::new());
+    let mut cache = CACHE.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some((_, _, _, m)) = cache.iter().find(|(p, w, s, _)| p == params && w == q && *s == scale) {
+        return Ok(m.clone());
+    }
+    let model = crate::quadrotor::Quadrotor::new(params.clone()).map_err(|e| e.to_string())?;
+    let hover = State { p: Vector3::zeros(), v: Vector3::zeros(), q: nalgebra::UnitQuaternion::identity(), w: Vector3::zeros() };
+    let (a, b) = model.jacobians(&hover, &params.hover_input());
+    let w = VecW::from_column_slice(q);
+    let (qx, qu) = crate::stability::metric::split_weights(&w);
+    let dare = crate::stability::metric::solve_dare(&a, &b, &qx, &qu, &Default::default())
+        .filter(|d| d.residual.is_finite() && d.residual < 1e-8 && d.x.iter().all(|v| v.is_finite()))
+        .ok_or_else(|| "the DARE of the hover linearisation with the running weights `mpc.q_stage` has no stabilising solution the solver found; use positive weights or `mpc.terminal_cost = \"diagonal\"`".to_string())?;
+    let m = Arc::new((dare.x + dare.x.transpose()) * (0.5 * scale));
+    if cache.len() >= 64 {
+        cache.remove(0);
+    }
+    cache.push((params.clone(), *q, scale, m.clone()));
+    Ok(m)
 }
 
 /// So_β(h) and its derivative σ(βh), overflow-safe.
@@ -184,6 +280,7 @@ mod tests {
             u_max: params.input_max(),
             spheres: vec![Sphere { centre: Vector3::new(0.0, 0.0, 0.5), radius_m: 0.2 }],
             margin_m: 0.05,
+            terminal: None,
         };
         (x, u, q, p, r, soft, params)
     }

@@ -18,9 +18,17 @@
 //! p_k (per sphere, n = −(p − c)/‖p − c‖, s = σ(βh), P⊥ = I − nnᵀ, dn = −P⊥e_k/‖p − c‖):
 //!       ḡ_p·γ(n βs(1−s) n_k + s dn) + γβ(1−2s)βs(1−s) n_k nᵀH̄_pp n + γβs(1−s) nᵀ(H̄_pp + H̄_ppᵀ) dn
 //! ```
+//! At the terminal stage the DARE term e_Tᵀ M e_T ([`super::problem::add_terminal`]) adds,
+//! with E = blockdiag(I, I, Θ, I), Y = 2 M E and H_M = Eᵀ Y,
+//! ```text
+//! every direction:   H_M ḡ
+//! θ_j:               ḡ_θ·dΘ_jᵀ(2 M e)_θ + ⟨dΘ_j, Y_θ,: (H̄ + H̄ᵀ)_:,θ⟩
+//! ```
+//! which needs the θ columns of H̄ + H̄ᵀ whole (`h_sym_t`), not only its attitude block.
+//!
 //! tested against the generic contraction of the directional derivatives.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{Matrix3, SMatrix, Vector3};
 
 use super::lq::{MatUU, VecU, VecX};
 #[cfg(test)]
@@ -38,6 +46,9 @@ pub(crate) struct StageCotangent {
     pub h_pp: Matrix3<f64>,
     /// ∂ℓ/∂H_xx, attitude block (6..9).
     pub h_tt: Matrix3<f64>,
+    /// (∂ℓ/∂H_xx + its transpose), the attitude columns 6..9 whole: what the DARE terminal
+    /// term's pullback reads (module doc).
+    pub h_sym_t: SMatrix<f64, 12, 3>,
     /// Diagonal of ∂ℓ/∂H_uu.
     pub h_uu: VecU,
     /// ∂ℓ/∂g_x.
@@ -76,6 +87,7 @@ impl StageCotangent {
             h_diag: h_xx.diagonal(),
             h_pp: block(h_xx, 0, 0),
             h_tt: block(h_xx, 6, 6),
+            h_sym_t: (h_xx + h_xx.transpose()).fixed_columns::<3>(6).into_owned(),
             h_uu: h_uu.diagonal(),
             g_x: *g_x,
             g_u: *g_u,
@@ -96,6 +108,8 @@ impl StageCotangent {
             let o = v3(a, at) * v3(b, at).transpose();
             *blk -= (o + o.transpose()) * 0.5;
         }
+        // (H̄ + H̄ᵀ) −= a bᵀ + b aᵀ on the attitude columns.
+        self.h_sym_t -= a * v3(b, 6).transpose() + b * v3(a, 6).transpose();
     }
 
     /// H̄_uu −= sym(a bᵀ) (diagonal).
@@ -185,6 +199,9 @@ pub(crate) fn pullback(
             c[k] += g_p.dot(&gp) + dcurv * n_h_n + curv * n.dot(&(hp_sym * dn));
         }
     }
+    if last && let Some(m0) = &soft.terminal {
+        terminal_pullback(&mut c, m0, x, ctx.reference, theta, qe.w, ve, sgn, cot);
+    }
     let dt = params.dt_s;
     let m_bar = cot.a_pt * (0.5 * dt * dt) + cot.a_vt * dt;
     let r = if last { Matrix3::identity() } else { x.q.to_rotation_matrix().into_inner() };
@@ -230,6 +247,40 @@ pub(crate) fn pullback(
     (c, cu)
 }
 
+/// The DARE terminal term's part of [`pullback`] (module doc), added to `c`.
+#[allow(clippy::too_many_arguments)]
+fn terminal_pullback(
+    c: &mut VecX,
+    m0: &super::lq::MatXX,
+    x: &State,
+    reference: &Reference,
+    theta: Matrix3<f64>,
+    we: f64,
+    ve: Vector3<f64>,
+    sgn: f64,
+    cot: &StageCotangent,
+) {
+    let m2 = super::problem::rotated_terminal(m0, reference) * 2.0;
+    let e = super::problem::error(x, reference);
+    let me_th = v3(&(m2 * e), 6);
+    // Y = 2 M E and H_M = Eᵀ Y.
+    let mut y = m2;
+    let cols = y.fixed_columns::<3>(6) * theta;
+    y.fixed_columns_mut::<3>(6).copy_from(&cols);
+    let mut h_m = y;
+    let rows = theta.transpose() * h_m.fixed_rows::<3>(6);
+    h_m.fixed_rows_mut::<3>(6).copy_from(&rows);
+    *c += h_m * cot.g_x;
+    let g_th = v3(&cot.g_x, 6);
+    let y_hs: Matrix3<f64> = y.fixed_rows::<3>(6) * cot.h_sym_t;
+    for j in 0..3 {
+        let ej = Vector3::ith(j, 1.0);
+        let dve = (ej * we + ve.cross(&ej)) * 0.5;
+        let dtheta = (Matrix3::identity() * (-0.5 * ve[j]) + skew(&dve)) * sgn;
+        c[6 + j] += g_th.dot(&(dtheta.transpose() * me_th)) + inner(&dtheta, &y_hs);
+    }
+}
+
 /// Pulls a data cotangent back to Q_i and P_i: with W = blockdiag(E, I₄) and ω̄ the nominal
 /// decision, H = Wᵀ 2 diag(Q) W + (soft terms) and g = Wᵀ(2 Q ω̄ + P) + (soft terms), so
 /// ∂ℓ/∂Q_k = 2 (W H̄ Wᵀ)_kk + 2 ω̄_k (W ḡ)_k and ∂ℓ/∂P_k = (W ḡ)_k.
@@ -259,7 +310,7 @@ pub(crate) fn pullback_weights(ctx: &StageContext, x: &State, u: &Input, cot: &S
 mod tests {
     use super::*;
     use crate::env::Sphere;
-    use crate::mpc::tangent::{d_data_du, d_jacobians, d_quadratise};
+    use crate::mpc::tangent::{d_data_du, d_jacobians, d_quadratise, d_terminal};
     use crate::quadrotor::{QuadrotorParams, Tangent, yaw_quat};
 
     /// The generic contraction of the directional derivatives of `tangent` with a full
@@ -281,7 +332,12 @@ mod tests {
         for k in 0..12 {
             let mut e = Tangent::zeros();
             e[k] = 1.0;
-            let (dh, dg) = d_quadratise(x, u, q, p, ctx.reference, ctx.soft, &ctx.model.params, &e);
+            let (mut dh, mut dg) = d_quadratise(x, u, q, p, ctx.reference, ctx.soft, &ctx.model.params, &e);
+            if last {
+                let (th, tg) = d_terminal(x, ctx.reference, ctx.soft, &e);
+                dh += th;
+                dg += tg;
+            }
             c[k] = inner(h_xx_bar, &dh) + g_x_bar.dot(&dg);
             if !last {
                 let (da, db) = d_jacobians(ctx.model, x, u, &e);
@@ -308,7 +364,7 @@ mod tests {
         let q = VecW::from_fn(|i, _| 0.5 + 0.3 * i as f64);
         let p = VecW::from_fn(|i, _| 0.1 * (i as f64 - 6.0));
         let reference = Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.4) };
-        let soft = SoftConstraints {
+        let plain = SoftConstraints {
             weight: 50.0,
             sharpness: 1.5,
             obstacle_sharpness: 10.0,
@@ -316,7 +372,14 @@ mod tests {
             u_max: model.params.input_max(),
             spheres: vec![Sphere { centre: Vector3::new(0.0, 0.0, 0.5), radius_m: 0.15 }, Sphere { centre: Vector3::new(0.3, 0.1, 0.2), radius_m: 0.1 }],
             margin_m: 0.05,
+            terminal: None,
         };
+        // The same constants with the DARE terminal term (of the default running weights).
+        let with_terminal = SoftConstraints {
+            terminal: Some(crate::mpc::problem::terminal_metric(&model.params, &crate::mpc::config::MpcConfig::default().q_stage, 1.0).unwrap()),
+            ..plain.clone()
+        };
+        for soft in [plain, with_terminal] {
         let ctx = StageContext { model: &model, reference: &reference, soft: &soft };
         let val = |i: usize, j: usize, s: f64| ((i * 7 + j * 13) as f64 * s).sin();
         let h_xx = MatXX::from_fn(|i, j| val(i, j, 0.31));
@@ -333,6 +396,7 @@ mod tests {
             let (rc, rcu) = reference_pullback(&ctx, &x, &u, &q, &p, &stage_h_uu, (&h_xx, &h_uu, &g_x, &g_u, &a, &b), last);
             assert!((c - rc).amax() <= 1e-12 * rc.amax(), "x̄ cotangent (last = {last}): {c} vs {rc}");
             assert!((cu - rcu).amax() <= 1e-12 * rcu.amax(), "ū cotangent (last = {last}): {cu} vs {rcu}");
+        }
         }
     }
 }

@@ -26,7 +26,7 @@
 
 use super::lq::{LqError, LqProblem, LqSolution, Regularisation, RiccatiFactor, StageCost, StageDynamics, VecX, factorize, reduced_gradient_norm, solve_states};
 use super::pcg::{PcgOptions, solve_pcg};
-use super::problem::{Reference, SoftConstraints, VecW, quadratise, stage_cost};
+use super::problem::{Reference, SoftConstraints, VecW, add_terminal, quadratise, stage_cost, terminal_value};
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, boxminus, boxplus};
 
 /// How each LQ subproblem is solved.
@@ -250,7 +250,9 @@ fn rollout(model: &Quadrotor, x0: &State, inputs: &[Input]) -> Vec<State> {
 }
 
 fn total_cost(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> f64 {
-    (0..xs.len()).map(|i| stage_cost(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)).sum()
+    let t = xs.len() - 1;
+    (0..xs.len()).map(|i| stage_cost(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)).sum::<f64>()
+        + terminal_value(&xs[t], &inst.reference, inst.soft)
 }
 
 /// The LQ subproblem of the iteration at the nominal (xs, us) (deterministic: the backward
@@ -289,6 +291,8 @@ pub(crate) fn build_costs(model: &Quadrotor, inst: &MpcInstance, xs: &[State], u
 fn fill_costs(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input], costs: &mut Vec<StageCost>) {
     costs.clear();
     costs.extend((0..xs.len()).map(|i| quadratise(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)));
+    let t = xs.len() - 1;
+    add_terminal(&mut costs[t], &xs[t], &inst.reference, inst.soft);
 }
 
 fn finite_instance(inst: &MpcInstance) -> bool {
@@ -338,9 +342,21 @@ pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance, sp
     let t = inst.q.len() - 1;
     assert!(t >= 1 && inst.p.len() == t + 1, "MPC instance: q and p need T + 1 ≥ 2 stages");
     let hover = model.params.hover_input();
+    let hover_guess = || vec![hover; t + 1];
+    // A warm start is the previous plan shifted by one step, its inputs clamped to the
+    // vehicle's box (the soft box lets a plan leave it, and an open-loop rollout of such
+    // inputs from a new state can tumble). It is used only where its rollout costs no more
+    // than the hover rollout's: a one-iteration Gauss-Newton step from a tumbling nominal
+    // is what made the shifted guess diverge (issue 29), and the hover guess bounds it.
     let us: Vec<Input> = match inst.warm_start {
-        Some(w) if w.len() == t + 1 => (0..=t).map(|i| w[(i + 1).min(t)]).collect(),
-        _ => vec![hover; t + 1],
+        Some(w) if w.len() == t + 1 && finite_instance(inst) => {
+            let warm: Vec<Input> = (0..=t).map(|i| model.params.clamp_input(&w[(i + 1).min(t)])).collect();
+            let hover_us = hover_guess();
+            let cost_of = |us: &[Input]| total_cost(model, inst, &rollout(model, &inst.x0, us), us);
+            let warm_cost = cost_of(&warm);
+            if warm_cost.is_finite() && warm_cost <= cost_of(&hover_us) { warm } else { hover_us }
+        }
+        _ => hover_guess(),
     };
     let stats = SolveStats {
         iterations: 0,
@@ -523,6 +539,7 @@ mod tests {
             u_max: model.params.input_max(),
             spheres: Vec::new(),
             margin_m: 0.1,
+            terminal: None,
         };
         (model, q, p, soft)
     }
@@ -578,5 +595,43 @@ mod tests {
         let sol = s.lq_solution.as_ref().unwrap();
         assert_eq!(s.u0, s.nominal_inputs[0] + sol.u[0]);
         assert!(s.states[s.states.len() - 1].p.x < inst.x0.p.x);
+    }
+
+    /// Issue 29: the shifted warm start, flown in closed loop for 400 steps from a 1.5 m
+    /// offset with a seeded disturbance on every step, stays finite, never falls back, and
+    /// its solution costs (the MPC's own objective at the solved plan) no more than the
+    /// solution from the hover guess at the same state, within 10 % at any step and on
+    /// average below it. Before the fix the same loop diverged (KKT residual 1e307).
+    #[test]
+    fn the_shifted_warm_start_stays_finite_and_within_the_hover_solutions_cost() {
+        use rand::{Rng, SeedableRng};
+        let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
+        let cfg = MpcConfig::default();
+        let (q, p) = cfg.fixed_weights();
+        let soft = cfg.soft_constraints(&model.params, Vec::new());
+        let opts = cfg.sqp_options();
+        let reference = Reference { p: Vector3::new(1.0, -0.8, 1.2), q_d: yaw_quat(2.5) };
+        let mut x = State::at_rest(Vector3::new(0.0, 0.0, 0.5), -0.4);
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(29);
+        let mut plan: Option<Vec<Input>> = None;
+        let (mut worst, mut ratios) = (0.0f64, Vec::new());
+        for k in 0..400 {
+            let inst = MpcInstance { x0: x, reference, q: &q, p: &p, soft: &soft, warm_start: plan.as_deref() };
+            let warm = solve(&model, &opts, &inst);
+            let hover = solve(&model, &opts, &MpcInstance { warm_start: None, ..inst.clone() });
+            for s in [&warm, &hover] {
+                assert_eq!(s.stats.fallback, None, "step {k}");
+                assert!(s.stats.kkt_residual.is_finite() && s.u0.iter().all(|v| v.is_finite()), "step {k}");
+            }
+            let (cw, ch) = (total_cost(&model, &inst, &warm.states, &warm.inputs), total_cost(&model, &inst, &hover.states, &hover.inputs));
+            worst = worst.max(cw / ch);
+            ratios.push(cw / ch);
+            plan = Some(warm.inputs.clone());
+            let d = crate::quadrotor::Tangent::from_fn(|_, _| rng.random_range(-0.5..0.5) * model.params.dt_s);
+            x = boxplus(&model.step(&x, &model.params.clamp_input(&warm.u0)), &d);
+        }
+        let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
+        assert!(worst <= 1.1 && mean <= 1.0, "warm/hover solution cost: worst {worst:.4}, mean {mean:.4}");
+        assert!((x.p - reference.p).norm() < 0.1, "the warm-started loop reached the target: {:.3} m off", (x.p - reference.p).norm());
     }
 }

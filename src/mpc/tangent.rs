@@ -140,6 +140,29 @@ pub fn d_quadratise(
     (dh, dg)
 }
 
+/// (dH_xx, dg_x): the directional derivative at x ⊞ εδ of the DARE terminal term that
+/// [`super::problem::add_terminal`] adds (zero without a terminal metric). With
+/// E = blockdiag(I, I, Θ, I): dg = dEᵀ 2Me + Eᵀ 2M E δ, dH = dEᵀ 2M E + Eᵀ 2M dE.
+pub fn d_terminal(x: &State, r: &Reference, soft: &SoftConstraints, delta: &Tangent) -> (MatXX, VecX) {
+    let Some(m0) = &soft.terminal else { return (MatXX::zeros(), VecX::zeros()) };
+    let m2 = super::problem::rotated_terminal(m0, r) * 2.0;
+    let e = super::problem::error(x, r);
+    let theta = attitude_error_jacobian(x, r);
+    let qe = (r.q_d.inverse() * x.q).into_inner();
+    let sgn = if qe.w >= 0.0 { 1.0 } else { -1.0 };
+    let ve = qe.vector().into_owned();
+    let dth = Vector3::new(delta[6], delta[7], delta[8]);
+    let dtheta = (Matrix3::identity() * (-ve.dot(&dth) * 0.5) + skew(&((dth * qe.w + ve.cross(&dth)) * 0.5))) * sgn;
+    let mut big_e = MatXX::identity();
+    big_e.fixed_view_mut::<3, 3>(6, 6).copy_from(&theta);
+    let mut d_e = MatXX::zeros();
+    d_e.fixed_view_mut::<3, 3>(6, 6).copy_from(&dtheta);
+    let dv = VecX::from_iterator(delta.iter().cloned());
+    let dg = d_e.transpose() * m2 * e + big_e.transpose() * m2 * big_e * dv;
+    let dh = d_e.transpose() * m2 * big_e + big_e.transpose() * m2 * d_e;
+    (dh, dg)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -173,6 +196,7 @@ mod tests {
             u_max: params.input_max(),
             spheres: Vec::new(),
             margin_m: 0.05,
+            terminal: None,
         };
         let u = Input::new(23.5, 2.4, -2.7, 0.3);
         let q = VecW::from_fn(|i, _| 0.5 + 0.1 * i as f64);
@@ -240,6 +264,7 @@ mod tests {
             u_max: params.input_max(),
             spheres: vec![Sphere { centre: Vector3::new(0.0, 0.0, 0.5), radius_m: 0.15 }],
             margin_m: 0.05,
+            terminal: None,
         };
         let d = delta();
         let (dh, dg) = d_quadratise(&x, &u, &q, &p, &r, &soft, &params, &d);
@@ -248,6 +273,53 @@ mod tests {
         let cm = quadratise(&boxplus(&x, &(d * -h)), &u, &q, &p, &r, &soft, &params);
         let fh = (cp.h_xx - cm.h_xx) / (2.0 * h);
         let fg = (cp.g_x - cm.g_x) / (2.0 * h);
+        assert!((dh - fh).norm() <= 1e-6 * fh.norm(), "dH: {:e} of {:e}", (dh - fh).norm(), fh.norm());
+        assert!((dg - fg).norm() <= 1e-6 * fg.norm(), "dg: {:e} of {:e}", (dg - fg).norm(), fg.norm());
+    }
+
+    /// The DARE terminal term: its gradient is the FD of its value, and its directional
+    /// derivative the FD of its quadratisation (in a tilted, off-target state with a yawed
+    /// reference, so every block of the rotation and of Θ is exercised).
+    #[test]
+    fn the_terminal_term_and_its_derivative_match_central_differences() {
+        use crate::mpc::lq::StageCost;
+        use crate::mpc::problem::{add_terminal, terminal_metric, terminal_value};
+        let params = QuadrotorParams::default();
+        let mut w = [1.0; 16];
+        w[0] = 30.0;
+        w[4] = 3.0;
+        w[7] = 5.0;
+        let soft = SoftConstraints {
+            weight: 0.0,
+            sharpness: 1.0,
+            obstacle_sharpness: 1.0,
+            u_min: params.input_min(),
+            u_max: params.input_max(),
+            spheres: Vec::new(),
+            margin_m: 0.0,
+            terminal: Some(terminal_metric(&params, &w, 1.0).unwrap()),
+        };
+        let x = state();
+        let r = Reference { p: Vector3::new(0.2, 0.1, 0.5), q_d: yaw_quat(0.9) };
+        let quad = |x: &State| {
+            let mut sc = StageCost::zeros();
+            add_terminal(&mut sc, x, &r, &soft);
+            sc
+        };
+        let c0 = quad(&x);
+        let h = 1e-6;
+        for j in 0..12 {
+            let mut d = Tangent::zeros();
+            d[j] = h;
+            let fd = (terminal_value(&boxplus(&x, &d), &r, &soft) - terminal_value(&boxplus(&x, &(-d)), &r, &soft)) / (2.0 * h);
+            assert!((fd - c0.g_x[j]).abs() <= 1e-6 * (1.0 + fd.abs()), "g_x[{j}]: {} vs FD {fd}", c0.g_x[j]);
+        }
+        let d = delta();
+        let (dh, dg) = d_terminal(&x, &r, &soft, &d);
+        let (cp, cm) = (quad(&boxplus(&x, &(d * h))), quad(&boxplus(&x, &(d * -h))));
+        let fh = (cp.h_xx - cm.h_xx) / (2.0 * h);
+        let fg = (cp.g_x - cm.g_x) / (2.0 * h);
+        assert!(fh.norm() > 1e-3 && fg.norm() > 1e-3, "the direction moves the term");
         assert!((dh - fh).norm() <= 1e-6 * fh.norm(), "dH: {:e} of {:e}", (dh - fh).norm(), fh.norm());
         assert!((dg - fg).norm() <= 1e-6 * fg.norm(), "dg: {:e} of {:e}", (dg - fg).norm(), fg.norm());
     }

@@ -212,11 +212,16 @@ pub fn resolve(path: &Path) -> anyhow::Result<PathBuf> {
 
 /// A preset a run saved (`config.toml`, a checkpoint's `preset.toml`). One written before
 /// `[scenario] mpc_state` existed has no such line and was trained with the MPC on the
-/// observed state: it is read as `observed`, not as today's default.
+/// observed state: it is read as `observed`, not as today's default. One written before
+/// `[mpc] terminal_cost` existed (issue 29) was trained with the diagonal terminal cost: it
+/// is read as `diagonal`, not as today's `dare`.
 pub fn saved_preset(text: &str, origin: &Path) -> anyhow::Result<Preset> {
     let mut preset = Preset::from_toml(text, origin)?;
     if !text.contains("mpc_state") {
         preset.scenario.mpc_state = crate::env::MpcState::Observed;
+    }
+    if !text.contains("terminal_cost") {
+        preset.mpc.terminal_cost = crate::mpc::config::TerminalCost::Diagonal;
     }
     Ok(preset)
 }

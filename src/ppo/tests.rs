@@ -349,3 +349,16 @@ fn presets_saved_before_mpc_state_existed_read_as_the_observed_loop() {
     assert_eq!(super::checkpoint::saved_preset(&old, path).unwrap().scenario.mpc_state, MpcState::Observed);
     assert_eq!(super::checkpoint::saved_preset(&text, path).unwrap().scenario.mpc_state, MpcState::True);
 }
+
+#[test]
+fn presets_saved_before_terminal_cost_existed_read_as_the_diagonal_terminal_cost() {
+    use crate::mpc::config::TerminalCost;
+    let p = tiny(Variant::Transformer, 0.0);
+    assert_eq!(p.mpc.terminal_cost, TerminalCost::Dare, "today's default");
+    let text = toml::to_string(&p).unwrap();
+    assert!(text.contains("terminal_cost = \"dare\"\n"));
+    let old = text.replace("terminal_cost = \"dare\"\n", "");
+    let path = Path::new("old/preset.toml");
+    assert_eq!(super::checkpoint::saved_preset(&old, path).unwrap().mpc.terminal_cost, TerminalCost::Diagonal);
+    assert_eq!(super::checkpoint::saved_preset(&text, path).unwrap().mpc.terminal_cost, TerminalCost::Dare);
+}

@@ -340,9 +340,11 @@ fn local_step_jacobian_matches_finite_differences_of_the_closed_loop_step() {
         let u = sols[b].u0;
         let target = Target::new(batch.references[b].p, crate::quadrotor::yaw_of(&batch.references[b].q_d));
         let step = SampleStep { state: &x, noisy: &x, input: &u, target: &target, obstacle: None, observed: false };
-        let (f_x, _, _) = step_blocks(&batch.model, &step, &jac[b].du_dx, &hj[b], &gains);
-        // x ↦ Φ(x, u*(x, h)) ⊟ Φ(x, u*(x, h)) in the chart, h fixed.
-        let x_next = batch.model.step(&x, &u);
+        let (f_x, b_sat, _) = step_blocks(&batch.model, &step, &jac[b].du_dx, &hj[b], &gains);
+        // x ↦ Φ(x, sat(u*(x, h))) ⊟ Φ(x, sat(u*(x, h))) in the chart, h fixed, with the
+        // plant's input saturation (`BatchEnv::step`).
+        let sat = |u: &crate::quadrotor::Input| batch.model.params.clamp_input(u);
+        let x_next = batch.model.step(&x, &sat(&u));
         let fx_scale = f_x.amax();
         for c in 0..12 {
             let e = 1e-6;
@@ -351,7 +353,7 @@ fn local_step_jacobian_matches_finite_differences_of_the_closed_loop_step() {
                 let mut x2 = x0.clone();
                 x2[b * 13..(b + 1) * 13].copy_from_slice(&xs.to_array());
                 let u2 = solve_batch(&batch, &q, &p, &x2)[b].u0;
-                boxminus(&batch.model.step(&xs, &u2), &x_next)
+                boxminus(&batch.model.step(&xs, &sat(&u2)), &x_next)
             };
             let fd = (at(1.0) - at(-1.0)) / (2.0 * e);
             let err = (fd - f_x.column(c)).amax();
@@ -380,14 +382,15 @@ fn local_step_jacobian_matches_finite_differences_of_the_closed_loop_step() {
         // The whole step ξ = (x, h) ↦ (Φ(x, u*(x, h)), shift(h) + new row observe(x⁺)) against
         // central differences (N = 1, S at x: the target observation of the next state).
         let ns = observation_jacobian(&x, &target, None);
-        let (a_pl, b_pl) = batch.model.jacobians(&x, &u);
-        let _ = a_pl;
-        let big = super::local::loop_jacobian(&f_x, &b_pl, &hj[b], &ns);
+        // B of the saturated plant: a clamped input's column is zero.
+        let (_, b_pl) = batch.model.jacobians(&x, &sat(&u));
+        assert!((0..4).all(|c| b_sat.column(c).into_owned() == if sat(&u)[c] == u[c] { b_pl.column(c).into_owned() } else { b_pl.column(c) * 0.0 }));
+        let big = super::local::loop_jacobian(&f_x, &b_sat, &hj[b], &ns);
         let xi_next = |xs: &State, h: &[f32]| {
             let mut x2 = x0.clone();
             x2[b * 13..(b + 1) * 13].copy_from_slice(&xs.to_array());
             let u2 = solve(h, &x2).2[b].u0;
-            let xn = batch.model.step(xs, &u2);
+            let xn = batch.model.step(xs, &sat(&u2));
             let mut out: Vec<f64> = boxminus(&xn, &x_next).iter().copied().collect();
             out.extend(hist[b * l * OBS_DIM + OBS_DIM..(b + 1) * l * OBS_DIM].iter().zip(&h[b * l * OBS_DIM + OBS_DIM..(b + 1) * l * OBS_DIM]).map(|(a0, a1)| (a1 - a0) as f64));
             let (o1, o0) = (observe(&xn, &target, None), observe(&x_next, &target, None));

@@ -12,11 +12,15 @@ fn check_qp_gradients(with_obstacle: bool) {
 
 #[test]
 fn ift_gradients_match_finite_differences_with_a_shifted_warm_start() {
-    // Warm start from a previous plan (the predicted inputs of a solve): a different
-    // linearisation, the same exactness.
+    // Warm start from a previous plan (the predicted inputs of a solve, laid out so that
+    // its shift by one step is that solve's plan from this state: cheaper than the hover
+    // rollout, so the solver takes it): a different linearisation, the same exactness.
     let mut batch = test_batch(2, 1, false);
     let (q, p, x0) = test_inputs(&batch, 8);
-    let plans: Vec<Vec<crate::quadrotor::Input>> = solve_batch(&batch, &q, &p, &x0).iter().map(|s| s.inputs.clone()).collect();
+    let plans: Vec<Vec<crate::quadrotor::Input>> = solve_batch(&batch, &q, &p, &x0)
+        .iter()
+        .map(|s| std::iter::once(s.inputs[0]).chain(s.inputs[..s.inputs.len() - 1].iter().copied()).collect())
+        .collect();
     let cold = first_inputs(&solve_batch(&batch, &q, &p, &x0));
     batch.warm_starts = Some(plans);
     let warm = first_inputs(&solve_batch(&batch, &q, &p, &x0));
