@@ -53,14 +53,14 @@ fi
 ADAPTER=$(grep -m1 deviceName "$OUT/vulkaninfo.txt" | sed 's/.*= *//')
 
 # 2. Build and test on that adapter.
-say "build (release)"
-cargo build --release --quiet
+say "build (release, --features wgpu)"
+cargo build --release --quiet --features wgpu
 S=target/release/stac
 say "tests with STAC_REQUIRE_WGPU=1"
 if [[ $QUICK == 1 ]]; then
-  STAC_REQUIRE_WGPU=1 cargo test --release --quiet --lib -- wgpu backend 2>&1 | tail -3
+  STAC_REQUIRE_WGPU=1 cargo test --release --quiet --features wgpu --lib -- wgpu backend 2>&1 | tail -3
 else
-  STAC_REQUIRE_WGPU=1 cargo test --release --quiet 2>&1 | grep -E '^test result|FAILED|panicked' | tee "$OUT/tests.txt"
+  STAC_REQUIRE_WGPU=1 cargo test --release --quiet --features wgpu 2>&1 | grep -E '^test result|FAILED|panicked' | tee "$OUT/tests.txt"
   grep -q FAILED "$OUT/tests.txt" && fail "tests failed on $ADAPTER"
 fi
 

@@ -308,6 +308,10 @@ pub struct BenchMpcArgs {
     /// Timed batches per figure.
     #[arg(long, default_value_t = 5)]
     pub reps: usize,
+    /// Terminal cost (default: the reach preset's, `dare`): `diagonal` times the paper's
+    /// form alone, to measure what the DARE term costs.
+    #[arg(long, value_enum)]
+    pub terminal_cost: Option<crate::mpc::config::TerminalCost>,
 }
 
 /// Options of `stac bench train`.
@@ -423,12 +427,14 @@ pub fn run() -> anyhow::Result<()> {
             let mut cfg = preset.mpc.clone();
             cfg.solver = args.solver;
             cfg.pcg_max_iters = args.pcg_iters;
+            cfg.terminal_cost = args.terminal_cost.unwrap_or(cfg.terminal_cost);
             let device = init_device(cli.device)?;
             println!(
-                "bench mpc: batch {}, T = {}, {:?} LQ solver, device {}, {} rayon threads, mean of {} batches",
+                "bench mpc: batch {}, T = {}, {:?} LQ solver, {:?} terminal cost, device {}, {} rayon threads, mean of {} batches",
                 args.batch,
                 cfg.horizon,
                 cfg.solver,
+                cfg.terminal_cost,
                 cli.device.name(),
                 rayon::current_num_threads(),
                 args.reps

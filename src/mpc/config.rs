@@ -66,13 +66,13 @@ pub enum PForm {
 const TARGET_OFFSET_MAX: Weights = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.3, 0.3, 0.3, 1.0, 1.0, 1.0, 2.0, 0.3, 0.3, 0.1];
 
 /// The terminal stage's cost.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum TerminalCost {
     /// ω_Tᵀ diag(Q_T) ω_T + P_Tᵀ ω_T + e_Tᵀ M e_T, with M the DARE solution at hover for
-    /// the running weights `q_stage` ([`super::problem::terminal_metric`]): the cost-to-go
-    /// of the infinite-horizon LQR, so the horizon's end stands in for the rest of the
-    /// flight. M is a constant; the network's Q_T and P_T act on top of it.
+    /// the running weights `q_stage` (src/mpc/problem.rs, `terminal_metric`): the
+    /// cost-to-go of the infinite-horizon LQR, so the horizon's end stands in for the rest
+    /// of the flight. M is a constant; the network's Q_T and P_T act on top of it.
     #[default]
     Dare,
     /// ω_Tᵀ diag(Q_T) ω_T + P_Tᵀ ω_T alone, the paper's form (and every checkpoint
