@@ -19,19 +19,26 @@ use crate::quadrotor::Quadrotor;
 
 /// Stable Transformer-Actor-Critic MPC for a 3D quadrotor.
 #[derive(Debug, Parser)]
-#[command(name = "stac", version, about, long_about = None)]
+#[command(name = "stac", version, about, long_about = None, after_long_help = DEVICE_HELP)]
 pub struct Cli {
-    /// Backend for tensor work: `ndarray` (default: the faster CPU backend as measured by
-    /// `stac bench backends`), `flex`, or `wgpu` (GPU; fails with a clear message when no
-    /// adapter is usable). `flex` and `wgpu` need a binary built with that Cargo feature
-    /// (`cargo build --release --features wgpu`). Simulation, controllers and MPC solves
-    /// run on the host in f64; the device carries the tensor work (the networks and the MPC
-    /// op's tensors).
-    #[arg(long, global = true, value_enum, default_value_t = DEFAULT_DEVICE)]
+    /// Backend for tensor work: ndarray (default), flex or wgpu; flex and wgpu need a binary
+    /// built with that Cargo feature (`stac --help` says more)
+    #[arg(long, global = true, value_enum, default_value_t = DEFAULT_DEVICE, hide_possible_values = true)]
     pub device: DeviceChoice,
     #[command(subcommand)]
     pub command: Command,
 }
+
+/// `--device`, once, at the end of `stac --help`.
+const DEVICE_HELP: &str = "Devices (--device, every subcommand):
+  ndarray  Burn's NdArray CPU backend, the default: faster than Flex on this workload
+           (`stac bench backends`).
+  flex     Burn's Flex CPU backend (a binary built with `--features flex`).
+  wgpu     Burn's wgpu backend: a GPU through Vulkan/Metal/DX12, or Mesa's lavapipe on a CPU
+           (a binary built with `--features wgpu`; without a usable adapter it fails with a
+           message that says what to install).
+Simulation, controllers and the MPC solves run on the host in f64; the device carries the
+tensor work (the networks and the MPC op's tensors).";
 
 /// Subcommands.
 #[derive(Debug, Subcommand)]
@@ -183,8 +190,9 @@ pub struct CertifyArgs {
     /// file of your own); a shipped preset's name works from any directory.
     #[arg(long, default_value = "model/stac.toml")]
     pub model: PathBuf,
-    /// Network weights to certify (a checkpoint's model file, `.bpk`); default: the
-    /// preset's initial weights drawn from --seed.
+    /// Network weights to certify: a checkpoint (a run directory such as
+    /// checkpoints/stac-reach-cpu, its checkpoint/ directory, or its model.bpk); default:
+    /// the preset's initial weights drawn from --seed. The MPC is --model's.
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Scenario to sample states from; default: the preset's.
@@ -244,8 +252,9 @@ pub struct FlyArgs {
     /// Scenario: selects the shipped preset model/<scenario>.toml unless --preset is given.
     #[arg(long, value_enum, default_value_t = ScenarioKind::Reach)]
     pub scenario: ScenarioKind,
-    /// Preset file to read instead of the shipped one (its `kind` wins over --scenario).
-    #[arg(long, value_name = "FILE")]
+    /// Model preset to read instead of the shipped model/<scenario>.toml (its `kind` wins
+    /// over --scenario); `--preset` is the same option's older name.
+    #[arg(long = "model", alias = "preset", value_name = "FILE")]
     pub preset: Option<PathBuf>,
     /// Number of evaluation episodes (run as one batch).
     #[arg(long, default_value_t = 10)]
@@ -670,6 +679,15 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
                 path.display(),
                 args.model.display()
             );
+            if ck_preset.mpc != preset.mpc {
+                println!(
+                    "note: certifying with the [mpc] of {} (terminal cost {:?}), not the one {} was trained with ({:?}); for that one pass --model with the checkpoint's preset.toml",
+                    args.model.display(),
+                    preset.mpc.terminal_cost,
+                    path.display(),
+                    ck_preset.mpc.terminal_cost
+                );
+            }
             policy.mpc = preset.mpc.clone();
             (policy, path.display().to_string())
         }

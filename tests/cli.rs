@@ -62,12 +62,24 @@ fn malformed_preset_is_a_clear_error() {
 fn help_documents_every_option() {
     let o = stac(&["fly", "--help"]);
     let help = text(&o.stdout);
-    for opt in ["--controller", "--scenario", "--preset", "--episodes", "--noise", "--disturbance", "--seed", "--out", "--device"] {
+    for opt in ["--controller", "--scenario", "--model", "--episodes", "--noise", "--disturbance", "--seed", "--out", "--device"] {
         assert!(help.contains(opt), "fly --help lacks {opt}");
     }
     let help = text(&stac(&["bench", "env", "--help"]).stdout);
     for opt in ["--envs", "--steps", "--device"] {
         assert!(help.contains(opt), "bench env --help lacks {opt}");
+    }
+    // Every subcommand's help: no rustdoc link syntax, the devices explained once (at the
+    // end of `stac --help`), and one name for a preset file (`--model`).
+    let top = text(&stac(&["--help"]).stdout);
+    assert!(top.contains("Devices (--device, every subcommand)"), "{top}");
+    for cmd in [&["fly"][..], &["train"], &["eval"], &["certify"], &["reproduce"], &["bench", "mpc"], &["bench", "train"], &["bench", "backends"]] {
+        let mut args = cmd.to_vec();
+        args.push("--help");
+        let help = text(&stac(&args).stdout);
+        assert!(!help.contains("[`"), "{cmd:?} --help has rustdoc link syntax");
+        assert!(!help.contains("Devices (--device"), "{cmd:?} --help repeats the devices paragraph");
+        assert!(!help.contains("--preset <"), "{cmd:?} --help names a preset file --preset");
     }
 }
 

@@ -106,8 +106,11 @@ impl Controller for FixedMpcController {
 
     fn summary(&self) -> Option<String> {
         let t = &self.totals;
+        // The residual is ‖∂J/∂u‖∞ where the last SQP iteration linearised, before its step:
+        // with one iteration, at the initial guess, so it measures how far the guess was
+        // from optimal, not a failure; only a non-finite or astronomically large one is.
         Some(format!(
-            "MPC: {} solves, {} hover fallbacks, {} regularised Riccati stages, max KKT residual {:.3e}",
+            "MPC: {} solves, {} fell back to hover, {} Riccati stages regularised; largest ‖∂J/∂u‖∞ at a linearisation point {:.1e} (before the step: large by design with one SQP iteration)",
             t.solves, t.fallbacks, t.regularised_stages, t.max_kkt_residual
         ))
     }

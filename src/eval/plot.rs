@@ -1,9 +1,16 @@
 //! PNG plots of evaluation episodes: position error over time (mean ± std band per
-//! policy, over the episodes still flying at each time) and x–y / x–z views of the
-//! paths with the target (×), the starts (•), the obstacle (circle, its section
-//! through the centre) and where episodes collided (red ✕) or crashed (▲); the paper's
-//! validation figure ([`plot_validation`]) and the bundling test ([`plot_bundles`]). Text uses a font embedded in the binary (no system fonts needed).
+//! policy, over the episodes still flying at each time) and the paths from above (x–y)
+//! and from the side (y–z, across the obstacle scenario's flight direction), on equal
+//! axis scales so the obstacle's section is round, with the start (dot), the target (ring),
+//! and where episodes collided (red x) or crashed (triangle); the paper's validation figure
+//! ([`plot_validation`]), the bundling test ([`plot_bundles`]) and learning curves
+//! ([`plot_panels`]). Text uses a font embedded in the binary (no system fonts needed).
+//!
+//! Every figure is rendered into memory and written as an 8-bit palette PNG (the 255
+//! most used colours and white; any other colour, an anti-aliasing shade, to its nearest):
+//! about a tenth of the RGB file, so that results/ and checkpoints/ stay small in git.
 
+use std::collections::HashMap;
 use std::path::Path;
 use std::sync::OnceLock;
 
@@ -44,28 +51,121 @@ fn err<E: std::fmt::Debug>(e: E) -> anyhow::Error {
     anyhow!("plotting failed: {e:?}")
 }
 
+/// Axis tick and label font size [px].
+const LABEL_PX: u32 = 18;
+/// Light and bold grid lines.
+const GRID_LIGHT: RGBColor = RGBColor(242, 242, 242);
+const GRID_BOLD: RGBColor = RGBColor(215, 215, 215);
+
+/// A tick label: as few decimals as the step between ticks needs, and never "-0".
+fn tick(v: f64, step: f64) -> String {
+    let decimals = if step >= 1.0 || step <= 0.0 || !step.is_finite() { 0 } else { (-step.log10()).ceil().clamp(0.0, 6.0) as usize };
+    let s = format!("{v:.decimals$}");
+    if s.trim_start_matches('-').chars().all(|c| c == '0' || c == '.') { s.trim_start_matches('-').to_string() } else { s }
+}
+
+/// The step between plotters' ticks for a range split in about `n` parts (1, 2, 5 × 10^k).
+fn tick_step(lo: f64, hi: f64, n: f64) -> f64 {
+    let raw = ((hi - lo) / n).abs().max(1e-12);
+    let mag = 10f64.powf(raw.log10().floor());
+    [1.0, 2.0, 5.0, 10.0].into_iter().map(|m| m * mag).find(|s| *s >= raw).unwrap_or(10.0 * mag)
+}
+
+/// Renders a `size` figure with `draw` and writes it to `path` atomically as a palette PNG.
+fn render(path: &Path, size: (u32, u32), draw: impl FnOnce(&Area) -> anyhow::Result<()>) -> anyhow::Result<()> {
+    ensure_font()?;
+    let mut rgb = vec![0u8; size.0 as usize * size.1 as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        draw(&root)?;
+        root.present().map_err(err)?;
+    }
+    let (palette, indices) = quantise(&rgb);
+    atomic_with(path, |tmp| {
+        let file = std::fs::File::create(tmp).map_err(|e| anyhow!("cannot write {}: {e}", tmp.display()))?;
+        let mut enc = png::Encoder::new(std::io::BufWriter::new(file), size.0, size.1);
+        enc.set_color(png::ColorType::Indexed);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.set_palette(palette);
+        enc.set_compression(png::Compression::Best);
+        let mut w = enc.write_header().map_err(err)?;
+        w.write_image_data(&indices).map_err(err)?;
+        w.finish().map_err(err)?;
+        Ok(())
+    })
+}
+
+/// RGB pixels to (palette, indices): white and the 255 most frequent colours, every other
+/// colour mapped to its nearest palette entry (squared RGB distance).
+fn quantise(rgb: &[u8]) -> (Vec<u8>, Vec<u8>) {
+    let px = |i: usize| [rgb[3 * i], rgb[3 * i + 1], rgb[3 * i + 2]];
+    let n = rgb.len() / 3;
+    let mut counts: HashMap<[u8; 3], usize> = HashMap::new();
+    for i in 0..n {
+        *counts.entry(px(i)).or_default() += 1;
+    }
+    let mut by_use: Vec<([u8; 3], usize)> = counts.into_iter().collect();
+    by_use.sort_by(|a, b| b.1.cmp(&a.1).then(a.0.cmp(&b.0)));
+    let mut palette: Vec<[u8; 3]> = vec![[255, 255, 255]];
+    palette.extend(by_use.iter().map(|(c, _)| *c).filter(|c| *c != [255, 255, 255]).take(255));
+    let mut index: HashMap<[u8; 3], u8> = palette.iter().enumerate().map(|(k, c)| (*c, k as u8)).collect();
+    let nearest = |c: [u8; 3]| {
+        let d = |p: &[u8; 3]| (0..3).map(|k| (p[k] as i32 - c[k] as i32).pow(2)).sum::<i32>();
+        (0..palette.len()).min_by_key(|k| d(&palette[*k])).unwrap_or(0) as u8
+    };
+    let indices = (0..n).map(|i| *index.entry(px(i)).or_insert_with(|| nearest(px(i)))).collect();
+    (palette.concat(), indices)
+}
+
+/// The grid and tick style every chart shares: light grid, readable labels, ticks without
+/// "-0" (`int_x`: whole numbers on the x axis, for iterations).
+fn style_mesh<DB: DrawingBackend>(
+    chart: &mut ChartContext<'_, DB, Cartesian2d<plotters::coord::types::RangedCoordf64, plotters::coord::types::RangedCoordf64>>,
+    x_desc: &str,
+    y_desc: &str,
+    int_x: bool,
+) -> anyhow::Result<()> {
+    let (xr, yr) = (chart.x_range(), chart.y_range());
+    // Plotters puts up to about ten ticks per axis, sometimes twenty: size the decimals for
+    // the finer spacing.
+    let (xs, ys) = (tick_step(xr.start, xr.end, 20.0), tick_step(yr.start, yr.end, 20.0));
+    let fx = move |v: &f64| if int_x { if (v - v.round()).abs() < 1e-9 { tick(*v, 1.0) } else { String::new() } } else { tick(*v, xs) };
+    let fy = move |v: &f64| tick(*v, ys);
+    chart
+        .configure_mesh()
+        .x_desc(x_desc)
+        .y_desc(y_desc)
+        .label_style((FONT, LABEL_PX))
+        .axis_desc_style((FONT, LABEL_PX + 1))
+        .light_line_style(GRID_LIGHT)
+        .bold_line_style(GRID_BOLD)
+        .x_label_formatter(&fx)
+        .y_label_formatter(&fy)
+        .draw()
+        .map_err(|e| anyhow!("plotting failed: {e:?}"))?;
+    Ok(())
+}
+
 /// Draws the error-over-time panel and the two path views into `path` (PNG, written
 /// atomically). `dt_s` converts steps to seconds.
 pub fn plot_episodes(path: &Path, title: &str, policies: &[PolicyTraces], dt_s: f64) -> anyhow::Result<()> {
-    ensure_font()?;
-    atomic_with(path, |tmp| draw(tmp, title, policies, dt_s))
+    render(path, (1400, 1050), |root| {
+        let root = root.titled(title, (FONT, 26)).map_err(err)?;
+        let (top, bottom) = root.split_vertically(450);
+        let (left, right) = bottom.split_horizontally(700);
+        let (steps, t_max) = time_axis(policies, dt_s);
+        let bands: Vec<_> = policies.iter().map(|p| (format!("{} (mean ± std, {} episodes)", p.label, p.traces.len()), error_band(p.traces, steps, dt_s))).collect();
+        draw_bands(&top, &bands, "position error [m]", t_max)?;
+        let all: Vec<(usize, &PolicyTraces)> = policies.iter().enumerate().collect();
+        draw_view_of(&left.titled(&format!("from above (x–y)  {MARKER_KEY}"), (FONT, 17)).map_err(err)?, &all, (0, 1), ("x [m]", "y [m]"))?;
+        draw_view_of(&right.titled("from the side (y–z)", (FONT, 17)).map_err(err)?, &all, (1, 2), ("y [m]", "z [m]"))?;
+        Ok(())
+    })
 }
 
-fn draw(path: &Path, title: &str, policies: &[PolicyTraces], dt_s: f64) -> anyhow::Result<()> {
-    let root = BitMapBackend::new(path, (1400, 1050)).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
-    let root = root.titled(title, (FONT, 26)).map_err(err)?;
-    let (top, bottom) = root.split_vertically(470);
-    let (left, right) = bottom.split_horizontally(700);
-
-    let (steps, t_max) = time_axis(policies, dt_s);
-    let bands: Vec<_> = policies.iter().map(|p| (format!("{} (mean ± std, {} episodes)", p.label, p.traces.len()), error_band(p.traces, steps, dt_s))).collect();
-    draw_bands(&top, &bands, "position error [m]", t_max)?;
-    draw_view(&left, policies, (0, 1), ("x [m]", "y [m]"))?;
-    draw_view(&right, policies, (0, 2), ("x [m]", "z [m]"))?;
-    root.present().map_err(err)?;
-    Ok(())
-}
+/// What the path views' markers mean.
+const MARKER_KEY: &str = "(dot: start, ring: target, red x: collision, triangle: crash)";
 
 /// The longest episode's number of recorded states and its duration [s].
 fn time_axis(policies: &[PolicyTraces], dt_s: f64) -> (usize, f64) {
@@ -104,7 +204,7 @@ fn draw_bands(area: &Area, bands: &[(String, Band)], y_label: &str, t_max: f64) 
         .y_label_area_size(60)
         .build_cartesian_2d(0f64..t_max.max(1e-3), 0f64..y_max)
         .map_err(err)?;
-    chart.configure_mesh().x_desc("time [s]").y_desc(y_label).label_style((FONT, 15)).draw().map_err(err)?;
+    style_mesh(&mut chart, "time [s]", y_label, false)?;
     for (k, (label, band)) in bands.iter().enumerate() {
         let c = PALETTE[k % PALETTE.len()];
         let band: Vec<(f64, f64, f64)> = band.iter().copied().filter(|(_, m, s)| m.is_finite() && s.is_finite()).collect();
@@ -117,7 +217,15 @@ fn draw_bands(area: &Area, bands: &[(String, Band)], y_label: &str, t_max: f64) 
             .label(label.clone())
             .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
     }
-    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).label_font((FONT, 14)).draw().map_err(err)?;
+    // The errors fall over time: the upper right is where the bands are not.
+    chart
+        .configure_series_labels()
+        .position(SeriesLabelPosition::UpperRight)
+        .background_style(WHITE.mix(0.9))
+        .border_style(GRID_BOLD)
+        .label_font((FONT, LABEL_PX - 2))
+        .draw()
+        .map_err(err)?;
     Ok(())
 }
 
@@ -127,12 +235,9 @@ fn draw_bands(area: &Area, bands: &[(String, Band)], y_label: &str, t_max: f64) 
 /// with the obstacle's section, collisions marked ✕ (red) and crashes ▲ (black) where the
 /// episode ended.
 pub fn plot_validation(path: &Path, title: &str, policies: &[PolicyTraces], dt_s: f64, max_paths: usize) -> anyhow::Result<()> {
-    ensure_font()?;
     let columns = policies.len().max(1) as u32;
     let width = (400 * columns).max(1200);
-    atomic_with(path, |tmp| {
-        let root = BitMapBackend::new(tmp, (width, 1300)).into_drawing_area();
-        root.fill(&WHITE).map_err(err)?;
+    render(path, (width, 1300), |root| {
         let root = root.titled(title, (FONT, 24)).map_err(err)?;
         let (top, bottom) = root.split_vertically(460);
         let (left, right) = top.split_horizontally(width / 2);
@@ -156,7 +261,6 @@ pub fn plot_validation(path: &Path, title: &str, policies: &[PolicyTraces], dt_s
             draw_view_of(&cells[k].titled(&caption("top (x–y)"), (FONT, 16)).map_err(err)?, &one, (0, 1), ("x [m]", "y [m]"))?;
             draw_view_of(&cells[columns as usize + k].titled(&caption("side (y–z)"), (FONT, 16)).map_err(err)?, &one, (1, 2), ("y [m]", "z [m]"))?;
         }
-        root.present().map_err(err)?;
         Ok(())
     })
 }
@@ -165,10 +269,7 @@ pub fn plot_validation(path: &Path, title: &str, policies: &[PolicyTraces], dt_s
 /// from one start (RMS distance from their mean position, over the rollouts still
 /// flying) over time, and the paths from above and from the side.
 pub fn plot_bundles(path: &Path, title: &str, policies: &[PolicyTraces], dt_s: f64) -> anyhow::Result<()> {
-    ensure_font()?;
-    atomic_with(path, |tmp| {
-        let root = BitMapBackend::new(tmp, (1400, 1050)).into_drawing_area();
-        root.fill(&WHITE).map_err(err)?;
+    render(path, (1400, 1050), |root| {
         let root = root.titled(title, (FONT, 24)).map_err(err)?;
         let (top, bottom) = root.split_vertically(470);
         let (left, right) = bottom.split_horizontally(700);
@@ -184,17 +285,11 @@ pub fn plot_bundles(path: &Path, title: &str, policies: &[PolicyTraces], dt_s: f
         let all: Vec<(usize, &PolicyTraces)> = policies.iter().enumerate().collect();
         draw_view_of(&left, &all, (0, 1), ("x [m]", "y [m]"))?;
         draw_view_of(&right, &all, (1, 2), ("y [m]", "z [m]"))?;
-        root.present().map_err(err)?;
         Ok(())
     })
 }
 
 type Area<'a> = DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
-
-fn draw_view(area: &Area, policies: &[PolicyTraces], axes: (usize, usize), labels: (&str, &str)) -> anyhow::Result<()> {
-    let all: Vec<(usize, &PolicyTraces)> = policies.iter().enumerate().collect();
-    draw_view_of(area, &all, axes, labels)
-}
 
 /// Paths of `policies` (each with its palette index) projected on axes (a, b), with
 /// starts, targets, the obstacle's section and the end of collided (red ✕) and crashed
@@ -227,16 +322,23 @@ fn draw_view_of(area: &Area, policies: &[(usize, &PolicyTraces)], (a, b): (usize
         lo = [-1.0, -1.0];
         hi = [1.0, 1.0];
     }
+    // Equal metres per pixel on both axes (the sphere's section is a circle): the span of
+    // each axis is the data's, widened to the plotting area's aspect ratio.
+    let (margin, x_area, y_area) = (12u32, 45u32, 65u32);
+    let (w, h) = area.dim_in_pixel();
+    let (pw, ph) = ((w.saturating_sub(2 * margin + y_area)).max(1) as f64, (h.saturating_sub(2 * margin + x_area)).max(1) as f64);
     let span = (hi[0] - lo[0]).max(hi[1] - lo[1]).max(0.2) * 1.1;
+    let per_px = (span / pw).max(span / ph);
+    let spans = [per_px * pw, per_px * ph];
     let centre = [(lo[0] + hi[0]) / 2.0, (lo[1] + hi[1]) / 2.0];
-    let range = |i: usize| (centre[i] - span / 2.0)..(centre[i] + span / 2.0);
+    let range = |i: usize| (centre[i] - spans[i] / 2.0)..(centre[i] + spans[i] / 2.0);
     let mut chart = ChartBuilder::on(area)
-        .margin(12)
-        .x_label_area_size(40)
-        .y_label_area_size(55)
+        .margin(margin)
+        .x_label_area_size(x_area)
+        .y_label_area_size(y_area)
         .build_cartesian_2d(range(0), range(1))
         .map_err(err)?;
-    chart.configure_mesh().x_desc(labels.0).y_desc(labels.1).label_style((FONT, 15)).draw().map_err(err)?;
+    style_mesh(&mut chart, labels.0, labels.1, false)?;
 
     let mut obstacles_drawn = Vec::new();
     let mut ends: Vec<((f64, f64), bool)> = Vec::new();
@@ -251,9 +353,8 @@ fn draw_view_of(area: &Area, policies: &[(usize, &PolicyTraces)], (a, b): (usize
                 .map_err(err)?;
             let s0 = &t.states[0];
             chart.draw_series(std::iter::once(Circle::new((s0.p[a], s0.p[b]), 3, c.filled()))).map_err(err)?;
-            chart
-                .draw_series(std::iter::once(Cross::new((t.target.p[a], t.target.p[b]), 7, BLACK.stroke_width(2))))
-                .map_err(err)?;
+            let goal = (t.target.p[a], t.target.p[b]);
+            chart.draw_series([Circle::new(goal, 8, BLACK.stroke_width(2)), Circle::new(goal, 2, BLACK.filled())]).map_err(err)?;
             if let Some(s) = t.obstacle {
                 let key = (s.centre[a], s.centre[b], s.radius_m);
                 if !obstacles_drawn.contains(&key) {
@@ -272,9 +373,9 @@ fn draw_view_of(area: &Area, policies: &[(usize, &PolicyTraces)], (a, b): (usize
     }
     for (at, collided) in ends {
         if collided {
-            chart.draw_series(std::iter::once(Cross::new(at, 6, RGBColor(220, 0, 0).stroke_width(3)))).map_err(err)?;
+            chart.draw_series(std::iter::once(Cross::new(at, 7, RGBColor(220, 0, 0).stroke_width(3)))).map_err(err)?;
         } else {
-            chart.draw_series(std::iter::once(TriangleMarker::new(at, 6, BLACK.filled()))).map_err(err)?;
+            chart.draw_series(std::iter::once(TriangleMarker::new(at, 7, BLACK.filled()))).map_err(err)?;
         }
     }
     Ok(())
@@ -297,13 +398,10 @@ pub struct Panel {
 
 /// Charts in a grid of `columns` columns (a learning dashboard), written atomically.
 pub fn plot_panels(path: &Path, title: &str, panels: &[Panel], columns: usize) -> anyhow::Result<()> {
-    ensure_font()?;
     let columns = columns.clamp(1, panels.len().max(1));
     let rows = panels.len().div_ceil(columns).max(1);
-    let size = if panels.len() == 1 { (1000, 600) } else { (520 * columns as u32, 380 * rows as u32 + 40) };
-    atomic_with(path, |tmp| {
-        let root = BitMapBackend::new(tmp, size).into_drawing_area();
-        root.fill(&WHITE).map_err(err)?;
+    let size = if panels.len() == 1 { (1000, 600) } else { (560 * columns as u32, 400 * rows as u32 + 40) };
+    render(path, size, |root| {
         let root = root.titled(title, (FONT, 22)).map_err(err)?;
         let areas = root.split_evenly((rows, columns));
         for (panel, area) in panels.iter().zip(areas.iter()) {
@@ -315,11 +413,11 @@ pub fn plot_panels(path: &Path, title: &str, panels: &[Panel], columns: usize) -
             let pad = 0.05 * (y1 - y0);
             let mut chart = ChartBuilder::on(area)
                 .margin(12)
-                .x_label_area_size(40)
-                .y_label_area_size(70)
+                .x_label_area_size(45)
+                .y_label_area_size(95)
                 .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
                 .map_err(err)?;
-            chart.configure_mesh().x_desc("iteration").y_desc(panel.y_label.as_str()).label_style((FONT, 15)).draw().map_err(err)?;
+            style_mesh(&mut chart, "iteration", panel.y_label.as_str(), true)?;
             for (k, (label, s)) in panel.series.iter().enumerate() {
                 let c = PALETTE[k % PALETTE.len()];
                 let pts: Vec<(f64, f64)> = s.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
@@ -330,11 +428,31 @@ pub fn plot_panels(path: &Path, title: &str, panels: &[Panel], columns: usize) -
                     .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
                 chart.draw_series(pts.into_iter().map(|p| Circle::new(p, 3, c.filled()))).map_err(err)?;
             }
-            chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).label_font((FONT, 15)).draw().map_err(err)?;
+            chart
+                .configure_series_labels()
+                .position(emptiest_corner(panel, (x0, x1), (y0 - pad, y1 + pad)))
+                .background_style(WHITE.mix(0.9))
+                .border_style(GRID_BOLD)
+                .label_font((FONT, LABEL_PX - 3))
+                .draw()
+                .map_err(err)?;
         }
-        root.present().map_err(err)?;
         Ok(())
     })
+}
+
+/// The corner of a panel whose quarter holds the fewest of its points (where the legend
+/// hides the least data).
+fn emptiest_corner(panel: &Panel, (x0, x1): (f64, f64), (y0, y1): (f64, f64)) -> SeriesLabelPosition {
+    let (xm, ym) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
+    let mut count = [0usize; 4]; // upper left, upper right, lower left, lower right
+    for (x, y) in panel.series.iter().flat_map(|(_, s)| s.iter()).filter(|(x, y)| x.is_finite() && y.is_finite()) {
+        count[(*y < ym) as usize * 2 + (*x >= xm) as usize] += 1;
+    }
+    let corners = [SeriesLabelPosition::UpperLeft, SeriesLabelPosition::UpperRight, SeriesLabelPosition::LowerLeft, SeriesLabelPosition::LowerRight];
+    // Ties go to the upper right, then the others in order.
+    let order = [1usize, 0, 3, 2];
+    corners[order.into_iter().min_by_key(|k| count[*k]).unwrap_or(1)].clone()
 }
 
 #[cfg(test)]
@@ -355,15 +473,54 @@ mod tests {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("p.png");
         plot_episodes(&path, "test", &[PolicyTraces { label: "pd", traces: &traces }], 0.02).unwrap();
-        let bytes = std::fs::read(&path).unwrap();
-        assert_eq!(&bytes[1..4], b"PNG");
-        assert!(bytes.len() > 10_000, "suspiciously small PNG ({} bytes)", bytes.len());
+        check_png(&path, (1400, 1050));
         let set = [PolicyTraces { label: "pd", traces: &traces }, PolicyTraces { label: "pd again", traces: &traces }];
         for (name, draw) in [("v.png", plot_validation as fn(&Path, &str, &[PolicyTraces], f64, usize) -> anyhow::Result<()>), ("b.png", |p, t, s, d, _| plot_bundles(p, t, s, d))] {
             let path = dir.path().join(name);
             draw(&path, "test", &set, 0.02, 1).unwrap();
-            let bytes = std::fs::read(&path).unwrap();
-            assert!(&bytes[1..4] == b"PNG" && bytes.len() > 10_000, "{name}: {} bytes", bytes.len());
+            check_png(&path, if name == "v.png" { (1200, 1300) } else { (1400, 1050) });
         }
+        let panel = Panel { y_label: "y".into(), series: vec![("rising".into(), (0..20).map(|i| (i as f64, i as f64)).collect())] };
+        let path = dir.path().join("c.png");
+        plot_panels(&path, "test", &[panel.clone(), panel], 2).unwrap();
+        check_png(&path, (1120, 440));
+    }
+
+    /// A palette PNG of the given size that decodes, uses several colours and is not blank.
+    fn check_png(path: &Path, size: (u32, u32)) {
+        let decoder = png::Decoder::new(std::fs::File::open(path).unwrap());
+        let mut reader = decoder.read_info().unwrap();
+        let info = reader.info();
+        assert_eq!((info.width, info.height, info.color_type), (size.0, size.1, png::ColorType::Indexed), "{}", path.display());
+        let palette = info.palette.as_ref().expect("a palette").len() / 3;
+        let mut buf = vec![0u8; reader.output_buffer_size()];
+        reader.next_frame(&mut buf).unwrap();
+        let drawn = buf.iter().filter(|i| **i != 0).count() as f64 / buf.len() as f64;
+        assert!(palette > 16 && drawn > 0.02, "{}: {palette} colours, {:.1} % drawn", path.display(), 100.0 * drawn);
+    }
+
+    #[test]
+    fn quantise_keeps_exact_colours_and_maps_the_rest_to_the_nearest() {
+        // 300 distinct greys (more than a palette holds) and pure red: red survives exactly,
+        // every grey lands within a few levels of itself.
+        let mut rgb: Vec<u8> = (0..300u32).flat_map(|i| { let g = (i * 255 / 299) as u8; [g, g, g] }).collect();
+        rgb.extend([255, 0, 0].repeat(50));
+        let (palette, idx) = quantise(&rgb);
+        assert!(palette.len() <= 256 * 3 && palette[..3] == [255, 255, 255]);
+        let colour = |i: usize| &palette[3 * idx[i] as usize..3 * idx[i] as usize + 3];
+        assert_eq!(colour(300), &[255, 0, 0]);
+        for i in 0..300 {
+            assert!((colour(i)[0] as i32 - rgb[3 * i] as i32).abs() <= 2, "grey {i}");
+        }
+    }
+
+    #[test]
+    fn ticks_have_no_negative_zero_and_as_many_decimals_as_their_step() {
+        assert_eq!(tick(-0.0001, 0.1), "0.0");
+        assert_eq!(tick(-0.25, 0.05), "-0.25");
+        assert_eq!(tick(5.0, 1.0), "5");
+        assert_eq!(tick(-0.0, 2.0), "0");
+        assert_eq!(tick_step(0.0, 1.0, 10.0), 0.1);
+        assert_eq!(tick_step(0.0, 37.0, 10.0), 5.0);
     }
 }

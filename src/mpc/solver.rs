@@ -35,9 +35,9 @@ use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, boxminus, boxplus};
 pub enum LqSolver {
     /// Exact Riccati recursion (default); the backward reuses its factorisation.
     Riccati,
-    /// Block-Jacobi PCG on the dual Schur complement ([`super::pcg`]), `pcg_max_iters`
+    /// Block-Jacobi PCG on the dual Schur complement (src/mpc/pcg.rs), `pcg_max_iters`
     /// iterations (paper: 20); the backward runs PCG on the adjoint problem. The final
-    /// relative residuals are reported in [`SolveStats`].
+    /// relative residuals are reported with the solver statistics.
     Pcg,
 }
 

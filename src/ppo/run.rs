@@ -358,10 +358,10 @@ impl RunDir {
         self.plot_learning()
     }
 
-    /// `learning.png`: eight panels over the iterations: the episode return, the reward
+    /// `learning.png`: nine panels over the iterations: the episode return, the reward
     /// per step, the success / crash / collision rates, approx-KL and clip fraction, the
-    /// losses, the gradient norm, σ with the regulariser, and the margin (log₁₀ of −s_min
-    /// while it is negative).
+    /// losses, the gradient norm, the action σ, the regulariser, and the certificate's
+    /// margin during training (log₁₀ of −s_min while it is negative).
     pub fn plot_learning(&self) -> anyhow::Result<()> {
         use crate::eval::plot::{Panel, plot_panels};
         let h = &self.history;
@@ -377,13 +377,14 @@ impl RunDir {
             panel("PPO step size", vec![("approx-KL", curve(&|m| m.approx_kl)), ("clip fraction", curve(&|m| m.clip_fraction))]),
             panel("loss", vec![("value loss", curve(&|m| m.value_loss)), ("policy loss", curve(&|m| m.policy_loss))]),
             panel("gradient norm", vec![("global L2 norm before clipping", curve(&|m| m.grad_norm))]),
-            panel("σ, regulariser", vec![("action σ", curve(&|m| m.action_std)), ("regulariser", curve(&|m| m.regulariser))]),
+            panel("action σ", vec![("exploration σ of the policy", curve(&|m| m.action_std))]),
+            panel("regulariser", vec![("stability term of the loss", curve(&|m| m.regulariser))]),
             panel(
-                "small-gain margin",
-                vec![("log10(-s_min), s_min < 0 (certificate fails)", curve(&|m| if m.margin_min < 0.0 { (-m.margin_min).log10() } else { f64::NAN }))],
+                "log10(−s_min), minibatch worst",
+                vec![("s_min < 0: the certificate fails by this many orders", curve(&|m| if m.margin_min < 0.0 { (-m.margin_min).log10() } else { f64::NAN }))],
             ),
         ];
-        plot_panels(&self.root.join("learning.png"), &format!("{} — learning curves", self.origin), &panels, 4)
+        plot_panels(&self.root.join("learning.png"), &format!("{} — learning curves", self.origin), &panels, 3)
     }
 }
 
