@@ -225,6 +225,10 @@ pub struct CertifyArgs {
     /// Also write the report as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
+    /// Print the full table (every constant of every column); by default a short report:
+    /// what kind of check it is, each verdict with what blocks it, ending on the verdict.
+    #[arg(long)]
+    pub full: bool,
     /// Preset override (repeatable), KEY=VALUE with KEY a dotted field: what a preset
     /// change would do to the certificate, e.g. `--set net.ln_epsilon=1` (initial weights;
     /// a checkpoint must match the overridden [net]) or `--set mpc.q_floor_fraction=0.9`.
@@ -698,13 +702,56 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
     };
     let opts = CertifyOptions { samples: args.samples, steps: args.steps, snapshots: args.snapshots, pairs: args.pairs, seed: args.seed, multistep: args.multistep };
     let name = format!("{} ({weights}; scenario {}, mpc_state = {})", args.model.display(), preset.scenario.kind.name(), preset.scenario.mpc_state.name());
+    eprintln!("stac certify: sampling {} states along {} steps of the flown loop and checking the network…", opts.samples * opts.snapshots, opts.steps);
+    let started = std::time::Instant::now();
     let report = certify(&name, &mut policy, &model, &preset.scenario, &preset.stability, &opts)?;
-    print!("{}", format_report(&report));
+    eprintln!("stac certify: done in {:.1} s", started.elapsed().as_secs_f64());
+    let full = format_report(&report);
+    print!("{}", if args.full { full } else { certify_summary(&full, report.samples) });
     if let Some(path) = &args.json {
         write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
         println!("wrote {}", path.display());
     }
     Ok(())
+}
+
+/// The short report of `stac certify` from its full text: the header, what kind of check
+/// it is, every verdict line with what blocks it and the orders remaining, and last the
+/// verdicts again on one line.
+fn certify_summary(full: &str, samples: usize) -> String {
+    let mut lines = full.lines();
+    let mut s = String::new();
+    if let Some(head) = lines.next() {
+        s += head;
+        s.push('\n');
+    }
+    s += &format!(
+        "kind: a sampled check of the paper's model of the MPC. The network's constants bound it over every input; the MPC's (ρ, S_Y, λ_min(M_0)) are evaluated at {samples} sampled states, so a HOLDS holds on those states, not over a domain. The local and observed lines are measured on the loop that flies.\n"
+    );
+    let keep = ["HOLDS", "FAILS", "blocked by", "must shrink", "orders remaining", "local certificate", "whole step stable", "observed:"];
+    let mut verdicts = Vec::new();
+    // Which constants a "condition s > 0" line is for: the section header above it
+    // ("small gain, sound block constants (…)").
+    let mut section = String::new();
+    for l in full.lines().skip(1) {
+        if let Some(rest) = l.strip_prefix("small gain, ") {
+            section = rest.split(" (").next().unwrap_or(rest).to_string();
+        }
+        if keep.iter().any(|k| l.contains(k)) {
+            let shown = match l.trim_start().strip_prefix("condition s > 0") {
+                Some(rest) if !section.is_empty() => format!("  Theorem 2, {section}: s > 0{rest}"),
+                _ => l.to_string(),
+            };
+            if let Some(v) = ["HOLDS", "FAILS"].iter().find(|v| shown.contains(*v)) {
+                let what = shown.trim().split(':').next().unwrap_or("").trim();
+                verdicts.push(format!("{what} {v}"));
+            }
+            s += &shown;
+            s.push('\n');
+        }
+    }
+    s += &format!("(every constant: --full)\nverdict on {samples} sampled states: {}\n", verdicts.join("; "));
+    s
 }
 
 /// A one-line progress display on stderr when it is a terminal.

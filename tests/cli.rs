@@ -165,7 +165,7 @@ fn train_then_resume_then_eval_and_certify_the_checkpoint() {
     // Certify the trained weights.
     // The run's resolved preset (config.toml) is a complete preset of its own.
     let config = run.join("config.toml");
-    let o = stac(&["certify", "--model", config.to_str().unwrap(), "--checkpoint", r, "--samples", "2", "--steps", "4", "--pairs", "64"]);
+    let o = stac(&["certify", "--model", config.to_str().unwrap(), "--checkpoint", r, "--samples", "2", "--steps", "4", "--pairs", "64", "--full"]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let cert = text(&o.stdout);
     assert!(cert.contains("A_δ") && cert.contains("ρ_mpc") && cert.contains("condition s > 0"), "{cert}");
@@ -183,7 +183,15 @@ fn eval_of_a_missing_or_corrupt_checkpoint_is_a_clear_error() {
 fn certify_prints_the_table_on_initial_weights() {
     let dir = tempfile::tempdir().unwrap();
     let json = dir.path().join("certify.json");
-    let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--pairs", "64", "--json", json.to_str().unwrap()]);
+    // The default report is short and ends on the verdict; --full has every constant.
+    let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--pairs", "64"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let short = text(&o.stdout);
+    assert!(short.contains("kind: a sampled check") && short.contains("blocked by") && !short.contains("κ(M_0)"), "{short}");
+    let last = short.lines().last().unwrap_or("");
+    assert!(last.starts_with("verdict on") && (last.contains("HOLDS") || last.contains("FAILS")), "{short}");
+    assert!(short.lines().count() < 30, "the short report has {} lines", short.lines().count());
+    let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--pairs", "64", "--full", "--json", json.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let s = text(&o.stdout);
     for key in ["L_MHA,z", "A_δ", "B_δ", "L_Γ", "L_Ψ", "m̄ = λ_max(M_0)", "κ(M_0)", "S_Y", "γ_z", "γ_x", "λ(M_sg)", "empirical δISS", "closed loop", "tight column", "static-map small gain", "bound, local and observed"] {
