@@ -460,7 +460,12 @@ pub fn certify(
         Some(norm) => norm.stats.var.iter().map(|v| (1.0 / (v + norm.config.epsilon).sqrt()) as f32).collect(),
         None => vec![1.0; crate::env::OBS_DIM],
     };
+    // Progress on a terminal only (one line, rewritten): logs and tests see none of it.
+    let tty = { use std::io::IsTerminal; std::io::stderr().is_terminal() };
     for step in 0..=opts.steps {
+        if tty {
+            eprint!("\r  step {step}/{} of the flown loop, {} of {} states sampled ", opts.steps, mpc.len() + skipped, n * opts.snapshots);
+        }
         let eval = policy.evaluate(&env);
         let snapshot = step % every == 0 && mpc.len() + skipped < n * opts.snapshots;
         let wanted = if snapshot { n } else if step < opts.steps { k_var } else { 0 };
@@ -500,6 +505,9 @@ pub fn certify(
                 }
             }
         }
+    }
+    if tty {
+        eprintln!("\r  {} states sampled; the block check and the loop spread follow{:20}", mpc.len() + skipped, "");
     }
     let spread = |f: &dyn Fn(&MpcBounds) -> f64| Spread::of(mpc.iter().map(f));
     let sound_scalars = NetScalars::from_bounds(&bounds, BoundForm::Sound);
