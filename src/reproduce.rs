@@ -269,7 +269,10 @@ pub fn reproduce(opts: &Options, device: &Device, say: &mut dyn FnMut(&str)) -> 
             let preset = preset_of(policy, *scenario, opts.size, &opts.overrides)?;
             let t = Trainer::new(preset, device.clone(), *seed)?;
             let info = RunInfo::now(format!("{policy} ({})", scenario.name()), *seed, &t.preset, &format!("{device:?}"));
-            (RunDir::create(&dir, &t, &info, &format!("model/{policy} ({})", scenario.name()))?, t)
+            // The origin names the preset with its overrides: plot titles and checkpoints say
+            // which settings trained it.
+            let sets: String = opts.overrides.iter().map(|s| format!(" --set {s}")).collect();
+            (RunDir::create(&dir, &t, &info, &format!("model/{policy} ({}){sets}", scenario.name()))?, t)
         };
         let done = trainer.iteration.min(opts.iterations);
         remaining_iterations -= done;

@@ -257,7 +257,15 @@ impl RunDir {
         if how == Resumed::Afresh {
             notes.insert(0, format!("{} was stopped before its first checkpoint: starting it afresh from its {} with seed {}", root.display(), Self::CONFIG, info.seed));
         }
-        let dir = Self { root: root.to_path_buf(), lines: owned, history, origin: format!("{}/{}", root.display(), Self::CONFIG), notes, _lock: lock };
+        // The preset the run was started from, as its checkpoint recorded it (plot titles
+        // and the next checkpoint keep naming it); the run's config.toml without one.
+        let origin = std::fs::read_to_string(root.join("checkpoint").join("meta.json"))
+            .ok()
+            .and_then(|t| serde_json::from_str::<checkpoint::Meta>(&t).ok())
+            .map(|m| m.preset_origin)
+            .filter(|o| !o.is_empty())
+            .unwrap_or_else(|| format!("{}/{}", root.display(), Self::CONFIG));
+        let dir = Self { root: root.to_path_buf(), lines: owned, history, origin, notes, _lock: lock };
         dir.write_log()?;
         Ok((dir, trainer, how))
     }

@@ -257,6 +257,7 @@ mod run_dir {
         let (mut run, t, how) = RunDir::resume(&root, cpu()).unwrap();
         assert_eq!(how, Resumed::Checkpoint { iteration: 2 });
         assert_eq!(t.iteration, 2);
+        assert_eq!(run.origin(), "tiny", "a resumed run keeps naming the preset it started from");
         assert_eq!(run.history().len(), 2, "the NaN lines were dropped");
         assert!(run.history()[0].margin_min.is_nan());
         let notes = run.take_notes().join("\n");
