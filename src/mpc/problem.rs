@@ -112,23 +112,37 @@ pub fn terminal_value(x: &State, r: &Reference, soft: &SoftConstraints) -> f64 {
     }
 }
 
-/// Adds the terminal term's Gauss-Newton quadratisation at x̄ to `sc` (module doc).
-pub fn add_terminal(sc: &mut StageCost, x: &State, r: &Reference, soft: &SoftConstraints) {
-    let Some(m0) = &soft.terminal else { return };
+/// The terminal term's pieces at x̄ with E = blockdiag(I, I, Θ, I): 2 M e, Y = 2 M E and
+/// H = Eᵀ Y (its Gauss-Newton Hessian), shared by [`add_terminal`] and the x̃ pullback.
+pub(crate) struct TerminalTerms {
+    pub m2e: VecX,
+    pub y: MatXX,
+    pub h: MatXX,
+}
+
+/// [`TerminalTerms`] of the metric `m0` at x̄ for reference `r`, Θ its attitude Jacobian.
+pub(crate) fn terminal_terms(m0: &MatXX, x: &State, r: &Reference, theta: &Matrix3<f64>) -> TerminalTerms {
     let m2 = rotated_terminal(m0, r) * 2.0;
-    let e = error(x, r);
-    let theta = attitude_error_jacobian(x, r);
-    let me = m2 * e;
-    let mut g = me;
-    g.fixed_rows_mut::<3>(6).copy_from(&(theta.transpose() * me.fixed_rows::<3>(6)));
-    sc.g_x += g;
-    // Y = 2 M E (columns θ times Θ), then Eᵀ Y (rows θ times Θᵀ).
+    let m2e = m2 * error(x, r);
+    // Y: the θ columns times Θ; H: then the θ rows times Θᵀ.
     let mut y = m2;
     let cols = y.fixed_columns::<3>(6) * theta;
     y.fixed_columns_mut::<3>(6).copy_from(&cols);
-    let rows = theta.transpose() * y.fixed_rows::<3>(6);
-    y.fixed_rows_mut::<3>(6).copy_from(&rows);
-    sc.h_xx += y;
+    let mut h = y;
+    let rows = theta.transpose() * h.fixed_rows::<3>(6);
+    h.fixed_rows_mut::<3>(6).copy_from(&rows);
+    TerminalTerms { m2e, y, h }
+}
+
+/// Adds the terminal term's Gauss-Newton quadratisation at x̄ to `sc` (module doc).
+pub fn add_terminal(sc: &mut StageCost, x: &State, r: &Reference, soft: &SoftConstraints) {
+    let Some(m0) = &soft.terminal else { return };
+    let theta = attitude_error_jacobian(x, r);
+    let t = terminal_terms(m0, x, r, &theta);
+    let mut g = t.m2e;
+    g.fixed_rows_mut::<3>(6).copy_from(&(theta.transpose() * t.m2e.fixed_rows::<3>(6)));
+    sc.g_x += g;
+    sc.h_xx += t.h;
 }
 
 /// M₀ of the DARE terminal cost (module doc): `scale` times the stabilising solution of the

@@ -260,19 +260,11 @@ fn terminal_pullback(
     sgn: f64,
     cot: &StageCotangent,
 ) {
-    let m2 = super::problem::rotated_terminal(m0, reference) * 2.0;
-    let e = super::problem::error(x, reference);
-    let me_th = v3(&(m2 * e), 6);
-    // Y = 2 M E and H_M = Eᵀ Y.
-    let mut y = m2;
-    let cols = y.fixed_columns::<3>(6) * theta;
-    y.fixed_columns_mut::<3>(6).copy_from(&cols);
-    let mut h_m = y;
-    let rows = theta.transpose() * h_m.fixed_rows::<3>(6);
-    h_m.fixed_rows_mut::<3>(6).copy_from(&rows);
-    *c += h_m * cot.g_x;
+    let t = super::problem::terminal_terms(m0, x, reference, &theta);
+    let me_th = v3(&t.m2e, 6);
+    *c += t.h * cot.g_x;
     let g_th = v3(&cot.g_x, 6);
-    let y_hs: Matrix3<f64> = y.fixed_rows::<3>(6) * cot.h_sym_t;
+    let y_hs: Matrix3<f64> = t.y.fixed_rows::<3>(6) * cot.h_sym_t;
     for j in 0..3 {
         let ej = Vector3::ith(j, 1.0);
         let dve = (ej * we + ve.cross(&ej)) * 0.5;
