@@ -43,7 +43,7 @@ fn run(rows: usize, reps: usize) -> anyhow::Result<()> {
     let (l, t) = (preset.scenario.history_len, preset.mpc.horizon);
     let device = init_device(DeviceChoice::Ndarray)?.autodiff();
     let mut net = ActorCriticConfig::from_net(preset.net.as_ref().expect("stac has a network"), l, t).init_seeded(&device, 0);
-    let cost = CostParameterisation::new(&preset.mpc);
+    let cost = CostParameterisation::new(&preset.mpc, &preset.quadrotor);
     let scaling = ActionScaling::new(&Quadrotor::new(preset.quadrotor.clone())?.params);
     let (batch, _, _, x0) = mpc_training_problems(ScenarioKind::Reach, rows, preset.mpc.iterations, 7, 2.0, None);
     let batch = Arc::new(batch);

@@ -163,7 +163,7 @@ pub fn mpc_bench_problem(
     use nalgebra::Vector3;
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let (q, p) = cfg.fixed_weights();
+    let (q, p) = cfg.fixed_weights(&model.params.hover_input());
     let soft = cfg.soft_constraints(&model.params, Vec::new());
     let batch = crate::mpc::batch::MpcBatch {
         model: model.clone(),
@@ -208,6 +208,7 @@ pub fn mpc_training_problems(
     use rand::{Rng, SeedableRng};
     let preset = crate::preset::Preset::builtin(kind);
     let model = Quadrotor::new(preset.quadrotor.clone()).expect("shipped presets are valid");
+    let u_h = model.params.hover_input();
     let mut mpc = preset.mpc.clone();
     mpc.iterations = iterations;
     let env = BatchEnv::new(model.clone(), preset.scenario.clone(), ResetMode::Train, n, false, &mut EnvRng::new(seed, n))
@@ -237,7 +238,7 @@ pub fn mpc_training_problems(
     for i in 0..n {
         let mut draw = || (0..=mpc.horizon).map(|_| VecW::from_fn(|_, _| raw * (2.0 * rng.random::<f64>() - 1.0))).collect::<Vec<_>>();
         let (raw_q, raw_p) = (draw(), draw());
-        let (qi, pi) = mpc.parameterise(&raw_q, &raw_p);
+        let (qi, pi) = mpc.parameterise(&raw_q, &raw_p, &u_h);
         q.extend(qi.iter().flat_map(|v| v.iter().copied().collect::<Vec<_>>()));
         p.extend(pi.iter().flat_map(|v| v.iter().copied().collect::<Vec<_>>()));
         x0.extend(env.observed(i).to_array());

@@ -601,7 +601,7 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     let mut controller: Box<dyn Controller> = match args.controller {
         FlyController::Pd => Box::new(PdController { gains: preset.pd.clone() }),
         FlyController::Hover => Box::new(HoverController),
-        FlyController::FixedMpc => Box::new(FixedMpcController::new(preset.mpc.clone())),
+        FlyController::FixedMpc => Box::new(FixedMpcController::new(preset.mpc.clone(), &preset.quadrotor)),
     };
     let name = controller.name().to_string();
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from(format!("runs/fly-{}-{}", cfg.kind.name(), name)));
@@ -657,7 +657,7 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
 
 fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
     use crate::nets::policy::NetPolicy;
-    use crate::nets::{ActionScaling, ActorCriticConfig};
+    use crate::nets::ActorCriticConfig;
     use crate::stability::certify::{CertifyOptions, certify, format_report};
     let mut preset = Preset::load(&args.model)?.with_overrides(&args.overrides)?;
     let net_cfg = preset.net.clone().with_context(|| {
@@ -697,7 +697,7 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
         }
         None => {
             let net = shapes.init_seeded(&device, args.seed);
-            (NetPolicy::new(net, device, preset.mpc.clone(), ActionScaling::new(&model.params), "net"), format!("initial weights, seed {}", args.seed))
+            (NetPolicy::new(net, device, preset.mpc.clone(), &model.params, "net"), format!("initial weights, seed {}", args.seed))
         }
     };
     let opts = CertifyOptions { samples: args.samples, steps: args.steps, snapshots: args.snapshots, pairs: args.pairs, seed: args.seed, multistep: args.multistep };
@@ -841,7 +841,7 @@ fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
         &mut |it, phase, done, n, started| progress.show(it, total, phase, done, n, started),
         &mut |m| {
             println!(
-                "iter {:>4}/{total}  return {:>8.2} ({} ep, success {:.2}, crash {:.2})  reward/step {:.3}  pl {:+.4} vl {:.4} kl {:.4} clip {:.3} ev {:+.2}  reg {:.3e} s_min {:.3e}  σ {:.3}  rollout {:.1}s ({:.0} steps/s) update {:.1}s ({:.0} samples/s)",
+                "iter {:>4}/{total}  return {:>8.2} ({} ep, success {:.2}, crash {:.2})  reward/step {:.3}  pl {:+.4} vl {:.4} kl {:.4} clip {:.3} ev {:+.2}  reg {:.3e} s_min {:.3e} ppo share {:.2}  σ {:.3}  rollout {:.1}s ({:.0} steps/s) update {:.1}s ({:.0} samples/s)",
                 m.iteration,
                 m.episode_return,
                 m.episodes,
@@ -855,6 +855,7 @@ fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
                 m.explained_variance,
                 m.regulariser,
                 m.margin_min,
+                m.ppo_share,
                 m.action_std,
                 m.rollout_s,
                 samples / m.rollout_s,
@@ -917,7 +918,7 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
         let ctrl: Box<dyn Controller> = match c {
             FlyController::Pd => Box::new(PdController { gains: base.pd.clone() }),
             FlyController::Hover => Box::new(HoverController),
-            FlyController::FixedMpc => Box::new(FixedMpcController::new(base.mpc.clone())),
+            FlyController::FixedMpc => Box::new(FixedMpcController::new(base.mpc.clone(), &base.quadrotor)),
         };
         policies.push((ctrl.name().to_string(), ctrl));
     }

@@ -184,7 +184,7 @@ fn record(policy: &str, seed: Option<u64>, iteration: Option<usize>, traces: &[E
 fn controller(run: Option<&Path>, policy: &str, base: &Preset, device: &Device) -> anyhow::Result<Box<dyn Controller>> {
     Ok(match (run, policy) {
         (Some(r), _) => Box::new(crate::ppo::checkpoint::load_policy(r, device, policy)?.0),
-        (None, "fixed-mpc") => Box::new(FixedMpcController::new(base.mpc.clone())),
+        (None, "fixed-mpc") => Box::new(FixedMpcController::new(base.mpc.clone(), &base.quadrotor)),
         (None, _) => Box::new(PdController { gains: base.pd.clone() }),
     })
 }

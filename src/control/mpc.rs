@@ -52,9 +52,9 @@ pub struct FixedMpcController {
 }
 
 impl FixedMpcController {
-    /// The controller of `cfg` (raw network outputs = 0).
-    pub fn new(cfg: MpcConfig) -> Self {
-        let (q, p) = cfg.fixed_weights();
+    /// The controller of `cfg` (raw network outputs = 0) for the vehicle `params`.
+    pub fn new(cfg: MpcConfig, params: &crate::quadrotor::QuadrotorParams) -> Self {
+        let (q, p) = cfg.fixed_weights(&params.hover_input());
         Self { opts: cfg.sqp_options(), cfg, q, p, totals: MpcTotals::default(), previous: Vec::new() }
     }
 }

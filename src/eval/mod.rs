@@ -385,13 +385,13 @@ mod tests {
         use crate::control::FixedMpcController;
         let (model, cfg, _) = quiet(ScenarioKind::Reach);
         let preset = Preset::builtin(ScenarioKind::Reach);
-        let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(preset.mpc.clone()), 20, 0).unwrap();
+        let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(preset.mpc.clone(), &preset.quadrotor), 20, 0).unwrap();
         let m = metrics("fixed-mpc", &traces, cfg.success_radius_m);
         assert_eq!(m.crashes, 0, "{m:?}");
         assert!(m.final_pos_err_max_m < 0.05, "worst final error {:.4} m", m.final_pos_err_max_m);
         let (model, cfg, _) = quiet(ScenarioKind::Obstacle);
         let preset = Preset::builtin(ScenarioKind::Obstacle);
-        let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(preset.mpc.clone()), 1, 0).unwrap();
+        let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(preset.mpc.clone(), &preset.quadrotor), 1, 0).unwrap();
         let m = metrics("fixed-mpc", &traces, cfg.success_radius_m);
         assert_eq!((m.crashes, m.collisions), (0, 0), "{m:?}");
         assert!(m.final_pos_err_max_m < 0.1, "obstacle final error {:.4} m", m.final_pos_err_max_m);
@@ -410,13 +410,13 @@ mod tests {
             let (model, cfg, _) = quiet(kind);
             let mpc = Preset::builtin(kind).mpc;
             assert_eq!(mpc.terminal_cost, TerminalCost::Dare, "the shipped preset's default");
-            let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(mpc.clone()), episodes, 0).unwrap();
+            let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(mpc.clone(), &model.params), episodes, 0).unwrap();
             let m = metrics("fixed-mpc", &traces, cfg.success_radius_m);
             assert_eq!((m.crashes, m.collisions), (0, 0), "{kind:?}: {m:?}");
             assert!(m.settle_tilt_swing_max_rad <= 5e-3, "{kind:?}: last-second tilt swing {:.4} rad", m.settle_tilt_swing_max_rad);
             assert!(m.settle_pos_err_peak_max_m <= 2e-3, "{kind:?}: last-second position error {:.4} m", m.settle_pos_err_peak_max_m);
             let diagonal = crate::mpc::config::MpcConfig { terminal_cost: TerminalCost::Diagonal, ..mpc };
-            let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(diagonal), episodes, 0).unwrap();
+            let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(diagonal, &model.params), episodes, 0).unwrap();
             let swing = traces.iter().filter_map(EpisodeTrace::settling).map(|s| s.tilt_swing_rad).fold(0.0, f64::max);
             assert!(!(swing <= 0.02), "{kind:?}: the diagonal terminal cost settled too (swing {swing:.4} rad)");
         }

@@ -673,7 +673,7 @@ pub(crate) fn test_batch(n: usize, iterations: usize, with_obstacle: bool) -> Mp
 pub(crate) fn test_inputs(batch: &MpcBatch, seed: u64) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-    let (q0, _) = crate::mpc::config::MpcConfig::default().fixed_weights();
+    let (q0, _) = crate::mpc::config::MpcConfig::default().fixed_weights(&crate::quadrotor::QuadrotorParams::default().hover_input());
     let n = batch.len();
     let t = batch.horizon;
     let mut q = Vec::new();

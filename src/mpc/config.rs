@@ -61,6 +61,45 @@ pub enum PForm {
     TargetOffset,
 }
 
+/// `[mpc] cost_map`: how the network's raw outputs become the stage weights.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CostMap {
+    /// Q = q_floor + q_scale ⊙ softplus(raw_Q) around the preset's weights, P as `p_form`.
+    #[default]
+    Ours,
+    /// The authors' maps (SeaingAnt/stac-mpc at 1ae96b8,
+    /// `transformer_mpc/algorithms/diffmpc_transformer_stab.py` lines 72–81, the cost of
+    /// lines 103–107): Q_a = 100 σ(raw) + 0.25 on the 12 state entries, R_a = 100 σ(raw) +
+    /// 0.01 on the 4 inputs, P_a = 50 tanh(raw), in the stage cost
+    /// ½ (Q_a e² + R_a u²) + P_aᵀ [e; u] with u the *absolute* input. In this MPC's
+    /// decision ω = [e; u − u_h] and cost ωᵀ diag(Q) ω + Pᵀω that is exactly
+    /// Q = ½ [Q_a; R_a], P = P_a + [0; R_a u_h] (up to a constant): the hover input u_h
+    /// enters P. `q_stage`, `q_terminal`, `q_floor_fraction`, `p_form`, `p_scale` and
+    /// `target_offset_max` are not used.
+    Authors,
+}
+
+/// The authors' map's constants (see [`CostMap::Authors`]).
+pub mod authors {
+    /// Q_a = Q_SCALE σ(raw) + floor.
+    pub const Q_SCALE: f64 = 100.0;
+    /// The floor of the 12 state entries.
+    pub const STATE_FLOOR: f64 = 0.25;
+    /// The floor of the 4 input entries.
+    pub const INPUT_FLOOR: f64 = 0.01;
+    /// P_a = P_SCALE tanh(raw).
+    pub const P_SCALE: f64 = 50.0;
+
+    /// (Q, P) of one entry k of the 16 from its two raw outputs and the hover input's
+    /// entry `u_h` (0 for the state entries).
+    pub fn entry(k: usize, raw_q: f64, raw_p: f64, u_h: f64) -> (f64, f64) {
+        let floor = if k < 12 { STATE_FLOOR } else { INPUT_FLOOR };
+        let qa = Q_SCALE / (1.0 + (-raw_q).exp()) + floor;
+        (0.5 * qa, P_SCALE * raw_p.tanh() + qa * u_h)
+    }
+}
+
 /// Default δ_max of the target-offset form: 1 m of position (the scale of the arena),
 /// 0.5 m/s, 0.3 rad, 1 rad/s, 2 N of thrust and 0.3 / 0.3 / 0.1 N m of torque.
 const TARGET_OFFSET_MAX: Weights = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.3, 0.3, 0.3, 1.0, 1.0, 1.0, 2.0, 0.3, 0.3, 0.1];
@@ -129,6 +168,9 @@ pub struct MpcConfig {
     pub terminal_scale: f64,
     /// φ: q_floor = φ q₀ (0 < φ < 1).
     pub q_floor_fraction: f64,
+    /// How Q and P are formed: `ours` (around `q_stage`/`q_terminal`, P as `p_form`) or
+    /// `authors` (their sigmoid/tanh maps, [`CostMap::Authors`]).
+    pub cost_map: CostMap,
     /// How P is formed: `scaled` (p_scale ⊙ tanh) or `target-offset` (−2 Q ⊙ δ).
     pub p_form: PForm,
     /// p_scale (all stages; `scaled` form).
@@ -167,6 +209,7 @@ impl Default for MpcConfig {
             terminal_cost: TerminalCost::Dare,
             terminal_scale: 1.0,
             q_floor_fraction: FLOOR_FRACTION,
+            cost_map: CostMap::Ours,
             p_form: PForm::Scaled,
             p_scale: [1.0; 16],
             target_offset_max: TARGET_OFFSET_MAX,
@@ -255,9 +298,17 @@ impl MpcConfig {
         (q0.map(|v| phi * v), q0.map(|v| (1.0 - phi) * v / std::f64::consts::LN_2))
     }
 
-    /// Q_i and P_i from raw network outputs (`raw_q[i]`, `raw_p[i]`, i = 0..=T) on the host.
-    pub fn parameterise(&self, raw_q: &[VecW], raw_p: &[VecW]) -> (Vec<VecW>, Vec<VecW>) {
+    /// Q_i and P_i from raw network outputs (`raw_q[i]`, `raw_p[i]`, i = 0..=T) on the host,
+    /// for the vehicle whose hover input is `u_h` (used by [`CostMap::Authors`] only).
+    pub fn parameterise(&self, raw_q: &[VecW], raw_p: &[VecW], u_h: &crate::quadrotor::Input) -> (Vec<VecW>, Vec<VecW>) {
         let t = self.horizon;
+        if self.cost_map == CostMap::Authors {
+            let anchor = |k: usize| if k < 12 { 0.0 } else { u_h[k - 12] };
+            let pairs: Vec<Vec<(f64, f64)>> = (0..=t).map(|i| (0..16).map(|k| authors::entry(k, raw_q[i][k], raw_p[i][k], anchor(k))).collect()).collect();
+            let q = pairs.iter().map(|e| VecW::from_fn(|k, _| e[k].0)).collect();
+            let p = pairs.iter().map(|e| VecW::from_fn(|k, _| e[k].1)).collect();
+            return (q, p);
+        }
         let q: Vec<VecW> = (0..=t)
             .map(|i| {
                 let (fl, sc) = self.floor_and_scale(i == t);
@@ -276,10 +327,10 @@ impl MpcConfig {
         (q, p)
     }
 
-    /// The fixed-weight MPC's Q and P (raw outputs = 0).
-    pub fn fixed_weights(&self) -> (Vec<VecW>, Vec<VecW>) {
+    /// The fixed-weight MPC's Q and P (raw outputs = 0) for the vehicle hovering at `u_h`.
+    pub fn fixed_weights(&self, u_h: &crate::quadrotor::Input) -> (Vec<VecW>, Vec<VecW>) {
         let zeros = vec![VecW::zeros(); self.horizon + 1];
-        self.parameterise(&zeros, &zeros)
+        self.parameterise(&zeros, &zeros, u_h)
     }
 }
 
@@ -290,14 +341,14 @@ mod tests {
     #[test]
     fn raw_zero_gives_the_preset_weights_and_the_floor_bounds_q() {
         let cfg = MpcConfig::default();
-        let (q, p) = cfg.fixed_weights();
+        let (q, p) = cfg.fixed_weights(&crate::quadrotor::QuadrotorParams::default().hover_input());
         for k in 0..16 {
             assert!((q[0][k] - cfg.q_stage[k]).abs() <= 1e-12 * cfg.q_stage[k]);
             assert!((q[cfg.horizon][k] - cfg.q_terminal[k]).abs() <= 1e-12 * cfg.q_terminal[k]);
         }
         assert!(p.iter().all(|v| v.iter().all(|x| *x == 0.0)));
         let very_negative = vec![VecW::repeat(-50.0); cfg.horizon + 1];
-        let (q, _) = cfg.parameterise(&very_negative, &very_negative);
+        let (q, _) = cfg.parameterise(&very_negative, &very_negative, &crate::quadrotor::QuadrotorParams::default().hover_input());
         for k in 0..16 {
             let floor = cfg.q_floor_fraction * cfg.q_stage[k];
             assert!(q[0][k] >= floor && q[0][k] < floor * (1.0 + 1e-6));

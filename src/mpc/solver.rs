@@ -530,7 +530,7 @@ mod tests {
 
     fn problem() -> (Quadrotor, Vec<VecW>, Vec<VecW>, SoftConstraints) {
         let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
-        let (q, p) = MpcConfig::default().fixed_weights();
+        let (q, p) = MpcConfig::default().fixed_weights(&crate::quadrotor::QuadrotorParams::default().hover_input());
         let soft = SoftConstraints {
             weight: 20.0,
             sharpness: 1.0,
@@ -607,7 +607,7 @@ mod tests {
         use rand::{Rng, SeedableRng};
         let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
         let cfg = MpcConfig::default();
-        let (q, p) = cfg.fixed_weights();
+        let (q, p) = cfg.fixed_weights(&crate::quadrotor::QuadrotorParams::default().hover_input());
         let soft = cfg.soft_constraints(&model.params, Vec::new());
         let opts = cfg.sqp_options();
         let reference = Reference { p: Vector3::new(1.0, -0.8, 1.2), q_d: yaw_quat(2.5) };

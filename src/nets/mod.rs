@@ -34,7 +34,7 @@ use std::sync::Arc;
 use burn::config::Config;
 use burn::module::{Module, Param};
 use burn::nn::{Initializer, LayerNorm, LayerNormConfig, Linear, LinearConfig};
-use burn::tensor::activation::{relu, softmax, softplus};
+use burn::tensor::activation::{relu, sigmoid, softmax, softplus};
 use burn::tensor::{Device, Tensor, TensorData};
 use serde::{Deserialize, Serialize};
 
@@ -360,13 +360,19 @@ impl DissBlock {
 }
 
 /// Q, P from the actor's raw outputs as tensor code (SPEC §5; autodiff covers it):
-/// Q_i = q_floor,i + q_scale,i ⊙ softplus(raw_Q,i), P_i = p_scale ⊙ tanh(raw_P,i).
+/// Q_i = q_floor,i + q_scale,i ⊙ softplus(raw_Q,i), P_i = p_scale ⊙ tanh(raw_P,i), or the
+/// authors' maps ([`crate::mpc::config::CostMap::Authors`]).
 #[derive(Clone, Debug)]
 pub struct CostParameterisation {
     /// T.
     pub horizon: usize,
-    /// How P is formed.
+    /// Which map.
+    pub map: crate::mpc::config::CostMap,
+    /// How P is formed (`ours` map).
     pub form: crate::mpc::config::PForm,
+    /// Per stage, the hover input on the 4 input entries and 0 on the 12 state entries
+    /// (the `authors` map's P shift).
+    anchor: Vec<f32>,
     floor: Vec<f32>,
     scale: Vec<f32>,
     p_scale: Vec<f32>,
@@ -374,17 +380,19 @@ pub struct CostParameterisation {
 }
 
 impl CostParameterisation {
-    /// From the `[mpc]` section.
-    pub fn new(cfg: &MpcConfig) -> Self {
-        let (mut floor, mut scale, mut p_scale, mut offset_max) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    /// From the `[mpc]` section, for the vehicle `params` (its hover input).
+    pub fn new(cfg: &MpcConfig, params: &QuadrotorParams) -> Self {
+        let (mut floor, mut scale, mut p_scale, mut offset_max, mut anchor) = (Vec::new(), Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        let u_h = params.hover_input();
         for i in 0..=cfg.horizon {
             let (fl, sc) = cfg.floor_and_scale(i == cfg.horizon);
             floor.extend(fl.iter().map(|v| *v as f32));
             scale.extend(sc.iter().map(|v| *v as f32));
             p_scale.extend(cfg.p_scale.iter().map(|v| *v as f32));
             offset_max.extend(cfg.target_offset_max.iter().map(|v| *v as f32));
+            anchor.extend((0..16).map(|k| if k < 12 { 0.0 } else { u_h[k - 12] as f32 }));
         }
-        Self { horizon: cfg.horizon, form: cfg.p_form, floor, scale, p_scale, offset_max }
+        Self { horizon: cfg.horizon, map: cfg.cost_map, form: cfg.p_form, anchor, floor, scale, p_scale, offset_max }
     }
 
     fn stages(&self) -> usize {
@@ -402,6 +410,14 @@ impl CostParameterisation {
         let device = raw.device();
         let raw_q = raw.clone().slice([0..b, 0..s, 0..16]);
         let raw_p = raw.slice([0..b, 0..s, 16..32]);
+        if self.map == crate::mpc::config::CostMap::Authors {
+            use crate::mpc::config::authors;
+            // Q = ½ Q_a (this MPC's cost has no ½), P = P_a + Q_a ⊙ u_h.
+            let floor: Vec<f32> = (0..s * 16).map(|j| if j % 16 < 12 { authors::STATE_FLOOR as f32 } else { authors::INPUT_FLOOR as f32 }).collect();
+            let qa = sigmoid(raw_q).mul_scalar(authors::Q_SCALE) + self.table(&floor, &device);
+            let p = tanh::tanh(raw_p).mul_scalar(authors::P_SCALE) + qa.clone() * self.table(&self.anchor, &device);
+            return (qa.mul_scalar(0.5), p);
+        }
         let q = self.table(&self.floor, &device) + self.table(&self.scale, &device) * softplus(raw_q, 1.0);
         let p = match self.form {
             crate::mpc::config::PForm::Scaled => self.table(&self.p_scale, &device) * tanh::tanh(raw_p),
@@ -413,6 +429,11 @@ impl CostParameterisation {
     /// The per-stage (q_floor, q_scale, δ_max) tables, each `[T+1 · 16]`.
     pub fn tables(&self) -> (&[f32], &[f32], &[f32]) {
         (&self.floor, &self.scale, &self.offset_max)
+    }
+
+    /// The `authors` map's hover-input table, `[T+1 · 16]`.
+    pub fn anchor(&self) -> &[f32] {
+        &self.anchor
     }
 
     /// The Lipschitz constant of each raw output → (Q, P) entry, in the actor's output

@@ -101,9 +101,10 @@ pub fn observation_gains(norm: Option<&ObsNormalizer>, has_obstacle: bool) -> Ve
 }
 
 impl NetPolicy {
-    /// A policy named `name`.
-    pub fn new(net: ActorCritic, device: Device, mpc: MpcConfig, scaling: ActionScaling, name: &str) -> Self {
-        let cost = CostParameterisation::new(&mpc);
+    /// A policy named `name` for the vehicle `params`.
+    pub fn new(net: ActorCritic, device: Device, mpc: MpcConfig, params: &crate::quadrotor::QuadrotorParams, name: &str) -> Self {
+        let cost = CostParameterisation::new(&mpc, params);
+        let scaling = ActionScaling::new(params);
         Self { net, device, mpc, cost, scaling, obs: None, name: name.to_string(), fallbacks: 0, solves: 0 }
     }
 

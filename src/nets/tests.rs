@@ -59,13 +59,13 @@ fn tensor_parameterisation_equals_the_host_one() {
     use crate::mpc::problem::VecW;
     let d = device();
     let cfg = MpcConfig::default();
-    let cost = CostParameterisation::new(&cfg);
+    let cost = CostParameterisation::new(&cfg, &crate::quadrotor::QuadrotorParams::default());
     let s = cfg.horizon + 1;
     let raw: Vec<f32> = (0..s * 32).map(|k| ((k * 37 % 101) as f32 / 25.0) - 2.0).collect();
     let (q, p) = cost.apply(Tensor::<3>::from_data(TensorData::new(raw.clone(), [1, s, 32]), &d));
     let (q, p): (Vec<f32>, Vec<f32>) = (q.into_data().iter::<f32>().collect(), p.into_data().iter::<f32>().collect());
     let stage = |off: usize| (0..s).map(|i| VecW::from_fn(|k, _| raw[i * 32 + off + k] as f64)).collect::<Vec<_>>();
-    let (hq, hp) = cfg.parameterise(&stage(0), &stage(16));
+    let (hq, hp) = cfg.parameterise(&stage(0), &stage(16), &crate::quadrotor::QuadrotorParams::default().hover_input());
     for i in 0..s {
         for k in 0..16 {
             let (a, b) = (q[i * 16 + k] as f64, hq[i][k]);
@@ -84,14 +84,14 @@ fn target_offset_parameterisation_moves_targets_by_delta_with_exact_gradients_an
     use crate::mpc::problem::VecW;
     let d = device();
     let cfg = MpcConfig { p_form: PForm::TargetOffset, ..MpcConfig::default() };
-    let cost = CostParameterisation::new(&cfg);
+    let cost = CostParameterisation::new(&cfg, &crate::quadrotor::QuadrotorParams::default());
     let s = cfg.horizon + 1;
     let raw: Vec<f32> = (0..s * 32).map(|k| ((k * 37 % 101) as f32 / 25.0) - 2.0).collect();
     let stage = |r: &[f32], off: usize| (0..s).map(|i| VecW::from_fn(|k, _| r[i * 32 + off + k] as f64)).collect::<Vec<_>>();
     // Tensor = host.
     let (q, p) = cost.apply(Tensor::<3>::from_data(TensorData::new(raw.clone(), [1, s, 32]), &d));
     let (q, p): (Vec<f32>, Vec<f32>) = (q.into_data().iter::<f32>().collect(), p.into_data().iter::<f32>().collect());
-    let (hq, hp) = cfg.parameterise(&stage(&raw, 0), &stage(&raw, 16));
+    let (hq, hp) = cfg.parameterise(&stage(&raw, 0), &stage(&raw, 16), &crate::quadrotor::QuadrotorParams::default().hover_input());
     for i in 0..s {
         for k in 0..16 {
             assert!((q[i * 16 + k] as f64 - hq[i][k]).abs() <= 1e-5 * hq[i][k].abs().max(1.0), "Q[{i}][{k}]");
@@ -102,11 +102,21 @@ fn target_offset_parameterisation_moves_targets_by_delta_with_exact_gradients_an
             assert!((omega - delta).abs() <= 1e-12 * (1.0 + delta.abs()), "ω*[{i}][{k}] = {omega}, δ = {delta}");
         }
     }
+    map_gradient_and_bound(&cfg, &cost, &raw, "target-offset");
+}
+
+/// The map's gradient through autodiff against central differences of the host
+/// parameterisation, and the L_Ψ bound of an actor followed by the map on random token
+/// pairs (holds, and is not vacuous).
+fn map_gradient_and_bound(cfg: &MpcConfig, cost: &CostParameterisation, raw: &[f32], label: &str) {
+    use crate::mpc::problem::VecW;
+    let d = device();
+    let s = cfg.horizon + 1;
     // Gradient of L = Σ a·Q + b·P through autodiff against central differences (f64 host).
     let ad = d.clone().autodiff();
     let a: Vec<f64> = (0..s * 16).map(|k| ((k % 7) as f64 - 3.0) * 1e-3).collect();
     let b: Vec<f64> = (0..s * 16).map(|k| ((k % 5) as f64 - 2.0) * 1e-2).collect();
-    let leaf = Tensor::<3>::from_data(TensorData::new(raw.clone(), [1, s, 32]), &ad).require_grad();
+    let leaf = Tensor::<3>::from_data(TensorData::new(raw.to_vec(), [1, s, 32]), &ad).require_grad();
     let (tq, tp) = cost.apply(leaf.clone());
     let w = |v: &[f64]| Tensor::<3>::from_data(TensorData::new(v.iter().map(|x| *x as f32).collect::<Vec<_>>(), [1, s, 16]), &ad);
     let loss = (tq * w(&a)).sum() + (tp * w(&b)).sum();
@@ -114,7 +124,7 @@ fn target_offset_parameterisation_moves_targets_by_delta_with_exact_gradients_an
     let g: Vec<f32> = leaf.grad(&grads).expect("raw gradient").into_data().iter::<f32>().collect();
     let host_loss = |r: &[f64]| {
         let st = |off: usize| (0..s).map(|i| VecW::from_fn(|k, _| r[i * 32 + off + k])).collect::<Vec<_>>();
-        let (q, p) = cfg.parameterise(&st(0), &st(16));
+        let (q, p) = cfg.parameterise(&st(0), &st(16), &crate::quadrotor::QuadrotorParams::default().hover_input());
         (0..s).flat_map(|i| (0..16).map(move |k| (i, k))).map(|(i, k)| a[i * 16 + k] * q[i][k] + b[i * 16 + k] * p[i][k]).sum::<f64>()
     };
     let r64: Vec<f64> = raw.iter().map(|v| *v as f64).collect();
@@ -148,7 +158,62 @@ fn target_offset_parameterisation_moves_targets_by_delta_with_exact_gradients_an
         let dy = y0.iter().zip(&y1).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max) as f64;
         worst = worst.max(dy / dn);
     }
-    eprintln!("target-offset L_Ψ: observed {worst:.3e}, bound {bound:.3e}");
-    assert!(worst <= bound, "observed gain {worst} exceeds the bound {bound}");
-    assert!(worst > 1e-3 * bound, "bound {bound} vacuous against observed {worst}");
+    eprintln!("{label} L_Ψ: observed {worst:.3e}, bound {bound:.3e}");
+    assert!(worst <= bound, "{label}: observed gain {worst} exceeds the bound {bound}");
+    assert!(worst > 1e-3 * bound, "{label}: bound {bound} vacuous against observed {worst}");
+}
+
+/// The authors' maps (SeaingAnt/stac-mpc): tensor = host; raw = 0 gives ½(100·½ + 0.25)
+/// on the states, ½(50 + 0.01) on the inputs, P = 0 on the states and R_a u_h on the
+/// inputs; their stage cost ½(Q_a e² + R_a u²) + P_aᵀ[e; u] (absolute u) equals this MPC's
+/// ωᵀQω + Pᵀω (ω_u = u − u_h) up to a constant; exact gradients and a sound L_Ψ.
+#[test]
+fn authors_map_is_their_cost_in_this_mpcs_decision_with_exact_gradients_and_a_sound_bound() {
+    use crate::mpc::config::{CostMap, authors};
+    use crate::mpc::problem::VecW;
+    let d = device();
+    let params = crate::quadrotor::QuadrotorParams::default();
+    let u_h = params.hover_input();
+    let cfg = MpcConfig { cost_map: CostMap::Authors, ..MpcConfig::default() };
+    let cost = CostParameterisation::new(&cfg, &params);
+    let s = cfg.horizon + 1;
+    let raw: Vec<f32> = (0..s * 32).map(|k| ((k * 37 % 101) as f32 / 25.0) - 2.0).collect();
+    let stage = |r: &[f32], off: usize| (0..s).map(|i| VecW::from_fn(|k, _| r[i * 32 + off + k] as f64)).collect::<Vec<_>>();
+    let (q, p) = cost.apply(Tensor::<3>::from_data(TensorData::new(raw.clone(), [1, s, 32]), &d));
+    let (q, p): (Vec<f32>, Vec<f32>) = (q.into_data().iter::<f32>().collect(), p.into_data().iter::<f32>().collect());
+    let (hq, hp) = cfg.parameterise(&stage(&raw, 0), &stage(&raw, 16), &u_h);
+    for i in 0..s {
+        for k in 0..16 {
+            assert!((q[i * 16 + k] as f64 - hq[i][k]).abs() <= 1e-5 * hq[i][k].abs().max(1.0), "Q[{i}][{k}]");
+            assert!((p[i * 16 + k] as f64 - hp[i][k]).abs() <= 1e-5 * hp[i][k].abs().max(1.0), "P[{i}][{k}]");
+        }
+    }
+    // raw = 0: their initial MPC.
+    let (q0, p0) = cfg.fixed_weights(&u_h);
+    for k in 0..16 {
+        let floor = if k < 12 { authors::STATE_FLOOR } else { authors::INPUT_FLOOR };
+        assert!((q0[0][k] - 0.5 * (50.0 + floor)).abs() < 1e-12, "Q0[{k}] = {}", q0[0][k]);
+        let want_p = if k < 12 { 0.0 } else { (50.0 + floor) * u_h[k - 12] };
+        assert!((p0[0][k] - want_p).abs() < 1e-9, "P0[{k}] = {} (want {want_p})", p0[0][k]);
+    }
+    // Their cost and this MPC's differ by a constant of u: compare at two inputs.
+    let (rq, rp) = (stage(&raw, 0), stage(&raw, 16));
+    let theirs = |e: &[f64], u: &[f64; 4]| {
+        (0..16)
+            .map(|k| {
+                let x = if k < 12 { e[k] } else { u[k - 12] };
+                let qa = authors::Q_SCALE / (1.0 + (-rq[3][k]).exp()) + if k < 12 { authors::STATE_FLOOR } else { authors::INPUT_FLOOR };
+                0.5 * qa * x * x + authors::P_SCALE * rp[3][k].tanh() * x
+            })
+            .sum::<f64>()
+    };
+    let ours = |e: &[f64], u: &[f64; 4]| (0..16).map(|k| {
+        let w = if k < 12 { e[k] } else { u[k - 12] - u_h[k - 12] };
+        hq[3][k] * w * w + hp[3][k] * w
+    }).sum::<f64>();
+    let e: Vec<f64> = (0..12).map(|k| 0.1 * k as f64 - 0.5).collect();
+    let (u1, u2) = ([13.0, 0.2, -0.1, 0.05], [9.0, -0.4, 0.3, -0.2]);
+    let (c1, c2) = (theirs(&e, &u1) - ours(&e, &u1), theirs(&e, &u2) - ours(&e, &u2));
+    assert!((c1 - c2).abs() <= 1e-9 * c1.abs().max(1.0), "not a constant: {c1} vs {c2}");
+    map_gradient_and_bound(&cfg, &cost, &raw, "authors");
 }

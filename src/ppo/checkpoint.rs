@@ -29,7 +29,7 @@ use super::train::{EpisodeAccumulators, Trainer};
 use crate::env::EnvSnapshot;
 use crate::io::write_atomic;
 use crate::nets::policy::NetPolicy;
-use crate::nets::{ActionScaling, ActorCritic, ActorCriticConfig};
+use crate::nets::{ActorCritic, ActorCriticConfig};
 use crate::preset::Preset;
 use crate::quadrotor::Quadrotor;
 use crate::rng::{EnvRng, RngState};
@@ -251,7 +251,7 @@ pub fn load_policy(path: &Path, device: &Device, name: &str) -> anyhow::Result<(
     let net = load_net(&dir, &preset, device)?;
     let state: TrainState = serde_json::from_str(&read(&dir.join("state.json"))?).with_context(|| format!("{}/state.json is corrupt", dir.display()))?;
     let model = Quadrotor::new(preset.quadrotor.clone())?;
-    let mut policy = NetPolicy::new(net, device.clone(), preset.mpc.clone(), ActionScaling::new(&model.params), name);
+    let mut policy = NetPolicy::new(net, device.clone(), preset.mpc.clone(), &model.params, name);
     if preset.ppo.normalize_obs {
         policy.obs = Some(state.obs_norm);
     }

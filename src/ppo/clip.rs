@@ -89,6 +89,59 @@ pub fn scale_grads<M: Module>(module: &M, grads: &mut GradientsParams, factor: f
     module.visit(&mut visitor);
 }
 
+/// Σ_p ⟨a_p, b_p⟩ over `module`'s parameters that have a gradient in both (tied
+/// parameters once). One device-to-host read.
+pub fn grad_dot<M: Module>(module: &M, a: &GradientsParams, b: &GradientsParams) -> f32 {
+    struct Dot<'a> {
+        a: &'a GradientsParams,
+        b: &'a GradientsParams,
+        seen: HashSet<ParamId>,
+        sum: Option<Tensor<1>>,
+    }
+    impl ModuleVisitor for Dot<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if !self.seen.insert(param.id) {
+                return;
+            }
+            let (Some(x), Some(y)) = (self.a.get::<D>(param.id), self.b.get::<D>(param.id)) else { return };
+            let term = (x.cast(FloatDType::F32) * y.cast(FloatDType::F32)).sum();
+            self.sum = Some(match self.sum.take() {
+                Some(acc) => acc + term,
+                None => term,
+            });
+        }
+    }
+    let mut visitor = Dot { a, b, seen: HashSet::new(), sum: None };
+    module.visit(&mut visitor);
+    visitor.sum.map_or(0.0, |s| s.into_scalar::<f32>())
+}
+
+/// a ← a + factor · b over `module`'s parameters (a parameter with a gradient only in `b`
+/// gets factor · b).
+pub fn add_scaled<M: Module>(module: &M, a: &mut GradientsParams, b: &GradientsParams, factor: f32) {
+    struct Axpy<'a> {
+        a: &'a mut GradientsParams,
+        b: &'a GradientsParams,
+        seen: HashSet<ParamId>,
+        factor: f32,
+    }
+    impl ModuleVisitor for Axpy<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &Param<Tensor<D>>) {
+            if !self.seen.insert(param.id) {
+                return;
+            }
+            let Some(y) = self.b.get::<D>(param.id) else { return };
+            let sum = match self.a.remove::<D>(param.id) {
+                Some(x) => x + y.mul_scalar(self.factor),
+                None => y.mul_scalar(self.factor),
+            };
+            self.a.register::<D>(param.id, sum);
+        }
+    }
+    let mut visitor = Axpy { a, b, seen: HashSet::new(), factor };
+    module.visit(&mut visitor);
+}
+
 /// Clips the gradients of `module` in `grads` to the global norm `max_norm` (see the
 /// module doc) and returns the norm *before* clipping, for logging.
 ///

@@ -14,6 +14,8 @@
 //! - [`clip`]: PyTorch's `clip_grad_norm_` for a Burn module: one L2 norm over *all*
 //!   parameter gradients and one common scale factor (Burn's own `GradientClipping::Norm`
 //!   clips each tensor separately).
+//! - [`combine`]: how the PPO gradient and the stability regulariser's make one step
+//!   (one shared clip, separate clips, or the PPO step projected off the regulariser's).
 //! - [`loss`]: diagonal-Gaussian log-probability and entropy with a state-independent
 //!   log σ, the clipped surrogate, the clipped value loss, approx-KL and clip fraction as
 //!   CleanRL computes them, advantage normalisation, and explained variance (SB3).
@@ -26,6 +28,7 @@
 
 pub mod checkpoint;
 pub mod clip;
+pub mod combine;
 pub mod config;
 pub mod gae;
 pub mod loss;

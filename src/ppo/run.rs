@@ -384,7 +384,15 @@ impl RunDir {
             ),
             panel("PPO step size", vec![("approx-KL", curve(&|m| m.approx_kl)), ("clip fraction", curve(&|m| m.clip_fraction))]),
             panel("loss", vec![("value loss", curve(&|m| m.value_loss)), ("policy loss", curve(&|m| m.policy_loss))]),
-            panel("gradient norm", vec![("global L2 norm before clipping", curve(&|m| m.grad_norm))]),
+            panel(
+                "gradient norm / share",
+                vec![
+                    ("whole gradient before clipping", curve(&|m| m.grad_norm)),
+                    ("PPO part alone", curve(&|m| m.ppo_grad_norm)),
+                    ("regulariser part alone", curve(&|m| m.reg_grad_norm)),
+                    ("PPO share of the step (0-1)", curve(&|m| m.ppo_share)),
+                ],
+            ),
             panel("action σ", vec![("exploration σ of the policy", curve(&|m| m.action_std))]),
             panel("regulariser", vec![("stability term of the loss", curve(&|m| m.regulariser))]),
             panel(

@@ -47,6 +47,32 @@ fn ratio_starts_at_one_and_the_regulariser_runs() {
     }
 }
 
+/// The regulariser's gradient is taken on its own graph and joins the step as
+/// `[stability] gradient` says: with the tight barrier far from holding, one shared clip
+/// leaves PPO a small share of the step, separate budgets a larger one; the log-spectral
+/// form (which re-runs the forward for its samples) has a gradient too.
+#[test]
+fn the_regulariser_gradient_is_separate_and_its_combination_is_selectable() {
+    use crate::ppo::combine::RegGradient;
+    use crate::stability::RegulariserForm;
+    let one = |gradient: RegGradient, form: RegulariserForm| {
+        let mut p = tiny(Variant::Transformer, 1.0);
+        p.stability.gradient = gradient;
+        p.stability.form = form;
+        run(&mut Trainer::new(p, cpu(), 7).unwrap(), 1).remove(0)
+    };
+    let shared = one(RegGradient::Shared, RegulariserForm::Tight);
+    let projected = one(RegGradient::Projected, RegulariserForm::Tight);
+    for m in [&shared, &projected] {
+        assert!(m.reg_grad_norm > 0.0 && m.ppo_grad_norm > 0.0, "{m:?}");
+        assert!((0.0..=1.0).contains(&m.ppo_share) && m.grad_cosine.abs() <= 1.0 + 1e-6, "{m:?}");
+    }
+    assert!(shared.reg_grad_norm > shared.ppo_grad_norm, "the barrier's gradient dominates: {shared:?}");
+    assert!(projected.ppo_share > shared.ppo_share, "separate budgets give PPO more of the step: {} vs {}", projected.ppo_share, shared.ppo_share);
+    let spectral = one(RegGradient::Separate, RegulariserForm::LogSpectral);
+    assert!(spectral.reg_grad_norm > 0.0 && spectral.regulariser > 0.0, "{spectral:?}");
+}
+
 #[test]
 fn a_tiny_run_improves_its_return() {
     // Easy configuration: hover at the target (a 1 cm arena), no noise, 20-step episodes,
@@ -153,7 +179,7 @@ fn save_then_load_gives_the_same_actions_on_every_backend() {
         burn::module::Module::valid(&t.net),
         cpu(),
         preset.mpc.clone(),
-        crate::nets::ActionScaling::new(&model.params),
+        &model.params,
         "original",
     );
     original.obs = Some(t.obs_norm.clone());

@@ -32,7 +32,7 @@ use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::clip::clip_grad_norm;
+use super::combine::combine;
 use super::config::PpoConfig;
 use super::gae::{GaeConfig, Rollout, gae};
 use super::loss::{PpoLossConfig, explained_variance, gaussian_entropy, gaussian_log_prob, normalize_advantages, policy_loss, value_loss};
@@ -116,9 +116,27 @@ pub struct IterationMetrics {
     /// Smallest margin s seen in the regularised samples (NaN with coef 0).
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub margin_min: f64,
-    /// Mean global gradient norm before clipping.
+    /// Mean global norm of the whole gradient (PPO + regulariser) before clipping.
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub grad_norm: f64,
+    /// Mean norm of the PPO loss's gradient alone, before clipping. Absent from lines of
+    /// runs before issue 24: NaN.
+    #[serde(default = "nan", deserialize_with = "crate::io::nan_if_null")]
+    pub ppo_grad_norm: f64,
+    /// Mean norm of the regulariser's gradient alone, before clipping (0 without one).
+    #[serde(default = "nan", deserialize_with = "crate::io::nan_if_null")]
+    pub reg_grad_norm: f64,
+    /// Mean cosine between the two gradients (negative: the reward asks for what the
+    /// regulariser forbids).
+    #[serde(default = "nan", deserialize_with = "crate::io::nan_if_null")]
+    pub grad_cosine: f64,
+    /// Mean share of the PPO gradient in the step, ‖Δ_π‖/(‖Δ_π‖ + ‖Δ_r‖) after clipping
+    /// ([`crate::ppo::combine`]): 1 without a regulariser.
+    #[serde(default = "nan", deserialize_with = "crate::io::nan_if_null")]
+    pub ppo_share: f64,
+    /// Fraction of the minibatches whose PPO gradient was projected (`projected` only).
+    #[serde(default = "nan", deserialize_with = "crate::io::nan_if_null")]
+    pub projected_fraction: f64,
     /// max |ratio − 1| on the first minibatch before any step (should be ≈ 0).
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub ratio_dev: f64,
@@ -151,6 +169,10 @@ impl IterationMetrics {
     pub fn without_timings(&self) -> Self {
         Self { rollout_s: 0.0, update_s: 0.0, ..self.clone() }
     }
+}
+
+fn nan() -> f64 {
+    f64::NAN
 }
 
 /// Per-environment episode accumulators (raw reward).
@@ -255,7 +277,7 @@ impl Trainer {
         if cfg.normalize_obs {
             obs_norm.update(&Self::newest_obs(&env))?;
         }
-        let cost = CostParameterisation::new(&preset.mpc);
+        let cost = CostParameterisation::new(&preset.mpc, &preset.quadrotor);
         let scaling = ActionScaling::new(&model.params);
         Ok(Self {
             optim: AdamConfig::new().init(),
@@ -455,6 +477,11 @@ impl Trainer {
             regulariser: if acc.reg_count == 0 { 0.0 } else { acc.regulariser / acc.reg_count as f64 },
             margin_min: if acc.reg_count == 0 { f64::NAN } else { acc.margin_min },
             grad_norm: acc.grad_norm / c,
+            ppo_grad_norm: acc.ppo_grad_norm / c,
+            reg_grad_norm: acc.reg_grad_norm / c,
+            grad_cosine: acc.grad_cosine / c,
+            ppo_share: acc.ppo_share / c,
+            projected_fraction: acc.projected as f64 / c,
             ratio_dev: acc.ratio_dev,
             mpc_fallbacks: stats.fallbacks,
             mpc_grad_unrolled: acc.paths.unrolled,
@@ -564,8 +591,12 @@ impl ChunkMetrics {
 
 /// One chunk's gradients and contributions (also their sum over a minibatch's chunks).
 struct ChunkOut {
+    /// The gradient of the PPO loss (surrogate, value, entropy).
     grads: GradientsParams,
-    /// Its share of the loss.
+    /// The regulariser's gradient (the chunk that carries it), combined with `grads` by
+    /// [`combine`].
+    reg_grads: Option<GradientsParams>,
+    /// Its share of the loss (the regulariser's value included).
     loss: f64,
     metrics: ChunkMetrics,
     paths: crate::mpc::solver::GradientPathCounts,
@@ -579,21 +610,14 @@ impl ChunkCtx<'_> {
     /// the regulariser.
     fn run(&self, net: ActorCritic, b: &Buffers, idx: &[usize], adv: &[f32], pairs: Option<&mut PairCache>) -> anyhow::Result<ChunkOut> {
         let cfg = self.cfg;
-        let l = self.history_len;
-        let per = l * OBS_DIM;
         let mc = idx.len();
         let w = mc as f64 / self.m as f64;
         let loss_cfg = PpoLossConfig { clip_range: cfg.clip_range, log_ratio_clamp: cfg.log_ratio_clamp, clip_value_loss: cfg.clip_value_loss };
         let gather = |src: &[f32], w: usize| idx.iter().flat_map(|&i| src[i * w..(i + 1) * w].iter().copied()).collect::<Vec<f32>>();
         let dev = self.ad_device;
         let t1d = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [mc]), dev);
-        let hist = Tensor::<3>::from_data(TensorData::new(gather(&b.hist, per), [mc, l, OBS_DIM]), dev);
-        let x0 = Tensor::<2>::from_data(TensorData::new(gather(&b.x0, 13), [mc, 13]), dev);
         let actions = Tensor::<2>::from_data(TensorData::new(gather(&b.actions, 4), [mc, 4]), dev);
-        let goals: Vec<Goal> = idx.iter().map(|&i| b.goals[i]).collect();
-        let batch = Arc::new(mpc_batch(self.model, &self.preset.mpc, &goals));
-        let heads = net.heads(hist);
-        let pm = net.action_mean(&heads, self.cost, self.scaling, x0, batch.clone())?;
+        let (heads, pm, batch) = self.forward(&net, b, idx)?;
         let paths = crate::mpc::solver::gradient_path_counts(&pm.solutions);
         let new_logp = gaussian_log_prob(actions, pm.mean.clone(), net.log_std.val());
         let old_logp = t1d(gather(&b.logp, 1));
@@ -602,17 +626,31 @@ impl ChunkCtx<'_> {
         let vl = value_loss(heads.value.clone(), t1d(gather(&b.values, 1)), t1d(gather(self.returns, 1)), &loss_cfg);
         let mut loss = (pl.loss.clone() + vl.clone() * cfg.vf_coef) * w;
         let mut entropy = 0.0;
-        let mut reg = None;
+        let (mut reg, mut reg_grads) = (None, None);
         if let Some(pairs) = pairs {
             let ent = gaussian_entropy(net.log_std.val());
             entropy = host(ent.clone().detach())[0] as f64;
             loss = loss - ent * cfg.ent_coef;
-            if let Some((term, s_min)) = self.regulariser(&net, &heads, &pm, &batch, pairs) {
-                reg = Some((host(term.clone().detach())[0] as f64, s_min));
-                loss = loss + term;
+            // The regulariser on a graph of its own (fresh leaves of the same parameters),
+            // so that its gradient reaches the step as `[stability] gradient` says.
+            if self.preset.stability.coef > 0.0 {
+                let reg_net = net.clone().map(&mut FreshLeaves);
+                let out = if self.preset.stability.form == RegulariserForm::Tight {
+                    // The tight form reads the forward's numbers only (its graph is the
+                    // network's weights): no second forward.
+                    self.regulariser(&reg_net, &heads, &pm, &batch, pairs)
+                } else {
+                    let k = self.cfg.reg_samples.min(mc);
+                    let (heads_k, pm_k, batch_k) = self.forward(&reg_net, b, &idx[..k])?;
+                    self.regulariser(&reg_net, &heads_k, &pm_k, &batch_k, pairs)
+                };
+                if let Some((term, s_min)) = out {
+                    reg = Some((host(term.clone().detach())[0] as f64, s_min));
+                    reg_grads = Some(GradientsParams::from_grads(term.backward(), &reg_net));
+                }
             }
         }
-        let loss_value = host(loss.clone().detach())[0] as f64;
+        let loss_value = host(loss.clone().detach())[0] as f64 + reg.map_or(0.0, |r| r.0);
         let grads = GradientsParams::from_grads(loss.backward(), &net);
         let metrics = ChunkMetrics {
             policy_loss: host(pl.loss.detach())[0] as f64 * w,
@@ -622,7 +660,21 @@ impl ChunkCtx<'_> {
             clip_fraction: host(pl.clip_fraction)[0] as f64 * w,
             ratio_dev,
         };
-        Ok(ChunkOut { grads, loss: loss_value, metrics, paths, reg })
+        Ok(ChunkOut { grads, reg_grads, loss: loss_value, metrics, paths, reg })
+    }
+
+    /// The network's heads and the MPC's action mean for the samples `idx` on `net`.
+    fn forward(&self, net: &ActorCritic, b: &Buffers, idx: &[usize]) -> anyhow::Result<(crate::nets::Heads, crate::nets::PolicyMean, Arc<MpcBatch>)> {
+        let (l, mc) = (self.history_len, idx.len());
+        let gather = |src: &[f32], w: usize| idx.iter().flat_map(|&i| src[i * w..(i + 1) * w].iter().copied()).collect::<Vec<f32>>();
+        let dev = self.ad_device;
+        let hist = Tensor::<3>::from_data(TensorData::new(gather(&b.hist, l * OBS_DIM), [mc, l, OBS_DIM]), dev);
+        let x0 = Tensor::<2>::from_data(TensorData::new(gather(&b.x0, 13), [mc, 13]), dev);
+        let goals: Vec<Goal> = idx.iter().map(|&i| b.goals[i]).collect();
+        let batch = Arc::new(mpc_batch(self.model, &self.preset.mpc, &goals));
+        let heads = net.heads(hist);
+        let pm = net.action_mean(&heads, self.cost, self.scaling, x0, batch.clone())?;
+        Ok((heads, pm, batch))
     }
 
     /// The stability regulariser on the chunk's first `reg_samples` samples and the
@@ -685,6 +737,11 @@ struct UpdateAcc {
     clip_fraction: f64,
     regulariser: f64,
     grad_norm: f64,
+    ppo_grad_norm: f64,
+    reg_grad_norm: f64,
+    grad_cosine: f64,
+    ppo_share: f64,
+    projected: usize,
     count: usize,
     reg_count: usize,
     margin_min: f64,
@@ -726,11 +783,13 @@ impl Trainer {
         let mut pairs = std::mem::take(&mut acc.pairs);
         let mg = self.minibatch_gradients(b, adv, idx, first, &mut pairs, self.cfg.minibatch_chunks(idx.len()));
         acc.pairs = pairs;
-        let ChunkOut { mut grads, loss, metrics, paths, reg } = mg?;
+        let ChunkOut { grads, reg_grads, loss, metrics, paths, reg } = mg?;
         if !loss.is_finite() {
             return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "loss", value: loss }.into());
         }
-        let gnorm = clip_grad_norm(&self.net, &mut grads, self.cfg.max_grad_norm as f32) as f64;
+        let stab = &self.preset.stability;
+        let (grads, comb) = combine(&self.net, stab.gradient, grads, reg_grads, self.cfg.max_grad_norm, stab.max_grad_norm);
+        let gnorm = comb.sum_norm;
         if !gnorm.is_finite() {
             return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "gradient norm", value: gnorm }.into());
         }
@@ -750,6 +809,11 @@ impl Trainer {
         acc.approx_kl += metrics.approx_kl;
         acc.clip_fraction += metrics.clip_fraction;
         acc.grad_norm += gnorm;
+        acc.ppo_grad_norm += comb.ppo_norm;
+        acc.reg_grad_norm += comb.reg_norm;
+        acc.grad_cosine += comb.cosine;
+        acc.ppo_share += comb.ppo_share;
+        acc.projected += comb.projected as usize;
         acc.count += 1;
         Ok(())
     }
@@ -789,9 +853,11 @@ impl Trainer {
             .map(|(net, rows, pairs)| ctx.run(net, b, &idx[rows.clone()], &adv_norm[rows], pairs))
             .collect::<anyhow::Result<_>>()?;
         let mut sum = burn::optim::GradientsAccumulator::<ActorCritic>::new();
-        let mut total = ChunkOut { grads: GradientsParams::new(), loss: 0.0, metrics: ChunkMetrics::default(), paths: Default::default(), reg: None };
+        let mut total =
+            ChunkOut { grads: GradientsParams::new(), reg_grads: None, loss: 0.0, metrics: ChunkMetrics::default(), paths: Default::default(), reg: None };
         for out in outs {
             sum.accumulate(&self.net, out.grads);
+            total.reg_grads = total.reg_grads.or(out.reg_grads);
             total.loss += out.loss;
             total.metrics.add(&out.metrics);
             total.paths.add(&out.paths);

@@ -88,7 +88,24 @@ pub fn mlp_lipschitz_scaled(mlp: &Mlp, c: &[f32]) -> Tensor<1> {
 /// |r_q,j| ≤ Σ_i |W_ij| + |b_j| and Q_max,j = q_floor,j + q_scale,j softplus(that). An
 /// actor without hidden layers reads unbounded features: then the bound is +∞.
 pub fn actor_lipschitz(mlp: &Mlp, cost: &crate::nets::CostParameterisation) -> Tensor<1> {
-    use crate::mpc::config::PForm;
+    use crate::mpc::config::{CostMap, PForm, authors};
+    if cost.map == CostMap::Authors {
+        // Q_j = ½(100 σ(r_q,j) + c_j): slope ≤ 12.5; P_j = 50 tanh(r_p,j) + 2 Q_j u_h,j:
+        // |δP_j| ≤ 50 |δr_p,j| + 25 u_h,j |δr_q,j|.
+        let n = mlp.layers.len();
+        let w = mlp.layers[n - 1].weight.val();
+        let device = w.device();
+        let [_, d_out] = w.dims();
+        let s = d_out / 32;
+        let col = w.abs().sum_dim(0).reshape([s, 32]);
+        let (cq, cp) = (col.clone().slice([0..s, 0..16]), col.slice([0..s, 16..32]));
+        let q_slope = 0.25 * authors::Q_SCALE;
+        let anchor = Tensor::<2>::from_data(TensorData::new(cost.anchor().iter().map(|u| u.abs()).collect::<Vec<f32>>(), [s, 16]), &device);
+        let rows_q = cq.clone().mul_scalar(q_slope);
+        let rows_p = cp.mul_scalar(authors::P_SCALE) + cq * anchor.mul_scalar(2.0 * q_slope);
+        let out = rows_q.max().reshape([1]).max_pair(rows_p.max().reshape([1]));
+        return mlp.layers[..n - 1].iter().fold(out, |acc, l| acc * linf(l.weight.val()));
+    }
     if cost.form == PForm::Scaled {
         return mlp_lipschitz_scaled(mlp, &cost.output_lipschitz());
     }

@@ -112,11 +112,26 @@ pub struct StabilityConfig {
     pub bounds: BoundForm,
     /// σ_min of the paper's LayerNorm term (0 is the sound default).
     pub sigma_min: f64,
+    /// How the regulariser's gradient joins the PPO gradient in a step
+    /// ([`crate::ppo::combine`]): `shared` (one global clip, every preset before issue 24),
+    /// `separate` or `projected`.
+    pub gradient: crate::ppo::combine::RegGradient,
+    /// The regulariser gradient's own norm bound under `separate` and `projected`.
+    pub max_grad_norm: f64,
 }
 
 impl Default for StabilityConfig {
     fn default() -> Self {
-        Self { coef: 1e-3, form: RegulariserForm::LogSpectral, s_target: 0.0, ratio_target: 0.5, bounds: BoundForm::Sound, sigma_min: 0.0 }
+        Self {
+            coef: 1e-3,
+            form: RegulariserForm::LogSpectral,
+            s_target: 0.0,
+            ratio_target: 0.5,
+            bounds: BoundForm::Sound,
+            sigma_min: 0.0,
+            gradient: crate::ppo::combine::RegGradient::Shared,
+            max_grad_norm: 0.5,
+        }
     }
 }
 
@@ -126,7 +141,8 @@ impl StabilityConfig {
         field_check("stability.coef", self.coef >= 0.0 && self.coef.is_finite(), "must be ≥ 0")?;
         field_check("stability.s_target", self.s_target.is_finite(), "must be finite")?;
         field_check("stability.ratio_target", self.ratio_target > 0.0 && self.ratio_target <= 1.0, "must lie in (0, 1]")?;
-        field_check("stability.sigma_min", self.sigma_min >= 0.0, "must be ≥ 0")
+        field_check("stability.sigma_min", self.sigma_min >= 0.0, "must be ≥ 0")?;
+        field_check("stability.max_grad_norm", self.max_grad_norm > 0.0 && self.max_grad_norm.is_finite(), "must be > 0")
     }
 }
 

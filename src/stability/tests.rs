@@ -261,7 +261,7 @@ fn dre_step_reproduces_the_scalar_riccati_recursion() {
 fn lemma3_contraction_holds_along_sampled_trajectories() {
     let batch = test_batch(12, 1, false);
     let cfg = MpcConfig::default();
-    let (q, p) = cfg.fixed_weights();
+    let (q, p) = cfg.fixed_weights(&crate::quadrotor::QuadrotorParams::default().hover_input());
     let (_, _, x0) = crate::mpc::batch::test_inputs(&batch, 4);
     let flat = |v: &[VecW]| v.iter().flat_map(|s| s.iter().copied()).collect::<Vec<f64>>();
     let (qf, pf) = (flat(&q).repeat(batch.len()), flat(&p).repeat(batch.len()));
@@ -290,7 +290,7 @@ fn adam_raises_the_margin(form: RegulariserForm) {
     let net_cfg = NetConfig { d_model: 8, ffn_dim: 8, actor_hidden: vec![16], critic_hidden: vec![16], ..NetConfig::default() };
     let mpc_cfg = MpcConfig::default();
     let mut net = ActorCriticConfig::from_net(&net_cfg, 11, mpc_cfg.horizon).init(&d);
-    let cost = CostParameterisation::new(&mpc_cfg);
+    let cost = CostParameterisation::new(&mpc_cfg, &crate::quadrotor::QuadrotorParams::default());
     let batch = test_batch(6, 1, false);
     let obs = Tensor::<3>::random([6, 11, crate::env::OBS_DIM], burn::tensor::Distribution::Uniform(-1.0, 1.0), &d);
     // MPC constants from one solve at the initial weights (the metric is held constant).

@@ -133,7 +133,7 @@ fn spectral_mlp_bounds_hold_on_random_pairs_and_a_linear_layer_reaches_its_bound
 fn solved(n: usize, iterations: usize, form: PForm, seed: u64) -> (crate::mpc::batch::MpcBatch, CostParameterisation, Vec<f32>, Vec<f64>, Vec<f64>, Vec<f64>) {
     let batch = test_batch(n, iterations, false);
     let cfg = MpcConfig { p_form: form, ..MpcConfig::default() };
-    let cost = CostParameterisation::new(&cfg);
+    let cost = CostParameterisation::new(&cfg, &crate::quadrotor::QuadrotorParams::default());
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let s = batch.horizon + 1;
     let raw: Vec<f32> = (0..n * s * 32).map(|_| rng.random_range(-0.8f32..0.8)).collect();
@@ -319,7 +319,7 @@ fn local_step_jacobian_matches_finite_differences_of_the_closed_loop_step() {
     let net_cfg = NetConfig { d_model: 8, ffn_dim: 8, actor_hidden: vec![16], critic_hidden: vec![16], actor_out_gain: 1.0, ..NetConfig::default() };
     let mpc_cfg = MpcConfig::default();
     let net = ActorCriticConfig::from_net(&net_cfg, l, mpc_cfg.horizon).init(&d);
-    let cost = CostParameterisation::new(&mpc_cfg);
+    let cost = CostParameterisation::new(&mpc_cfg, &crate::quadrotor::QuadrotorParams::default());
     let batch = test_batch(n, mpc_cfg.iterations, false);
     let hist_t = Tensor::<3>::random([n, l, OBS_DIM], Distribution::Uniform(-1.0, 1.0), &d);
     let hist: Vec<f32> = hist_t.into_data().iter::<f32>().collect();
@@ -470,7 +470,6 @@ fn the_variational_equation_matches_two_flown_trajectories_from_nearby_starts() 
     use super::certify::{flown_jacobians, variational_step};
     use super::local::Variational;
     use crate::env::{BatchEnv, ResetMode, ScenarioKind};
-    use crate::nets::ActionScaling;
     use crate::nets::policy::NetPolicy;
     use crate::quadrotor::Quadrotor;
     use crate::rng::EnvRng;
@@ -480,7 +479,7 @@ fn the_variational_equation_matches_two_flown_trajectories_from_nearby_starts() 
     let l = preset.scenario.history_len;
     let cfg = NetConfig { d_model: 8, ffn_dim: 8, actor_hidden: vec![16], critic_hidden: vec![16], actor_out_gain: 1.0, ..NetConfig::default() };
     let net = ActorCriticConfig::from_net(&cfg, l, preset.mpc.horizon).init_seeded(&d, 3);
-    let mut policy = NetPolicy::new(net, d.clone(), preset.mpc.clone(), ActionScaling::new(&model.params), "net");
+    let mut policy = NetPolicy::new(net, d.clone(), preset.mpc.clone(), &model.params, "net");
     let make = || BatchEnv::new(model.clone(), preset.scenario.clone(), ResetMode::Train, 1, false, &mut EnvRng::new(5, 1)).unwrap();
     let (mut a, mut b) = (make(), make());
     let (mut ra, mut rb) = (EnvRng::new(6, 1), EnvRng::new(6, 1)); // the same noise for both
