@@ -4,6 +4,7 @@
 # per iteration) over the cost map x learning rate x exploration sigma, two at a time on
 # one core each. Plot with scripts/plot-sweep.py. Usage:
 #   scripts/sweep-regime.sh [OUT=runs/sweep] [ITERATIONS=12] [MODEL=model/vanilla-obstacle.toml]
+# MAPS="ours metres" restricts the cost maps (default: ours metres authors).
 set -euo pipefail
 out=${1:-runs/sweep}
 iters=${2:-12}
@@ -16,7 +17,7 @@ declare -A maps=(
   [authors]="--set mpc.cost_map=authors --set mpc.terminal_cost=diagonal"
 )
 jobs=()
-for map in ours metres authors; do
+for map in ${MAPS:-ours metres authors}; do
   for lr in 1e-4 3e-4 1e-3; do
     for ls in -3.0 -2.0; do
       jobs+=("$map lr$lr logstd$ls|${maps[$map]} --set ppo.learning_rate=$lr --set net.log_std_init=$ls")

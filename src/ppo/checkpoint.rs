@@ -2,6 +2,7 @@
 //! then renames), holding
 //! - `model.bpk` — the network, Burn's module record (burnpack); loads on any device;
 //! - `optim.bpk` — Adam's state (burnpack);
+//! - `optim-reg.bpk` — the regulariser's own Adam state (`[stability] gradient = "two-adam"`);
 //! - `preset.toml` — the resolved preset the run used (every section);
 //! - `state.json` — iteration, normalisers, environment state and every random stream,
 //!   so that `--resume` continues bit for bit on a CPU device;
@@ -35,6 +36,9 @@ use crate::quadrotor::Quadrotor;
 use crate::rng::{EnvRng, RngState};
 
 /// Checkpoint format version.
+
+/// The regulariser's own Adam state in a checkpoint (`two-adam` runs).
+pub const OPTIM_REG: &str = "optim-reg.bpk";
 pub const FORMAT: u32 = 1;
 
 /// `meta.json`.
@@ -99,6 +103,9 @@ pub fn save_with_log(trainer: &Trainer, dir: &Path, preset_origin: &str, log: Op
         std::fs::create_dir_all(&tmp).with_context(|| format!("cannot create {}", tmp.display()))?;
         trainer.net.clone().save_file(tmp.join("model.bpk")).map_err(|e| anyhow::anyhow!("cannot write model.bpk: {e}"))?;
         trainer.optim.save(tmp.join("optim.bpk")).map_err(|e| anyhow::anyhow!("cannot write optim.bpk: {e}"))?;
+        if let Some(optim) = &trainer.optim_reg {
+            optim.save(tmp.join(OPTIM_REG)).map_err(|e| anyhow::anyhow!("cannot write {OPTIM_REG}: {e}"))?;
+        }
         write_atomic(&tmp.join("preset.toml"), toml::to_string(&trainer.preset)?.as_bytes())?;
         let state = TrainState {
             iteration: trainer.iteration,
@@ -271,6 +278,19 @@ pub fn load_trainer(path: &Path, device: Device) -> anyhow::Result<Trainer> {
     trainer.optim = optim
         .from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes))
         .map_err(|e| anyhow::anyhow!("cannot load {}/optim.bpk: {e}", dir.display()))?;
+    // The regulariser's own Adam (two-adam runs, once it has stepped).
+    let reg_path = dir.join(OPTIM_REG);
+    if reg_path.exists() {
+        let bytes = std::fs::read(&reg_path).with_context(|| format!("cannot read {}", reg_path.display()))?;
+        let optim = burn::optim::AdamConfig::new().init().from_bytes(burn::tensor::Bytes::from_bytes_vec(bytes)).map_err(|e| anyhow::anyhow!("cannot load {}: {e}", reg_path.display()))?;
+        trainer.optim_reg = Some(optim);
+    } else {
+        anyhow::ensure!(
+            !(trainer.preset.stability.gradient == crate::ppo::combine::RegGradient::TwoAdam && state.iteration > 0 && trainer.preset.stability.coef > 0.0),
+            "{} has no {OPTIM_REG}, but its run steps the regulariser with its own Adam ([stability] gradient = \"two-adam\"): the checkpoint is incomplete; resume from another one or start a new run",
+            dir.display()
+        );
+    }
     trainer.env.restore(&state.env)?;
     anyhow::ensure!(state.env_rng.len() == trainer.cfg.n_envs, "state.json holds {} RNG streams for {} environments", state.env_rng.len(), trainer.cfg.n_envs);
     trainer.env_rng = EnvRng::restore(&state.env_rng);

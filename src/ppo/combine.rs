@@ -7,7 +7,15 @@
 //! shared:     g = clip(g_π + g_r, c_π)                      (one global clip: before issue 24)
 //! separate:   g = clip(g_π, c_π) + clip(g_r, c_r)           (each its own budget)
 //! projected:  g_π' = g_π − min(0, ⟨g_π, g_r⟩)/‖g_r‖² g_r,   g = clip(g_π', c_π) + clip(g_r, c_r)
+//! two-adam:   θ ← Adam_π(θ, clip(g_π, c_π)), then θ ← Adam_r(θ, clip(g_r, c_r))
 //! ```
+//! Adam divides each coordinate by the running RMS of *its own input*, so its step does not
+//! scale with the gradient: clipping the sum to a smaller norm barely shrinks the step
+//! (measured: vanilla with `max_grad_norm` 0.015 instead of 0.5 still has approx-KL 0.014
+//! against 0.044), and under `separate` and `projected` the regulariser's half of the sum
+//! still takes about half of every Adam step (approx-KL 0.003). `two-adam` gives each
+//! gradient an optimiser state of its own: PPO's step is the one vanilla would take, and the
+//! regulariser's step is added to it (both at `ppo.learning_rate`).
 //! `shared` lets a barrier gradient 20× the PPO gradient take ~95 % of every clipped step
 //! (measured on `stac-reach-cpu`: ‖g‖ 66–72 against 2–4 without the regulariser), so the
 //! policy cannot learn from the reward. `separate` gives the reward its full step whatever
@@ -37,6 +45,8 @@ pub enum RegGradient {
     /// The PPO gradient's conflicting component along the regulariser's removed, then as
     /// `separate`.
     Projected,
+    /// Each gradient (clipped to its own norm) steps its own Adam state.
+    TwoAdam,
 }
 
 /// What the combination did (per minibatch).
@@ -68,14 +78,23 @@ fn clip_to<M: Module>(module: &M, g: &mut GradientsParams, n: f64, c: f64) {
     }
 }
 
-/// The step's gradient from the PPO gradient `ppo` and the regulariser's `reg` (None: no
-/// regulariser this minibatch, the PPO gradient clipped alone). A non-finite norm is
-/// reported in [`Combined::sum_norm`] and leaves the gradients unscaled: the caller stops.
-pub fn combine<M: Module>(module: &M, mode: RegGradient, mut ppo: GradientsParams, reg: Option<GradientsParams>, max_ppo: f64, max_reg: f64) -> (GradientsParams, Combined) {
+/// The step's gradients from the PPO gradient `ppo` and the regulariser's `reg` (None: no
+/// regulariser this minibatch, the PPO gradient clipped alone): the gradient of the one
+/// Adam step, and under [`RegGradient::TwoAdam`] the regulariser's, for its own optimiser.
+/// A non-finite norm is reported in [`Combined::sum_norm`] and leaves the gradients
+/// unscaled: the caller stops.
+pub fn combine<M: Module>(
+    module: &M,
+    mode: RegGradient,
+    mut ppo: GradientsParams,
+    reg: Option<GradientsParams>,
+    max_ppo: f64,
+    max_reg: f64,
+) -> (GradientsParams, Option<GradientsParams>, Combined) {
     let ppo_norm = global_grad_norm(module, &ppo) as f64;
     let Some(reg) = reg else {
         clip_to(module, &mut ppo, ppo_norm, max_ppo);
-        return (ppo, Combined { ppo_norm, sum_norm: ppo_norm, ppo_share: 1.0, ..Combined::default() });
+        return (ppo, None, Combined { ppo_norm, sum_norm: ppo_norm, ppo_share: 1.0, ..Combined::default() });
     };
     let reg_norm = global_grad_norm(module, &reg) as f64;
     let dot = grad_dot(module, &ppo, &reg) as f64;
@@ -85,7 +104,7 @@ pub fn combine<M: Module>(module: &M, mode: RegGradient, mut ppo: GradientsParam
     let mut out = Combined { ppo_norm, reg_norm, sum_norm, cosine, ppo_share: share(ppo_norm, reg_norm), projected: false };
     if !(ppo_norm.is_finite() && reg_norm.is_finite() && dot.is_finite()) {
         out.sum_norm = f64::NAN;
-        return (ppo, out);
+        return (ppo, None, out);
     }
     match mode {
         RegGradient::Shared => {
@@ -93,7 +112,14 @@ pub fn combine<M: Module>(module: &M, mode: RegGradient, mut ppo: GradientsParam
             let n = global_grad_norm(module, &ppo) as f64;
             out.sum_norm = n;
             clip_to(module, &mut ppo, n, max_ppo);
-            (ppo, out)
+            (ppo, None, out)
+        }
+        RegGradient::TwoAdam => {
+            clip_to(module, &mut ppo, ppo_norm, max_ppo);
+            let mut reg = reg;
+            clip_to(module, &mut reg, reg_norm, max_reg);
+            out.ppo_share = share(clipped(ppo_norm, max_ppo), clipped(reg_norm, max_reg));
+            (ppo, Some(reg), out)
         }
         RegGradient::Separate | RegGradient::Projected => {
             let mut ppo_norm_now = ppo_norm;
@@ -108,7 +134,7 @@ pub fn combine<M: Module>(module: &M, mode: RegGradient, mut ppo: GradientsParam
             clip_to(module, &mut reg, reg_norm, max_reg);
             out.ppo_share = share(clipped(ppo_norm_now, max_ppo), clipped(reg_norm, max_reg));
             add_scaled(module, &mut ppo, &reg, 1.0);
-            (ppo, out)
+            (ppo, None, out)
         }
     }
 }
@@ -178,7 +204,8 @@ mod tests {
             // A regulariser gradient of another direction, large, of either sign.
             let gr = grads(&net, &device, reg_scale * reg_sign, 0.7);
             let (hp, hr) = (flat(&net, &gp), flat(&net, &gr));
-            let (g, info) = combine(&net, mode, gp, Some(gr), c_p, c_r);
+            let (g, second, info) = combine(&net, mode, gp, Some(gr), c_p, c_r);
+            assert!(second.is_none(), "{mode:?} makes one step");
             let got = flat(&net, &g);
             let clip = |v: &[f64], c: f64| {
                 let n = norm(v);
@@ -214,13 +241,28 @@ mod tests {
         }
     }
 
+    /// `two-adam` hands each clipped gradient to its own optimiser, unmixed.
+    #[test]
+    fn two_adam_returns_each_gradient_clipped_to_its_own_norm() {
+        let (net, device) = setup();
+        let gp = grads(&net, &device, 30.0, 0.0);
+        let gr = grads(&net, &device, 500.0, 0.7);
+        let (hp, hr) = (flat(&net, &gp), flat(&net, &gr));
+        let (a, b, info) = combine(&net, RegGradient::TwoAdam, gp, Some(gr), 0.5, 0.3);
+        let (a, b) = (flat(&net, &a), flat(&net, &b.expect("the regulariser's own gradient")));
+        assert!((norm(&a) - 0.5).abs() < 1e-4 && (norm(&b) - 0.3).abs() < 1e-4, "{} {}", norm(&a), norm(&b));
+        assert!(dot(&a, &hp) / (norm(&a) * norm(&hp)) > 1.0 - 1e-6 && dot(&b, &hr) / (norm(&b) * norm(&hr)) > 1.0 - 1e-6);
+        assert!((info.ppo_share - 0.5 / 0.8).abs() < 1e-4, "{}", info.ppo_share);
+    }
+
     #[test]
     fn without_a_regulariser_every_mode_is_the_clipped_ppo_gradient() {
         let (net, device) = setup();
-        for mode in [RegGradient::Shared, RegGradient::Separate, RegGradient::Projected] {
+        for mode in [RegGradient::Shared, RegGradient::Separate, RegGradient::Projected, RegGradient::TwoAdam] {
             let gp = grads(&net, &device, 30.0, 0.0);
             let hp = flat(&net, &gp);
-            let (g, info) = combine(&net, mode, gp, None, 0.5, 0.3);
+            let (g, second, info) = combine(&net, mode, gp, None, 0.5, 0.3);
+            assert!(second.is_none());
             let got = flat(&net, &g);
             assert!((norm(&got) - 0.5).abs() < 1e-4, "{mode:?}: {}", norm(&got));
             assert!(dot(&got, &hp) / (norm(&got) * norm(&hp)) > 1.0 - 1e-6, "direction kept");

@@ -101,21 +101,36 @@ fn a_tiny_run_improves_its_return() {
 
 #[test]
 fn resume_after_an_interruption_matches_the_uninterrupted_run() {
-    // One initialisation only (saved at iteration 0), so the runs share their start.
-    let dir = tempfile::tempdir().unwrap();
-    let (ck0, ck2) = (dir.path().join("start"), dir.path().join("checkpoint"));
-    let mut fresh = Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 3).unwrap();
-    save(&fresh, &ck0, "test").unwrap();
-    let straight = run(&mut fresh, 3);
-    let mut first = load_trainer(&ck0, cpu()).unwrap();
-    let mut resumed = run(&mut first, 2);
-    save(&first, &ck2, "test").unwrap();
-    drop(first);
-    let mut second = load_trainer(&ck2, cpu()).unwrap();
-    assert_eq!(second.iteration, 2);
-    resumed.extend(run(&mut second, 1));
-    let strip = |v: &[IterationMetrics]| v.iter().map(IterationMetrics::without_timings).collect::<Vec<_>>();
-    assert_eq!(strip(&straight), strip(&resumed));
+    // One initialisation only (saved at iteration 0), so the runs share their start. Also
+    // with the regulariser on its own Adam (two states in the checkpoint).
+    for two_adam in [false, true] {
+        let dir = tempfile::tempdir().unwrap();
+        let (ck0, ck2) = (dir.path().join("start"), dir.path().join("checkpoint"));
+        let mut preset = tiny(Variant::Transformer, if two_adam { 1.0 } else { 1e-3 });
+        if two_adam {
+            preset.stability.gradient = crate::ppo::combine::RegGradient::TwoAdam;
+        }
+        let mut fresh = Trainer::new(preset, cpu(), 3).unwrap();
+        save(&fresh, &ck0, "test").unwrap();
+        let straight = run(&mut fresh, 3);
+        let mut first = load_trainer(&ck0, cpu()).unwrap();
+        let mut resumed = run(&mut first, 2);
+        save(&first, &ck2, "test").unwrap();
+        assert_eq!(ck2.join(crate::ppo::checkpoint::OPTIM_REG).exists(), two_adam);
+        drop(first);
+        let mut second = load_trainer(&ck2, cpu()).unwrap();
+        assert_eq!(second.iteration, 2);
+        resumed.extend(run(&mut second, 1));
+        let strip = |v: &[IterationMetrics]| v.iter().map(IterationMetrics::without_timings).collect::<Vec<_>>();
+        assert_eq!(strip(&straight), strip(&resumed), "two-adam: {two_adam}");
+        if two_adam {
+            // Without the regulariser's Adam state the checkpoint is refused, not resumed
+            // with a fresh one (which would silently diverge).
+            std::fs::remove_file(ck2.join(crate::ppo::checkpoint::OPTIM_REG)).unwrap();
+            let err = load_trainer(&ck2, cpu()).err().expect("an incomplete two-adam checkpoint is refused").to_string();
+            assert!(err.contains("optim-reg.bpk"), "{err}");
+        }
+    }
 }
 
 /// A minibatch's gradient does not depend on how many parallel chunks compute it, up to

@@ -199,6 +199,9 @@ pub struct Trainer {
     pub net: ActorCritic,
     /// Adam.
     pub optim: burn::optim::ModuleOptimizer,
+    /// The regulariser's own Adam (`[stability] gradient = "two-adam"`; created at its
+    /// first step).
+    pub optim_reg: Option<burn::optim::ModuleOptimizer>,
     /// Observation statistics.
     pub obs_norm: ObsNormalizer,
     /// Return statistics.
@@ -281,6 +284,7 @@ impl Trainer {
         let scaling = ActionScaling::new(&model.params);
         Ok(Self {
             optim: AdamConfig::new().init(),
+            optim_reg: None,
             obs_norm,
             ret_norm,
             env,
@@ -788,12 +792,16 @@ impl Trainer {
             return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "loss", value: loss }.into());
         }
         let stab = &self.preset.stability;
-        let (grads, comb) = combine(&self.net, stab.gradient, grads, reg_grads, self.cfg.max_grad_norm, stab.max_grad_norm);
+        let (grads, reg_step, comb) = combine(&self.net, stab.gradient, grads, reg_grads, self.cfg.max_grad_norm, stab.max_grad_norm);
         let gnorm = comb.sum_norm;
         if !gnorm.is_finite() {
             return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "gradient norm", value: gnorm }.into());
         }
         self.net = self.optim.step(self.cfg.learning_rate, self.net.clone(), grads);
+        if let Some(reg_step) = reg_step {
+            let optim = self.optim_reg.get_or_insert_with(|| AdamConfig::new().init());
+            self.net = optim.step(self.cfg.learning_rate, self.net.clone(), reg_step);
+        }
         acc.paths.add(&paths);
         if let Some((reg, s_min)) = reg {
             acc.margin_min = if acc.reg_count == 0 { s_min } else { acc.margin_min.min(s_min) };
