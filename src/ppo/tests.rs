@@ -80,6 +80,9 @@ fn a_tiny_run_improves_its_return() {
     // shakes the vehicle: PPO learns to fly steadier (and shrinks σ) within a few
     // iterations, so the reward per step rises.
     let mut p = tiny(Variant::Memoryless, 0.0);
+    // The scaled P this configuration was made easy with (the shipped presets' target
+    // offsets of metres let the initial policy wander across the 1 cm arena).
+    p.mpc.p_form = crate::mpc::config::PForm::Scaled;
     p.ppo.n_envs = 64;
     p.ppo.rollout_steps = 20;
     p.scenario.episode_steps = 20;
@@ -107,9 +110,7 @@ fn resume_after_an_interruption_matches_the_uninterrupted_run() {
         let dir = tempfile::tempdir().unwrap();
         let (ck0, ck2) = (dir.path().join("start"), dir.path().join("checkpoint"));
         let mut preset = tiny(Variant::Transformer, if two_adam { 1.0 } else { 1e-3 });
-        if two_adam {
-            preset.stability.gradient = crate::ppo::combine::RegGradient::TwoAdam;
-        }
+        preset.stability.gradient = if two_adam { crate::ppo::combine::RegGradient::TwoAdam } else { crate::ppo::combine::RegGradient::Shared };
         let mut fresh = Trainer::new(preset, cpu(), 3).unwrap();
         save(&fresh, &ck0, "test").unwrap();
         let straight = run(&mut fresh, 3);
