@@ -22,13 +22,19 @@ use super::{EpisodeTrace, mean_std};
 use crate::io::atomic_with;
 
 const FONT: &str = "sans-serif";
-const PALETTE: [RGBColor; 6] = [
+/// Matplotlib's tab10 order (the first six as before): ten policies before a colour repeats
+/// (a `stac reproduce` figure shows up to seven).
+const PALETTE: [RGBColor; 10] = [
     RGBColor(31, 119, 180),
     RGBColor(214, 39, 40),
     RGBColor(44, 160, 44),
     RGBColor(148, 103, 189),
     RGBColor(255, 127, 14),
     RGBColor(140, 86, 75),
+    RGBColor(227, 119, 194),
+    RGBColor(127, 127, 127),
+    RGBColor(188, 189, 34),
+    RGBColor(23, 190, 207),
 ];
 
 fn ensure_font() -> anyhow::Result<()> {
