@@ -149,10 +149,16 @@ pub fn add_scaled<M: Module>(module: &M, a: &mut GradientsParams, b: &GradientsP
 /// caller should skip the optimiser step (PyTorch would write NaNs into every gradient).
 pub fn clip_grad_norm<M: Module>(module: &M, grads: &mut GradientsParams, max_norm: f32) -> f32 {
     let norm = global_grad_norm(module, grads);
+    clip_known_norm(module, grads, norm, max_norm);
+    norm
+}
+
+/// The clip of [`clip_grad_norm`] for gradients whose global norm `norm` is already known
+/// (no device read); a non-finite norm leaves them unchanged.
+pub fn clip_known_norm<M: Module>(module: &M, grads: &mut GradientsParams, norm: f32, max_norm: f32) {
     if norm.is_finite() && norm > max_norm {
         scale_grads(module, grads, max_norm / (norm + NORM_EPSILON));
     }
-    norm
 }
 
 #[cfg(test)]

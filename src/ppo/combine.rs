@@ -31,7 +31,7 @@ use burn::module::Module;
 use burn::optim::GradientsParams;
 use serde::{Deserialize, Serialize};
 
-use super::clip::{add_scaled, global_grad_norm, grad_dot, scale_grads};
+use super::clip::{add_scaled, clip_known_norm, global_grad_norm, grad_dot};
 
 /// `[stability] gradient`: how the two gradients are combined.
 #[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
@@ -73,9 +73,7 @@ fn clipped(n: f64, c: f64) -> f64 {
 
 /// Scales `g` (norm `n`) to at most `c`.
 fn clip_to<M: Module>(module: &M, g: &mut GradientsParams, n: f64, c: f64) {
-    if n.is_finite() && n > c {
-        scale_grads(module, g, (c / (n + super::clip::NORM_EPSILON as f64)) as f32);
-    }
+    clip_known_norm(module, g, n as f32, c as f32);
 }
 
 /// The step's gradients from the PPO gradient `ppo` and the regulariser's `reg` (None: no
@@ -108,10 +106,9 @@ pub fn combine<M: Module>(
     }
     match mode {
         RegGradient::Shared => {
+            // ‖g_π + g_r‖ is `sum_norm` (from the two norms and their dot): no second read.
             add_scaled(module, &mut ppo, &reg, 1.0);
-            let n = global_grad_norm(module, &ppo) as f64;
-            out.sum_norm = n;
-            clip_to(module, &mut ppo, n, max_ppo);
+            clip_to(module, &mut ppo, sum_norm, max_ppo);
             (ppo, None, out)
         }
         RegGradient::TwoAdam => {
