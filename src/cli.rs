@@ -10,9 +10,9 @@ use crate::bench::{bench_backends, bench_env, bench_mpc};
 use crate::mpc::solver::LqSolver;
 use crate::control::{Controller, FixedMpcController, HoverController, PdController};
 use crate::device::{DEFAULT_DEVICE, DeviceChoice, init_device};
-use crate::env::{MpcState, ScenarioKind};
+use crate::env::{MpcState, ResetMode, ScenarioKind};
 use crate::eval::plot::{PolicyTraces, plot_episodes};
-use crate::eval::{metrics, metrics_table, run_episodes, run_episodes_with, write_trajectories_csv};
+use crate::eval::{metrics, metrics_table, run_episodes_with, write_trajectories_csv};
 use crate::io::write_atomic;
 use crate::preset::Preset;
 use crate::quadrotor::Quadrotor;
@@ -178,6 +178,12 @@ pub struct EvalArgs {
     /// preset's (a checkpoint's: the loop it was trained for).
     #[arg(long, value_enum)]
     pub mpc_state: Option<MpcState>,
+    /// Where the episodes start: `eval` (the paper's fixed starts and targets) or `train`
+    /// (the training reset distribution: random starts and targets, on `obstacle` the
+    /// sphere at their midpoint), to see what the controller does where PPO collects its
+    /// data.
+    #[arg(long, value_enum, default_value_t = ResetMode::Eval)]
+    pub starts: ResetMode,
     /// Output directory for metrics.json, eval.png and trajectories; default runs/eval-<scenario>.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -279,6 +285,12 @@ pub struct FlyArgs {
     /// preset's (a checkpoint's: the loop it was trained for).
     #[arg(long, value_enum)]
     pub mpc_state: Option<MpcState>,
+    /// Where the episodes start: `eval` (the paper's fixed starts and targets) or `train`
+    /// (the training reset distribution: random starts and targets, on `obstacle` the
+    /// sphere at their midpoint), to see what the controller does where PPO collects its
+    /// data.
+    #[arg(long, value_enum, default_value_t = ResetMode::Eval)]
+    pub starts: ResetMode,
 
     /// Output directory (created); default runs/fly-<scenario>-<controller>.
     #[arg(long, value_name = "DIR")]
@@ -581,6 +593,14 @@ fn scenario_of_kind(preset: &Preset, kind: ScenarioKind) -> crate::env::Scenario
     c
 }
 
+/// How a progress line names a reset distribution.
+fn starts_name(starts: ResetMode) -> &'static str {
+    match starts {
+        ResetMode::Train => "training",
+        ResetMode::Eval => "evaluation",
+    }
+}
+
 fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     anyhow::ensure!(args.episodes > 0, "--episodes must be at least 1");
     // Validate the device choice even though the classical controllers do not use it,
@@ -620,7 +640,7 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
         cfg.mpc_state.describe(),
         origin
     );
-    let traces = run_episodes_with(&model, &cfg, controller.as_mut(), args.episodes, args.seed, &mut first_step_line("stac fly"))?;
+    let traces = run_episodes_with(&model, &cfg, controller.as_mut(), args.episodes, args.seed, args.starts, &mut first_step_line("stac fly"))?;
     let m = metrics(&name, &traces, cfg.success_radius_m);
     print!("{}", metrics_table(std::slice::from_ref(&m)));
     if let Some(line) = controller.summary() {
@@ -634,6 +654,7 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
         "scenario": cfg.kind.name(),
         "seed": args.seed,
         "mpc_state": cfg.mpc_state.name(),
+        "starts": args.starts,
         "noise": cfg.noise,
         "disturbance": cfg.disturbance,
         "preset": origin,
@@ -932,8 +953,9 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     let noise_max = cfg.noise.iter().cloned().fold(0.0, f64::max);
     let dist_max = cfg.disturbance.iter().cloned().fold(0.0, f64::max);
     println!(
-        "stac eval: scenario {}, {} episodes per policy, seed {}, noise ≤ {noise_max}, disturbance ≤ {dist_max}, {} (mpc_state = {})",
+        "stac eval: scenario {} ({} starts), {} episodes per policy, seed {}, noise ≤ {noise_max}, disturbance ≤ {dist_max}, {} (mpc_state = {})",
         kind.name(),
+        starts_name(args.starts),
         args.episodes,
         args.seed,
         cfg.mpc_state.describe(),
@@ -943,9 +965,9 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     let mut all_traces = Vec::new();
     for (k, (label, ctrl)) in policies.iter_mut().enumerate() {
         let traces = if k == 0 {
-            run_episodes_with(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed, &mut first_step_line("stac eval"))?
+            run_episodes_with(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed, args.starts, &mut first_step_line("stac eval"))?
         } else {
-            run_episodes(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed)?
+            run_episodes_with(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed, args.starts, &mut || {})?
         };
         rows.push(metrics(label, &traces, cfg.success_radius_m));
         if let Some(line) = ctrl.summary() {
@@ -962,6 +984,7 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
         "episodes": args.episodes,
         "seed": args.seed,
         "mpc_state": cfg.mpc_state.name(),
+        "starts": args.starts,
         "noise": cfg.noise,
         "disturbance": cfg.disturbance,
         "checkpoints": args.checkpoint.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),

@@ -29,12 +29,13 @@ impl ScenarioKind {
 }
 
 /// Which reset distribution the environments draw from.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "kebab-case")]
 pub enum ResetMode {
-    /// Training distribution (random starts and targets).
+    /// Training distribution (random starts and targets; `obstacle`: the sphere at their
+    /// midpoint).
     Train,
-    /// Evaluation distribution (the paper's fixed targets, SPEC §4).
+    /// Evaluation distribution (the paper's fixed starts and targets, SPEC §4).
     Eval,
 }
 

@@ -96,21 +96,24 @@ pub fn run_episodes(
     episodes: usize,
     seed: u64,
 ) -> anyhow::Result<Vec<EpisodeTrace>> {
-    run_episodes_with(model, cfg, controller, episodes, seed, &mut || {})
+    run_episodes_with(model, cfg, controller, episodes, seed, ResetMode::Eval, &mut || {})
 }
 
-/// [`run_episodes`], calling `first_step` once the first step of every episode is done
-/// (the CLI prints the time to first action from it).
+/// [`run_episodes`] from the reset distribution `starts` (`Train`: the starts, targets
+/// and obstacles that training flies), calling `first_step` once the first step of every
+/// episode is done (the CLI prints the time to first action from it).
+#[allow(clippy::too_many_arguments)]
 pub fn run_episodes_with(
     model: &Quadrotor,
     cfg: &ScenarioConfig,
     controller: &mut dyn Controller,
     episodes: usize,
     seed: u64,
+    starts: ResetMode,
     first_step: &mut dyn FnMut(),
 ) -> anyhow::Result<Vec<EpisodeTrace>> {
     let mut rng = EnvRng::new(seed, episodes);
-    let mut env = BatchEnv::new(model.clone(), cfg.clone(), ResetMode::Eval, episodes, false, &mut rng)?;
+    let mut env = BatchEnv::new(model.clone(), cfg.clone(), starts, episodes, false, &mut rng)?;
     let mut traces: Vec<EpisodeTrace> = (0..episodes)
         .map(|i| EpisodeTrace {
             states: vec![*env.state(i)],
@@ -395,6 +398,28 @@ mod tests {
         let m = metrics("fixed-mpc", &traces, cfg.success_radius_m);
         assert_eq!((m.crashes, m.collisions), (0, 0), "{m:?}");
         assert!(m.final_pos_err_max_m < 0.1, "obstacle final error {:.4} m", m.final_pos_err_max_m);
+    }
+
+    /// Issue 24: at the *training* starts of `obstacle` (starts and targets ≥ 0.8 m apart,
+    /// the sphere at their midpoint, so a start can be 0.2 m from its surface) and the
+    /// paper's noise, the shipped fixed MPC flies around the sphere: its obstacle weight
+    /// (10 000) keeps the DARE cost-to-go from buying its way through. With the input box's
+    /// weight (1000, every preset before) it collides in more than half of them (measured:
+    /// 1–2 of 60 against 34–40 of 60, seeds 1–3).
+    #[test]
+    fn the_fixed_mpc_flies_around_the_sphere_at_the_training_starts() {
+        use crate::control::FixedMpcController;
+        let preset = Preset::builtin(ScenarioKind::Obstacle);
+        let model = Quadrotor::new(preset.quadrotor.clone()).unwrap();
+        let collisions = |mpc: crate::mpc::config::MpcConfig| {
+            let mut ctrl = FixedMpcController::new(mpc, &preset.quadrotor);
+            let traces = run_episodes_with(&model, &preset.scenario, &mut ctrl, 60, 1, ResetMode::Train, &mut || {}).unwrap();
+            metrics("fixed-mpc", &traces, preset.scenario.success_radius_m).collisions
+        };
+        let shipped = collisions(preset.mpc.clone());
+        assert!(shipped <= 4, "shipped weights: {shipped}/60 training episodes collide");
+        let shared = collisions(crate::mpc::config::MpcConfig { obstacle_weight: preset.mpc.soft_weight, ..preset.mpc.clone() });
+        assert!(shared >= 20, "with the input box's weight only {shared}/60 collide: the test no longer tells the weights apart");
     }
 
     /// Issue 29: noise-free, the default fixed MPC (T = 10, one SQP iteration, the DARE

@@ -643,6 +643,7 @@ pub(crate) fn test_batch(n: usize, iterations: usize, with_obstacle: bool) -> Mp
     let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
     let soft = SoftConstraints {
         weight: 20.0,
+        obstacle_weight: 50.0,
         sharpness: 1.0,
         obstacle_sharpness: 20.0,
         u_min: model.params.input_min(),

@@ -149,8 +149,11 @@ pub struct MpcConfig {
     /// that PPO recomputes the rollout's action exactly) or `shifted` (the previous
     /// solve's inputs shifted by one step, per environment).
     pub initial_guess: InitialGuess,
-    /// Softplus weight γ of the soft constraints.
+    /// Softplus weight γ of the input box.
     pub soft_weight: f64,
+    /// Softplus weight γ_o of the obstacle spheres. Left out of a preset it is 1000, the
+    /// weight every preset and checkpoint before it had (then shared with the input box).
+    pub obstacle_weight: f64,
     /// Softplus sharpness β for the input box [1/N, 1/(N m)].
     pub input_sharpness: f64,
     /// Softplus sharpness β for the obstacle constraint [1/m].
@@ -201,6 +204,7 @@ impl Default for MpcConfig {
             pcg_tol: 1e-10,
             initial_guess: InitialGuess::Hover,
             soft_weight: 1000.0,
+            obstacle_weight: 1000.0,
             input_sharpness: 1.0,
             obstacle_sharpness: 30.0,
             safety_margin_m: 0.1,
@@ -244,6 +248,7 @@ impl MpcConfig {
         field_check("mpc.target_offset_max", nonneg(&self.target_offset_max), "entries must be finite and ≥ 0")?;
         field_check("mpc.terminal_scale", self.terminal_scale > 0.0 && self.terminal_scale.is_finite(), "must be finite and > 0")?;
         field_check("mpc.soft_weight", self.soft_weight >= 0.0, "must be ≥ 0")?;
+        field_check("mpc.obstacle_weight", self.obstacle_weight >= 0.0, "must be ≥ 0")?;
         field_check("mpc.input_sharpness", self.input_sharpness > 0.0, "must be > 0")?;
         field_check("mpc.obstacle_sharpness", self.obstacle_sharpness > 0.0, "must be > 0")?;
         field_check("mpc.reg_mu_max", self.reg_mu_max >= self.reg_mu0 && self.reg_mu0 > 0.0, "need 0 < reg_mu0 ≤ reg_mu_max")?;
@@ -270,6 +275,7 @@ impl MpcConfig {
         SoftConstraints {
             terminal,
             weight: self.soft_weight,
+            obstacle_weight: self.obstacle_weight,
             sharpness: self.input_sharpness,
             obstacle_sharpness: self.obstacle_sharpness,
             u_min: params.input_min(),

@@ -62,8 +62,10 @@ pub struct Reference {
 /// Soft-constraint data shared by every stage.
 #[derive(Clone, Debug, PartialEq)]
 pub struct SoftConstraints {
-    /// Weight γ of the softplus penalties.
+    /// Weight γ of the input box's softplus penalties.
     pub weight: f64,
+    /// Weight γ_o of the obstacle spheres' softplus penalties.
+    pub obstacle_weight: f64,
     /// Sharpness β of So_β for the input box.
     pub sharpness: f64,
     /// Sharpness β of So_β for the obstacle spheres.
@@ -209,19 +211,20 @@ pub fn decision(x: &State, u: &Input, r: &Reference, params: &QuadrotorParams) -
 pub fn stage_cost(x: &State, u: &Input, q: &VecW, p: &VecW, r: &Reference, soft: &SoftConstraints, params: &QuadrotorParams) -> f64 {
     let w = decision(x, u, r, params);
     let mut c = w.dot(&q.component_mul(&w)) + p.dot(&w);
-    for (h, beta) in soft_terms(x, u, soft) {
-        c += soft.weight * softplus(h, beta).0;
+    for (h, beta, weight) in soft_terms(x, u, soft) {
+        c += weight * softplus(h, beta).0;
     }
     c
 }
 
-/// (h, β) of every soft constraint at (x, u): the input box, then the spheres (the
+/// (h, β, γ) of every soft constraint at (x, u): the input box, then the spheres (the
 /// same terms, in the same order, as the loops of [`quadratise`]).
-fn soft_terms<'a>(x: &'a State, u: &'a Input, soft: &'a SoftConstraints) -> impl Iterator<Item = (f64, f64)> + 'a {
-    let box_terms = (0..4).flat_map(move |k| [(u[k] - soft.u_max[k], soft.sharpness), (soft.u_min[k] - u[k], soft.sharpness)]);
+fn soft_terms<'a>(x: &'a State, u: &'a Input, soft: &'a SoftConstraints) -> impl Iterator<Item = (f64, f64, f64)> + 'a {
+    let box_terms = (0..4)
+        .flat_map(move |k| [(u[k] - soft.u_max[k], soft.sharpness, soft.weight), (soft.u_min[k] - u[k], soft.sharpness, soft.weight)]);
     let sphere_terms = soft.spheres.iter().map(move |s| {
         let dist = (x.p - s.centre).norm().max(1e-9);
-        (s.radius_m + soft.margin_m - dist, soft.obstacle_sharpness)
+        (s.radius_m + soft.margin_m - dist, soft.obstacle_sharpness, soft.obstacle_weight)
     });
     box_terms.chain(sphere_terms)
 }
@@ -257,8 +260,8 @@ pub fn quadratise(x: &State, u: &Input, q: &VecW, p: &VecW, r: &Reference, soft:
         let dist = dp.norm().max(1e-9);
         let (h, beta, n) = (sphere.radius_m + soft.margin_m - dist, soft.obstacle_sharpness, -dp / dist);
         let s = sigma(h, beta);
-        let curv = soft.weight * beta * s * (1.0 - s);
-        let gp = n * (soft.weight * s);
+        let curv = soft.obstacle_weight * beta * s * (1.0 - s);
+        let gp = n * (soft.obstacle_weight * s);
         for j in 0..3 {
             g_x[j] += gp[j];
         }
@@ -288,6 +291,7 @@ mod tests {
         let r = Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.5) };
         let soft = SoftConstraints {
             weight: 2.0,
+            obstacle_weight: 5.0,
             sharpness: 10.0,
             obstacle_sharpness: 20.0,
             u_min: params.input_min(),

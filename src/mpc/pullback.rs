@@ -188,14 +188,14 @@ pub(crate) fn pullback(
         let beta = soft.obstacle_sharpness;
         let (_, sig) = softplus(s.radius_m + soft.margin_m - dist, beta);
         let dsig_dn = beta * sig * (1.0 - sig);
-        let curv = soft.weight * dsig_dn;
+        let curv = soft.obstacle_weight * dsig_dn;
         let n_h_n = n.dot(&(cot.h_pp * n));
         let perp = Matrix3::identity() - n * n.transpose();
         for k in 0..3 {
             let dsig = dsig_dn * n[k];
             let dn = -perp.column(k) / dist;
-            let gp = (n * dsig + dn * sig) * soft.weight;
-            let dcurv = soft.weight * beta * (1.0 - 2.0 * sig) * dsig;
+            let gp = (n * dsig + dn * sig) * soft.obstacle_weight;
+            let dcurv = soft.obstacle_weight * beta * (1.0 - 2.0 * sig) * dsig;
             c[k] += g_p.dot(&gp) + dcurv * n_h_n + curv * n.dot(&(hp_sym * dn));
         }
     }
@@ -358,6 +358,7 @@ mod tests {
         let reference = Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.4) };
         let plain = SoftConstraints {
             weight: 50.0,
+            obstacle_weight: 125.0,
             sharpness: 1.5,
             obstacle_sharpness: 10.0,
             u_min: model.params.input_min(),

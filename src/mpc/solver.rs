@@ -533,6 +533,7 @@ mod tests {
         let (q, p) = MpcConfig::default().fixed_weights(&crate::quadrotor::QuadrotorParams::default().hover_input());
         let soft = SoftConstraints {
             weight: 20.0,
+            obstacle_weight: 50.0,
             sharpness: 1.0,
             obstacle_sharpness: 30.0,
             u_min: model.params.input_min(),

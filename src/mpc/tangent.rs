@@ -127,12 +127,12 @@ pub fn d_quadratise(
         let dhh = nh.dot(&dp);
         let dsig = beta * sig * (1.0 - sig) * dhh;
         let dnh = -(Matrix3::identity() - uhat * uhat.transpose()) * dp / dist;
-        let gp = (nh * dsig + dnh * sig) * soft.weight;
+        let gp = (nh * dsig + dnh * sig) * soft.obstacle_weight;
         for k in 0..3 {
             dg[k] += gp[k];
         }
-        let curv = soft.weight * beta * sig * (1.0 - sig);
-        let dcurv = soft.weight * beta * (1.0 - 2.0 * sig) * dsig;
+        let curv = soft.obstacle_weight * beta * sig * (1.0 - sig);
+        let dcurv = soft.obstacle_weight * beta * (1.0 - 2.0 * sig) * dsig;
         let dnn = nh * nh.transpose() * dcurv + (dnh * nh.transpose() + nh * dnh.transpose()) * curv;
         let block = dh.fixed_view::<3, 3>(0, 0) + dnn;
         dh.fixed_view_mut::<3, 3>(0, 0).copy_from(&block);
@@ -190,6 +190,7 @@ mod tests {
         let x = state();
         let soft = SoftConstraints {
             weight: 30.0,
+            obstacle_weight: 75.0,
             sharpness: 1.5,
             obstacle_sharpness: 10.0,
             u_min: params.input_min(),
@@ -258,6 +259,7 @@ mod tests {
         let r = Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.4) };
         let soft = SoftConstraints {
             weight: 50.0,
+            obstacle_weight: 125.0,
             sharpness: 1.0,
             obstacle_sharpness: 10.0,
             u_min: params.input_min(),
@@ -291,6 +293,7 @@ mod tests {
         w[7] = 5.0;
         let soft = SoftConstraints {
             weight: 0.0,
+            obstacle_weight: 0.0,
             sharpness: 1.0,
             obstacle_sharpness: 1.0,
             u_min: params.input_min(),
