@@ -728,7 +728,7 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
     let report = certify(&name, &mut policy, &model, &preset.scenario, &preset.stability, &opts)?;
     eprintln!("stac certify: done in {:.1} s", started.elapsed().as_secs_f64());
     let full = format_report(&report);
-    print!("{}", if args.full { full } else { certify_summary(&full, report.samples) });
+    print!("{}", if args.full { full } else { certify_summary(&full, &report) });
     if let Some(path) = &args.json {
         write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
         println!("wrote {}", path.display());
@@ -736,42 +736,36 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The short report of `stac certify` from its full text: the header, what kind of check
-/// it is, every verdict line with what blocks it and the orders remaining, and last the
-/// verdicts again on one line.
-fn certify_summary(full: &str, samples: usize) -> String {
-    let mut lines = full.lines();
+/// The short report of `stac certify`: the header, what kind of check it is, the domain
+/// and the states it covers, every verdict with its kind (and what blocks the sampled
+/// ones, with the orders remaining), the measured loop spread, and last the verdicts again
+/// on one line.
+fn certify_summary(full: &str, r: &crate::stability::certify::CertifyReport) -> String {
     let mut s = String::new();
-    if let Some(head) = lines.next() {
+    if let Some(head) = full.lines().next() {
         s += head;
         s.push('\n');
     }
-    s += &format!(
-        "kind: a sampled check of the paper's model of the MPC. The network's constants bound it over every input; the MPC's (ρ, S_Y, λ_min(M_0)) are evaluated at {samples} sampled states, so a HOLDS holds on those states, not over a domain. The local and observed lines are measured on the loop that flies.\n"
-    );
-    let keep = ["HOLDS", "FAILS", "blocked by", "must shrink", "orders remaining", "local certificate", "whole step stable", "observed:"];
-    let mut verdicts = Vec::new();
-    // Which constants a "condition s > 0" line is for: the section header above it
-    // ("small gain, sound block constants (…)").
-    let mut section = String::new();
+    s += "kind: every verdict says its own. The network's constants are bounds over the domain X̃; the MPC's (ρ, S_Y, λ_min(M_0)) are evaluated at sampled states of the flown loop in X̃, for the paper's model of the MPC (the DRE gain's closed loop) or for the flown controller's own linearisation, so a HOLDS there holds on those states, not over X̃.\n";
     for l in full.lines().skip(1) {
-        if let Some(rest) = l.strip_prefix("small gain, ") {
-            section = rest.split(" (").next().unwrap_or(rest).to_string();
-        }
-        if keep.iter().any(|k| l.contains(k)) {
-            let shown = match l.trim_start().strip_prefix("condition s > 0") {
-                Some(rest) if !section.is_empty() => format!("  Theorem 2, {section}: s > 0{rest}"),
-                _ => l.to_string(),
-            };
-            if let Some(v) = ["HOLDS", "FAILS"].iter().find(|v| shown.contains(*v)) {
-                let what = shown.trim().split(':').next().unwrap_or("").trim();
-                verdicts.push(format!("{what} {v}"));
-            }
-            s += &shown;
+        if l.starts_with("domain ") || l.trim_start().starts_with("sampled states:") {
+            s += l;
             s.push('\n');
         }
     }
-    s += &format!("(every constant: --full)\nverdict on {samples} sampled states: {}\n", verdicts.join("; "));
+    for v in &r.verdicts {
+        s += &format!("  {}\n", v.line());
+        if let Some(why) = &v.blocked_by {
+            s += &format!("    blocked by: {why}\n");
+        }
+    }
+    let keep = ["orders remaining", "observed (measured)"];
+    for l in full.lines().skip(1).filter(|l| keep.iter().any(|k| l.contains(k))) {
+        s += l;
+        s.push('\n');
+    }
+    let short: Vec<String> = r.verdicts.iter().map(|v| format!("{} {} [{}]", v.name, if v.holds { "HOLDS" } else { "FAILS" }, v.kind.describe())).collect();
+    s += &format!("(every constant: --full)\nverdicts ({} sampled states in X̃): {}\n", r.coverage.evaluated + r.coverage.skipped, short.join("; "));
     s
 }
 

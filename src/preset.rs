@@ -256,8 +256,11 @@ mod tests {
         let obstacle = Preset::builtin(ScenarioKind::Obstacle);
         assert_eq!(obstacle.scenario, ScenarioConfig::for_kind(ScenarioKind::Obstacle));
         assert_eq!(obstacle.pd, PdGains::default());
-        assert_eq!(reach.mpc, MpcConfig::default());
-        assert_eq!(obstacle.mpc, MpcConfig::default());
+        // The one difference: the shipped obstacle weight (10 000, issue 24) against the
+        // default a preset that leaves it out gets (1000, what every older one had).
+        let shipped = MpcConfig { obstacle_weight: 10_000.0, ..MpcConfig::default() };
+        assert_eq!(reach.mpc, shipped);
+        assert_eq!(obstacle.mpc, shipped);
     }
 
     #[test]

@@ -79,13 +79,14 @@ pub fn mpc_start_rows(env: &BatchEnv) -> Vec<f32> {
     (0..env.n_envs()).flat_map(|i| env.controller_state(i).to_array().map(|v| v as f32)).collect()
 }
 
-/// Per observation component j, a bound on |δo_j| / |δx| after normalisation (the input
-/// gains of L_Γ): the sensitivity s_j of the raw component to the state in the ∞-norm
-/// times the normaliser's 1/√(σ_j² + ε). s_j = 1 for the 13 state-error components (the
-/// chart components of x̃ − x_d; the attitude entries exactly at the reference, to first
-/// order elsewhere) and for the obstacle offset c − p when the scenario has obstacles;
-/// s_j = 0 for the obstacle radius and, without obstacles, for the (constant zero)
-/// obstacle fields — which a normaliser would otherwise blow up by 1/√ε.
+/// Per observation component j, the mask s_j ∈ {0, 1} of the components that depend on the
+/// state times the normaliser's 1/√(σ_j² + ε) (the input gains of L_Γ). s_j = 1 for the
+/// 13 state-error components and for the obstacle offset c − p when the scenario has
+/// obstacles; s_j = 0 for the obstacle radius and, without obstacles, for the (constant
+/// zero) obstacle fields — which a normaliser would otherwise blow up by 1/√ε. The
+/// components' own slopes over the certificate's domain (the attitude error's and the
+/// yaw error's, which grows as sec(tilt)) are [`crate::stability::domain::CertDomain`]'s:
+/// `obs_state_gain_l2` for the ℓ2 column, `sound_entry_gains` for the ∞-norm one.
 pub fn observation_gains(norm: Option<&ObsNormalizer>, has_obstacle: bool) -> Vec<f32> {
     (0..OBS_DIM)
         .map(|j| {

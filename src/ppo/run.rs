@@ -397,7 +397,7 @@ impl RunDir {
             panel("regulariser", vec![("stability term of the loss", curve(&|m| m.regulariser))]),
             panel(
                 "log10(−s_min), minibatch worst",
-                vec![("s_min < 0: the certificate fails by this many orders", curve(&|m| if m.margin_min < 0.0 { (-m.margin_min).log10() } else { f64::NAN }))],
+                vec![("s_min < 0 on the training samples (a sampled proxy, not the certificate): orders short", curve(&|m| if m.margin_min < 0.0 { (-m.margin_min).log10() } else { f64::NAN }))],
             ),
         ];
         plot_panels(&self.root.join("learning.png"), &format!("{} — learning curves", self.origin), &panels, 3)

@@ -717,14 +717,14 @@ impl ChunkCtx<'_> {
             let raw = host(heads.raw.clone().detach().slice([0..k, 0..stages, 0..32]).reshape([k * stages * 32]));
             let raw_jacs = raw_jacobians(self.cost, &raw, &jacs, self.device);
             let tight: Vec<_> = consts.iter().map(|(r, c)| mpc_tight(c, &jacs[*r], &raw_jacs[*r])).collect();
-            let log_gain = log_network_gain(net, &self.obs_gains, pairs);
+            let log_gain = log_network_gain(net, &self.obs_gains, stab.domain.obs_state_gain_l2(), pairs);
             tight_regulariser(log_gain, &tight, stab.coef, stab.ratio_target).map(|(reg, s)| (reg, s.iter().copied().fold(f64::INFINITY, f64::min)))
         } else {
             let rows: Vec<i64> = consts.iter().map(|(r, _)| *r as i64).collect();
             let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [consts.len()]), self.ad_device);
             let q_sel = pm.q.clone().select(0, rows);
             let mpc: Vec<_> = consts.into_iter().map(|(_, c)| c).collect();
-            let bounds = network_bounds(net, &self.obs_gains, self.cost, self.history_len, stab.sigma_min);
+            let bounds = network_bounds(net, &stab.domain.sound_entry_gains(&self.obs_gains), self.cost, self.history_len, stab.sigma_min);
             let (reg, s) = regulariser(&bounds, q_sel, &mpc, stab);
             Some((reg, host(s.detach().min())[0] as f64))
         }

@@ -33,6 +33,7 @@ use super::local::{MultiStep, SampleStep, Variational, history_jacobians, local_
 use super::metric::{DareOptions, MpcBounds, mpc_bounds};
 use super::tight::{mpc_jacobians, mpc_tight, network_tight, raw_jacobians};
 use super::tight_report::{LocalReport, SoundInputs, TightReport, format_multistep, format_tight, local_report, tight_report};
+use super::domain::CertDomain;
 use super::{Margin, NetScalars, StabilityConfig, margin, regulariser};
 use crate::control::Controller;
 use crate::env::{BatchEnv, ResetMode, ScenarioConfig, StepOutcome};
@@ -248,6 +249,141 @@ pub struct CertifyReport {
     pub local: LocalReport,
     /// The variational equation along flown trajectories (multi-step gains).
     pub multistep: MultiStep,
+    /// The domain X̃ the constants and verdicts cover.
+    pub domain: CertDomain,
+    /// How many sampled states the verdicts cover.
+    pub coverage: Coverage,
+    /// Every verdict with its kind, in the order printed.
+    pub verdicts: Vec<Verdict>,
+}
+
+/// What kind of statement a verdict is (issue 25: none may claim more than it proved).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum VerdictKind {
+    /// A bound over every input of X̃ (the network's constants).
+    DomainBound,
+    /// The paper's model of the MPC (Lemma 3: the DRE gain's closed loop) evaluated at
+    /// sampled states of the flown loop.
+    SampledModel,
+    /// The flown controller's own linearisation evaluated at sampled states.
+    SampledFlown,
+}
+
+impl VerdictKind {
+    /// The words every verdict line carries.
+    pub fn describe(self) -> &'static str {
+        match self {
+            VerdictKind::DomainBound => "bound over the domain",
+            VerdictKind::SampledModel => "sampled check of a model of the MPC",
+            VerdictKind::SampledFlown => "sampled check of the flown loop's linearisation",
+        }
+    }
+}
+
+/// The sampled states behind the verdicts.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize)]
+pub struct Coverage {
+    /// Sampled states in X̃ that were evaluated.
+    pub evaluated: usize,
+    /// Sampled states in X̃ that could not be (a hover fallback, a failed DARE): they count
+    /// against every sampled verdict.
+    pub skipped: usize,
+    /// Sampled states whose history leaves X̃ by tilt ...
+    pub outside_tilt: usize,
+    /// ... or by yaw error; not covered.
+    pub outside_yaw: usize,
+}
+
+/// One verdict: what it says, of what kind, on how many states.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct Verdict {
+    /// What is checked ("Theorem 2, sound block constants: s > 0").
+    pub name: String,
+    /// Its kind.
+    pub kind: VerdictKind,
+    /// Whether it holds (a sampled verdict: on every evaluated state, none skipped).
+    pub holds: bool,
+    /// States that pass (sampled kinds; 0 for a domain bound).
+    pub passed: usize,
+    /// The sentence printed after the name.
+    pub statement: String,
+    /// What blocks it, when it fails and the report knows.
+    pub blocked_by: Option<String>,
+}
+
+impl Verdict {
+    fn domain_bound(name: &str, holds: bool, detail: String) -> Self {
+        let statement = format!("{} ({}{})", if holds { "HOLDS" } else { "FAILS" }, VerdictKind::DomainBound.describe(), detail);
+        Self { name: name.to_string(), kind: VerdictKind::DomainBound, holds, passed: 0, statement, blocked_by: None }
+    }
+
+    fn sampled(name: &str, kind: VerdictKind, passed: usize, c: &Coverage) -> Self {
+        let total = c.evaluated + c.skipped;
+        let holds = c.evaluated > 0 && c.skipped == 0 && passed == c.evaluated;
+        let mut statement = if holds {
+            format!("HOLDS on the {total} sampled states in X̃ of the flown loop, not over X̃ ({})", kind.describe())
+        } else {
+            format!("FAILS: {passed} of {total} sampled states in X̃ pass ({})", kind.describe())
+        };
+        if c.skipped > 0 {
+            statement += &format!("; {} could not be evaluated and count against it", c.skipped);
+        }
+        let out = c.outside_tilt + c.outside_yaw;
+        if out > 0 {
+            statement += &format!("; {out} more lie outside X̃, not covered");
+        }
+        Self { name: name.to_string(), kind, holds, passed, statement, blocked_by: None }
+    }
+
+    fn blocked(mut self, why: Option<String>) -> Self {
+        if !self.holds {
+            self.blocked_by = why;
+        }
+        self
+    }
+
+    /// `name: statement`.
+    pub fn line(&self) -> String {
+        format!("{}: {}", self.name, self.statement)
+    }
+}
+
+/// Every verdict of a report, in the order printed.
+#[allow(clippy::too_many_arguments)]
+fn verdicts(
+    c: &Coverage,
+    block: Option<&BlockReport>,
+    net_tight: &super::tight::NetworkTight,
+    sound: &MarginReport,
+    paper: &MarginReport,
+    tight: &TightReport,
+    local: &LocalReport,
+    memoryless: bool,
+) -> Vec<Verdict> {
+    let mut v = Vec::new();
+    if let Some(b) = block {
+        let a = b.a_delta[1];
+        v.push(Verdict::domain_bound("Theorem 1, sound block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")));
+    }
+    if let Some(t) = &net_tight.block {
+        let a = t.a_delta;
+        v.push(Verdict::domain_bound("Theorem 1, tight block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")));
+    }
+    let forms: &[(&str, &MarginReport)] = if memoryless { &[("memoryless", sound)] } else { &[("sound block constants", sound), ("paper block constants", paper)] };
+    for (label, m) in forms {
+        v.push(Verdict::sampled(&format!("Theorem 2, {label}: s > 0"), VerdictKind::SampledModel, m.certified_samples, c).blocked(m.blocking.clone()));
+    }
+    if !memoryless {
+        v.push(Verdict::sampled("Theorem 2's form, tight constants: s > 0", VerdictKind::SampledModel, tight.margin.certified_samples, c).blocked(tight.margin.blocking.clone()));
+    }
+    let orders = tight.static_orders_remaining;
+    let static_why = (orders > 0.0).then(|| format!("γ must shrink by 10^{orders:.3} at the worst sampled state"));
+    v.push(Verdict::sampled("static-map small gain 1 − ρ − γ > 0 (tight constants)", VerdictKind::SampledModel, tight.static_certified, c).blocked(static_why));
+    let flown = Coverage { evaluated: local.samples, skipped: c.skipped + c.evaluated.saturating_sub(local.samples), ..*c };
+    v.push(Verdict::sampled("local certificate of the flown loop s_loc > 0", VerdictKind::SampledFlown, local.certified, &flown));
+    v.push(Verdict::sampled("flown whole step's linearisation Schur stable (ρ < 1)", VerdictKind::SampledFlown, local.loop_stable, &flown));
+    v
 }
 
 fn margin_report(net: &NetScalars, mpc: &[MpcBounds]) -> MarginReport {
@@ -436,7 +572,7 @@ pub fn certify(
     anyhow::ensure!(opts.samples >= 1 && opts.snapshots >= 1, "--samples and --snapshots must be at least 1");
     let device = policy.device.clone();
     let gains = crate::nets::policy::observation_gains(policy.obs.as_ref(), scenario.kind == crate::env::ScenarioKind::Obstacle);
-    let bounds = network_bounds(&policy.net, &gains, &policy.cost, scenario.history_len, stability.sigma_min);
+    let bounds = network_bounds(&policy.net, &stability.domain.sound_entry_gains(&gains), &policy.cost, scenario.history_len, stability.sigma_min);
     let block = bounds.block.as_ref().map(BlockReport::new);
     // Sampling.
     let n = opts.samples;
@@ -448,6 +584,12 @@ pub fn certify(
     let mut local = Vec::new();
     let mut q_rows: Vec<f32> = Vec::new();
     let mut skipped = 0;
+    // Sampled states whose observation history leaves X̃ (by tilt, by yaw error): not
+    // covered by the network's constants, so left out of every constant and verdict and
+    // counted.
+    let mut outside = [0usize; 2];
+    let domain = stability.domain;
+    let mut raw_hist = vec![0f32; n * scenario.history_len * crate::env::OBS_DIM];
     let stages = policy.mpc.horizon + 1;
     let mut out = vec![StepOutcome::default(); n];
     let k_var = opts.multistep.min(n);
@@ -464,10 +606,10 @@ pub fn certify(
     let tty = { use std::io::IsTerminal; std::io::stderr().is_terminal() };
     for step in 0..=opts.steps {
         if tty {
-            eprint!("\r  step {step}/{} of the flown loop, {} of {} states sampled ", opts.steps, mpc.len() + skipped, n * opts.snapshots);
+            eprint!("\r  step {step}/{} of the flown loop, {} of {} states sampled ", opts.steps, mpc.len() + skipped + outside[0] + outside[1], n * opts.snapshots);
         }
         let eval = policy.evaluate(&env);
-        let snapshot = step % every == 0 && mpc.len() + skipped < n * opts.snapshots;
+        let snapshot = step % every == 0 && mpc.len() + skipped + outside[0] + outside[1] < n * opts.snapshots;
         let wanted = if snapshot { n } else if step < opts.steps { k_var } else { 0 };
         // One set of exact Jacobians per step serves the snapshot and the variational step.
         let jac = (wanted > 0).then(|| flown_jacobians(policy, &env, &eval, wanted));
@@ -476,7 +618,13 @@ pub fn certify(
             let raw: Vec<f32> = policy.net.heads(hist_t).raw.into_data().iter::<f32>().collect();
             let (jacs, hist_jacs) = (&jac.mpc, &jac.history);
             let raw_jacs = raw_jacobians(&policy.cost, &raw, jacs, &device);
+            env.write_history(&mut raw_hist)?;
+            let row_len = scenario.history_len * crate::env::OBS_DIM;
             for i in 0..n {
+                if let Some(why) = domain.outside_history(&raw_hist[i * row_len..(i + 1) * row_len]) {
+                    outside[why as usize] += 1;
+                    continue;
+                }
                 let stage = |v: &[f32], s: usize| VecW::from_fn(|k, _| v[(i * stages + s) * 16 + k] as f64);
                 let q: Vec<VecW> = (0..stages).map(|s| stage(&eval.q, s)).collect();
                 let p: Vec<VecW> = (0..stages).map(|s| stage(&eval.p, s)).collect();
@@ -507,7 +655,7 @@ pub fn certify(
         }
     }
     if tty {
-        eprintln!("\r  {} states sampled; the block check and the loop spread follow{:20}", mpc.len() + skipped, "");
+        eprintln!("\r  {} states sampled; the block check and the loop spread follow{:20}", mpc.len() + skipped + outside[0] + outside[1], "");
     }
     let spread = |f: &dyn Fn(&MpcBounds) -> f64| Spread::of(mpc.iter().map(f));
     let sound_scalars = NetScalars::from_bounds(&bounds, BoundForm::Sound);
@@ -515,7 +663,7 @@ pub fn certify(
     let regulariser_value = if mpc.is_empty() {
         f64::NAN
     } else if stability.form == super::RegulariserForm::Tight {
-        let log_gain = super::tight_reg::log_network_gain(&policy.net, &gains, &mut Default::default());
+        let log_gain = super::tight_reg::log_network_gain(&policy.net, &gains, stability.domain.obs_state_gain_l2(), &mut Default::default());
         super::tight_reg::tight_regulariser(log_gain, &tight, stability.coef, stability.ratio_target).map_or(f64::NAN, |(r, _)| scalar(&r))
     } else {
         let q = Tensor::<3>::from_data(TensorData::new(q_rows, [mpc.len(), stages, 16]), &device);
@@ -525,9 +673,20 @@ pub fn certify(
         check_block_scaled(b, scenario.history_len, [r.a_delta, r.b_delta], opts.pairs, opts.seed, policy.net.token_scale as f32, &device)
     });
     let loop_spread = loop_spread(policy, model, scenario, n, opts.steps, opts.seed)?;
-    let sound = margin_report(&sound_scalars, &mpc);
-    let net_tight = network_tight(&policy.net, &gains);
-    let tight = tight_report(&net_tight, &tight, &SoundInputs { block: block.as_ref(), net: &sound_scalars, margin: &sound, mpc: &mpc });
+    let mut sound = margin_report(&sound_scalars, &mpc);
+    let mut paper = margin_report(&paper_scalars, &mpc);
+    let net_tight = network_tight(&policy.net, &gains, stability.domain.obs_state_gain_l2());
+    let mut tight = tight_report(&net_tight, &tight, &SoundInputs { block: block.as_ref(), net: &sound_scalars, margin: &sound, mpc: &mpc });
+    if skipped > 0 {
+        // A sample that could not be evaluated counts against every sampled verdict.
+        for m in [&mut sound, &mut paper, &mut tight.margin] {
+            m.holds = false;
+            m.blocking.get_or_insert_with(|| format!("{skipped} sampled states could not be evaluated (fallback or DARE failure)"));
+        }
+    }
+    let local = local_report(&local);
+    let coverage = Coverage { evaluated: mpc.len(), skipped, outside_tilt: outside[0], outside_yaw: outside[1] };
+    let verdicts = verdicts(&coverage, block.as_ref(), &net_tight, &sound, &paper, &tight, &local, bounds.block.is_none());
     Ok(CertifyReport {
         model: name.to_string(),
         memoryless: bounds.block.is_none(),
@@ -554,11 +713,14 @@ pub fn certify(
         s_y: spread(&|m| m.s_y),
         dare_residual: spread(&|m| m.dare_residual),
         sound,
-        paper: margin_report(&paper_scalars, &mpc),
+        paper,
         regulariser: regulariser_value,
         block_check,
         tight,
-        local: local_report(&local),
+        local,
+        domain,
+        coverage,
+        verdicts,
         multistep: variational.report(&multistep_horizons(opts.steps)),
         loop_spread,
     })
@@ -583,7 +745,18 @@ pub fn format_report(r: &CertifyReport) -> String {
     }
     let _ = writeln!(s, "  L_Γ   features (× observation gain)      {:>12}", e(r.l_gamma));
     let _ = writeln!(s, "  L_Ψ   actor head and parameterisation    {:>12}", e(r.l_psi));
-    let _ = writeln!(s, "\nMPC side over {} samples ({} left out)       mean           worst", r.samples, r.skipped);
+    let c = &r.coverage;
+    let _ = writeln!(s, "\ndomain {}", r.domain.describe());
+    let _ = writeln!(
+        s,
+        "  sampled states: {} in X̃ evaluated, {} in X̃ not evaluable (count against every sampled verdict), {} outside X̃ (tilt {}, yaw error {}; not covered)",
+        c.evaluated,
+        c.skipped,
+        c.outside_tilt + c.outside_yaw,
+        c.outside_tilt,
+        c.outside_yaw
+    );
+    let _ = writeln!(s, "\nMPC side over {} samples in X̃ ({} left out)  mean           worst", r.samples, r.skipped);
     let row = |s: &mut String, name: &str, sp: &Spread, worst_is_max: bool| {
         let _ = writeln!(s, "  {name:<40} {:>12}   {:>12}", e(sp.mean), e(if worst_is_max { sp.max } else { sp.min }));
     };
@@ -614,13 +787,10 @@ pub fn format_report(r: &CertifyReport) -> String {
             row(&mut s, "s = (1 − ρ)(1 − A_δ) − γ_z γ_x", &m.s, false);
         }
         row(&mut s, "λ(M_sg) = spectral radius (< 1 ⟺ s > 0)", &m.spectral, true);
-        let _ = writeln!(
-            s,
-            "  condition s > 0: {} ({} of {} samples)",
-            if m.holds { "HOLDS" } else { "FAILS" },
-            m.certified_samples,
-            r.samples
-        );
+        let name = if r.memoryless { "Theorem 2, memoryless".to_string() } else { format!("Theorem 2, {label} block constants") };
+        if let Some(v) = r.verdicts.iter().find(|v| v.name.starts_with(&name)) {
+            let _ = writeln!(s, "  condition s > 0: {}", v.statement);
+        }
         if let Some(b) = &m.blocking {
             let _ = writeln!(s, "  blocked by: {b}");
         }
@@ -656,7 +826,35 @@ pub fn format_report(r: &CertifyReport) -> String {
     let _ = writeln!(s, "\nclosed loop: {} episode pairs, same start, different noise draws", l.episodes);
     let _ = writeln!(s, "  max_t |p¹ − p²|∞ [m]   mean {:.4}  max {:.4}", l.max_spread_m.mean, l.max_spread_m.max);
     let _ = writeln!(s, "  final |p¹ − p²|∞ [m]   mean {:.4}  max {:.4}", l.final_spread_m.mean, l.final_spread_m.max);
-    s.push_str(&format_tight(&r.tight, &r.local, &r.loop_spread, r.samples));
+    s.push_str(&format_tight(&r.tight, &r.local, &r.loop_spread, &r.verdicts));
     s.push_str(&format_multistep(&r.multistep));
     s
+}
+
+#[cfg(test)]
+mod verdict_tests {
+    use super::*;
+
+    #[test]
+    fn a_skipped_sample_fails_a_sampled_verdict_and_every_line_names_its_kind() {
+        let all = Coverage { evaluated: 40, skipped: 0, outside_tilt: 0, outside_yaw: 0 };
+        let v = Verdict::sampled("x > 0", VerdictKind::SampledModel, 40, &all);
+        assert!(v.holds);
+        assert!(v.statement.starts_with("HOLDS on the 40 sampled states in X̃"), "{}", v.statement);
+        assert!(v.statement.contains("not over X̃") && v.statement.contains("sampled check of a model of the MPC"), "{}", v.statement);
+        // One state that could not be evaluated: the verdict fails, whatever the others say.
+        let one_skipped = Coverage { skipped: 1, ..all };
+        let v = Verdict::sampled("x > 0", VerdictKind::SampledModel, 40, &one_skipped);
+        assert!(!v.holds);
+        assert!(v.statement.starts_with("FAILS: 40 of 41") && v.statement.contains("1 could not be evaluated and count against it"), "{}", v.statement);
+        // Nothing evaluated never holds.
+        assert!(!Verdict::sampled("x > 0", VerdictKind::SampledFlown, 0, &Coverage::default()).holds);
+        // States outside X̃ are said, not counted as passing.
+        let outside = Coverage { outside_yaw: 7, ..all };
+        let v = Verdict::sampled("x > 0", VerdictKind::SampledFlown, 40, &outside);
+        assert!(v.holds && v.statement.contains("7 more lie outside X̃"), "{}", v.statement);
+        assert!(v.line().contains("sampled check of the flown loop's linearisation"));
+        let d = Verdict::domain_bound("A_δ < 1", false, String::new());
+        assert!(!d.holds && d.statement.contains("bound over the domain"));
+    }
 }

@@ -229,14 +229,13 @@ pub fn mpc_bounds(
         .sqrt();
     let s_y = m_max.sqrt() / (2.0 * mu_h) * b_norm * j_norm;
     let a_cl = dynamics[0].a - b0 * k0;
-    let lemma3 = match Cholesky::new(m0) {
-        Some(ch) => {
-            let l_inv = ch.l().try_inverse().unwrap_or_else(Mat12::zeros);
-            let g = l_inv * a_cl.transpose() * m1 * a_cl * l_inv.transpose();
-            SymmetricEigen::new(0.5 * (g + g.transpose())).eigenvalues.max()
-        }
-        None => f64::NAN,
-    };
+    // M_0 must be positive definite with an invertible factor; a sample where it is not
+    // is an error (left out, and counted against the verdict), never a zero matrix.
+    let l_inv = Cholesky::new(m0)
+        .and_then(|ch| ch.l().try_inverse())
+        .ok_or_else(|| MetricError::Solve(format!("M_0 is not positive definite (λ_min = {m_min:.3e})")))?;
+    let g = l_inv * a_cl.transpose() * m1 * a_cl * l_inv.transpose();
+    let lemma3 = SymmetricEigen::new(0.5 * (g + g.transpose())).eigenvalues.max();
     Ok(MpcBounds {
         mu2,
         mu_h,

@@ -68,6 +68,7 @@
 
 pub mod bounds;
 pub mod certify;
+pub mod domain;
 pub mod local;
 pub mod metric;
 pub mod tight;
@@ -118,6 +119,9 @@ pub struct StabilityConfig {
     pub gradient: crate::ppo::combine::RegGradient,
     /// The regulariser gradient's own norm bound under `separate` and `projected`.
     pub max_grad_norm: f64,
+    /// `[stability.domain]`: the observed states the certificate covers and the
+    /// observation gain over them ([`domain`]); the `tight` regulariser uses the same gain.
+    pub domain: domain::CertDomain,
 }
 
 impl Default for StabilityConfig {
@@ -131,6 +135,7 @@ impl Default for StabilityConfig {
             sigma_min: 0.0,
             gradient: crate::ppo::combine::RegGradient::Shared,
             max_grad_norm: 0.5,
+            domain: domain::CertDomain::default(),
         }
     }
 }
@@ -142,7 +147,8 @@ impl StabilityConfig {
         field_check("stability.s_target", self.s_target.is_finite(), "must be finite")?;
         field_check("stability.ratio_target", self.ratio_target > 0.0 && self.ratio_target <= 1.0, "must lie in (0, 1]")?;
         field_check("stability.sigma_min", self.sigma_min >= 0.0, "must be ≥ 0")?;
-        field_check("stability.max_grad_norm", self.max_grad_norm > 0.0 && self.max_grad_norm.is_finite(), "must be > 0")
+        field_check("stability.max_grad_norm", self.max_grad_norm > 0.0 && self.max_grad_norm.is_finite(), "must be > 0")?;
+        self.domain.validate()
     }
 }
 

@@ -59,8 +59,9 @@
 //! (p − p_d and, with obstacles, c − p on δp; v; the attitude error and the yaw error on
 //! δθ; ω), each 1-Lipschitz in its block (the sound column's convention:
 //! [`crate::nets::policy::observation_gains`]). Then ‖δo‖₂² ≤ Σ_b n_b ‖δx_b‖₂² with at most
-//! n_b = 2 groups per block: ‖δo‖₂ ≤ √2 ‖δx‖₂ ([`OBS_STATE_GAIN_L2`]). The normaliser's
-//! 1/σ_j is folded into Γ's first layer: L_Γ,2 = √2 σ(diag(g) W_1) Π_{i>1} σ(W_i) (tanh and
+//! n_b = 2 groups per block and the yaw error's tilt factor: ‖δo‖₂ ≤ √(1 + sec²θ̄) ‖δx‖₂ over the certificate's domain
+//! ([`super::domain`]; √2 at zero tilt). The normaliser's
+//! 1/σ_j is folded into Γ's first layer: L_Γ,2 = g_o σ(diag(g) W_1) Π_{i>1} σ(W_i) (tanh and
 //! the positional embedding are 1-Lipschitz and constant).
 //!
 //! *Actor.* L_Ψ,2 = Π σ(W_i), token → raw outputs (the slopes are in S_Y, item 2).
@@ -109,8 +110,6 @@ use crate::quadrotor::MatB;
 pub const SPECTRAL_SQUARINGS: usize = 8;
 /// Power iterations of the lower bound of σ_max.
 pub const POWER_ITERATIONS: usize = 200;
-/// ‖δo‖₂ / ‖δx‖₂ of the raw observation (module doc, item 3).
-pub const OBS_STATE_GAIN_L2: f64 = std::f64::consts::SQRT_2;
 /// Sign refinements of the lower bound of ‖G‖_{∞→2}.
 const SIGN_ITERATIONS: usize = 20;
 
@@ -263,13 +262,15 @@ impl NetworkTight {
     }
 }
 
-/// The ℓ2 network constants of `net` with the normalised observation gains `input_gain`.
-pub fn network_tight(net: &ActorCritic, input_gain: &[f32]) -> NetworkTight {
+/// The ℓ2 network constants of `net` with the normalised observation gains `input_gain` and
+/// the raw observation's state gain `obs_state_gain` over the certificate's domain
+/// ([`super::domain::CertDomain::obs_state_gain_l2`]).
+pub fn network_tight(net: &ActorCritic, input_gain: &[f32], obs_state_gain: f64) -> NetworkTight {
     let d = net.actor.layers[0].weight.dims()[0];
     let radius = net.token_scale * (d as f64).sqrt(); // rows of s · tanh in [−s, s]^D
     NetworkTight {
         block: net.block.as_ref().map(|b| block_tight(b, radius, radius)),
-        l_gamma: OBS_STATE_GAIN_L2 * net.token_scale * mlp_spectral(&net.features, Some(input_gain)),
+        l_gamma: obs_state_gain * net.token_scale * mlp_spectral(&net.features, Some(input_gain)),
         l_psi: mlp_spectral(&net.actor, None),
     }
 }

@@ -36,7 +36,7 @@
 use burn::tensor::{Tensor, TensorData};
 use nalgebra::{DMatrix, DVector};
 
-use super::tight::{MpcTight, OBS_STATE_GAIN_L2, host_matrix};
+use super::tight::{MpcTight, host_matrix};
 use crate::nets::{ActorCritic, DissBlock, Mlp};
 
 /// Power iterations from a cached pair ([`PairCache`]).
@@ -202,11 +202,12 @@ fn log_block_gain(block: &DissBlock, radius: f64, cache: &mut PairCache) -> Tens
 
 /// log L_N = log(L_Ψ,2 (A_δ,2 + B_δ,2) L_Γ,2) of `net` as a tensor on the weights' device
 /// (term by term [`super::tight::network_tight`], with estimated spectral norms).
-pub fn log_network_gain(net: &ActorCritic, input_gain: &[f32], cache: &mut PairCache) -> Tensor<1> {
+/// `obs_state_gain` is the raw observation's state gain over the certificate's domain.
+pub fn log_network_gain(net: &ActorCritic, input_gain: &[f32], obs_state_gain: f64, cache: &mut PairCache) -> Tensor<1> {
     cache.rewind();
     let d = net.actor.layers[0].weight.dims()[0];
     let radius = net.token_scale * (d as f64).sqrt();
-    let l_gamma = log_mlp_spectral(&net.features, Some(input_gain), cache).add_scalar((OBS_STATE_GAIN_L2 * net.token_scale).ln());
+    let l_gamma = log_mlp_spectral(&net.features, Some(input_gain), cache).add_scalar((obs_state_gain * net.token_scale).ln());
     let l_psi = log_mlp_spectral(&net.actor, None, cache);
     match &net.block {
         Some(b) => l_gamma + l_psi + log_block_gain(b, radius, cache),

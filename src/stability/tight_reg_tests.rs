@@ -8,6 +8,10 @@ use nalgebra::DMatrix;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// The raw observation's state gain the network constants are taken with (any positive value
+/// does for these tests; √2 is the zero-tilt one).
+const GAIN: f64 = std::f64::consts::SQRT_2;
+
 use super::tight::{MpcTight, host_matrix, network_tight};
 use super::tight_reg::*;
 use crate::device::{DeviceChoice, init_device};
@@ -96,11 +100,11 @@ fn network_gain_matches_the_svd_oracle_and_stays_below_the_certified_bracket() {
     for (variant, seed) in [(Variant::Transformer, 1), (Variant::Transformer, 2), (Variant::Memoryless, 3)] {
         let net = small_net(variant, seed);
         let g = gains();
-        let got = value(log_network_gain(&net, &g, &mut PairCache::default()));
+        let got = value(log_network_gain(&net, &g, GAIN, &mut PairCache::default()));
         let oracle = oracle_log_gain(&net, &g);
         assert!((got - oracle).abs() < 2e-3, "{variant:?}: log L_N {got} vs SVD oracle {oracle}");
         // The certificate's value uses certified upper ends of every σ: never below.
-        let t = network_tight(&net, &g);
+        let t = network_tight(&net, &g, GAIN);
         let (a, b) = t.a_b();
         let certified = (t.l_psi * (a + b) * t.l_gamma).ln();
         assert!(certified >= oracle - 1e-9, "{variant:?}: certified {certified} below the exact {oracle}");
@@ -112,8 +116,8 @@ fn warm_started_pairs_give_the_same_gain() {
     let net = small_net(Variant::Transformer, 4);
     let g = gains();
     let mut cache = PairCache::default();
-    let cold = value(log_network_gain(&net, &g, &mut cache));
-    let warm = value(log_network_gain(&net, &g, &mut cache));
+    let cold = value(log_network_gain(&net, &g, GAIN, &mut cache));
+    let warm = value(log_network_gain(&net, &g, GAIN, &mut cache));
     assert!((cold - warm).abs() < 1e-5, "cold {cold} vs warm {warm}");
 }
 
@@ -155,7 +159,7 @@ fn weight(net: &ActorCritic, which: usize) -> Tensor<2> {
 fn network_gain_gradient_matches_finite_differences_of_the_oracle() {
     let net = small_net(Variant::Transformer, 5);
     let g = gains();
-    let grads = log_network_gain(&net, &g, &mut PairCache::default()).backward();
+    let grads = log_network_gain(&net, &g, GAIN, &mut PairCache::default()).backward();
     for which in 0..5 {
         let w = weight(&net, which);
         let dir = host_random(w.dims(), 77 + which as u64);
@@ -176,24 +180,24 @@ fn mpc_sample(rho: f64, s_y: f64) -> MpcTight {
 fn the_regulariser_is_the_hinge_on_the_log_ratio_and_its_margins_are_the_static_ones() {
     let net = small_net(Variant::Transformer, 6);
     let g = gains();
-    let log_gain = value(log_network_gain(&net, &g, &mut PairCache::default()));
+    let log_gain = value(log_network_gain(&net, &g, GAIN, &mut PairCache::default()));
     let l_n = log_gain.exp();
     // One sample certified (γ < 1 − ρ), one not: only the second contributes.
     let ok = mpc_sample(0.5, 0.25 * 0.5 * 0.5 / l_n); // γ = S_Y L_N / √λ_min = 0.125
     let bad = mpc_sample(0.99, 10.0 / l_n); // γ = 20, 1 − ρ = 0.01
-    let (loss, s) = tight_regulariser(log_network_gain(&net, &g, &mut PairCache::default()), &[ok, bad], 0.1, 1.0).unwrap();
+    let (loss, s) = tight_regulariser(log_network_gain(&net, &g, GAIN, &mut PairCache::default()), &[ok, bad], 0.1, 1.0).unwrap();
     let expect = 0.1 * (20.0f64 / 0.01).ln() / 2.0;
     assert!((value(loss) - expect).abs() < 1e-4 * expect, "loss {expect} expected");
     assert!((s[0] - 0.375).abs() < 1e-4 && (s[1] - (0.01 - 20.0)).abs() < 1e-3, "margins {s:?}");
     // ρ ≥ 1 stays finite; a non-finite sample is skipped; none left gives None.
     // With r* = 0.1 the certified sample (r = 0.25) contributes too: log(0.25/0.1).
-    let (loss, _) = tight_regulariser(log_network_gain(&net, &g, &mut PairCache::default()), &[ok, bad], 0.1, 0.1).unwrap();
+    let (loss, _) = tight_regulariser(log_network_gain(&net, &g, GAIN, &mut PairCache::default()), &[ok, bad], 0.1, 0.1).unwrap();
     let expect = 0.1 * ((0.25f64 / 0.1).ln() + (2000.0f64 / 0.1).ln()) / 2.0;
     assert!((value(loss) - expect).abs() < 1e-4 * expect, "loss {expect} expected with r* = 0.1");
-    let stuck = tight_regulariser(log_network_gain(&net, &g, &mut PairCache::default()), &[mpc_sample(1.0, 1.0)], 1.0, 1.0).unwrap();
+    let stuck = tight_regulariser(log_network_gain(&net, &g, GAIN, &mut PairCache::default()), &[mpc_sample(1.0, 1.0)], 1.0, 1.0).unwrap();
     let stuck = value(stuck.0);
     assert!(stuck.is_finite() && stuck > 20.0, "ρ = 1: {stuck}");
-    assert!(tight_regulariser(log_network_gain(&net, &g, &mut PairCache::default()), &[mpc_sample(0.5, f64::NAN)], 1.0, 1.0).is_none());
+    assert!(tight_regulariser(log_network_gain(&net, &g, GAIN, &mut PairCache::default()), &[mpc_sample(0.5, f64::NAN)], 1.0, 1.0).is_none());
 }
 
 #[test]
@@ -201,7 +205,7 @@ fn adam_on_the_tight_regulariser_alone_lowers_the_certified_gain() {
     let mut net = small_net(Variant::Transformer, 7);
     let g = gains();
     let certified = |n: &ActorCritic| {
-        let t = network_tight(n, &g);
+        let t = network_tight(n, &g, GAIN);
         let (a, b) = t.a_b();
         (t.l_psi * (a + b) * t.l_gamma).ln()
     };
@@ -210,7 +214,7 @@ fn adam_on_the_tight_regulariser_alone_lowers_the_certified_gain() {
     let mut optim = burn::optim::AdamConfig::new().init();
     let mut cache = PairCache::default();
     for _ in 0..30 {
-        let (loss, _) = tight_regulariser(log_network_gain(&net, &g, &mut cache), &mpc, 1.0, 1.0).unwrap();
+        let (loss, _) = tight_regulariser(log_network_gain(&net, &g, GAIN, &mut cache), &mpc, 1.0, 1.0).unwrap();
         let grads = burn::optim::GradientsParams::from_grads(loss.backward(), &net);
         net = optim.step(1e-2, net, grads);
     }

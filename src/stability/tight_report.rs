@@ -243,7 +243,8 @@ fn o(x: Option<f64>) -> String {
 }
 
 /// The tight column as text (appended to the certificate's report).
-pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, samples: usize) -> String {
+pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, verdicts: &[super::certify::Verdict]) -> String {
+    let said = |prefix: &str| verdicts.iter().find(|v| v.name.starts_with(prefix)).map_or_else(|| "—".to_string(), |v| v.statement.clone());
     let mut s = String::new();
     let _ = writeln!(s, "\ntight column (src/stability/tight.rs; ℓ2 inside the network, exact MPC derivative)");
     let _ = writeln!(s, "  {:<36} {:>11}  {:>11}  {:>11}  {:>7}  norm of the tight value", "constant (worst case)", "paper", "sound", "tight", "orders");
@@ -258,22 +259,16 @@ pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, sampl
         e(t.s_y_inf_upper.max),
         e(t.s_y.max)
     );
-    let _ = writeln!(
-        s,
-        "  Theorem 2's form, tight constants: {} ({} of {} samples)",
-        if t.margin.holds { "HOLDS" } else { "FAILS" },
-        t.margin.certified_samples,
-        samples
-    );
+    if t.network.block.is_some() {
+        let _ = writeln!(s, "  Theorem 2's form, tight constants: {}", said("Theorem 2's form, tight"));
+    }
     if let Some(b) = &t.margin.blocking {
         let _ = writeln!(s, "    blocked by: {b}");
     }
     let _ = writeln!(
         s,
-        "  static-map small gain 1 − ρ − γ > 0 (no A_δ < 1 needed): {} ({} of {} samples); {}",
-        if t.static_certified == samples && samples > 0 { "HOLDS" } else { "FAILS" },
-        t.static_certified,
-        samples,
+        "  static-map small gain 1 − ρ − γ > 0 (no A_δ < 1 needed): {}; {}",
+        said("static-map small gain"),
         if t.static_orders_remaining > 0.0 {
             format!("γ must shrink by 10^{:.1}", t.static_orders_remaining)
         } else {
@@ -315,13 +310,13 @@ pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, sampl
     row(&mut s, "noise on x̃ → d_M(x⁺), one step", [dash(), e(t.noise_bound.max), e(l.noise_gain.max), e(l.noise_gain.mean)]);
     row(&mut s, "ρ(A + B J_x), best metric per sample", [dash(), dash(), e(l.spectral_radius.max), e(l.spectral_radius.mean)]);
     row(&mut s, "ρ(whole step: state and history)", [dash(), dash(), e(l.loop_spectral_radius.max), e(l.loop_spectral_radius.mean)]);
-    let _ = writeln!(s, "  whole step stable (ρ < 1) at {} of {} samples", l.loop_stable, l.samples);
+    let _ = writeln!(s, "  whole step stable (ρ < 1): {}", said("flown whole step"));
     let m = l.unstable_modes;
     let _ = writeln!(s, "  dominant mode of A + B J_x where ρ ≥ 1, by chart block: p {}, v {}, θ {}, ω {}", m[0], m[1], m[2], m[3]);
-    let _ = writeln!(s, "  local certificate s_loc > 0: {} of {} samples", l.certified, l.samples);
+    let _ = writeln!(s, "  local certificate s_loc > 0: {}", said("local certificate"));
     let _ = writeln!(
         s,
-        "  observed: {} episode pairs from one start, different noise: max_t |p¹ − p²|∞ mean {:.4} m, max {:.4} m; final mean {:.4} m",
+        "  observed (measured): {} episode pairs from one start, different noise: max_t |p¹ − p²|∞ mean {:.4} m, max {:.4} m; final mean {:.4} m",
         spread.episodes, spread.max_spread_m.mean, spread.max_spread_m.max, spread.final_spread_m.mean
     );
     s

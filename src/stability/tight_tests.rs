@@ -7,6 +7,10 @@ use nalgebra::{Cholesky, DMatrix, DVector};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+/// The raw observation's state gain the network constants are taken with (any positive value
+/// does for these tests; √2 is the zero-tilt one).
+const GAIN: f64 = std::f64::consts::SQRT_2;
+
 use super::local::{SampleStep, history_jacobians, local_sample, observation_jacobian, step_blocks};
 use super::metric::{DareOptions, mpc_bounds};
 use super::tests::{pairs, rand_block};
@@ -462,7 +466,7 @@ fn scaled_tokens_never_exceed_the_bounds_at_their_radius_and_the_bounds_shrink()
     let (a, b): (Vec<f32>, Vec<f32>) = (net1.features(obs.clone()).into_data().iter::<f32>().collect(), net_s.features(obs).into_data().iter::<f32>().collect());
     assert!(a.iter().zip(&b).all(|(x, y)| (x * s - y).abs() <= 1e-6), "p = s · tanh(·)");
     let g = [1.0f32; OBS_DIM];
-    assert!(network_tight(&net_s, &g).l_gamma <= network_tight(&net1, &g).l_gamma * s as f64 * (1.0 + 1e-9), "L_Γ scales with s");
+    assert!(network_tight(&net_s, &g, GAIN).l_gamma <= network_tight(&net1, &g, GAIN).l_gamma * s as f64 * (1.0 + 1e-9), "L_Γ scales with s");
 }
 
 #[test]
