@@ -187,9 +187,17 @@ fn certify_prints_the_table_on_initial_weights() {
     let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--pairs", "64"]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let short = text(&o.stdout);
-    assert!(short.contains("kind: a sampled check") && short.contains("blocked by") && !short.contains("κ(M_0)"), "{short}");
+    assert!(short.contains("kind: every verdict says its own") && short.contains("blocked by") && !short.contains("κ(M_0)"), "{short}");
+    assert!(short.contains("domain X̃ = ") && short.contains("sampled states:"), "{short}");
+    // Every verdict line names its kind; a sampled HOLDS says on how many states.
+    for l in short.lines().filter(|l| (l.contains("HOLDS") || l.contains("FAILS")) && !l.starts_with("kind:")) {
+        assert!(l.contains("bound over the domain") || l.contains("sampled check of"), "a verdict without its kind: {l}");
+        if l.contains("HOLDS on") {
+            assert!(l.contains("sampled states in X̃") && l.contains("not over X̃"), "{l}");
+        }
+    }
     let last = short.lines().last().unwrap_or("");
-    assert!(last.starts_with("verdict on") && (last.contains("HOLDS") || last.contains("FAILS")), "{short}");
+    assert!(last.starts_with("verdicts (") && (last.contains("HOLDS") || last.contains("FAILS")) && last.contains("[sampled check of"), "{short}");
     assert!(short.lines().count() < 30, "the short report has {} lines", short.lines().count());
     let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--pairs", "64", "--full", "--json", json.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o.stderr));
@@ -205,6 +213,10 @@ fn certify_prints_the_table_on_initial_weights() {
         assert!(row["tight"].as_f64().unwrap().is_finite() && row["sound"].as_f64().is_some(), "{row}");
     }
     assert!(r["local"]["samples"].as_u64().unwrap() > 0 && r["local"]["gamma"]["max"].as_f64().unwrap() > 0.0, "{}", r["local"]);
+    // The JSON's verdicts carry their kind; the domain and the coverage are there.
+    let verdicts = r["verdicts"].as_array().unwrap();
+    assert!(!verdicts.is_empty() && verdicts.iter().all(|v| ["domain-bound", "sampled-model", "sampled-flown"].contains(&v["kind"].as_str().unwrap_or(""))), "{verdicts:?}");
+    assert!(r["domain"]["tilt_max_rad"].as_f64().unwrap() < std::f64::consts::FRAC_PI_2 && r["coverage"]["evaluated"].as_u64().is_some(), "{}", r["domain"]);
     // The multi-step gains: one per horizon up to the flown steps (10 > 4: only the last).
     let m = &r["multistep"];
     assert_eq!((m["trajectories"].as_u64(), m["horizons"].as_array().map(|h| h.len())), (Some(2), Some(1)), "{m}");
