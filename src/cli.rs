@@ -394,6 +394,10 @@ pub struct BenchBackendsArgs {
 pub fn run() -> anyhow::Result<()> {
     STARTED.get_or_init(std::time::Instant::now);
     let cli = Cli::parse();
+    let dist = crate::dist::Dist::current();
+    if dist.is_parallel() && !matches!(cli.command, Command::Train(_)) {
+        anyhow::bail!("only `stac train` runs as several MPI processes ({} were started): run this command as one process", dist.size);
+    }
     match &cli.command {
         Command::Fly(args) => fly(cli.device, args),
         Command::Certify(args) => certify(cli.device, args),

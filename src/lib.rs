@@ -21,6 +21,7 @@ pub mod budget;
 pub mod cli;
 pub mod control;
 pub mod device;
+pub mod dist;
 pub mod env;
 pub mod error;
 pub mod eval;

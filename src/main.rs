@@ -66,6 +66,14 @@ fn main() -> ExitCode {
     single_threaded_matmul();
     default_sigpipe();
     one_line_panics();
+    // Joins the MPI job under `mpirun` (feature `mpi`); finalises it when dropped.
+    let _mpi = match stac_mpc::dist::init() {
+        Ok(g) => g,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            return ExitCode::FAILURE;
+        }
+    };
     match stac_mpc::cli::run() {
         Ok(()) => ExitCode::SUCCESS,
         Err(e) => {

@@ -93,7 +93,9 @@ pub struct RunDir {
     origin: String,
     /// Things the user should be told (recoveries, cut lines), in order.
     notes: Vec<String>,
-    _lock: Lock,
+    /// Rank 0's lock on the directory; None on the other ranks of a job of several
+    /// processes, which never write ([`crate::dist`]).
+    _lock: Option<Lock>,
 }
 
 /// Parses one line of a metrics log; the error names the file and the 1-based line.
@@ -134,6 +136,11 @@ impl RunDir {
     /// that says how to continue it. [`RunDir::create`] checks it; a caller may check it
     /// first to refuse before building a (large) trainer.
     pub fn ensure_free(root: &Path) -> anyhow::Result<()> {
+        if !crate::dist::Dist::current().is_root() {
+            // The other ranks of a job never write; rank 0 checks (and may already have
+            // created the run by the time they look).
+            return Ok(());
+        }
         let taken = [Self::RUN, Self::METRICS, Self::CHECKPOINT].iter().any(|f| root.join(f).exists());
         anyhow::ensure!(
             !taken,
@@ -148,20 +155,39 @@ impl RunDir {
     /// already holds a run (nothing in it is touched), creates it otherwise and writes
     /// `config.toml`, then `run.json`.
     pub fn create(root: &Path, trainer: &Trainer, info: &RunInfo, origin: &str) -> anyhow::Result<Self> {
+        if !crate::dist::Dist::current().is_root() {
+            return Ok(Self { root: root.to_path_buf(), lines: Vec::new(), history: Vec::new(), origin: origin.to_string(), notes: Vec::new(), _lock: None });
+        }
         Self::ensure_free(root)?;
         std::fs::create_dir_all(root).with_context(|| format!("cannot create output directory {}", root.display()))?;
         let lock = Lock::take(root)?;
         remove_stale_temporaries(root)?;
         write_atomic(&root.join(Self::CONFIG), toml::to_string(&trainer.preset)?.as_bytes())?;
         write_atomic(&root.join(Self::RUN), serde_json::to_string_pretty(info)?.as_bytes())?;
-        Ok(Self { root: root.to_path_buf(), lines: Vec::new(), history: Vec::new(), origin: origin.to_string(), notes: Vec::new(), _lock: lock })
+        Ok(Self { root: root.to_path_buf(), lines: Vec::new(), history: Vec::new(), origin: origin.to_string(), notes: Vec::new(), _lock: Some(lock) })
     }
 
     /// Opens the run in `root` to continue it (see the module doc): recovers an
     /// interrupted checkpoint replacement, restores the trainer from the checkpoint on
     /// `device` (or starts afresh from `config.toml` and the seed when there is none),
     /// and cuts the log back to the checkpoint's lines.
+    ///
+    /// In a job of several processes rank 0 does all of that first; the other ranks then
+    /// read the same checkpoint and log, writing nothing.
     pub fn resume(root: &Path, device: Device) -> anyhow::Result<(Self, Trainer, Resumed)> {
+        let dist = crate::dist::Dist::current();
+        if dist.is_root() {
+            let opened = Self::open(root, device, true);
+            dist.barrier();
+            opened
+        } else {
+            dist.barrier();
+            Self::open(root, device, false)
+        }
+    }
+
+    /// [`RunDir::resume`]; `writer` false reads only (no lock, no recovery, no log rewrite).
+    fn open(root: &Path, device: Device, writer: bool) -> anyhow::Result<(Self, Trainer, Resumed)> {
         let run_json = root.join(Self::RUN);
         if !run_json.is_file() {
             if root.join(Self::CHECKPOINT).join("meta.json").is_file() {
@@ -181,12 +207,14 @@ impl RunDir {
         }
         let info: RunInfo = serde_json::from_str(&std::fs::read_to_string(&run_json).with_context(|| format!("cannot read {}", run_json.display()))?)
             .with_context(|| format!("{} is corrupt", run_json.display()))?;
-        let lock = Lock::take(root)?;
+        let lock = if writer { Some(Lock::take(root)?) } else { None };
         let mut notes = Vec::new();
-        remove_stale_temporaries(root)?;
         let ck = root.join(Self::CHECKPOINT);
-        if let Some(said) = checkpoint::recover(&ck)? {
-            notes.push(said);
+        if writer {
+            remove_stale_temporaries(root)?;
+            if let Some(said) = checkpoint::recover(&ck)? {
+                notes.push(said);
+            }
         }
         let log_path = root.join(Self::METRICS);
         let on_disk = read_log(&log_path)?;
@@ -266,7 +294,9 @@ impl RunDir {
             .filter(|o| !o.is_empty())
             .unwrap_or_else(|| format!("{}/{}", root.display(), Self::CONFIG));
         let dir = Self { root: root.to_path_buf(), lines: owned, history, origin, notes, _lock: lock };
-        dir.write_log()?;
+        if writer {
+            dir.write_log()?;
+        }
         Ok((dir, trainer, how))
     }
 
@@ -317,6 +347,10 @@ impl RunDir {
         );
         self.lines.push(serde_json::to_string(&m)?);
         self.history.push(m);
+        if self._lock.is_none() {
+            // A rank other than 0 of a job: rank 0 writes for it.
+            return Ok(());
+        }
         self.write_log()?;
         crate::io::crash_point("metrics-written");
         if save {
@@ -362,6 +396,9 @@ impl RunDir {
             line(&m);
             let save = trainer.iteration.is_multiple_of(every) || trainer.iteration == total;
             self.record(trainer, m, save)?;
+        }
+        if self._lock.is_none() {
+            return Ok(());
         }
         self.plot_learning()
     }

@@ -356,7 +356,7 @@ impl Trainer {
             let x0 = mpc_start_rows(&self.env);
             let goals = goals(&self.env);
             let rows = PolicyRows { cost: &self.cost, scaling: &self.scaling, model: &self.model, mpc: &self.preset.mpc, device: &self.device, history_len: l };
-            let (mean, values, fallbacks) = rows.eval(&net, &hist, &x0, &goals, self.cfg.rollout_chunks)?;
+            let (mean, values, fallbacks) = rows.eval_shared(&net, &hist, &x0, &goals, self.cfg.rollout_chunks)?;
             stats.fallbacks += fallbacks;
             let actions: Vec<f32> = mean.iter().enumerate().map(|(k, m)| (*m as f64 + std[k % 4] * normal(&mut self.rng)) as f32).collect();
             let a_t = Tensor::<2>::from_data(TensorData::new(actions.clone(), [n, 4]), &self.device);
@@ -509,6 +509,26 @@ struct PolicyRows<'a> {
 }
 
 impl PolicyRows<'_> {
+    /// [`PolicyRows::eval`] of this rank's share of the rows, all-gathered (one process:
+    /// every row). Each row's numbers are those of one pass, so every rank gets the same
+    /// values as one process ([`crate::dist`]).
+    fn eval_shared(&self, net: &ActorCritic, hist: &[f32], x0: &[f32], goals: &[Goal], chunks: usize) -> anyhow::Result<(Vec<f32>, Vec<f32>, usize)> {
+        let dist = crate::dist::Dist::current();
+        if !dist.is_parallel() {
+            return self.eval(net, hist, x0, goals, chunks);
+        }
+        let (n, per) = (goals.len(), self.history_len * OBS_DIM);
+        let r = dist.share(n);
+        let (mean, values, fallbacks) = if r.is_empty() {
+            (Vec::new(), Vec::new(), 0)
+        } else {
+            self.eval(net, &hist[r.start * per..r.end * per], &x0[r.start * 13..r.end * 13], &goals[r.clone()], chunks)?
+        };
+        let mut fb = [fallbacks as f64];
+        dist.all_reduce_sum(&mut fb);
+        Ok((dist.all_gather(&mean, n, 4), dist.all_gather(&values, n, 1), fb[0] as usize))
+    }
+
     /// The policy mean `[n, 4]`, the value `[n]` and the count of MPC fallbacks for n
     /// normalised histories, start rows x̃ `[n, 13]` and goals, evaluated as `chunks`
     /// chunks of rows in parallel. Every row's numbers are those of one pass: each op of
@@ -833,9 +853,15 @@ impl Trainer {
     /// entropy and the regulariser enter once (chunk 0, whose first `reg_samples` samples
     /// are the minibatch's first); advantages are normalised over the whole minibatch; the
     /// chunk gradients are summed in chunk order.
+    ///
+    /// In a job of several processes ([`crate::dist`]) this rank takes its contiguous share
+    /// of the rows in `chunks` chunks (rank 0's first chunk carries the entropy and the
+    /// regulariser), and the sums are all-reduced.
     fn minibatch_gradients(&self, b: &Buffers, adv: &super::gae::Advantages, idx: &[usize], first: bool, pairs: &mut PairCache, chunks: usize) -> anyhow::Result<ChunkOut> {
         let m = idx.len();
-        let chunks = chunks.clamp(1, m.max(1));
+        let dist = crate::dist::Dist::current();
+        let mine = dist.share(m);
+        let chunks = chunks.clamp(1, mine.len().max(1)).min(mine.len());
         // The same op as the one-pass update, on the plain device (the same values).
         let adv_mb: Vec<f32> = idx.iter().map(|&i| adv.advantages[i]).collect();
         let adv_norm = host(normalize_advantages(Tensor::<1>::from_data(TensorData::new(adv_mb, [m]), &self.device), 1e-8));
@@ -853,9 +879,11 @@ impl Trainer {
             m,
             first,
         };
-        let mut cache = Some(pairs);
-        let jobs: Vec<(ActorCritic, std::ops::Range<usize>, Option<&mut PairCache>)> =
-            (0..chunks).map(|c| (self.net.clone().map(&mut FreshLeaves), c * m / chunks..(c + 1) * m / chunks, cache.take())).collect();
+        let mut cache = if dist.is_root() { Some(pairs) } else { None };
+        let (start, len) = (mine.start, mine.len());
+        let jobs: Vec<(ActorCritic, std::ops::Range<usize>, Option<&mut PairCache>)> = (0..chunks)
+            .map(|c| (self.net.clone().map(&mut FreshLeaves), start + c * len / chunks..start + (c + 1) * len / chunks, cache.take()))
+            .collect();
         let outs: Vec<ChunkOut> = jobs
             .into_par_iter()
             .map(|(net, rows, pairs)| ctx.run(net, b, &idx[rows.clone()], &adv_norm[rows], pairs))
@@ -872,7 +900,61 @@ impl Trainer {
             total.reg = total.reg.or(out.reg);
         }
         total.grads = sum.grads();
+        if dist.is_parallel() {
+            total = self.all_reduce(total, &dist);
+        }
         Ok(total)
+    }
+
+    /// The sum over the ranks of every rank's [`ChunkOut`]: the gradients (a parameter a
+    /// rank has no gradient for counts as zero), the regulariser's gradient and figures
+    /// (rank 0's), the loss, the metrics and the gradient-path counts; the largest ratio
+    /// deviation.
+    fn all_reduce(&self, out: ChunkOut, dist: &crate::dist::Dist) -> ChunkOut {
+        let mut flat = flatten_grads(&self.net, &out.grads);
+        let has_reg = out.reg_grads.is_some();
+        flat.extend(match &out.reg_grads {
+            Some(g) => flatten_grads(&self.net, g),
+            None => vec![0.0; flat.len()],
+        });
+        dist.all_reduce_sum_f32(&mut flat);
+        let (reg_value, reg_margin) = out.reg.unwrap_or((0.0, 0.0));
+        let mt = &out.metrics;
+        let p = &out.paths;
+        let mut scalars = [
+            out.loss,
+            mt.policy_loss,
+            mt.value_loss,
+            mt.entropy,
+            mt.approx_kl,
+            mt.clip_fraction,
+            p.unrolled as f64,
+            p.fixed_point as f64,
+            p.zero as f64,
+            has_reg as u8 as f64,
+            reg_value,
+            reg_margin,
+            out.reg.is_some() as u8 as f64,
+        ];
+        dist.all_reduce_sum(&mut scalars);
+        let half = flat.len() / 2;
+        let grads = unflatten_grads(&self.net, &flat[..half], &self.device);
+        let reg_grads = (scalars[9] > 0.0).then(|| unflatten_grads(&self.net, &flat[half..], &self.device));
+        ChunkOut {
+            grads,
+            reg_grads,
+            loss: scalars[0],
+            metrics: ChunkMetrics {
+                policy_loss: scalars[1],
+                value_loss: scalars[2],
+                entropy: scalars[3],
+                approx_kl: scalars[4],
+                clip_fraction: scalars[5],
+                ratio_dev: dist.all_reduce_max(mt.ratio_dev),
+            },
+            paths: crate::mpc::solver::GradientPathCounts { unrolled: scalars[6] as usize, fixed_point: scalars[7] as usize, zero: scalars[8] as usize },
+            reg: (scalars[12] > 0.0).then_some((scalars[10], scalars[11])),
+        }
     }
 
     /// For the tests: one rollout of the preset's length, then the gradient of its first
@@ -935,4 +1017,44 @@ impl Trainer {
             steps: t,
         })
     }
+}
+
+/// Every parameter's gradient in `grads`, flattened in `module`'s visiting order (zeros for
+/// a parameter without one): the buffer the ranks all-reduce.
+fn flatten_grads(module: &ActorCritic, grads: &GradientsParams) -> Vec<f32> {
+    struct Flat<'a>(&'a GradientsParams, Vec<f32>);
+    impl burn::module::ModuleVisitor for Flat<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            match self.0.get::<D>(param.id) {
+                Some(g) => self.1.extend(g.into_data().iter::<f32>()),
+                None => self.1.extend(std::iter::repeat_n(0f32, param.val().shape().num_elements())),
+            }
+        }
+    }
+    let mut f = Flat(grads, Vec::new());
+    module.visit(&mut f);
+    f.1
+}
+
+/// The gradients of [`flatten_grads`]'s layout back as [`GradientsParams`] on `device`.
+fn unflatten_grads(module: &ActorCritic, flat: &[f32], device: &Device) -> GradientsParams {
+    struct Unflat<'a> {
+        flat: &'a [f32],
+        at: usize,
+        device: &'a Device,
+        out: GradientsParams,
+    }
+    impl burn::module::ModuleVisitor for Unflat<'_> {
+        fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
+            let shape = param.val().shape();
+            let n = shape.num_elements();
+            let data = TensorData::new(self.flat[self.at..self.at + n].to_vec(), shape);
+            self.at += n;
+            self.out.register::<D>(param.id, Tensor::<D>::from_data(data, self.device));
+        }
+    }
+    let mut u = Unflat { flat, at: 0, device, out: GradientsParams::new() };
+    module.visit(&mut u);
+    assert_eq!(u.at, flat.len(), "gradient buffer of {} values for {} parameters", flat.len(), u.at);
+    u.out
 }
