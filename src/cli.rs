@@ -885,6 +885,17 @@ fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()> {
     )
     .inspect_err(|_| progress.end_line())?;
     let metrics_path = run.metrics_path();
+    let dist = crate::dist::Dist::current();
+    if dist.is_parallel() {
+        let (s, bytes) = crate::dist::collective_totals();
+        let wall = STARTED.get().map_or(f64::NAN, |t| t.elapsed().as_secs_f64());
+        println!(
+            "stac train: {} MPI processes; rank 0 spent {s:.2} s of {wall:.1} s ({:.1} %) in collective calls (waits for the other ranks included), giving {:.1} MB",
+            dist.size,
+            100.0 * s / wall,
+            bytes as f64 / 1e6
+        );
+    }
     println!("wrote {}, {}, {}", metrics_path.display(), out.join("learning.png").display(), out.join("checkpoint").display());
     Ok(())
 }

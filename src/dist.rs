@@ -42,6 +42,28 @@ pub struct Dist {
 
 static CURRENT: OnceLock<Dist> = OnceLock::new();
 
+/// Nanoseconds this process spent in collective calls (waits for slower ranks included).
+static COLLECTIVE_NS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+/// Bytes this process gave to collective calls.
+static COLLECTIVE_BYTES: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+
+/// Seconds spent in collective calls so far and the bytes sent into them.
+pub fn collective_totals() -> (f64, u64) {
+    use std::sync::atomic::Ordering::Relaxed;
+    (COLLECTIVE_NS.load(Relaxed) as f64 * 1e-9, COLLECTIVE_BYTES.load(Relaxed))
+}
+
+/// Runs a collective call `f` that gives `bytes`, counting its time.
+#[cfg(feature = "mpi")]
+fn timed<T>(bytes: usize, f: impl FnOnce() -> T) -> T {
+    use std::sync::atomic::Ordering::Relaxed;
+    let t = std::time::Instant::now();
+    let out = f();
+    COLLECTIVE_NS.fetch_add(t.elapsed().as_nanos() as u64, Relaxed);
+    COLLECTIVE_BYTES.fetch_add(bytes as u64, Relaxed);
+    out
+}
+
 /// Keeps MPI initialised while it lives (drop finalises it); hold it in `main`.
 pub struct Guard {
     #[cfg(feature = "mpi")]
@@ -128,7 +150,7 @@ impl Dist {
         #[cfg(feature = "mpi")]
         if self.is_parallel() {
             use mpi::traits::CommunicatorCollectives;
-            mpi::topology::SimpleCommunicator::world().barrier();
+            timed(0, || mpi::topology::SimpleCommunicator::world().barrier());
         }
     }
 
@@ -147,7 +169,7 @@ impl Dist {
             let displs: Vec<i32> = (0..self.size).map(|r| (share(r, self.size, n).start * width) as i32).collect();
             let mut out = vec![0f32; n * width];
             let mut part = PartitionMut::new(&mut out[..], &counts[..], &displs[..]);
-            mpi::topology::SimpleCommunicator::world().all_gather_varcount_into(local, &mut part);
+            timed(local.len() * 4, || mpi::topology::SimpleCommunicator::world().all_gather_varcount_into(local, &mut part));
             out
         }
         #[cfg(not(feature = "mpi"))]
@@ -164,7 +186,7 @@ impl Dist {
             use mpi::collective::SystemOperation;
             use mpi::traits::CommunicatorCollectives;
             let local = buf.to_vec();
-            mpi::topology::SimpleCommunicator::world().all_reduce_into(&local[..], buf, SystemOperation::sum());
+            timed(std::mem::size_of_val(buf), || mpi::topology::SimpleCommunicator::world().all_reduce_into(&local[..], buf, SystemOperation::sum()));
         }
     }
 
@@ -178,7 +200,7 @@ impl Dist {
             use mpi::collective::SystemOperation;
             use mpi::traits::CommunicatorCollectives;
             let local = buf.to_vec();
-            mpi::topology::SimpleCommunicator::world().all_reduce_into(&local[..], buf, SystemOperation::sum());
+            timed(std::mem::size_of_val(buf), || mpi::topology::SimpleCommunicator::world().all_reduce_into(&local[..], buf, SystemOperation::sum()));
         }
     }
 
@@ -192,7 +214,7 @@ impl Dist {
             use mpi::collective::SystemOperation;
             use mpi::traits::CommunicatorCollectives;
             let mut out = x;
-            mpi::topology::SimpleCommunicator::world().all_reduce_into(&x, &mut out, SystemOperation::max());
+            timed(8, || mpi::topology::SimpleCommunicator::world().all_reduce_into(&x, &mut out, SystemOperation::max()));
             out
         }
         #[cfg(not(feature = "mpi"))]
@@ -218,7 +240,7 @@ impl Dist {
             }).collect();
             let mut out = vec![0f64; counts.iter().sum::<i32>() as usize];
             let mut part = PartitionMut::new(&mut out[..], &counts[..], &displs[..]);
-            world.all_gather_varcount_into(local, &mut part);
+            timed(local.len() * 8, || world.all_gather_varcount_into(local, &mut part));
             out
         }
         #[cfg(not(feature = "mpi"))]

@@ -526,7 +526,12 @@ impl PolicyRows<'_> {
         };
         let mut fb = [fallbacks as f64];
         dist.all_reduce_sum(&mut fb);
-        Ok((dist.all_gather(&mean, n, 4), dist.all_gather(&values, n, 1), fb[0] as usize))
+        // One gather of [mean(4), value] rows.
+        let rows: Vec<f32> = mean.chunks(4).zip(&values).flat_map(|(m, v)| m.iter().copied().chain(std::iter::once(*v))).collect();
+        let all = dist.all_gather(&rows, n, 5);
+        let mean = all.chunks(5).flat_map(|r| r[..4].to_vec()).collect();
+        let values = all.chunks(5).map(|r| r[4]).collect();
+        Ok((mean, values, fb[0] as usize))
     }
 
     /// The policy mean `[n, 4]`, the value `[n]` and the count of MPC fallbacks for n
@@ -913,10 +918,15 @@ impl Trainer {
     fn all_reduce(&self, out: ChunkOut, dist: &crate::dist::Dist) -> ChunkOut {
         let mut flat = flatten_grads(&self.net, &out.grads);
         let has_reg = out.reg_grads.is_some();
-        flat.extend(match &out.reg_grads {
-            Some(g) => flatten_grads(&self.net, g),
-            None => vec![0.0; flat.len()],
-        });
+        // The regulariser's gradient (rank 0's) travels only when the preset has one.
+        let with_reg = self.preset.stability.coef > 0.0;
+        let len = flat.len();
+        if with_reg {
+            flat.extend(match &out.reg_grads {
+                Some(g) => flatten_grads(&self.net, g),
+                None => vec![0.0; len],
+            });
+        }
         dist.all_reduce_sum_f32(&mut flat);
         let (reg_value, reg_margin) = out.reg.unwrap_or((0.0, 0.0));
         let mt = &out.metrics;
@@ -937,9 +947,8 @@ impl Trainer {
             out.reg.is_some() as u8 as f64,
         ];
         dist.all_reduce_sum(&mut scalars);
-        let half = flat.len() / 2;
-        let grads = unflatten_grads(&self.net, &flat[..half], &self.device);
-        let reg_grads = (scalars[9] > 0.0).then(|| unflatten_grads(&self.net, &flat[half..], &self.device));
+        let grads = unflatten_grads(&self.net, &flat[..len], &self.device);
+        let reg_grads = (with_reg && scalars[9] > 0.0).then(|| unflatten_grads(&self.net, &flat[len..], &self.device));
         ChunkOut {
             grads,
             reg_grads,
