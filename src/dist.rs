@@ -181,6 +181,8 @@ impl Dist {
         if !self.is_parallel() {
             return;
         }
+        #[cfg(not(feature = "mpi"))]
+        unreachable!("a parallel job needs the mpi feature ({} values)", buf.len());
         #[cfg(feature = "mpi")]
         {
             use mpi::collective::SystemOperation;
@@ -195,6 +197,8 @@ impl Dist {
         if !self.is_parallel() {
             return;
         }
+        #[cfg(not(feature = "mpi"))]
+        unreachable!("a parallel job needs the mpi feature ({} values)", buf.len());
         #[cfg(feature = "mpi")]
         {
             use mpi::collective::SystemOperation;
