@@ -916,14 +916,14 @@ impl Trainer {
     /// (rank 0's), the loss, the metrics and the gradient-path counts; the largest ratio
     /// deviation.
     fn all_reduce(&self, out: ChunkOut, dist: &crate::dist::Dist) -> ChunkOut {
-        let mut flat = flatten_grads(&self.net, &out.grads);
+        let mut flat = flatten_grads(&self.net, &out.grads, &self.device);
         let has_reg = out.reg_grads.is_some();
         // The regulariser's gradient (rank 0's) travels only when the preset has one.
         let with_reg = self.preset.stability.coef > 0.0;
         let len = flat.len();
         if with_reg {
             flat.extend(match &out.reg_grads {
-                Some(g) => flatten_grads(&self.net, g),
+                Some(g) => flatten_grads(&self.net, g, &self.device),
                 None => vec![0.0; len],
             });
         }
@@ -1030,19 +1030,28 @@ impl Trainer {
 
 /// Every parameter's gradient in `grads`, flattened in `module`'s visiting order (zeros for
 /// a parameter without one): the buffer the ranks all-reduce.
-fn flatten_grads(module: &ActorCritic, grads: &GradientsParams) -> Vec<f32> {
-    struct Flat<'a>(&'a GradientsParams, Vec<f32>);
+fn flatten_grads(module: &ActorCritic, grads: &GradientsParams, device: &Device) -> Vec<f32> {
+    // One tensor, one copy to the host: a copy per parameter costs more than the reduce.
+    struct Flat<'a>(&'a GradientsParams, &'a Device, Vec<Tensor<1>>);
     impl burn::module::ModuleVisitor for Flat<'_> {
         fn visit_float<const D: usize>(&mut self, param: &burn::module::Param<Tensor<D>>) {
-            match self.0.get::<D>(param.id) {
-                Some(g) => self.1.extend(g.into_data().iter::<f32>()),
-                None => self.1.extend(std::iter::repeat_n(0f32, param.val().shape().num_elements())),
-            }
+            let n = param.val().shape().num_elements();
+            self.2.push(match self.0.get::<D>(param.id) {
+                Some(g) => g.reshape([n]),
+                None => Tensor::<1>::zeros([n], self.1),
+            });
         }
     }
-    let mut f = Flat(grads, Vec::new());
+    let mut f = Flat(grads, device, Vec::new());
     module.visit(&mut f);
-    f.1
+    if f.2.is_empty() {
+        return Vec::new();
+    }
+    let data = Tensor::cat(f.2, 0).into_data();
+    match data.as_slice::<f32>() {
+        Ok(v) => v.to_vec(),
+        Err(_) => data.iter::<f32>().collect(),
+    }
 }
 
 /// The gradients of [`flatten_grads`]'s layout back as [`GradientsParams`] on `device`.
