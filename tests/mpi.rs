@@ -63,15 +63,15 @@ fn assert_same(a: &[serde_json::Value], b: &[serde_json::Value], rel: f64) {
 fn two_ranks_train_what_one_process_trains_and_a_killed_job_resumes_exactly() {
     let dir = tempfile::tempdir().unwrap();
     let d = dir.path();
-    let model = tiny(d, 3);
+    let model = tiny(d, 5);
     let (one, two) = (d.join("one"), d.join("two"));
     ok(Command::new(env!("CARGO_BIN_EXE_stac")).env("RAYON_NUM_THREADS", "1").args(["train", "--model", model.to_str().unwrap(), "--out", one.to_str().unwrap()]).output().unwrap());
     let o = ok(mpirun(2).args(["train", "--model", model.to_str().unwrap(), "--out", two.to_str().unwrap()]).output().unwrap());
     // Rank 0 alone prints and writes.
     let out = String::from_utf8_lossy(&o.stdout);
-    assert_eq!(out.matches("iter    3/3").count(), 1, "{out}");
+    assert_eq!(out.matches("iter    5/5").count(), 1, "{out}");
     let (m1, m2) = (metrics(&one), metrics(&two));
-    assert_eq!(m2.len(), 3);
+    assert_eq!(m2.len(), 5);
     assert_same(&m1, &m2, 1e-3);
     // Learning happened on both and the same way: the update moved the policy.
     assert!(m2.iter().all(|m| m["approx_kl"].as_f64().unwrap() > 0.0 && m["regulariser"].as_f64().unwrap() > 0.0));
