@@ -51,7 +51,8 @@ pub enum Command {
     Bench(BenchCommand),
     /// Train a model preset with PPO through the differentiable MPC: a progress line per
     /// iteration, metrics.jsonl, learning.png, the resolved preset and atomic checkpoints
-    /// in the output directory.
+    /// in the output directory. Built with `--features mpi`, `mpirun -n K stac train …`
+    /// trains one run as K data-parallel processes (docs/training.md).
     Train(TrainArgs),
     /// Evaluate trained checkpoints and baselines side by side (deterministic mean
     /// actions): metrics table, metrics.json and plots.
