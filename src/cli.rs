@@ -598,6 +598,17 @@ fn scenario_of_kind(preset: &Preset, kind: ScenarioKind) -> crate::env::Scenario
     c
 }
 
+/// The top-level fields in which two serialisable sections named `section` differ
+/// (`mpc.obstacle_weight`).
+fn differing_fields<T: serde::Serialize>(section: &str, a: &T, b: &T) -> Vec<String> {
+    match (toml::Value::try_from(a), toml::Value::try_from(b)) {
+        (Ok(toml::Value::Table(x)), Ok(toml::Value::Table(y))) => {
+            x.keys().chain(y.keys().filter(|k| !x.contains_key(*k))).filter(|k| x.get(*k) != y.get(*k)).map(|k| format!("{section}.{k}")).collect()
+        }
+        _ => vec!["(unreadable)".to_string()],
+    }
+}
+
 /// How a progress line names a reset distribution.
 fn starts_name(starts: ResetMode) -> &'static str {
     match starts {
@@ -711,11 +722,10 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
             );
             if ck_preset.mpc != preset.mpc {
                 println!(
-                    "note: certifying with the [mpc] of {} (terminal cost {:?}), not the one {} was trained with ({:?}); for that one pass --model with the checkpoint's preset.toml",
+                    "note: certifying with the [mpc] of {}, not the one {} was trained with (they differ in {}); for that one pass --model with the checkpoint's preset.toml",
                     args.model.display(),
-                    preset.mpc.terminal_cost,
                     path.display(),
-                    ck_preset.mpc.terminal_cost
+                    differing_fields("mpc", &preset.mpc, &ck_preset.mpc).join(", ")
                 );
             }
             policy.mpc = preset.mpc.clone();
