@@ -19,8 +19,12 @@
 //!   process), rank 0 adds the entropy and the regulariser (on the minibatch's first
 //!   `reg_samples` rows, rank 0's, as in one process), and the gradients (and the
 //!   regulariser's own, for `two-adam`) are summed by an all-reduce. Every rank clips
-//!   and steps its Adam state on the same sum, so the parameters stay identical; they
-//!   equal one process's to f32 rounding (the sum's order differs).
+//!   and steps its Adam state on the same sum, so the parameters stay identical. The
+//!   preset's chunks per minibatch are shared among the ranks: when their count is the
+//!   job's size (the CPU presets' 2 chunks on 2 ranks) each rank's chunk is one process's
+//!   and the run is bit-identical to one process's; otherwise it equals it to f32
+//!   rounding per step (the sum's order differs), which 100 Adam steps per iteration
+//!   amplify as any change of the chunk count does.
 //! - **Output and resume.** Rank 0 alone writes the log, the checkpoint and the plots and
 //!   prints; the others' stdout is closed. Since the state is replicated, a checkpoint is
 //!   complete without gathering, and `mpirun -n K stac train --resume DIR` loads it on

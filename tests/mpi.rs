@@ -1,6 +1,7 @@
 //! Data-parallel training under `mpirun` (feature `mpi`, issue 27): two ranks on this
-//! machine train what one process trains, to f32 rounding, and a job whose worker is
-//! killed resumes to exactly the run that was not interrupted.
+//! machine train what one process trains (bit for bit when the minibatch chunks fall on
+//! the ranks' shares, to f32 rounding otherwise), and a job whose worker is killed resumes
+//! to exactly the run that was not interrupted.
 #![cfg(feature = "mpi")]
 
 use std::path::Path;
@@ -72,7 +73,16 @@ fn two_ranks_train_what_one_process_trains_and_a_killed_job_resumes_exactly() {
     assert_eq!(out.matches("iter    5/5").count(), 1, "{out}");
     let (m1, m2) = (metrics(&one), metrics(&two));
     assert_eq!(m2.len(), 5);
-    assert_same(&m1, &m2, 1e-3);
+    // Two chunks per minibatch (the preset's `update_chunks`), one per rank: each rank's
+    // chunk is one process's, and the all-reduce adds the same two gradients: bit-exact.
+    assert_same(&m1, &m2, 0.0);
+    // With chunks that do not fall on the ranks' shares (3 per minibatch), equal to f32
+    // rounding.
+    let three = d.join("three");
+    ok(mpirun(2).args(["train", "--model", model.to_str().unwrap(), "--out", three.to_str().unwrap(), "--set", "ppo.update_chunks=3"]).output().unwrap());
+    let one3 = d.join("one3");
+    ok(Command::new(env!("CARGO_BIN_EXE_stac")).env("RAYON_NUM_THREADS", "1").args(["train", "--model", model.to_str().unwrap(), "--out", one3.to_str().unwrap(), "--set", "ppo.update_chunks=3"]).output().unwrap());
+    assert_same(&metrics(&one3), &metrics(&three), 1e-3);
     // Learning happened on both and the same way: the update moved the policy.
     assert!(m2.iter().all(|m| m["approx_kl"].as_f64().unwrap() > 0.0 && m["regulariser"].as_f64().unwrap() > 0.0));
 

@@ -866,7 +866,10 @@ impl Trainer {
         let m = idx.len();
         let dist = crate::dist::Dist::current();
         let mine = dist.share(m);
-        let chunks = chunks.clamp(1, mine.len().max(1)).min(mine.len());
+        // The chunks are shared among the ranks: with `chunks` a multiple of the job's size
+        // and the rows divisible, rank r's chunks are one process's chunks r·J…(r+1)·J − 1
+        // (the same rows, the same numbers; with J = 1 their sum is the same sum).
+        let chunks = chunks.div_ceil(dist.size).clamp(1, mine.len().max(1)).min(mine.len());
         // The same op as the one-pass update, on the plain device (the same values).
         let adv_mb: Vec<f32> = idx.iter().map(|&i| adv.advantages[i]).collect();
         let adv_norm = host(normalize_advantages(Tensor::<1>::from_data(TensorData::new(adv_mb, [m]), &self.device), 1e-8));
