@@ -179,12 +179,8 @@ pub struct EvalArgs {
     /// preset's (a checkpoint's: the loop it was trained for).
     #[arg(long, value_enum)]
     pub mpc_state: Option<MpcState>,
-    /// Where the episodes start: `eval` (the paper's fixed starts and targets) or `train`
-    /// (the training reset distribution: random starts and targets, on `obstacle` the
-    /// sphere at their midpoint), to see what the controller does where PPO collects its
-    /// data.
-    #[arg(long, value_enum, default_value_t = ResetMode::Eval)]
-    pub starts: ResetMode,
+    #[command(flatten)]
+    pub starts: StartsArg,
     /// Output directory for metrics.json, eval.png and trajectories; default runs/eval-<scenario>.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -286,12 +282,8 @@ pub struct FlyArgs {
     /// preset's (a checkpoint's: the loop it was trained for).
     #[arg(long, value_enum)]
     pub mpc_state: Option<MpcState>,
-    /// Where the episodes start: `eval` (the paper's fixed starts and targets) or `train`
-    /// (the training reset distribution: random starts and targets, on `obstacle` the
-    /// sphere at their midpoint), to see what the controller does where PPO collects its
-    /// data.
-    #[arg(long, value_enum, default_value_t = ResetMode::Eval)]
-    pub starts: ResetMode,
+    #[command(flatten)]
+    pub starts: StartsArg,
 
     /// Output directory (created); default runs/fly-<scenario>-<controller>.
     #[arg(long, value_name = "DIR")]
@@ -609,6 +601,17 @@ fn differing_fields<T: serde::Serialize>(section: &str, a: &T, b: &T) -> Vec<Str
     }
 }
 
+/// `--starts` of `stac fly` and `stac eval`.
+#[derive(Args, Clone, Copy, Debug)]
+pub struct StartsArg {
+    /// Where the episodes start: `eval` (the paper's fixed starts and targets) or `train`
+    /// (the training reset distribution: random starts and targets, on `obstacle` the
+    /// sphere at their midpoint), to see what the controller does where PPO collects its
+    /// data.
+    #[arg(long = "starts", value_name = "STARTS", value_enum, default_value_t = ResetMode::Eval)]
+    pub mode: ResetMode,
+}
+
 /// How a progress line names a reset distribution.
 fn starts_name(starts: ResetMode) -> &'static str {
     match starts {
@@ -656,7 +659,7 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
         cfg.mpc_state.describe(),
         origin
     );
-    let traces = run_episodes_with(&model, &cfg, controller.as_mut(), args.episodes, args.seed, args.starts, &mut first_step_line("stac fly"))?;
+    let traces = run_episodes_with(&model, &cfg, controller.as_mut(), args.episodes, args.seed, args.starts.mode, &mut first_step_line("stac fly"))?;
     let m = metrics(&name, &traces, cfg.success_radius_m);
     print!("{}", metrics_table(std::slice::from_ref(&m)));
     if let Some(line) = controller.summary() {
@@ -670,7 +673,7 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
         "scenario": cfg.kind.name(),
         "seed": args.seed,
         "mpc_state": cfg.mpc_state.name(),
-        "starts": args.starts,
+        "starts": args.starts.mode,
         "noise": cfg.noise,
         "disturbance": cfg.disturbance,
         "preset": origin,
@@ -975,7 +978,7 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     println!(
         "stac eval: scenario {} ({} starts), {} episodes per policy, seed {}, noise ≤ {noise_max}, disturbance ≤ {dist_max}, {} (mpc_state = {})",
         kind.name(),
-        starts_name(args.starts),
+        starts_name(args.starts.mode),
         args.episodes,
         args.seed,
         cfg.mpc_state.describe(),
@@ -985,9 +988,9 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     let mut all_traces = Vec::new();
     for (k, (label, ctrl)) in policies.iter_mut().enumerate() {
         let traces = if k == 0 {
-            run_episodes_with(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed, args.starts, &mut first_step_line("stac eval"))?
+            run_episodes_with(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed, args.starts.mode, &mut first_step_line("stac eval"))?
         } else {
-            run_episodes_with(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed, args.starts, &mut || {})?
+            run_episodes_with(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed, args.starts.mode, &mut || {})?
         };
         rows.push(metrics(label, &traces, cfg.success_radius_m));
         if let Some(line) = ctrl.summary() {
@@ -1004,7 +1007,7 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
         "episodes": args.episodes,
         "seed": args.seed,
         "mpc_state": cfg.mpc_state.name(),
-        "starts": args.starts,
+        "starts": args.starts.mode,
         "noise": cfg.noise,
         "disturbance": cfg.disturbance,
         "checkpoints": args.checkpoint.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),

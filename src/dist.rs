@@ -180,24 +180,9 @@ impl Dist {
         unreachable!("a parallel job needs the mpi feature")
     }
 
-    /// Sums `buf` over the ranks, in place (every rank gets the sum).
-    pub fn all_reduce_sum(&self, buf: &mut [f64]) {
-        if !self.is_parallel() {
-            return;
-        }
-        #[cfg(not(feature = "mpi"))]
-        unreachable!("a parallel job needs the mpi feature ({} values)", buf.len());
-        #[cfg(feature = "mpi")]
-        {
-            use mpi::collective::SystemOperation;
-            use mpi::traits::CommunicatorCollectives;
-            let local = buf.to_vec();
-            timed(std::mem::size_of_val(buf), || mpi::topology::SimpleCommunicator::world().all_reduce_into(&local[..], buf, SystemOperation::sum()));
-        }
-    }
-
-    /// Sums `buf` over the ranks, in place, in f32 (the gradients).
-    pub fn all_reduce_sum_f32(&self, buf: &mut [f32]) {
+    /// Sums `buf` over the ranks, in place (every rank gets the sum): f64 figures, f32
+    /// gradients.
+    pub fn all_reduce_sum<T: Element>(&self, buf: &mut [T]) {
         if !self.is_parallel() {
             return;
         }
@@ -228,33 +213,16 @@ impl Dist {
         #[cfg(not(feature = "mpi"))]
         x
     }
-
-    /// Every rank's `local` list, concatenated in rank order.
-    pub fn all_gather_list(&self, local: &[f64]) -> Vec<f64> {
-        if !self.is_parallel() {
-            return local.to_vec();
-        }
-        #[cfg(feature = "mpi")]
-        {
-            use mpi::datatype::PartitionMut;
-            use mpi::traits::CommunicatorCollectives;
-            let world = mpi::topology::SimpleCommunicator::world();
-            let mut counts = vec![0i32; self.size];
-            world.all_gather_into(&(local.len() as i32), &mut counts[..]);
-            let displs: Vec<i32> = counts.iter().scan(0, |acc, c| {
-                let d = *acc;
-                *acc += c;
-                Some(d)
-            }).collect();
-            let mut out = vec![0f64; counts.iter().sum::<i32>() as usize];
-            let mut part = PartitionMut::new(&mut out[..], &counts[..], &displs[..]);
-            timed(local.len() * 8, || world.all_gather_varcount_into(local, &mut part));
-            out
-        }
-        #[cfg(not(feature = "mpi"))]
-        unreachable!("a parallel job needs the mpi feature")
-    }
 }
+
+/// A number the ranks can sum.
+#[cfg(feature = "mpi")]
+pub trait Element: Copy + mpi::traits::Equivalence {}
+/// A number the ranks can sum.
+#[cfg(not(feature = "mpi"))]
+pub trait Element: Copy {}
+impl Element for f32 {}
+impl Element for f64 {}
 
 /// Rank r's contiguous share of n rows among k: [r n / k, (r + 1) n / k).
 pub fn share(rank: usize, size: usize, n: usize) -> Range<usize> {
@@ -285,6 +253,5 @@ mod tests {
         d.all_reduce_sum(&mut v);
         assert_eq!(v, [1.5, -2.0]);
         assert_eq!(d.all_reduce_max(3.0), 3.0);
-        assert_eq!(d.all_gather_list(&[4.0]), vec![4.0]);
     }
 }

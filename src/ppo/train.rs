@@ -418,6 +418,9 @@ impl Trainer {
         self.env.write_history(&mut hist)?;
         self.normalise(&mut hist);
         let last = self.values_of(&net, hist, n);
+        let mut fallbacks = [stats.fallbacks as f64];
+        crate::dist::Dist::current().all_reduce_sum(&mut fallbacks);
+        stats.fallbacks = fallbacks[0] as usize;
         Ok((b, last, stats))
     }
 
@@ -510,8 +513,8 @@ struct PolicyRows<'a> {
 
 impl PolicyRows<'_> {
     /// [`PolicyRows::eval`] of this rank's share of the rows, all-gathered (one process:
-    /// every row). Each row's numbers are those of one pass, so every rank gets the same
-    /// values as one process ([`crate::dist`]).
+    /// every row), and this rank's count of fallbacks. Each row's numbers are those of one
+    /// pass, so every rank gets the same values as one process ([`crate::dist`]).
     fn eval_shared(&self, net: &ActorCritic, hist: &[f32], x0: &[f32], goals: &[Goal], chunks: usize) -> anyhow::Result<(Vec<f32>, Vec<f32>, usize)> {
         let dist = crate::dist::Dist::current();
         if !dist.is_parallel() {
@@ -524,14 +527,13 @@ impl PolicyRows<'_> {
         } else {
             self.eval(net, &hist[r.start * per..r.end * per], &x0[r.start * 13..r.end * 13], &goals[r.clone()], chunks)?
         };
-        let mut fb = [fallbacks as f64];
-        dist.all_reduce_sum(&mut fb);
-        // One gather of [mean(4), value] rows.
+        // One gather of [mean(4), value] rows; the fallbacks are this rank's (the rollout
+        // sums them over the ranks once, at its end).
         let rows: Vec<f32> = mean.chunks(4).zip(&values).flat_map(|(m, v)| m.iter().copied().chain(std::iter::once(*v))).collect();
         let all = dist.all_gather(&rows, n, 5);
         let mean = all.chunks(5).flat_map(|r| r[..4].to_vec()).collect();
         let values = all.chunks(5).map(|r| r[4]).collect();
-        Ok((mean, values, fb[0] as usize))
+        Ok((mean, values, fallbacks))
     }
 
     /// The policy mean `[n, 4]`, the value `[n]` and the count of MPC fallbacks for n
@@ -909,19 +911,19 @@ impl Trainer {
         }
         total.grads = sum.grads();
         if dist.is_parallel() {
-            total = self.all_reduce(total, &dist);
+            total = self.all_reduce(total, first, &dist);
         }
         Ok(total)
     }
 
     /// The sum over the ranks of every rank's [`ChunkOut`]: the gradients (a parameter a
     /// rank has no gradient for counts as zero), the regulariser's gradient and figures
-    /// (rank 0's), the loss, the metrics and the gradient-path counts; the largest ratio
-    /// deviation.
-    fn all_reduce(&self, out: ChunkOut, dist: &crate::dist::Dist) -> ChunkOut {
+    /// (rank 0's), the loss, the metrics and the gradient-path counts; on the iteration's
+    /// `first` minibatch the largest ratio deviation.
+    fn all_reduce(&self, out: ChunkOut, first: bool, dist: &crate::dist::Dist) -> ChunkOut {
         let mut flat = flatten_grads(&self.net, &out.grads, &self.device);
-        let has_reg = out.reg_grads.is_some();
-        // The regulariser's gradient (rank 0's) travels only when the preset has one.
+        // The regulariser's gradient (rank 0's) travels only when the preset has one; it
+        // and the regulariser's figures exist together (`ChunkCtx::run`).
         let with_reg = self.preset.stability.coef > 0.0;
         let len = flat.len();
         if with_reg {
@@ -930,7 +932,7 @@ impl Trainer {
                 None => vec![0.0; len],
             });
         }
-        dist.all_reduce_sum_f32(&mut flat);
+        dist.all_reduce_sum(&mut flat);
         let (reg_value, reg_margin) = out.reg.unwrap_or((0.0, 0.0));
         let mt = &out.metrics;
         let p = &out.paths;
@@ -944,10 +946,9 @@ impl Trainer {
             p.unrolled as f64,
             p.fixed_point as f64,
             p.zero as f64,
-            has_reg as u8 as f64,
+            out.reg.is_some() as u8 as f64,
             reg_value,
             reg_margin,
-            out.reg.is_some() as u8 as f64,
         ];
         dist.all_reduce_sum(&mut scalars);
         let grads = unflatten_grads(&self.net, &flat[..len], &self.device);
@@ -962,10 +963,11 @@ impl Trainer {
                 entropy: scalars[3],
                 approx_kl: scalars[4],
                 clip_fraction: scalars[5],
-                ratio_dev: dist.all_reduce_max(mt.ratio_dev),
+                // Measured on the iteration's first minibatch only (every rank knows which).
+                ratio_dev: if first { dist.all_reduce_max(mt.ratio_dev) } else { 0.0 },
             },
             paths: crate::mpc::solver::GradientPathCounts { unrolled: scalars[6] as usize, fixed_point: scalars[7] as usize, zero: scalars[8] as usize },
-            reg: (scalars[12] > 0.0).then_some((scalars[10], scalars[11])),
+            reg: (scalars[9] > 0.0).then_some((scalars[10], scalars[11])),
         }
     }
 

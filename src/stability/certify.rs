@@ -386,22 +386,25 @@ fn verdicts(
     v
 }
 
-fn margin_report(net: &NetScalars, mpc: &[MpcBounds]) -> MarginReport {
+fn margin_report(net: &NetScalars, mpc: &[MpcBounds], skipped: usize) -> MarginReport {
     let ms: Vec<Margin> = mpc.iter().map(|m| margin(net, m)).collect();
     let rho = mpc.iter().map(|x| x.rho).fold(0.0, f64::max);
-    margin_summary(net, &ms, rho)
+    margin_summary(net, &ms, rho, skipped)
 }
 
 /// The summary of per-sample margins `ms` with the network constants `net` and the worst
-/// MPC rate `rho`.
-pub(super) fn margin_summary(net: &NetScalars, ms: &[Margin], rho: f64) -> MarginReport {
+/// MPC rate `rho`; `skipped` sampled states could not be evaluated and count against it.
+pub(super) fn margin_summary(net: &NetScalars, ms: &[Margin], rho: f64, skipped: usize) -> MarginReport {
     let s = Spread::of(ms.iter().map(|m| m.s));
     let certified = ms.iter().filter(|m| m.s > 0.0).count();
-    let holds = !ms.is_empty() && certified == ms.len();
+    let holds = !ms.is_empty() && certified == ms.len() && skipped == 0;
     let blocking = (!holds).then(|| {
         let worst = ms.iter().min_by(|a, b| a.s.total_cmp(&b.s)).copied();
         match worst {
             None => "no sample could be evaluated".to_string(),
+            Some(m) if m.s > 0.0 && certified == ms.len() => {
+                format!("{skipped} sampled states could not be evaluated (fallback or DARE failure)")
+            }
             Some(m) if !net.memoryless && m.a_delta >= 1.0 => {
                 format!("A_δ = {:.3e} ≥ 1: the block itself is not certified δISS (Theorem 1)", m.a_delta)
             }
@@ -673,17 +676,10 @@ pub fn certify(
         check_block_scaled(b, scenario.history_len, [r.a_delta, r.b_delta], opts.pairs, opts.seed, policy.net.token_scale as f32, &device)
     });
     let loop_spread = loop_spread(policy, model, scenario, n, opts.steps, opts.seed)?;
-    let mut sound = margin_report(&sound_scalars, &mpc);
-    let mut paper = margin_report(&paper_scalars, &mpc);
+    let sound = margin_report(&sound_scalars, &mpc, skipped);
+    let paper = margin_report(&paper_scalars, &mpc, skipped);
     let net_tight = network_tight(&policy.net, &gains, stability.domain.obs_state_gain_l2());
-    let mut tight = tight_report(&net_tight, &tight, &SoundInputs { block: block.as_ref(), net: &sound_scalars, margin: &sound, mpc: &mpc });
-    if skipped > 0 {
-        // A sample that could not be evaluated counts against every sampled verdict.
-        for m in [&mut sound, &mut paper, &mut tight.margin] {
-            m.holds = false;
-            m.blocking.get_or_insert_with(|| format!("{skipped} sampled states could not be evaluated (fallback or DARE failure)"));
-        }
-    }
+    let tight = tight_report(&net_tight, &tight, &SoundInputs { block: block.as_ref(), net: &sound_scalars, margin: &sound, mpc: &mpc, skipped });
     let local = local_report(&local);
     let coverage = Coverage { evaluated: mpc.len(), skipped, outside_tilt: outside[0], outside_yaw: outside[1] };
     let verdicts = verdicts(&coverage, block.as_ref(), &net_tight, &sound, &paper, &tight, &local, bounds.block.is_none());
@@ -856,5 +852,16 @@ mod verdict_tests {
         assert!(v.line().contains("sampled check of the flown loop's linearisation"));
         let d = Verdict::domain_bound("A_δ < 1", false, String::new());
         assert!(!d.holds && d.statement.contains("bound over the domain"));
+    }
+
+    #[test]
+    fn a_skipped_sample_fails_the_margin_report_itself() {
+        // The JSON's `holds` of each margin form, not only the printed verdict.
+        let net = NetScalars { a_delta: 0.1, b_delta: 1.0, l_gamma: 1.0, l_psi: 1.0, memoryless: false };
+        let good = Margin { a_delta: 0.1, b_delta: 1.0, gamma_z: 0.01, gamma_x: 0.01, s: 0.5, spectral: 0.5 };
+        assert!(margin_summary(&net, &[good, good], 0.3, 0).holds);
+        let m = margin_summary(&net, &[good, good], 0.3, 1);
+        assert!(!m.holds);
+        assert!(m.blocking.as_deref().is_some_and(|b| b.contains("1 sampled states could not be evaluated")), "{:?}", m.blocking);
     }
 }

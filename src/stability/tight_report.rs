@@ -126,6 +126,8 @@ pub struct SoundInputs<'a> {
     pub margin: &'a MarginReport,
     /// The sound MPC constants per sample.
     pub mpc: &'a [MpcBounds],
+    /// Sampled states that could not be evaluated (they count against the margin).
+    pub skipped: usize,
 }
 
 /// The static-map γ with the sound constants for one sample (∞-norm chain; the sound
@@ -141,7 +143,7 @@ pub fn tight_report(net: &NetworkTight, mpc: &[MpcTight], sound: &SoundInputs) -
     let scalars = NetScalars { a_delta: a, b_delta: b, l_gamma: net.l_gamma, l_psi: net.l_psi, memoryless: net.block.is_none() };
     let margins: Vec<_> = mpc.iter().map(|m| paper_form_margin(net, m)).collect();
     let rho_worst = worst(&mpc.iter().map(|m| m.rho).collect::<Vec<_>>());
-    let margin = margin_summary(&scalars, &margins, rho_worst);
+    let margin = margin_summary(&scalars, &margins, rho_worst, sound.skipped);
     let statics: Vec<(f64, f64)> = mpc.iter().map(|m| static_margin(net, m)).collect();
     let static_orders_remaining = mpc.iter().zip(&statics).map(|(m, (g, _))| remaining(*g, m.rho)).fold(f64::NEG_INFINITY, f64::max);
     let sp = |f: &dyn Fn(&MpcTight) -> f64| Spread::of(mpc.iter().map(f));
