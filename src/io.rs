@@ -118,6 +118,19 @@ pub mod exact {
         }
     }
 
+    /// `#[serde(with = "crate::io::exact::option")]` for `Option<f64>`.
+    pub mod option {
+        use super::*;
+        /// Writes the bits.
+        pub fn serialize<S: Serializer>(v: &Option<::core::primitive::f64>, s: S) -> Result<S::Ok, S::Error> {
+            v.map(|x| x.to_bits()).serialize(s)
+        }
+        /// Reads the bits.
+        pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Option<::core::primitive::f64>, D::Error> {
+            Ok(Option::<u64>::deserialize(d)?.map(::core::primitive::f64::from_bits))
+        }
+    }
+
     /// `#[serde(with = "crate::io::exact::opt_arr4")]` for `Option<[f64; 4]>`.
     pub mod opt_arr4 {
         use super::*;

@@ -77,6 +77,10 @@ pub struct TrainState {
     pub rng: RngState,
     /// Episode accumulators.
     pub episodes: EpisodeAccumulators,
+    /// The next iteration's learning rate, bit for bit (`ppo.lr_schedule = "kl-adaptive"`
+    /// moves it); absent in checkpoints before it: `ppo.learning_rate`.
+    #[serde(default, with = "crate::io::exact::option")]
+    pub lr: Option<f64>,
 }
 
 fn read(path: &Path) -> anyhow::Result<String> {
@@ -114,6 +118,7 @@ pub fn save_with_log(trainer: &Trainer, dir: &Path, preset_origin: &str, log: Op
             env: trainer.env.snapshot(),
             env_rng: trainer.env_rng.snapshot(),
             rng: RngState::of(&trainer.rng),
+            lr: Some(trainer.lr),
             episodes: trainer.episodes.clone(),
         };
         write_atomic(&tmp.join("state.json"), serde_json::to_string(&state)?.as_bytes())?;
@@ -299,5 +304,9 @@ pub fn load_trainer(path: &Path, device: Device) -> anyhow::Result<Trainer> {
     trainer.ret_norm = state.ret_norm;
     trainer.episodes = state.episodes;
     trainer.iteration = state.iteration;
+    trainer.lr = match trainer.cfg.lr_schedule {
+        crate::ppo::config::LrSchedule::Constant => trainer.cfg.learning_rate,
+        crate::ppo::config::LrSchedule::KlAdaptive => state.lr.unwrap_or(trainer.cfg.learning_rate),
+    };
     Ok(trainer)
 }

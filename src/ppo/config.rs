@@ -5,6 +5,20 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{ConfigError, field_check};
 
+/// The factor of one `kl-adaptive` learning-rate move.
+pub const KL_ADAPT_FACTOR: f64 = 1.5;
+
+/// How the learning rate moves between iterations ([`PpoConfig::lr_schedule`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum LrSchedule {
+    /// `learning_rate` throughout (the paper).
+    #[default]
+    Constant,
+    /// Steered by the iteration's approx-KL towards `target_kl`.
+    KlAdaptive,
+}
+
 /// PPO settings.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -29,8 +43,23 @@ pub struct PpoConfig {
     pub ent_coef: f64,
     /// Value-loss coefficient (paper: 0.5).
     pub vf_coef: f64,
-    /// Adam learning rate, constant (paper: 1e-3).
+    /// Adam learning rate (paper: 1e-3, constant): the whole run's with `lr_schedule =
+    /// "constant"`, the first iteration's with `"kl-adaptive"`.
     pub learning_rate: f64,
+    /// How the learning rate moves between iterations: `"constant"` (the paper) or
+    /// `"kl-adaptive"`: after each iteration, divided by 1.5 when its mean approx-KL exceeded
+    /// 2 `target_kl`, multiplied by 1.5 when it stayed under `target_kl` / 2, kept in
+    /// [`lr_min`, `lr_max`] (the adaptive schedule of rsl_rl's PPO, per iteration instead of
+    /// per minibatch). The paper is silent on it; issue 24 uses it to keep every policy's
+    /// PPO step in a sane KL band over long runs. The regulariser's own Adam
+    /// (`[stability] gradient = "two-adam"`) keeps `learning_rate`.
+    pub lr_schedule: LrSchedule,
+    /// The approx-KL per iteration that `"kl-adaptive"` steers to.
+    pub target_kl: f64,
+    /// Smallest learning rate of `"kl-adaptive"`.
+    pub lr_min: f64,
+    /// Largest learning rate of `"kl-adaptive"`.
+    pub lr_max: f64,
     /// Global gradient-norm bound (paper: 0.5).
     pub max_grad_norm: f64,
     /// Normalise observations by running mean/std (paper: yes).
@@ -79,6 +108,10 @@ impl Default for PpoConfig {
             ent_coef: 1e-3,
             vf_coef: 0.5,
             learning_rate: 1e-3,
+            lr_schedule: LrSchedule::Constant,
+            target_kl: 0.01,
+            lr_min: 1e-5,
+            lr_max: 1e-3,
             max_grad_norm: 0.5,
             normalize_obs: true,
             normalize_reward: true,
@@ -110,6 +143,14 @@ impl PpoConfig {
         field_check("ppo.gae_lambda", (0.0..=1.0).contains(&self.gae_lambda), "must lie in [0, 1]")?;
         field_check("ppo.clip_range", self.clip_range > 0.0, "must be > 0")?;
         field_check("ppo.learning_rate", self.learning_rate > 0.0 && self.learning_rate.is_finite(), "must be > 0")?;
+        field_check("ppo.target_kl", self.target_kl > 0.0 && self.target_kl.is_finite(), "must be > 0")?;
+        field_check("ppo.lr_min", self.lr_min > 0.0 && self.lr_min <= self.lr_max, "must be > 0 and at most ppo.lr_max")?;
+        field_check("ppo.lr_max", self.lr_max.is_finite(), "must be finite")?;
+        field_check(
+            "ppo.learning_rate",
+            self.lr_schedule == LrSchedule::Constant || (self.lr_min..=self.lr_max).contains(&self.learning_rate),
+            "must lie in [ppo.lr_min, ppo.lr_max] with lr_schedule = \"kl-adaptive\"",
+        )?;
         field_check("ppo.max_grad_norm", self.max_grad_norm > 0.0, "must be > 0")?;
         field_check("ppo.clip_obs", self.clip_obs > 0.0, "must be > 0")?;
         field_check("ppo.clip_reward", self.clip_reward > 0.0, "must be > 0")?;
@@ -120,9 +161,40 @@ impl PpoConfig {
         field_check("ppo.checkpoint_every", self.checkpoint_every >= 1, "must be at least 1")
     }
 
+    /// The learning rate after an iteration that ran at `lr` with mean approx-KL `kl`
+    /// (see [`PpoConfig::lr_schedule`]; a non-finite KL leaves it).
+    pub fn next_learning_rate(&self, lr: f64, kl: f64) -> f64 {
+        match self.lr_schedule {
+            LrSchedule::Constant => self.learning_rate,
+            LrSchedule::KlAdaptive if kl > 2.0 * self.target_kl => (lr / KL_ADAPT_FACTOR).max(self.lr_min),
+            LrSchedule::KlAdaptive if kl < 0.5 * self.target_kl => (lr * KL_ADAPT_FACTOR).min(self.lr_max),
+            LrSchedule::KlAdaptive => lr,
+        }
+    }
+
     /// The chunks a minibatch of `m` samples is split into: at least `update_chunks`, at
     /// most `max_chunk_samples` each, never more than `m`.
     pub fn minibatch_chunks(&self, m: usize) -> usize {
         self.update_chunks.max(m.div_ceil(self.max_chunk_samples)).min(m).max(1)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_kl_adaptive_rate_moves_only_outside_its_band_and_stays_in_its_bounds() {
+        let cfg = PpoConfig { lr_schedule: LrSchedule::KlAdaptive, target_kl: 0.01, lr_min: 1e-5, lr_max: 1e-3, learning_rate: 1e-4, ..PpoConfig::default() };
+        assert_eq!(cfg.next_learning_rate(1e-4, 0.03), 1e-4 / 1.5, "KL above 2 target: down");
+        assert_eq!(cfg.next_learning_rate(1e-4, 0.004), 1e-4 * 1.5, "KL under target / 2: up");
+        assert_eq!(cfg.next_learning_rate(1e-4, 0.01), 1e-4, "in the band: kept");
+        assert_eq!(cfg.next_learning_rate(1e-4, f64::NAN), 1e-4, "no KL: kept");
+        assert_eq!(cfg.next_learning_rate(9e-4, 0.0), 1e-3, "capped at lr_max");
+        assert_eq!(cfg.next_learning_rate(1.2e-5, 1.0), 1e-5, "floored at lr_min");
+        let constant = PpoConfig { learning_rate: 3e-4, ..PpoConfig::default() };
+        assert_eq!(constant.next_learning_rate(3e-4, 1.0), 3e-4);
+        assert!(PpoConfig { learning_rate: 2e-3, ..cfg.clone() }.validate().is_err(), "the first rate must lie in the bounds");
+        assert!(PpoConfig { lr_min: 2e-3, ..cfg }.validate().is_err(), "lr_min above lr_max");
     }
 }

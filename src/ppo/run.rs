@@ -431,6 +431,7 @@ impl RunDir {
                 ],
             ),
             panel("action σ", vec![("exploration σ of the policy", curve(&|m| m.action_std))]),
+            panel("learning rate", vec![("Adam's learning rate (ppo.lr_schedule)", curve(&|m| m.learning_rate))]),
             panel("regulariser", vec![("stability term of the loss", curve(&|m| m.regulariser))]),
             panel(
                 "log10(−s_min), minibatch worst",

@@ -105,12 +105,18 @@ fn a_tiny_run_improves_its_return() {
 #[test]
 fn resume_after_an_interruption_matches_the_uninterrupted_run() {
     // One initialisation only (saved at iteration 0), so the runs share their start. Also
-    // with the regulariser on its own Adam (two states in the checkpoint).
+    // with the regulariser on its own Adam (two states in the checkpoint) and the
+    // KL-adaptive learning rate, steered to a KL it never reaches so that it moves every
+    // iteration (the checkpoint must carry it).
     for two_adam in [false, true] {
         let dir = tempfile::tempdir().unwrap();
         let (ck0, ck2) = (dir.path().join("start"), dir.path().join("checkpoint"));
         let mut preset = tiny(Variant::Transformer, if two_adam { 1.0 } else { 1e-3 });
         preset.stability.gradient = if two_adam { crate::ppo::combine::RegGradient::TwoAdam } else { crate::ppo::combine::RegGradient::Shared };
+        if two_adam {
+            preset.ppo.lr_schedule = crate::ppo::config::LrSchedule::KlAdaptive;
+            (preset.ppo.learning_rate, preset.ppo.target_kl, preset.ppo.lr_min, preset.ppo.lr_max) = (1e-3, 1e-9, 1e-5, 1e-3);
+        }
         let mut fresh = Trainer::new(preset, cpu(), 3).unwrap();
         save(&fresh, &ck0, "test").unwrap();
         let straight = run(&mut fresh, 3);
@@ -124,6 +130,12 @@ fn resume_after_an_interruption_matches_the_uninterrupted_run() {
         resumed.extend(run(&mut second, 1));
         let strip = |v: &[IterationMetrics]| v.iter().map(IterationMetrics::without_timings).collect::<Vec<_>>();
         assert_eq!(strip(&straight), strip(&resumed), "two-adam: {two_adam}");
+        let lrs: Vec<f64> = straight.iter().map(|m| m.learning_rate).collect();
+        if two_adam {
+            assert_eq!(lrs, [1e-3, 1e-3 / 1.5, 1e-3 / 1.5 / 1.5], "every iteration's KL is above 2 × 1e-9");
+        } else {
+            assert_eq!(lrs, [1e-4; 3], "constant (model/stac.toml's rate)");
+        }
         if two_adam {
             // Without the regulariser's Adam state the checkpoint is refused, not resumed
             // with a fresh one (which would silently diverge).

@@ -156,6 +156,9 @@ pub struct IterationMetrics {
     /// Policy σ (mean over the 4 inputs).
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub action_std: f64,
+    /// The learning rate this iteration's Adam steps took (logs before it: NaN).
+    #[serde(default = "nan", deserialize_with = "crate::io::nan_if_null")]
+    pub learning_rate: f64,
     /// Rollout wall time [s].
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub rollout_s: f64,
@@ -214,6 +217,9 @@ pub struct Trainer {
     pub rng: ChaCha8Rng,
     /// Completed iterations.
     pub iteration: usize,
+    /// The learning rate of the next iteration (`ppo.learning_rate` unless
+    /// `ppo.lr_schedule = "kl-adaptive"` moved it).
+    pub lr: f64,
     /// Episode accumulators.
     pub episodes: EpisodeAccumulators,
     model: Quadrotor,
@@ -291,6 +297,7 @@ impl Trainer {
             env_rng,
             rng: ChaCha8Rng::seed_from_u64(seed ^ 0x5EED_0F_AC71_0E5),
             iteration: 0,
+            lr: cfg.learning_rate,
             episodes: EpisodeAccumulators { ret: vec![0.0; cfg.n_envs], len: vec![0; cfg.n_envs] },
             cfg,
             preset,
@@ -463,6 +470,8 @@ impl Trainer {
         self.iteration += 1;
         let update_s = t1.elapsed().as_secs_f64();
         let c = acc.count.max(1) as f64;
+        let learning_rate = self.lr;
+        self.lr = self.cfg.next_learning_rate(self.lr, acc.approx_kl / c);
         let ne = stats.returns.len();
         let frac = |k: usize| if ne == 0 { f64::NAN } else { k as f64 / ne as f64 };
         Ok(IterationMetrics {
@@ -495,6 +504,7 @@ impl Trainer {
             mpc_grad_fixed_point: acc.paths.fixed_point,
             mpc_grad_zero: acc.paths.zero,
             action_std: host(self.net.log_std.val().exp().mean())[0] as f64,
+            learning_rate,
             rollout_s,
             update_s,
         })
@@ -824,7 +834,7 @@ impl Trainer {
         if !gnorm.is_finite() {
             return Err(TrainError::NonFinite { iteration: self.iteration + 1, what: "gradient norm", value: gnorm }.into());
         }
-        self.net = self.optim.step(self.cfg.learning_rate, self.net.clone(), grads);
+        self.net = self.optim.step(self.lr, self.net.clone(), grads);
         if let Some(reg_step) = reg_step {
             let optim = self.optim_reg.get_or_insert_with(|| AdamConfig::new().init());
             self.net = optim.step(self.cfg.learning_rate, self.net.clone(), reg_step);

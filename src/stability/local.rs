@@ -128,6 +128,29 @@ pub struct LocalSample {
     /// The chart block (0 p, 1 v, 2 θ, 3 ω) that carries most of A + B J_x's dominant mode
     /// (power iteration).
     pub dominant_block: usize,
+    /// Where the sample lies: the plant state's distance to the target [m], tilt [rad],
+    /// speed [m/s] and body rate [rad/s] (the report locates the unstable samples by them).
+    pub at: SampleAt,
+}
+
+/// Where a sample lies in the state space (see [`LocalSample::at`]).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct SampleAt {
+    /// |p − p_d| [m].
+    pub distance_m: f64,
+    /// Tilt of the body z axis [rad].
+    pub tilt_rad: f64,
+    /// |v| [m/s].
+    pub speed_m_s: f64,
+    /// |ω| [rad/s].
+    pub rate_rad_s: f64,
+}
+
+impl SampleAt {
+    /// Where `x` lies relative to `target`.
+    pub fn of(x: &State, target: &Target) -> Self {
+        SampleAt { distance_m: (x.p - target.p).norm(), tilt_rad: super::domain::tilt(x), speed_m_s: x.v.norm(), rate_rad_s: x.w.norm() }
+    }
 }
 
 /// Power iterations of [`dominant_block`].
@@ -219,7 +242,7 @@ pub fn local_sample(model: &Quadrotor, step: &SampleStep, m: &MpcBounds, du_dx: 
     let noise_gain = top_singular_value(&to_d(&(l1.transpose() * noise)));
     let lb = l1.transpose() * b;
     let history_gain = top_singular_value(&(DMatrix::from_column_slice(12, 4, lb.as_slice()) * du_dh));
-    Some(LocalSample { rho, gamma, s: 1.0 - rho - gamma, noise_gain, history_gain, spectral_radius, loop_spectral_radius, dominant_block: dominant_block(&f_x) })
+    Some(LocalSample { rho, gamma, s: 1.0 - rho - gamma, noise_gain, history_gain, spectral_radius, loop_spectral_radius, dominant_block: dominant_block(&f_x), at: SampleAt::of(step.state, step.target) })
 }
 
 /// The whole closed-loop step's Jacobian at a sample, `[12 + 17L]²` ([`loop_jacobian`]).

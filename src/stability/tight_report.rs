@@ -101,6 +101,40 @@ pub struct LocalReport {
     /// Among the samples with ρ(A + B J_x) ≥ 1: how many have their dominant mode in the
     /// p, v, θ, ω block.
     pub unstable_modes: [usize; 4],
+    /// Where the samples lie, whole step stable and not (distance, tilt, speed, rate).
+    pub stable_at: AtRange,
+    /// The same for the samples whose whole step is not Schur stable.
+    pub unstable_at: AtRange,
+    /// Every sample's (where, whole-step spectral radius), for plots and scripts.
+    pub per_sample: Vec<(super::local::SampleAt, f64)>,
+}
+
+/// The ranges of [`super::local::SampleAt`] over a set of samples (empty: NaN-free
+/// infinities, with `count` 0).
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct AtRange {
+    /// Samples in the set.
+    pub count: usize,
+    /// |p − p_d| [m].
+    pub distance_m: Spread,
+    /// Tilt [rad].
+    pub tilt_rad: Spread,
+    /// |v| [m/s].
+    pub speed_m_s: Spread,
+    /// |ω| [rad/s].
+    pub rate_rad_s: Spread,
+}
+
+impl AtRange {
+    fn of<'a>(at: impl Iterator<Item = &'a super::local::SampleAt> + Clone) -> Self {
+        AtRange {
+            count: at.clone().count(),
+            distance_m: Spread::of(at.clone().map(|a| a.distance_m)),
+            tilt_rad: Spread::of(at.clone().map(|a| a.tilt_rad)),
+            speed_m_s: Spread::of(at.clone().map(|a| a.speed_m_s)),
+            rate_rad_s: Spread::of(at.map(|a| a.rate_rad_s)),
+        }
+    }
 }
 
 fn worst(v: &[f64]) -> f64 {
@@ -233,6 +267,9 @@ pub fn local_report(samples: &[LocalSample]) -> LocalReport {
         loop_spectral_radius: sp(&|s| s.loop_spectral_radius),
         loop_stable: samples.iter().filter(|s| s.loop_spectral_radius < 1.0).count(),
         unstable_modes: std::array::from_fn(|k| samples.iter().filter(|s| s.spectral_radius >= 1.0 && s.dominant_block == k).count()),
+        stable_at: AtRange::of(samples.iter().filter(|s| s.loop_spectral_radius < 1.0).map(|s| &s.at)),
+        unstable_at: AtRange::of(samples.iter().filter(|s| s.loop_spectral_radius >= 1.0).map(|s| &s.at)),
+        per_sample: samples.iter().map(|s| (s.at, s.loop_spectral_radius)).collect(),
     }
 }
 
@@ -315,6 +352,15 @@ pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, verdi
     let _ = writeln!(s, "  whole step stable (ρ < 1): {}", said("flown whole step"));
     let m = l.unstable_modes;
     let _ = writeln!(s, "  dominant mode of A + B J_x where ρ ≥ 1, by chart block: p {}, v {}, θ {}, ω {}", m[0], m[1], m[2], m[3]);
+    for (label, r) in [("stable", &l.stable_at), ("not stable", &l.unstable_at)] {
+        if r.count > 0 {
+            let _ = writeln!(
+                s,
+                "  where the whole step is {label} ({} samples), min–max: distance {:.3}–{:.3} m, tilt {:.1}–{:.1}°, speed {:.2}–{:.2} m/s, rate {:.2}–{:.2} rad/s",
+                r.count, r.distance_m.min, r.distance_m.max, r.tilt_rad.min.to_degrees(), r.tilt_rad.max.to_degrees(), r.speed_m_s.min, r.speed_m_s.max, r.rate_rad_s.min, r.rate_rad_s.max
+            );
+        }
+    }
     let _ = writeln!(s, "  local certificate s_loc > 0: {}", said("local certificate"));
     let _ = writeln!(
         s,
