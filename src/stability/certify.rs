@@ -29,8 +29,8 @@ use serde::Serialize;
 use burn::tensor::{Device, Tensor, TensorData};
 
 use super::bounds::{BlockBounds, BoundForm, network_bounds, scalar};
-use super::local::{MultiStep, SampleStep, Variational, history_jacobians, local_sample, whole_step_jacobian};
-use super::metric::{DareOptions, MpcBounds, mpc_bounds};
+use super::local::{MultiStep, SampleStep, Variational, history_jacobians, local_sample, step_blocks, whole_step_jacobian};
+use super::metric::{DareOptions, Mat12, MpcBounds, mpc_bounds};
 use super::tight::{mpc_jacobians, mpc_tight, network_tight, raw_jacobians};
 use super::tight_report::{LocalReport, SoundInputs, TightReport, format_multistep, format_tight, local_report, tight_report};
 use super::domain::CertDomain;
@@ -249,6 +249,8 @@ pub struct CertifyReport {
     pub local: LocalReport,
     /// The variational equation along flown trajectories (multi-step gains).
     pub multistep: MultiStep,
+    /// The flown loop in one metric near the target ([`super::common_metric`]).
+    pub near: NearTarget,
     /// The domain X̃ the constants and verdicts cover.
     pub domain: CertDomain,
     /// How many sampled states the verdicts cover.
@@ -349,6 +351,49 @@ impl Verdict {
     }
 }
 
+/// The common-metric check within `[stability.domain] near_radius_m` of the target.
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct NearTarget {
+    /// r [m].
+    pub radius_m: f64,
+    /// v̄ [m/s].
+    pub speed_max_m_s: f64,
+    /// Sampled states in X̃ within r of the target (the check's samples).
+    pub samples: usize,
+    /// Sampled states in X̃ farther away (not covered by it).
+    pub farther: usize,
+    /// The check (None without samples, or when their mean Jacobian is not Schur stable).
+    pub metric: Option<super::common_metric::CommonMetric>,
+}
+
+impl NearTarget {
+    fn verdict(&self, skipped: usize) -> Verdict {
+        let kind = VerdictKind::SampledFlown;
+        let name = format!("flown loop's small gain in one metric within {} m of the target at ≤ {} m/s (1 − ρ − γ > 0)", self.radius_m, self.speed_max_m_s);
+        let passed = self.metric.as_ref().map_or(0, |m| m.passing);
+        let holds = self.samples > 0 && skipped == 0 && passed == self.samples;
+        let mut statement = match (&self.metric, holds) {
+            (Some(m), true) => format!(
+                "HOLDS on the {} sampled states in X̃_near, s = {:.2e} (worst ρ = {:.5}, γ = {:.2e}, κ(M) = {:.1e}); not over that set ({})",
+                self.samples, m.margin, m.worst_rate, m.worst_gamma, m.condition, kind.describe()
+            ),
+            (Some(m), false) => format!(
+                "FAILS: {passed} of {} sampled states in X̃_near pass, worst ρ = {:.5} (spectral radius ≤ {:.5}, joint spectral radius ≥ {:.5}), γ = {:.2e} ({})",
+                self.samples, m.worst_rate, m.max_spectral_radius, m.jsr_lower, m.worst_gamma, kind.describe()
+            ),
+            (None, _) if self.samples == 0 => "FAILS: no sampled state lies in X̃_near, nothing was checked".to_string(),
+            (None, _) => format!("FAILS: the mean flown Jacobian of the {} samples in X̃_near is not Schur stable, no metric of the family exists", self.samples),
+        };
+        if skipped > 0 {
+            statement += &format!("; {skipped} sampled states could not be evaluated and count against it");
+        }
+        if self.farther > 0 {
+            statement += &format!("; {} more sampled states in X̃ lie outside X̃_near, not covered", self.farther);
+        }
+        Verdict { name, kind, holds, passed, statement, blocked_by: None }
+    }
+}
+
 /// Every verdict of a report, in the order printed.
 #[allow(clippy::too_many_arguments)]
 fn verdicts(
@@ -359,6 +404,7 @@ fn verdicts(
     paper: &MarginReport,
     tight: &TightReport,
     local: &LocalReport,
+    near: &NearTarget,
     memoryless: bool,
 ) -> Vec<Verdict> {
     let mut v = Vec::new();
@@ -383,6 +429,7 @@ fn verdicts(
     let flown = Coverage { evaluated: local.samples, skipped: c.skipped + c.evaluated.saturating_sub(local.samples), ..*c };
     v.push(Verdict::sampled("local certificate of the flown loop s_loc > 0", VerdictKind::SampledFlown, local.certified, &flown));
     v.push(Verdict::sampled("flown whole step's linearisation Schur stable (ρ < 1)", VerdictKind::SampledFlown, local.loop_stable, &flown));
+    v.push(near.verdict(c.skipped + c.evaluated.saturating_sub(local.samples)));
     v
 }
 
@@ -585,6 +632,9 @@ pub fn certify(
     let mut mpc: Vec<MpcBounds> = Vec::new();
     let mut tight = Vec::new();
     let mut local = Vec::new();
+    // The flown step's blocks at the samples near the target, and how many lie farther.
+    let mut near = Vec::new();
+    let mut farther = 0;
     let mut q_rows: Vec<f32> = Vec::new();
     let mut skipped = 0;
     // Sampled states whose observation history leaves X̃ (by tilt, by yaw error): not
@@ -637,6 +687,14 @@ pub fn certify(
                         let u = policy.scaling.denormalise(&eval.mean[i]);
                         let sample = SampleStep { state: env.state(i), noisy: env.observed(i), input: &u, target: env.target(i), obstacle: env.obstacle(i), observed };
                         local.extend(local_sample(model, &sample, &m, &jacs[i].du_dx, &hist_jacs[i], &inv_std));
+                        if (env.state(i).p - env.target(i).p).norm() <= domain.near_radius_m && env.state(i).v.norm() <= domain.near_speed_max_m_s {
+                            let (f, _, rows) = step_blocks(model, &sample, &jacs[i].du_dx, &hist_jacs[i], &inv_std);
+                            let yaw = env.target(i).yaw_rad;
+                            let to_target = |x: &Mat12| super::common_metric::target_frame(x, yaw);
+                            near.push(super::common_metric::NearSample { f: to_target(&f), rows: rows.iter().map(to_target).collect() });
+                        } else {
+                            farther += 1;
+                        }
                         mpc.push(m);
                         q_rows.extend_from_slice(&eval.q[i * stages * 16..(i + 1) * stages * 16]);
                     }
@@ -682,7 +740,8 @@ pub fn certify(
     let tight = tight_report(&net_tight, &tight, &SoundInputs { block: block.as_ref(), net: &sound_scalars, margin: &sound, mpc: &mpc, skipped });
     let local = local_report(&local);
     let coverage = Coverage { evaluated: mpc.len(), skipped, outside_tilt: outside[0], outside_yaw: outside[1] };
-    let verdicts = verdicts(&coverage, block.as_ref(), &net_tight, &sound, &paper, &tight, &local, bounds.block.is_none());
+    let near = NearTarget { radius_m: domain.near_radius_m, speed_max_m_s: domain.near_speed_max_m_s, samples: near.len(), farther, metric: super::common_metric::common_metric(&near) };
+    let verdicts = verdicts(&coverage, block.as_ref(), &net_tight, &sound, &paper, &tight, &local, &near, bounds.block.is_none());
     Ok(CertifyReport {
         model: name.to_string(),
         memoryless: bounds.block.is_none(),
@@ -714,6 +773,7 @@ pub fn certify(
         block_check,
         tight,
         local,
+        near,
         domain,
         coverage,
         verdicts,

@@ -43,13 +43,22 @@ pub struct CertDomain {
     pub tilt_max_rad: f64,
     /// ψ̄: the largest |yaw error| of x̃ [rad], < π/2 (the module doc says why).
     pub yaw_error_max_rad: f64,
+    /// r: the target's neighbourhood X̃_near = {x ∈ X̃ : |p − p_d| ≤ r, |v| ≤ v̄} [m] in
+    /// which `stac certify` checks the flown loop's small gain in one common metric
+    /// ([`super::common_metric`]; the flown step is not Schur stable on the approach).
+    pub near_radius_m: f64,
+    /// v̄: the largest speed of X̃_near [m/s] (a pass through the target at speed is still
+    /// the approach).
+    pub near_speed_max_m_s: f64,
 }
 
 impl Default for CertDomain {
     fn default() -> Self {
         // 60° and 80°: see docs/certificate.md for the share of the flown loop's sampled
         // states they hold.
-        Self { tilt_max_rad: std::f64::consts::FRAC_PI_3, yaw_error_max_rad: 80f64.to_radians() }
+        // 0.15 m and 0.5 m/s: docs/certificate.md (the flown step of stac-certified-obstacle-cpu
+        // is Schur stable at every sampled state that close and that slow).
+        Self { tilt_max_rad: std::f64::consts::FRAC_PI_3, yaw_error_max_rad: 80f64.to_radians(), near_radius_m: 0.15, near_speed_max_m_s: 0.5 }
     }
 }
 
@@ -75,7 +84,9 @@ impl CertDomain {
             "stability.domain.yaw_error_max_rad",
             self.yaw_error_max_rad > 0.0 && self.yaw_error_max_rad < half_pi,
             "must lie in (0, π/2): the yaw error wraps at ±π, and the shortest arc between two states must stay inside",
-        )
+        )?;
+        field_check("stability.domain.near_radius_m", self.near_radius_m > 0.0 && self.near_radius_m.is_finite(), "must be > 0 [m]")?;
+        field_check("stability.domain.near_speed_max_m_s", self.near_speed_max_m_s > 0.0 && self.near_speed_max_m_s.is_finite(), "must be > 0 [m/s]")
     }
 
     /// ‖δo‖₂ / ‖δx̃‖₂ of the raw observation at every x̃ ∈ X̃: √(1 + sec²θ̄) (module doc).
@@ -195,7 +206,7 @@ mod tests {
         // Central differences of f32 observations (h = 1e-3) are good to ~1e-4: tolerance 1e-3.
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         for tilt_deg in [10.0, 45.0, 60.0, 80.0, 88.0] {
-            let domain = CertDomain { tilt_max_rad: f64::to_radians(tilt_deg), yaw_error_max_rad: 1.5 };
+            let domain = CertDomain { tilt_max_rad: f64::to_radians(tilt_deg), yaw_error_max_rad: 1.5, ..CertDomain::default() };
             let bound = domain.obs_state_gain_l2();
             let mut worst: f64 = 0.0;
             for _ in 0..300 {
@@ -224,7 +235,7 @@ mod tests {
         let (x, target) = tilted_with(&mut rng, 89f64.to_radians(), 0.2, 0.0);
         let measured = observation_jacobian(&x, &target).singular_values().max();
         assert!(measured > 40.0 * std::f64::consts::SQRT_2, "at 89°: {measured}");
-        let domain = CertDomain { tilt_max_rad: 89.5f64.to_radians(), yaw_error_max_rad: 1.0 };
+        let domain = CertDomain { tilt_max_rad: 89.5f64.to_radians(), yaw_error_max_rad: 1.0, ..CertDomain::default() };
         assert!(domain.obs_state_gain_l2() >= measured);
     }
 

@@ -68,6 +68,7 @@
 
 pub mod bounds;
 pub mod certify;
+pub mod common_metric;
 pub mod domain;
 pub mod local;
 pub mod metric;
