@@ -915,6 +915,35 @@ mod verdict_tests {
     }
 
     #[test]
+    fn the_near_target_verdict_holds_only_when_every_sample_passes_and_says_its_set() {
+        use super::super::common_metric::CommonMetric;
+        let metric = |passing: usize, margin: f64| CommonMetric {
+            samples: 10,
+            mean_spectral_radius: 0.95,
+            max_spectral_radius: 0.97,
+            jsr_lower: 0.97,
+            initial_worst_rate: 1.1,
+            worst_rate: 1.0 - margin,
+            mean_rate: 0.96,
+            worst_gamma: 1e-4,
+            margin,
+            passing,
+            condition: 10.0,
+        };
+        let near = |m: Option<CommonMetric>, samples: usize| NearTarget { radius_m: 0.15, speed_max_m_s: 0.5, samples, farther: 5, metric: m };
+        let v = near(Some(metric(10, 0.01)), 10).verdict(0);
+        assert!(v.holds && v.kind == VerdictKind::SampledFlown, "{v:?}");
+        assert!(v.statement.starts_with("HOLDS on the 10 sampled states in X̃_near") && v.statement.contains("not over that set") && v.statement.contains("5 more"), "{}", v.statement);
+        assert!(v.name.contains("0.15 m") && v.name.contains("0.5 m/s"), "{}", v.name);
+        // One failing sample, a skipped one, no sample, no metric: never HOLDS.
+        assert!(!near(Some(metric(9, -0.01)), 10).verdict(0).holds);
+        let skipped = near(Some(metric(10, 0.01)), 10).verdict(1);
+        assert!(!skipped.holds && skipped.statement.contains("count against it"), "{}", skipped.statement);
+        assert!(!near(None, 0).verdict(0).holds);
+        assert!(near(None, 3).verdict(0).statement.contains("not Schur stable"));
+    }
+
+    #[test]
     fn a_skipped_sample_fails_the_margin_report_itself() {
         // The JSON's `holds` of each margin form, not only the printed verdict.
         let net = NetScalars { a_delta: 0.1, b_delta: 1.0, l_gamma: 1.0, l_psi: 1.0, memoryless: false };
