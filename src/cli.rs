@@ -225,6 +225,11 @@ pub struct CertifyArgs {
     /// gives the multi-step gain ‖∂x_N/∂x_0‖ of the flown loop; 0 skips it.
     #[arg(long, default_value_t = 8)]
     pub multistep: usize,
+    /// The episode step at which the variational equation starts (default 0, the reset):
+    /// e.g. `--steps 200 --multistep-from 100` measures the flown loop over 100 steps once
+    /// the trajectories have reached the target.
+    #[arg(long, default_value_t = 0)]
+    pub multistep_from: usize,
     /// Also write the report as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
@@ -739,7 +744,7 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
             (NetPolicy::new(net, device, preset.mpc.clone(), &model.params, "net"), format!("initial weights, seed {}", args.seed))
         }
     };
-    let opts = CertifyOptions { samples: args.samples, steps: args.steps, snapshots: args.snapshots, pairs: args.pairs, seed: args.seed, multistep: args.multistep };
+    let opts = CertifyOptions { samples: args.samples, steps: args.steps, snapshots: args.snapshots, pairs: args.pairs, seed: args.seed, multistep: args.multistep, multistep_from: args.multistep_from };
     let name = format!("{} ({weights}; scenario {}, mpc_state = {})", args.model.display(), preset.scenario.kind.name(), preset.scenario.mpc_state.name());
     eprintln!("stac certify: sampling {} states along {} steps of the flown loop and checking the network…", opts.samples * opts.snapshots, opts.steps);
     let started = std::time::Instant::now();
@@ -777,7 +782,7 @@ fn certify_summary(full: &str, r: &crate::stability::certify::CertifyReport) -> 
             s += &format!("    blocked by: {why}\n");
         }
     }
-    let keep = ["orders remaining", "observed (measured)"];
+    let keep = ["orders remaining", "where the whole step is", "observed (measured)"];
     for l in full.lines().skip(1).filter(|l| keep.iter().any(|k| l.contains(k))) {
         s += l;
         s.push('\n');

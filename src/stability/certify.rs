@@ -59,11 +59,14 @@ pub struct CertifyOptions {
     /// Trajectories (the first of the sampled environments) followed by the variational
     /// equation ([`super::local::Variational`]); 0: none.
     pub multistep: usize,
+    /// The step at which the variational equation starts (0: the reset; later: where the
+    /// trajectories have reached the target, to measure the loop near it).
+    pub multistep_from: usize,
 }
 
 impl Default for CertifyOptions {
     fn default() -> Self {
-        Self { samples: 32, steps: 100, snapshots: 5, pairs: 2048, seed: 0, multistep: 8 }
+        Self { samples: 32, steps: 100, snapshots: 5, pairs: 2048, seed: 0, multistep: 8, multistep_from: 0 }
     }
 }
 
@@ -374,15 +377,15 @@ impl NearTarget {
         let holds = self.samples > 0 && skipped == 0 && passed == self.samples;
         let mut statement = match (&self.metric, holds) {
             (Some(m), true) => format!(
-                "HOLDS on the {} sampled states in X̃_near, s = {:.2e} (worst ρ = {:.5}, γ = {:.2e}, κ(M) = {:.1e}); not over that set ({})",
+                "HOLDS on the {} sampled states in X̃_near, s = {:.2e} (worst ρ = {:.5}, γ = {:.2e}, κ(M) = {:.1e}); not over X̃_near ({})",
                 self.samples, m.margin, m.worst_rate, m.worst_gamma, m.condition, kind.describe()
             ),
             (Some(m), false) => format!(
                 "FAILS: {passed} of {} sampled states in X̃_near pass, worst ρ = {:.5} (spectral radius ≤ {:.5}, joint spectral radius ≥ {:.5}), γ = {:.2e} ({})",
                 self.samples, m.worst_rate, m.max_spectral_radius, m.jsr_lower, m.worst_gamma, kind.describe()
             ),
-            (None, _) if self.samples == 0 => "FAILS: no sampled state lies in X̃_near, nothing was checked".to_string(),
-            (None, _) => format!("FAILS: the mean flown Jacobian of the {} samples in X̃_near is not Schur stable, no metric of the family exists", self.samples),
+            (None, _) if self.samples == 0 => format!("FAILS: no sampled state lies in X̃_near, nothing was checked ({})", kind.describe()),
+            (None, _) => format!("FAILS: the mean flown Jacobian of the {} samples in X̃_near is not Schur stable, no metric of the family exists ({})", self.samples, kind.describe()),
         };
         if skipped > 0 {
             statement += &format!("; {skipped} sampled states could not be evaluated and count against it");
@@ -620,6 +623,7 @@ pub fn certify(
     opts: &CertifyOptions,
 ) -> anyhow::Result<CertifyReport> {
     anyhow::ensure!(opts.samples >= 1 && opts.snapshots >= 1, "--samples and --snapshots must be at least 1");
+    anyhow::ensure!(opts.multistep_from < opts.steps || opts.multistep == 0, "--multistep-from ({}) must be below --steps ({})", opts.multistep_from, opts.steps);
     let device = policy.device.clone();
     let gains = crate::nets::policy::observation_gains(policy.obs.as_ref(), scenario.kind == crate::env::ScenarioKind::Obstacle);
     let bounds = network_bounds(&policy.net, &stability.domain.sound_entry_gains(&gains), &policy.cost, scenario.history_len, stability.sigma_min);
@@ -663,7 +667,8 @@ pub fn certify(
         }
         let eval = policy.evaluate(&env);
         let snapshot = step % every == 0 && mpc.len() + skipped + outside[0] + outside[1] < n * opts.snapshots;
-        let wanted = if snapshot { n } else if step < opts.steps { k_var } else { 0 };
+        let following = step >= opts.multistep_from && step < opts.steps;
+        let wanted = if snapshot { n } else if following { k_var } else { 0 };
         // One set of exact Jacobians per step serves the snapshot and the variational step.
         let jac = (wanted > 0).then(|| flown_jacobians(policy, &env, &eval, wanted));
         if let (true, Some(jac)) = (snapshot, &jac) {
@@ -702,7 +707,7 @@ pub fn certify(
                 }
             }
         }
-        if let (true, Some(jac)) = (step < opts.steps, &jac) {
+        if let (true, Some(jac)) = (following, &jac) {
             variational_step(policy, model, &env, &eval, jac, &inv_std, &mut variational);
         }
         if step < opts.steps {
@@ -777,7 +782,7 @@ pub fn certify(
         domain,
         coverage,
         verdicts,
-        multistep: variational.report(&multistep_horizons(opts.steps)),
+        multistep: MultiStep { from_step: opts.multistep_from, ..variational.report(&multistep_horizons(opts.steps - opts.multistep_from)) },
         loop_spread,
     })
 }
@@ -933,7 +938,7 @@ mod verdict_tests {
         let near = |m: Option<CommonMetric>, samples: usize| NearTarget { radius_m: 0.15, speed_max_m_s: 0.5, samples, farther: 5, metric: m };
         let v = near(Some(metric(10, 0.01)), 10).verdict(0);
         assert!(v.holds && v.kind == VerdictKind::SampledFlown, "{v:?}");
-        assert!(v.statement.starts_with("HOLDS on the 10 sampled states in X̃_near") && v.statement.contains("not over that set") && v.statement.contains("5 more"), "{}", v.statement);
+        assert!(v.statement.starts_with("HOLDS on the 10 sampled states in X̃_near") && v.statement.contains("not over X̃_near") && v.statement.contains("5 more"), "{}", v.statement);
         assert!(v.name.contains("0.15 m") && v.name.contains("0.5 m/s"), "{}", v.name);
         // One failing sample, a skipped one, no sample, no metric: never HOLDS.
         assert!(!near(Some(metric(9, -0.01)), 10).verdict(0).holds);

@@ -265,6 +265,8 @@ pub struct Variational {
 pub struct MultiStep {
     /// Trajectories followed.
     pub trajectories: usize,
+    /// The episode step at which the variational equation starts (`--multistep-from`).
+    pub from_step: usize,
     /// Horizons N (steps).
     pub horizons: Vec<usize>,
     /// Trajectories that flew N steps.

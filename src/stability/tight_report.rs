@@ -378,8 +378,8 @@ pub fn format_multistep(m: &super::local::MultiStep) -> String {
     }
     let _ = writeln!(
         s,
-        "\nmany steps: the variational equation along {} flown trajectories (src/stability/local.rs), g_N = ‖∂x_N/∂x_0‖₂ under the same noise",
-        m.trajectories
+        "\nmany steps: the variational equation along {} flown trajectories from step {} (src/stability/local.rs), g_N = ‖∂x_{{{}+N}}/∂x_{}‖₂ under the same noise",
+        m.trajectories, m.from_step, m.from_step, m.from_step
     );
     let _ = writeln!(s, "  {:>6} {:>9} {:>12} {:>12} {:>14} {:>12}", "N", "flew N", "g_N worst", "g_N mean", "rate g^(1/N)", "g_N < 1");
     for (i, n) in m.horizons.iter().enumerate() {
