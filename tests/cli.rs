@@ -221,6 +221,17 @@ fn certify_prints_the_table_on_initial_weights() {
     let m = &r["multistep"];
     assert_eq!((m["trajectories"].as_u64(), m["horizons"].as_array().map(|h| h.len())), (Some(2), Some(1)), "{m}");
     assert!(m["gain_max"][0].as_f64().unwrap() > 0.0, "{m}");
+    // Where the flown step is, sample by sample, and the near-target check's set.
+    assert_eq!(r["local"]["per_sample"].as_array().map(|a| a.len() as u64), r["local"]["samples"].as_u64(), "{}", r["local"]);
+    assert!(r["near"]["radius_m"].as_f64() == Some(0.15) && r["near"]["samples"].as_u64().is_some(), "{}", r["near"]);
+    // --multistep-from starts the variational equation later (and must start before the end).
+    let json_from = dir.path().join("certify-from.json");
+    let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "6", "--pairs", "64", "--multistep-from", "3", "--json", json_from.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let rf: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json_from).unwrap()).unwrap();
+    assert_eq!((rf["multistep"]["from_step"].as_u64(), rf["multistep"]["horizons"].as_array().cloned()), (Some(3), Some(vec![serde_json::json!(3)])), "{}", rf["multistep"]);
+    let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--multistep-from", "4"]);
+    assert!(!o.status.success() && text(&o.stderr).contains("--multistep-from"), "{}", text(&o.stderr));
     // --set reaches the certificate: a 100× larger LayerNorm ε divides its gain by 10.
     let ln = |r: &serde_json::Value| r["tight"]["rows"].as_array().unwrap().iter().find(|x| x["name"] == "L_g LayerNorm").unwrap()["tight"].as_f64().unwrap();
     let json10 = dir.path().join("certify-eps.json");
