@@ -5,8 +5,9 @@ Usage: scripts/plot-learning.py OUT.png SCENARIO TRAIN_DIR [TRAIN_DIR ...]
   e.g. scripts/plot-learning.py results/regime/learning-reach.png reach runs/regime-reach/train
 Reads TRAIN_DIR/<policy>-<scenario>-seed<k>/metrics.jsonl; per policy, the mean over seeds
 with a band from the smallest to the largest seed, for the episode return, the crash rate,
-approx-KL, the clip fraction, PPO's share of the step and log10(-s_min) of the
-regulariser's margin (while negative). The legend gives each policy's seeds and mean wall
+approx-KL, the clip fraction, PPO's share of the step, log10(-s_min) of the
+regulariser's margin (while negative) and, when a run moved it (`ppo.lr_schedule =
+"kl-adaptive"`), the learning rate. The legend gives each policy's seeds and mean wall
 time per run (rollout + update).
 """
 import collections
@@ -44,7 +45,16 @@ panels = [
     ("PPO share of the step", lambda m: m.get("ppo_share", float("nan"))),
     ("log10(-s_min), regulariser margin", neg_log),
 ]
-fig, axes = plt.subplots(2, 3, figsize=(16, 8))
+# The learning rate when some run moved it (ppo.lr_schedule = "kl-adaptive").
+def lr(m):
+    v = m.get("learning_rate")
+    return v if isinstance(v, (int, float)) else float("nan")
+if len({lr(m) for seeds in runs.values() for s in seeds for m in s if not math.isnan(lr(m))}) > 1:
+    panels.append(("learning rate", lr))
+cols = 3 if len(panels) <= 6 else 4
+fig, axes = plt.subplots(2, cols, figsize=(16 if cols == 3 else 21, 8))
+for ax in list(axes.flat)[len(panels):]:
+    ax.set_visible(False)
 for ax, (label, f) in zip(axes.flat, panels):
     for policy, seeds in sorted(runs.items()):
         n = min(len(s) for s in seeds)
@@ -58,8 +68,9 @@ for ax, (label, f) in zip(axes.flat, panels):
         wall = sum(sum(m["rollout_s"] + m["update_s"] for m in s) for s in seeds) / len(seeds)
         (line,) = ax.plot(xs, mean, label=f"{policy} ({len(seeds)} seeds, {wall / 60:.1f} min/run)")
         ax.fill_between(xs, lo, hi, color=line.get_color(), alpha=0.2)
-    if label == "approx-KL":
+    if label in ("approx-KL", "learning rate"):
         ax.set_yscale("log")
+    if label == "approx-KL":
         ax.axhspan(0.005, 0.05, color="green", alpha=0.08)
     ax.set_title(label)
     ax.set_xlabel("iteration")
