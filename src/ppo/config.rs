@@ -56,6 +56,12 @@ pub struct PpoConfig {
     pub lr_schedule: LrSchedule,
     /// The approx-KL per iteration that `"kl-adaptive"` steers to.
     pub target_kl: f64,
+    /// Early stop of an iteration's update (either schedule; 0: off): once a minibatch's
+    /// approx-KL exceeds `kl_early_stop` × `target_kl`, the iteration's remaining minibatches
+    /// and epochs are skipped (SB3's target_kl, after the step instead of before it). What a
+    /// per-iteration schedule cannot do: catch a step that leaves the trust region within one
+    /// iteration (results/regime §8).
+    pub kl_early_stop: f64,
     /// Smallest learning rate of `"kl-adaptive"`.
     pub lr_min: f64,
     /// Largest learning rate of `"kl-adaptive"`.
@@ -110,6 +116,7 @@ impl Default for PpoConfig {
             learning_rate: 1e-3,
             lr_schedule: LrSchedule::Constant,
             target_kl: 0.01,
+            kl_early_stop: 0.0,
             lr_min: 1e-5,
             lr_max: 1e-3,
             max_grad_norm: 0.5,
@@ -144,6 +151,7 @@ impl PpoConfig {
         field_check("ppo.clip_range", self.clip_range > 0.0, "must be > 0")?;
         field_check("ppo.learning_rate", self.learning_rate > 0.0 && self.learning_rate.is_finite(), "must be > 0")?;
         field_check("ppo.target_kl", self.target_kl > 0.0 && self.target_kl.is_finite(), "must be > 0")?;
+        field_check("ppo.kl_early_stop", self.kl_early_stop >= 0.0 && self.kl_early_stop.is_finite(), "must be ≥ 0 (0: off)")?;
         field_check("ppo.lr_min", self.lr_min > 0.0 && self.lr_min <= self.lr_max, "must be > 0 and at most ppo.lr_max")?;
         field_check("ppo.lr_max", self.lr_max.is_finite(), "must be finite")?;
         field_check(
@@ -172,6 +180,12 @@ impl PpoConfig {
         }
     }
 
+    /// Whether a minibatch with approx-KL `kl` ends the iteration's update
+    /// ([`PpoConfig::kl_early_stop`]).
+    pub fn stops_early(&self, kl: f64) -> bool {
+        self.kl_early_stop > 0.0 && kl > self.kl_early_stop * self.target_kl
+    }
+
     /// The chunks a minibatch of `m` samples is split into: at least `update_chunks`, at
     /// most `max_chunk_samples` each, never more than `m`.
     pub fn minibatch_chunks(&self, m: usize) -> usize {
@@ -192,6 +206,9 @@ mod tests {
         assert_eq!(cfg.next_learning_rate(1e-4, f64::NAN), 1e-4, "no KL: kept");
         assert_eq!(cfg.next_learning_rate(9e-4, 0.0), 1e-3, "capped at lr_max");
         assert_eq!(cfg.next_learning_rate(1.2e-5, 1.0), 1e-5, "floored at lr_min");
+        assert!(!cfg.stops_early(1.0), "early stop off by default");
+        let stop = PpoConfig { kl_early_stop: 1.5, ..cfg.clone() };
+        assert!(stop.stops_early(0.016) && !stop.stops_early(0.014), "at 1.5 × 0.01");
         let constant = PpoConfig { learning_rate: 3e-4, ..PpoConfig::default() };
         assert_eq!(constant.next_learning_rate(3e-4, 1.0), 3e-4);
         assert!(PpoConfig { learning_rate: 2e-3, ..cfg.clone() }.validate().is_err(), "the first rate must lie in the bounds");

@@ -146,6 +146,20 @@ fn resume_after_an_interruption_matches_the_uninterrupted_run() {
     }
 }
 
+/// `ppo.kl_early_stop` ends an iteration's update at the first minibatch whose approx-KL
+/// passes the threshold: the first minibatch runs at the rollout's own policy (approx-KL 0),
+/// the second after one step, so a threshold no step stays under stops at 2 of 8.
+#[test]
+fn the_kl_early_stop_cuts_the_update_at_the_first_minibatch_over_the_threshold() {
+    let mut p = tiny(Variant::Transformer, 0.0);
+    let full = run(&mut Trainer::new(p.clone(), cpu(), 5).unwrap(), 1).remove(0);
+    assert_eq!(full.adam_steps, p.ppo.epochs * p.ppo.minibatches, "off by default");
+    (p.ppo.kl_early_stop, p.ppo.target_kl) = (1.0, 1e-12);
+    let cut = run(&mut Trainer::new(p, cpu(), 5).unwrap(), 2);
+    assert!(cut.iter().all(|m| m.adam_steps == 2), "{:?}", cut.iter().map(|m| m.adam_steps).collect::<Vec<_>>());
+    assert!(cut[0].approx_kl < full.approx_kl, "fewer steps, a smaller mean KL: {} vs {}", cut[0].approx_kl, full.approx_kl);
+}
+
 /// A minibatch's gradient does not depend on how many parallel chunks compute it, up to
 /// f32 rounding, parameter by parameter (a chunk weighting, or an entropy or regulariser
 /// counted in more than one chunk, would move some tensors by far more). 40 samples: 3

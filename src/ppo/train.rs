@@ -159,6 +159,10 @@ pub struct IterationMetrics {
     /// The learning rate this iteration's Adam steps took (logs before it: NaN).
     #[serde(default = "nan", deserialize_with = "crate::io::nan_if_null")]
     pub learning_rate: f64,
+    /// Adam steps this iteration took (epochs × minibatches unless `ppo.kl_early_stop` cut
+    /// it short; logs before it: 0).
+    #[serde(default)]
+    pub adam_steps: usize,
     /// Rollout wall time [s].
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub rollout_s: f64,
@@ -458,13 +462,17 @@ impl Trainer {
         let mut acc = UpdateAcc::default();
         let steps_total = self.cfg.epochs * self.cfg.minibatches;
         let mut done_steps = 0;
-        for epoch in 0..self.cfg.epochs {
+        'epochs: for epoch in 0..self.cfg.epochs {
             let perm = self.permutation(total);
             for mb in 0..self.cfg.minibatches {
                 let idx = &perm[mb * total / self.cfg.minibatches..(mb + 1) * total / self.cfg.minibatches];
+                let kl_before = acc.approx_kl;
                 self.update_minibatch(&b, &adv, idx, epoch == 0 && mb == 0, &mut acc)?;
                 done_steps += 1;
                 progress(1, done_steps, steps_total);
+                if self.cfg.stops_early(acc.approx_kl - kl_before) {
+                    break 'epochs;
+                }
             }
         }
         self.iteration += 1;
@@ -505,6 +513,7 @@ impl Trainer {
             mpc_grad_zero: acc.paths.zero,
             action_std: host(self.net.log_std.val().exp().mean())[0] as f64,
             learning_rate,
+            adam_steps: done_steps,
             rollout_s,
             update_s,
         })
