@@ -35,13 +35,17 @@ use nalgebra::{Cholesky, DMatrix};
 use serde::Serialize;
 
 use super::metric::Mat12;
-use super::tight::top_singular_value;
+use super::tight::{spectral_radius, top_singular_value};
 
 /// Doublings of the Lyapunov series (2^60 terms: far past convergence for ρ/θ₀ ≤ 1 − 1e-6).
 const MAX_DOUBLINGS: usize = 60;
 
 /// θ₀ candidates of the initial metrics, as fractions of the way from ρ(F̄) to 1.
 const THETA_FRACTIONS: [f64; 4] = [0.2, 0.4, 0.6, 0.8];
+
+/// Samples (those of largest spectral radius) whose products with every other sample
+/// enter [`jsr_lower`] (all pairs would be quadratic in the sample count).
+const JSR_PAIR_LEADERS: usize = 16;
 
 /// Descent steps of the minimax metric search.
 const DESCENT_STEPS: usize = 1500;
@@ -128,18 +132,21 @@ pub fn target_frame(x: &Mat12, yaw_rad: f64) -> Mat12 {
     t * x * t.transpose()
 }
 
-/// A lower estimate of the joint spectral radius of `fs`: max over pairs and over a fixed
-/// pseudo-random family of products of length 4–32 of ρ(Π)^{1/k}.
+/// A lower estimate of the joint spectral radius of `fs`: max of ρ(F_i), of ρ(F_i F_j)^{1/2}
+/// for the [`JSR_PAIR_LEADERS`] samples of largest ρ paired with every sample, and of
+/// ρ(Π)^{1/k} over a fixed pseudo-random family of products of length 4–32.
 pub fn jsr_lower(fs: &[DMatrix<f64>]) -> f64 {
-    let rho = |m: &DMatrix<f64>| m.complex_eigenvalues().iter().map(|c| c.norm()).fold(0.0, f64::max);
-    let mut best = fs.iter().map(rho).fold(0.0, f64::max);
+    let radii: Vec<f64> = fs.iter().map(spectral_radius).collect();
+    let mut best = radii.iter().copied().fold(0.0, f64::max);
     let n = fs.len();
     if n < 2 {
         return best;
     }
-    for (a, fa) in fs.iter().enumerate() {
-        for fb in fs.iter().skip(a + 1) {
-            best = best.max(rho(&(fa * fb)).sqrt());
+    let mut leaders: Vec<usize> = (0..n).collect();
+    leaders.sort_by(|a, b| radii[*b].total_cmp(&radii[*a]));
+    for &a in leaders.iter().take(JSR_PAIR_LEADERS) {
+        for (b, fb) in fs.iter().enumerate().filter(|(b, _)| *b != a) {
+            best = best.max(spectral_radius(&(&fs[a] * fb)).sqrt());
         }
     }
     // A fixed linear congruential walk through the samples (deterministic).
@@ -151,7 +158,7 @@ pub fn jsr_lower(fs: &[DMatrix<f64>]) -> f64 {
                 state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
                 p = &fs[(state >> 33) as usize % n] * p;
             }
-            best = best.max(rho(&p).powf(1.0 / k as f64));
+            best = best.max(spectral_radius(&p).powf(1.0 / k as f64));
         }
     }
     best
@@ -239,8 +246,7 @@ pub fn common_metric(samples: &[NearSample]) -> Option<CommonMetric> {
     let fs: Vec<DMatrix<f64>> = samples.iter().map(|s| to_d(&s.f)).collect();
     let first = fs.first()?;
     let mean = fs.iter().fold(DMatrix::zeros(first.nrows(), first.ncols()), |a, f| a + f) / fs.len() as f64;
-    let spectral = |m: &DMatrix<f64>| m.complex_eigenvalues().iter().map(|c| c.norm()).fold(0.0, f64::max);
-    let rho = spectral(&mean);
+    let rho = spectral_radius(&mean);
     if !(rho < 1.0) {
         return None;
     }
@@ -253,7 +259,7 @@ pub fn common_metric(samples: &[NearSample]) -> Option<CommonMetric> {
     Some(CommonMetric {
         samples: samples.len(),
         mean_spectral_radius: rho,
-        max_spectral_radius: fs.iter().map(spectral).fold(0.0, f64::max),
+        max_spectral_radius: fs.iter().map(spectral_radius).fold(0.0, f64::max),
         jsr_lower: jsr_lower(&fs),
         initial_worst_rate,
         worst_rate: rates.iter().copied().fold(0.0, f64::max),

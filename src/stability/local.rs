@@ -46,7 +46,7 @@ use nalgebra::{Cholesky, DMatrix, SMatrix, UnitQuaternion, Vector3};
 use serde::Serialize;
 
 use super::metric::{Mat12, MpcBounds};
-use super::tight::{MpcJacobian, chain_jacobians, top_singular_value};
+use super::tight::{MpcJacobian, chain_jacobians, spectral_radius, top_singular_value};
 use crate::env::{OBS_DIM, Sphere, Target};
 use crate::nets::{ActorCritic, CostParameterisation};
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, attitude_error, quat_exp, wrap_angle, yaw_of};
@@ -231,11 +231,11 @@ fn step_parts(model: &Quadrotor, step: &SampleStep, du_dx: &SMatrix<f64, 4, 12>,
 /// `obs_gain[j]` is the normaliser's 1/σ_j (1 without a normaliser).
 pub fn local_sample(model: &Quadrotor, step: &SampleStep, m: &MpcBounds, du_dx: &SMatrix<f64, 4, 12>, du_dh: &DMatrix<f64>, obs_gain: &[f32]) -> Option<LocalSample> {
     let (f_x, b, rows, ns) = step_parts(model, step, du_dx, du_dh, obs_gain);
-    let loop_spectral_radius = loop_jacobian(&f_x, &b, du_dh, &ns).complex_eigenvalues().iter().map(|c| c.norm()).fold(0.0, f64::max);
+    let loop_spectral_radius = spectral_radius(&loop_jacobian(&f_x, &b, du_dh, &ns));
     let l1 = Cholesky::new(m.m1)?.l();
     let to_d = |x: &Mat12| DMatrix::from_column_slice(12, 12, x.as_slice());
     let rho = metric_gain(m, &f_x)?;
-    let spectral_radius = f_x.complex_eigenvalues().iter().map(|c| c.norm()).fold(0.0, f64::max);
+    let spectral_radius = spectral_radius(&DMatrix::from_column_slice(12, 12, f_x.as_slice()));
     let gamma = rows.iter().map(|r| top_singular_value(&to_d(&(l1.transpose() * r)))).sum::<f64>() / m.m_min.sqrt();
     let newest = rows.last().copied().unwrap_or_else(SMatrix::zeros);
     let noise = if step.observed { newest + b * du_dx } else { newest };

@@ -359,6 +359,11 @@ pub fn input_metric_factor(m: &Mat12, b: &MatB) -> Option<Mat4> {
     Cholesky::new(0.5 * (c + c.transpose())).map(|ch| ch.l())
 }
 
+/// The spectral radius max |λ(m)| of a square matrix.
+pub fn spectral_radius(m: &DMatrix<f64>) -> f64 {
+    m.complex_eigenvalues().iter().map(|c| c.norm()).fold(0.0, f64::max)
+}
+
 /// σ_max of a 4-row matrix G (exact, from its 4 × 4 Gram).
 pub fn top_singular_value(g: &DMatrix<f64>) -> f64 {
     let gram = g * g.transpose();
