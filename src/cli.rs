@@ -769,7 +769,7 @@ fn certify_summary(full: &str, r: &crate::stability::certify::CertifyReport) -> 
         s += head;
         s.push('\n');
     }
-    s += "kind: every verdict says its own. The network's constants are bounds over the domain X̃; the MPC's (ρ, S_Y, λ_min(M_0)) are evaluated at sampled states of the flown loop in X̃, for the paper's model of the MPC (the DRE gain's closed loop) or for the flown controller's own linearisation, so a HOLDS there holds on those states, not over X̃.\n";
+    s += "kind: every verdict says its own. The network's constants are bounds over the domain X̃; the MPC's (ρ, S_Y, λ_min(M_0)) are evaluated at sampled states of the flown loop in X̃, for the paper's model of the MPC (the DRE gain's closed loop) or for the flown controller's own linearisation, so a HOLDS there holds on those states, not over X̃. Each sampled verdict also counts its independent runs (one per sampled environment) and bounds, at 95 % confidence (Clopper–Pearson), the probability that a fresh run of the same protocol fails it; the one-metric check is fitted to the even runs and checked on the odd ones.\n";
     for l in full.lines().skip(1) {
         if l.starts_with("domain ") || l.trim_start().starts_with("sampled states:") {
             s += l;

@@ -41,6 +41,51 @@ pub fn wilson(k: usize, n: usize) -> Interval {
     Interval { estimate: p, lo, hi }
 }
 
+/// P(X ≤ k) for X ~ Binomial(n, p), summed in log space (no underflow at large n).
+pub fn binomial_cdf(k: usize, n: usize, p: f64) -> f64 {
+    if k >= n || p <= 0.0 {
+        return 1.0;
+    }
+    if p >= 1.0 {
+        return 0.0;
+    }
+    // ln pmf(i) from ln pmf(0) = n ln(1 − p) by the ratio (n − i)/(i + 1) · p/(1 − p).
+    let (lq, lr) = ((1.0 - p).ln(), (p / (1.0 - p)).ln());
+    let mut terms = Vec::with_capacity(k + 1);
+    let mut l = n as f64 * lq;
+    for i in 0..=k {
+        terms.push(l);
+        l += ((n - i) as f64 / (i + 1) as f64).ln() + lr;
+    }
+    let top = terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+    (top + terms.iter().map(|t| (t - top).exp()).sum::<f64>().ln()).exp().min(1.0)
+}
+
+/// The one-sided Clopper–Pearson upper confidence bound on a failure probability from
+/// `failures` in `n` independent trials: the p at which P(X ≤ failures) = 1 − `confidence`
+/// (at 0 failures 1 − (1 − confidence)^{1/n}); the whole of 1 for n = 0 or all failing.
+/// With probability at least `confidence` over the trials, the true probability is below it.
+pub fn binomial_upper(failures: usize, n: usize, confidence: f64) -> f64 {
+    if n == 0 || failures >= n {
+        return 1.0;
+    }
+    let beta = 1.0 - confidence;
+    if failures == 0 {
+        return 1.0 - beta.powf(1.0 / n as f64);
+    }
+    // The CDF falls in p: bisect to double precision.
+    let (mut lo, mut hi) = (failures as f64 / n as f64, 1.0);
+    for _ in 0..200 {
+        let mid = 0.5 * (lo + hi);
+        if binomial_cdf(failures, n, mid) > beta {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    hi
+}
+
 /// t₀.₉₇₅ for 1..=30 degrees of freedom (standard tables).
 const T_975: [f64; 30] = [
     12.7062, 4.3027, 3.1824, 2.7764, 2.5706, 2.4469, 2.3646, 2.3060, 2.2622, 2.2281, 2.2010, 2.1788, 2.1604, 2.1448, 2.1314,
@@ -115,6 +160,40 @@ mod tests {
         let w = wilson(3, 300);
         assert!((w.lo - 0.003_4).abs() < 1e-4 && (w.hi - 0.029_0).abs() < 1e-4, "{w:?}");
         assert_eq!(wilson(0, 0).hi, 1.0);
+    }
+
+    #[test]
+    fn clopper_pearson_bounds_match_tables_and_cover() {
+        // 0 of n: 1 − 0.05^{1/n} (the "rule of three": ≈ 3/n); 0 of 32 → 8.94 %.
+        assert!((binomial_upper(0, 32, 0.95) - 0.089_37).abs() < 1e-4, "{}", binomial_upper(0, 32, 0.95));
+        assert!((binomial_upper(0, 1000, 0.95) * 1000.0 - 2.9912).abs() < 1e-3);
+        // Tabulated one-sided 95 % upper limits (e.g. the 0.95 quantile of Beta(k + 1, n − k)):
+        // 1 of 10 → 0.3942, 2 of 32 → 0.1839, 5 of 100 → 0.1023.
+        for (k, n, want) in [(1, 10, 0.394_2), (2, 32, 0.183_9), (5, 100, 0.102_3)] {
+            let u = binomial_upper(k, n, 0.95);
+            assert!((u - want).abs() < 2e-4, "{k} of {n}: {u}");
+            // At the bound the observed count is exactly the 5 % tail.
+            assert!((binomial_cdf(k, n, u) - 0.05).abs() < 1e-9);
+        }
+        assert_eq!(binomial_upper(3, 3, 0.95), 1.0);
+        assert_eq!(binomial_upper(0, 0, 0.95), 1.0);
+        // Coverage: with a true rate of 4 % and 40 trials, the bound lies below the truth in at
+        // most 5 % of repetitions (a seeded generator, 4000 repetitions; exact coverage of a
+        // Clopper–Pearson bound is at least 95 %).
+        let mut state: u64 = 12345;
+        let mut uniform = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let misses = (0..4000)
+            .filter(|_| {
+                let k = (0..40).filter(|_| uniform() < 0.04).count();
+                binomial_upper(k, 40, 0.95) < 0.04
+            })
+            .count();
+        assert!(misses <= 4000 / 20, "{misses} of 4000 bounds below the true rate");
+        // And it is not vacuous: most bounds are well below 1.
+        assert!(binomial_upper(1, 40, 0.95) < 0.12);
     }
 
     #[test]

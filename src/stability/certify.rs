@@ -183,6 +183,9 @@ pub struct MarginReport {
     pub holds: bool,
     /// The term that blocks the condition, when it fails.
     pub blocking: Option<String>,
+    /// s > 0 at each evaluated sample, in sampling order (the run-level bound's input).
+    #[serde(skip)]
+    pub passes: Vec<bool>,
 }
 
 /// Everything `stac certify` prints.
@@ -315,15 +318,65 @@ pub struct Verdict {
     pub statement: String,
     /// What blocks it, when it fails and the report knows.
     pub blocked_by: Option<String>,
+    /// A sampled verdict at the level of its independent runs (None for a domain bound).
+    pub runs: Option<RunCheck>,
+}
+
+/// The confidence of the run-level bound every sampled verdict carries.
+pub const RUN_CONFIDENCE: f64 = 0.95;
+
+/// A sampled verdict at the level of its independent draws (issue 25). The sampled states
+/// come from `--samples` environments that fly independently (each its own reset and noise
+/// streams), `--snapshots` states each, so the environments, not the states, are the
+/// independent trials. A run *fails* a check when one of its sampled states in X̃ fails it
+/// or cannot be evaluated. From F failing runs of R, the one-sided Clopper–Pearson bound
+/// ε says: with confidence [`RUN_CONFIDENCE`] over the sampling, a fresh run of the same
+/// protocol (preset, resets, steps, snapshots) fails with probability ≤ ε. That is what a
+/// sampled HOLDS proves beyond its own states, and what a larger fresh sample can test: it
+/// contradicts the bound only if its failing fraction lies clearly above ε.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct RunCheck {
+    /// Independent runs with at least one sampled state in X̃.
+    pub runs: usize,
+    /// Runs with a failing (or unevaluated) sampled state in X̃.
+    pub failing: usize,
+    /// The bound ε on a fresh run's failure probability, at [`RUN_CONFIDENCE`].
+    pub rate_upper: f64,
+}
+
+impl RunCheck {
+    /// From each evaluated state's run and whether it passed, and the runs of states that
+    /// could not be evaluated (each fails its run).
+    pub fn of(runs_of: &[usize], passes: &[bool], unevaluated: &[usize]) -> Self {
+        use std::collections::BTreeSet;
+        assert_eq!(runs_of.len(), passes.len(), "one run index per sampled state");
+        let all: BTreeSet<usize> = runs_of.iter().chain(unevaluated).copied().collect();
+        let bad: BTreeSet<usize> = runs_of.iter().zip(passes).filter(|(_, p)| !**p).map(|(r, _)| *r).chain(unevaluated.iter().copied()).collect();
+        Self { runs: all.len(), failing: bad.len(), rate_upper: crate::eval::stats::binomial_upper(bad.len(), all.len(), RUN_CONFIDENCE) }
+    }
+
+    /// The sentence a verdict line carries; `protocol` says what a run is.
+    pub fn sentence(&self, protocol: &str) -> String {
+        let pct = 100.0 * self.rate_upper;
+        let conf = 100.0 * RUN_CONFIDENCE;
+        if self.runs == 0 {
+            return "no independent run reached X̃: nothing is bounded".to_string();
+        }
+        if self.failing == self.runs {
+            return format!("all {} independent runs ({protocol}) fail it", self.runs);
+        }
+        let head = if self.failing == 0 { format!("none of the {} independent runs ({protocol}) fails it", self.runs) } else { format!("{} of the {} independent runs ({protocol}) fail it", self.failing, self.runs) };
+        format!("{head}: at {conf:.0} % confidence a fresh run fails it with probability ≤ {pct:.1} %")
+    }
 }
 
 impl Verdict {
     fn domain_bound(name: &str, holds: bool, detail: String) -> Self {
         let statement = format!("{} ({}{})", if holds { "HOLDS" } else { "FAILS" }, VerdictKind::DomainBound.describe(), detail);
-        Self { name: name.to_string(), kind: VerdictKind::DomainBound, holds, passed: 0, statement, blocked_by: None }
+        Self { name: name.to_string(), kind: VerdictKind::DomainBound, holds, passed: 0, statement, blocked_by: None, runs: None }
     }
 
-    fn sampled(name: &str, kind: VerdictKind, passed: usize, c: &Coverage) -> Self {
+    fn sampled(name: &str, kind: VerdictKind, passed: usize, c: &Coverage, runs: RunCheck, protocol: &str) -> Self {
         let total = c.evaluated + c.skipped;
         let holds = c.evaluated > 0 && c.skipped == 0 && passed == c.evaluated;
         let mut statement = if holds {
@@ -338,7 +391,8 @@ impl Verdict {
         if out > 0 {
             statement += &format!("; {out} more lie outside X̃, not covered");
         }
-        Self { name: name.to_string(), kind, holds, passed, statement, blocked_by: None }
+        statement += &format!("; {}", runs.sentence(protocol));
+        Self { name: name.to_string(), kind, holds, passed, statement, blocked_by: None, runs: Some(runs) }
     }
 
     fn blocked(mut self, why: Option<String>) -> Self {
@@ -365,27 +419,35 @@ pub struct NearTarget {
     pub samples: usize,
     /// Sampled states in X̃ farther away (not covered by it).
     pub farther: usize,
-    /// The check (None without samples, or when their mean Jacobian is not Schur stable).
+    /// Of `samples`, those of the held-out runs (odd environment index) the metric is
+    /// checked on; the others (even) are the ones it is fitted to.
+    pub held_out: usize,
+    /// The check (None without samples on both sides, or when the fitted samples' mean
+    /// Jacobian is not Schur stable).
     pub metric: Option<super::common_metric::CommonMetric>,
 }
 
 impl NearTarget {
-    fn verdict(&self, skipped: usize) -> Verdict {
+    /// The verdict: the metric is fitted to the even runs' samples and checked on the odd
+    /// runs' (`runs` is over the odd runs), so its bound is not one the fit chose.
+    fn verdict(&self, skipped: usize, runs: RunCheck, protocol: &str) -> Verdict {
         let kind = VerdictKind::SampledFlown;
         let name = format!("flown loop's small gain in one metric within {} m of the target at ≤ {} m/s (1 − ρ − γ > 0)", self.radius_m, self.speed_max_m_s);
         let passed = self.metric.as_ref().map_or(0, |m| m.passing);
-        let holds = self.samples > 0 && skipped == 0 && passed == self.samples;
+        let holds = self.held_out > 0 && skipped == 0 && passed == self.held_out && self.metric.is_some();
+        let fitted = self.samples - self.held_out;
         let mut statement = match (&self.metric, holds) {
             (Some(m), true) => format!(
-                "HOLDS on the {} sampled states in X̃_near, s = {:.2e} (worst ρ = {:.5}, γ = {:.2e}, κ(M) = {:.1e}); not over X̃_near ({})",
-                self.samples, m.margin, m.worst_rate, m.worst_gamma, m.condition, kind.describe()
+                "HOLDS on the {} held-out sampled states in X̃_near (metric fitted to {fitted} others), s = {:.2e} (worst ρ = {:.5}, γ = {:.2e}, κ(M) = {:.1e}); not over X̃_near ({})",
+                self.held_out, m.margin, m.worst_rate, m.worst_gamma, m.condition, kind.describe()
             ),
             (Some(m), false) => format!(
-                "FAILS: {passed} of {} sampled states in X̃_near pass, worst ρ = {:.5} (spectral radius ≤ {:.5}, joint spectral radius ≥ {:.5}), γ = {:.2e} ({})",
-                self.samples, m.worst_rate, m.max_spectral_radius, m.jsr_lower, m.worst_gamma, kind.describe()
+                "FAILS: {passed} of {} held-out sampled states in X̃_near pass (metric fitted to {fitted} others, {} of which pass), worst ρ = {:.5} (spectral radius ≤ {:.5}, joint spectral radius ≥ {:.5} over all {}), γ = {:.2e} ({})",
+                self.held_out, m.fit_passing, m.worst_rate, m.max_spectral_radius, m.jsr_lower, self.samples, m.worst_gamma, kind.describe()
             ),
             (None, _) if self.samples == 0 => format!("FAILS: no sampled state lies in X̃_near, nothing was checked ({})", kind.describe()),
-            (None, _) => format!("FAILS: the mean flown Jacobian of the {} samples in X̃_near is not Schur stable, no metric of the family exists ({})", self.samples, kind.describe()),
+            (None, _) if self.held_out == 0 || fitted == 0 => format!("FAILS: the {} samples in X̃_near are all from {} runs, none left to {} ({})", self.samples, if fitted == 0 { "held-out" } else { "fitted" }, if fitted == 0 { "fit a metric to" } else { "check it on" }, kind.describe()),
+            (None, _) => format!("FAILS: the mean flown Jacobian of the {fitted} fitted samples in X̃_near is not Schur stable, no metric of the family exists ({})", kind.describe()),
         };
         if skipped > 0 {
             statement += &format!("; {skipped} sampled states could not be evaluated and count against it");
@@ -393,13 +455,78 @@ impl NearTarget {
         if self.farther > 0 {
             statement += &format!("; {} more sampled states in X̃ lie outside X̃_near, not covered", self.farther);
         }
-        Verdict { name, kind, holds, passed, statement, blocked_by: None }
+        statement += &format!("; {}", runs.sentence(&format!("{protocol}, held out")));
+        Verdict { name, kind, holds, passed, statement, blocked_by: None, runs: Some(runs) }
     }
+}
+
+/// The metric shift of one sample ([`super::tight::metric_shift`]).
+#[derive(Clone, Copy, Debug)]
+enum Shift {
+    /// c at the next step of the loop.
+    Measured(f64),
+    /// The episode ended at the sample: there is no next step (left out).
+    Ended,
+    /// The next state's metric could not be formed (counts against).
+    Unevaluated,
+}
+
+/// Fills the tight report's metric-shift rows: 1 − c (ρ + γ) at each measured sample, and
+/// the runs of the measured and unevaluated ones.
+fn with_shift(report: &mut TightReport, net: &super::tight::NetworkTight, mpc: &[super::tight::MpcTight], bounds: &[MpcBounds], shifts: &[Shift], runs: &mut SampleRuns) {
+    let mut cs = Vec::new();
+    let mut ss = Vec::new();
+    for ((m, shift), run) in mpc.iter().zip(shifts).zip(&runs.evaluated) {
+        match shift {
+            Shift::Measured(c) => {
+                let (gamma, _) = super::tight::static_margin(net, m);
+                cs.push(*c);
+                ss.push(1.0 - c * (m.rho + gamma));
+                runs.shift_measured.push(*run);
+            }
+            Shift::Ended => report.shift_ended += 1,
+            Shift::Unevaluated => {
+                report.shift_unevaluated += 1;
+                runs.shift_unevaluated.push(*run);
+            }
+        }
+    }
+    report.shift = Spread::of(cs.iter().copied());
+    report.shift_horizon = Spread::of(bounds.iter().filter_map(|m| super::tight::metric_shift(&m.m1, &m.m0)));
+    report.shift_measured = cs.len();
+    report.shift_s = Spread::of(ss.iter().copied());
+    report.shift_certified = ss.iter().filter(|s| **s > 0.0).count();
+    report.shift_passes = ss.iter().map(|s| *s > 0.0).collect();
+}
+
+/// Which independent run each sampled state came from, per group of verdicts, and the
+/// flown loop's per-sample results (the run-level bounds' inputs).
+#[derive(Default)]
+struct SampleRuns {
+    /// What a run is ("training resets, 100 steps, 5 snapshots").
+    protocol: String,
+    /// The run of each evaluated state in X̃ (aligned with the MPC-side constants).
+    evaluated: Vec<usize>,
+    /// The runs of states in X̃ that could not be evaluated.
+    unevaluated: Vec<usize>,
+    /// The run of each state with a flown-loop sample, and its s_loc > 0, ρ(whole step) < 1.
+    flown: Vec<usize>,
+    flown_certified: Vec<bool>,
+    flown_stable: Vec<bool>,
+    /// Runs of evaluated states without a flown-loop sample (they fail the flown verdicts).
+    flown_missing: Vec<usize>,
+    /// The run of each held-out state in X̃_near.
+    near_held_out: Vec<usize>,
+    /// The run of each sample with a measured metric shift, and of those whose next
+    /// state could not be evaluated.
+    shift_measured: Vec<usize>,
+    shift_unevaluated: Vec<usize>,
 }
 
 /// Every verdict of a report, in the order printed.
 #[allow(clippy::too_many_arguments)]
 fn verdicts(
+    runs: &SampleRuns,
     c: &Coverage,
     block: Option<&BlockReport>,
     net_tight: &super::tight::NetworkTight,
@@ -419,20 +546,37 @@ fn verdicts(
         let a = t.a_delta;
         v.push(Verdict::domain_bound("Theorem 1, tight block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")));
     }
+    let protocol = runs.protocol.as_str();
+    let model_runs = |passes: &[bool]| RunCheck::of(&runs.evaluated, passes, &runs.unevaluated);
     let forms: &[(&str, &MarginReport)] = if memoryless { &[("memoryless", sound)] } else { &[("sound block constants", sound), ("paper block constants", paper)] };
     for (label, m) in forms {
-        v.push(Verdict::sampled(&format!("Theorem 2, {label}: s > 0"), VerdictKind::SampledModel, m.certified_samples, c).blocked(m.blocking.clone()));
+        v.push(Verdict::sampled(&format!("Theorem 2, {label}: s > 0 (metric shift left out)"), VerdictKind::SampledModel, m.certified_samples, c, model_runs(&m.passes), protocol).blocked(m.blocking.clone()));
     }
     if !memoryless {
-        v.push(Verdict::sampled("Theorem 2's form, tight constants: s > 0", VerdictKind::SampledModel, tight.margin.certified_samples, c).blocked(tight.margin.blocking.clone()));
+        let r = model_runs(&tight.margin.passes);
+        v.push(Verdict::sampled("Theorem 2's form, tight constants: s > 0 (metric shift left out)", VerdictKind::SampledModel, tight.margin.certified_samples, c, r, protocol).blocked(tight.margin.blocking.clone()));
     }
     let orders = tight.static_orders_remaining;
     let static_why = (orders > 0.0).then(|| format!("γ must shrink by 10^{orders:.3} at the worst sampled state"));
-    v.push(Verdict::sampled("static-map small gain 1 − ρ − γ > 0 (tight constants)", VerdictKind::SampledModel, tight.static_certified, c).blocked(static_why));
+    let r = model_runs(&tight.static_passes);
+    v.push(Verdict::sampled("static-map small gain 1 − ρ − γ > 0 (tight constants, metric shift left out)", VerdictKind::SampledModel, tight.static_certified, c, r, protocol).blocked(static_why));
+    let shifted = Coverage { evaluated: tight.shift_measured, skipped: c.skipped + tight.shift_unevaluated, ..*c };
+    let unevaluated: Vec<usize> = runs.unevaluated.iter().chain(&runs.shift_unevaluated).copied().collect();
+    let r = RunCheck::of(&runs.shift_measured, &tight.shift_passes, &unevaluated);
+    let shift_why = (tight.shift_measured > 0).then(|| format!("the metric shift c is up to {:.6} (1 − c ρ ≥ {:.3e} at best)", tight.shift.max, 1.0 - tight.shift.max * tight.rho.min));
+    let mut sv = Verdict::sampled("static-map small gain with the metric shift 1 − c (ρ + γ) > 0 (tight constants)", VerdictKind::SampledModel, tight.shift_certified, &shifted, r, protocol).blocked(shift_why);
+    if tight.shift_ended > 0 {
+        sv.statement += &format!("; {} sampled states ended their episode and have no next step, left out", tight.shift_ended);
+    }
+    v.push(sv);
     let flown = Coverage { evaluated: local.samples, skipped: c.skipped + c.evaluated.saturating_sub(local.samples), ..*c };
-    v.push(Verdict::sampled("local certificate of the flown loop s_loc > 0", VerdictKind::SampledFlown, local.certified, &flown));
-    v.push(Verdict::sampled("flown whole step's linearisation Schur stable (ρ < 1)", VerdictKind::SampledFlown, local.loop_stable, &flown));
-    v.push(near.verdict(c.skipped + c.evaluated.saturating_sub(local.samples)));
+    let unevaluated: Vec<usize> = runs.unevaluated.iter().chain(&runs.flown_missing).copied().collect();
+    let flown_runs = |passes: &[bool]| RunCheck::of(&runs.flown, passes, &unevaluated);
+    v.push(Verdict::sampled("local certificate of the flown loop s_loc > 0", VerdictKind::SampledFlown, local.certified, &flown, flown_runs(&runs.flown_certified), protocol));
+    v.push(Verdict::sampled("flown whole step's linearisation Schur stable (ρ < 1)", VerdictKind::SampledFlown, local.loop_stable, &flown, flown_runs(&runs.flown_stable), protocol));
+    let near_passes: Vec<bool> = near.metric.as_ref().map_or_else(|| vec![false; runs.near_held_out.len()], |m| m.passes.clone());
+    let near_runs = RunCheck::of(&runs.near_held_out, &near_passes, &unevaluated);
+    v.push(near.verdict(flown.skipped, near_runs, protocol));
     v
 }
 
@@ -478,6 +622,7 @@ pub(super) fn margin_summary(net: &NetScalars, ms: &[Margin], rho: f64, skipped:
         certified_samples: certified,
         holds,
         blocking,
+        passes: ms.iter().map(|m| m.s > 0.0).collect(),
     }
 }
 
@@ -639,6 +784,12 @@ pub fn certify(
     // The flown step's blocks at the samples near the target, and how many lie farther.
     let mut near = Vec::new();
     let mut farther = 0;
+    // The run (environment) of every sampled state, for the run-level bounds.
+    let mut runs = SampleRuns { protocol: format!("training resets, {} steps, {} snapshots", opts.steps, opts.snapshots), ..Default::default() };
+    let mut near_run = Vec::new();
+    // The metric shift: each sample's M_1 waits for the next step's M_0 of its environment.
+    let mut shifts: Vec<Shift> = Vec::new();
+    let mut pending: Vec<(usize, usize, Mat12)> = Vec::new();
     let mut q_rows: Vec<f32> = Vec::new();
     let mut skipped = 0;
     // Sampled states whose observation history leaves X̃ (by tilt, by yaw error): not
@@ -661,11 +812,31 @@ pub fn certify(
     };
     // Progress on a terminal only (one line, rewritten): logs and tests see none of it.
     let tty = { use std::io::IsTerminal; std::io::stderr().is_terminal() };
-    for step in 0..=opts.steps {
+    // One step past `steps` when the last snapshot's samples wait for their next M_0.
+    for step in 0..=opts.steps + 1 {
+        if step > opts.steps && pending.is_empty() {
+            break;
+        }
         if tty {
             eprint!("\r  step {step}/{} of the flown loop, {} of {} states sampled ", opts.steps, mpc.len() + skipped + outside[0] + outside[1], n * opts.snapshots);
         }
         let eval = policy.evaluate(&env);
+        for (i, idx, m1) in pending.drain(..) {
+            shifts[idx] = if out[i].done() {
+                Shift::Ended
+            } else {
+                let stage = |v: &[f32], s: usize| VecW::from_fn(|k, _| v[(i * stages + s) * 16 + k] as f64);
+                let q: Vec<VecW> = (0..stages).map(|s| stage(&eval.q, s)).collect();
+                let p: Vec<VecW> = (0..stages).map(|s| stage(&eval.p, s)).collect();
+                mpc_bounds(model, &eval.solutions[i], &q, &p, &eval.batch.references[i], &dare)
+                    .ok()
+                    .and_then(|next| super::tight::metric_shift(&m1, &next.m0))
+                    .map_or(Shift::Unevaluated, Shift::Measured)
+            };
+        }
+        if step > opts.steps {
+            break;
+        }
         let snapshot = step % every == 0 && mpc.len() + skipped + outside[0] + outside[1] < n * opts.snapshots;
         let following = step >= opts.multistep_from && step < opts.steps;
         let wanted = if snapshot { n } else if following { k_var } else { 0 };
@@ -691,26 +862,41 @@ pub fn certify(
                         tight.push(mpc_tight(&m, &jacs[i], &raw_jacs[i]));
                         let u = policy.scaling.denormalise(&eval.mean[i]);
                         let sample = SampleStep { state: env.state(i), noisy: env.observed(i), input: &u, target: env.target(i), obstacle: env.obstacle(i), observed };
-                        local.extend(local_sample(model, &sample, &m, &jacs[i].du_dx, &hist_jacs[i], &inv_std));
+                        match local_sample(model, &sample, &m, &jacs[i].du_dx, &hist_jacs[i], &inv_std) {
+                            Some(ls) => {
+                                runs.flown.push(i);
+                                runs.flown_certified.push(ls.s > 0.0);
+                                runs.flown_stable.push(ls.loop_spectral_radius < 1.0);
+                                local.push(ls);
+                            }
+                            None => runs.flown_missing.push(i),
+                        }
                         if (env.state(i).p - env.target(i).p).norm() <= domain.near_radius_m && env.state(i).v.norm() <= domain.near_speed_max_m_s {
                             let (f, _, rows) = step_blocks(model, &sample, &jacs[i].du_dx, &hist_jacs[i], &inv_std);
                             let yaw = env.target(i).yaw_rad;
                             let to_target = |x: &Mat12| super::common_metric::target_frame(x, yaw);
                             near.push(super::common_metric::NearSample { f: to_target(&f), rows: rows.iter().map(to_target).collect() });
+                            near_run.push(i);
                         } else {
                             farther += 1;
                         }
+                        pending.push((i, mpc.len(), m.m1));
+                        shifts.push(Shift::Unevaluated);
                         mpc.push(m);
+                        runs.evaluated.push(i);
                         q_rows.extend_from_slice(&eval.q[i * stages * 16..(i + 1) * stages * 16]);
                     }
-                    Err(_) => skipped += 1,
+                    Err(_) => {
+                        skipped += 1;
+                        runs.unevaluated.push(i);
+                    }
                 }
             }
         }
         if let (true, Some(jac)) = (following, &jac) {
             variational_step(policy, model, &env, &eval, jac, &inv_std, &mut variational);
         }
-        if step < opts.steps {
+        if step < opts.steps || !pending.is_empty() {
             let u = inputs_of(policy, &eval.mean);
             env.step(&u, &mut rng, &mut out)?;
             for (i, o) in out.iter().enumerate().take(k_var) {
@@ -742,11 +928,22 @@ pub fn certify(
     let sound = margin_report(&sound_scalars, &mpc, skipped);
     let paper = margin_report(&paper_scalars, &mpc, skipped);
     let net_tight = network_tight(&policy.net, &gains, stability.domain.obs_state_gain_l2());
-    let tight = tight_report(&net_tight, &tight, &SoundInputs { block: block.as_ref(), net: &sound_scalars, margin: &sound, mpc: &mpc, skipped });
+    let tight = {
+        let mut report = tight_report(&net_tight, &tight, &SoundInputs { block: block.as_ref(), net: &sound_scalars, margin: &sound, mpc: &mpc, skipped });
+        with_shift(&mut report, &net_tight, &tight, &mpc, &shifts, &mut runs);
+        report
+    };
     let local = local_report(&local);
     let coverage = Coverage { evaluated: mpc.len(), skipped, outside_tilt: outside[0], outside_yaw: outside[1] };
-    let near = NearTarget { radius_m: domain.near_radius_m, speed_max_m_s: domain.near_speed_max_m_s, samples: near.len(), farther, metric: super::common_metric::common_metric(&near) };
-    let verdicts = verdicts(&coverage, block.as_ref(), &net_tight, &sound, &paper, &tight, &local, &near, bounds.block.is_none());
+    // The metric is fitted to the even runs' samples near the target and checked on the odd
+    // runs' (a check on the samples it was fitted to bounds nothing beyond them).
+    let (fit, check): (Vec<_>, Vec<_>) = near.iter().zip(&near_run).partition(|(_, r)| *r % 2 == 0);
+    let fit: Vec<_> = fit.into_iter().map(|(s, _)| s.clone()).collect();
+    runs.near_held_out = check.iter().map(|(_, r)| **r).collect();
+    let check: Vec<_> = check.into_iter().map(|(s, _)| s.clone()).collect();
+    let metric = if fit.is_empty() || check.is_empty() { None } else { super::common_metric::common_metric_held_out(&fit, &check) };
+    let near = NearTarget { radius_m: domain.near_radius_m, speed_max_m_s: domain.near_speed_max_m_s, samples: near.len(), farther, held_out: check.len(), metric };
+    let verdicts = verdicts(&runs, &coverage, block.as_ref(), &net_tight, &sound, &paper, &tight, &local, &near, bounds.block.is_none());
     Ok(CertifyReport {
         model: name.to_string(),
         memoryless: bounds.block.is_none(),
@@ -899,20 +1096,23 @@ mod verdict_tests {
     #[test]
     fn a_skipped_sample_fails_a_sampled_verdict_and_every_line_names_its_kind() {
         let all = Coverage { evaluated: 40, skipped: 0, outside_tilt: 0, outside_yaw: 0 };
-        let v = Verdict::sampled("x > 0", VerdictKind::SampledModel, 40, &all);
+        let runs: Vec<usize> = (0..40).map(|i| i / 5).collect();
+        let pass = RunCheck::of(&runs, &[true; 40], &[]);
+        let v = Verdict::sampled("x > 0", VerdictKind::SampledModel, 40, &all, pass, "p");
         assert!(v.holds);
         assert!(v.statement.starts_with("HOLDS on the 40 sampled states in X̃"), "{}", v.statement);
         assert!(v.statement.contains("not over X̃") && v.statement.contains("sampled check of a model of the MPC"), "{}", v.statement);
         // One state that could not be evaluated: the verdict fails, whatever the others say.
         let one_skipped = Coverage { skipped: 1, ..all };
-        let v = Verdict::sampled("x > 0", VerdictKind::SampledModel, 40, &one_skipped);
+        let v = Verdict::sampled("x > 0", VerdictKind::SampledModel, 40, &one_skipped, RunCheck::of(&runs, &[true; 40], &[8]), "p");
         assert!(!v.holds);
         assert!(v.statement.starts_with("FAILS: 40 of 41") && v.statement.contains("1 could not be evaluated and count against it"), "{}", v.statement);
         // Nothing evaluated never holds.
-        assert!(!Verdict::sampled("x > 0", VerdictKind::SampledFlown, 0, &Coverage::default()).holds);
+        let none = Verdict::sampled("x > 0", VerdictKind::SampledFlown, 0, &Coverage::default(), RunCheck::of(&[], &[], &[]), "p");
+        assert!(!none.holds && none.statement.contains("nothing is bounded"), "{}", none.statement);
         // States outside X̃ are said, not counted as passing.
         let outside = Coverage { outside_yaw: 7, ..all };
-        let v = Verdict::sampled("x > 0", VerdictKind::SampledFlown, 40, &outside);
+        let v = Verdict::sampled("x > 0", VerdictKind::SampledFlown, 40, &outside, pass, "p");
         assert!(v.holds && v.statement.contains("7 more lie outside X̃"), "{}", v.statement);
         assert!(v.line().contains("sampled check of the flown loop's linearisation"));
         let d = Verdict::domain_bound("A_δ < 1", false, String::new());
@@ -934,18 +1134,45 @@ mod verdict_tests {
             margin,
             passing,
             condition: 10.0,
+            fitted_on: 12,
+            fit_passing: 12,
+            passes: (0..10).map(|i| i < passing).collect(),
         };
-        let near = |m: Option<CommonMetric>, samples: usize| NearTarget { radius_m: 0.15, speed_max_m_s: 0.5, samples, farther: 5, metric: m };
-        let v = near(Some(metric(10, 0.01)), 10).verdict(0);
+        // 22 samples near the target: 12 fitted (even runs), 10 held out (odd runs 1, 3, …, 19).
+        let near = |m: Option<CommonMetric>, samples: usize, held_out: usize| NearTarget { radius_m: 0.15, speed_max_m_s: 0.5, samples, farther: 5, held_out, metric: m };
+        let held_runs: Vec<usize> = (0..10).map(|i| 2 * i + 1).collect();
+        let runs = |m: &CommonMetric| RunCheck::of(&held_runs, &m.passes, &[]);
+        let good = metric(10, 0.01);
+        let v = near(Some(good.clone()), 22, 10).verdict(0, runs(&good), "p");
         assert!(v.holds && v.kind == VerdictKind::SampledFlown, "{v:?}");
-        assert!(v.statement.starts_with("HOLDS on the 10 sampled states in X̃_near") && v.statement.contains("not over X̃_near") && v.statement.contains("5 more"), "{}", v.statement);
+        assert!(v.statement.starts_with("HOLDS on the 10 held-out sampled states in X̃_near (metric fitted to 12 others)") && v.statement.contains("not over X̃_near") && v.statement.contains("5 more"), "{}", v.statement);
+        assert!(v.statement.contains("none of the 10 independent runs (p, held out) fails it") && v.statement.contains("≤ 25.9 %"), "{}", v.statement);
         assert!(v.name.contains("0.15 m") && v.name.contains("0.5 m/s"), "{}", v.name);
-        // One failing sample, a skipped one, no sample, no metric: never HOLDS.
-        assert!(!near(Some(metric(9, -0.01)), 10).verdict(0).holds);
-        let skipped = near(Some(metric(10, 0.01)), 10).verdict(1);
-        assert!(!skipped.holds && skipped.statement.contains("count against it"), "{}", skipped.statement);
-        assert!(!near(None, 0).verdict(0).holds);
-        assert!(near(None, 3).verdict(0).statement.contains("not Schur stable"));
+        // One failing sample, a skipped one, no sample, no metric, nothing held out: never HOLDS.
+        let bad = metric(9, -0.01);
+        let f = near(Some(bad.clone()), 22, 10).verdict(0, runs(&bad), "p");
+        assert!(!f.holds && f.runs.is_some_and(|r| r.failing == 1 && r.runs == 10), "{f:?}");
+        let skipped = near(Some(good.clone()), 22, 10).verdict(1, RunCheck::of(&held_runs, &good.passes, &[4]), "p");
+        assert!(!skipped.holds && skipped.statement.contains("count against it") && skipped.runs.is_some_and(|r| r.failing == 1 && r.runs == 11), "{}", skipped.statement);
+        let none = RunCheck::of(&[], &[], &[]);
+        assert!(!near(None, 0, 0).verdict(0, none, "p").holds);
+        assert!(near(None, 3, 1).verdict(0, none, "p").statement.contains("not Schur stable"));
+        let unheld = near(None, 3, 0).verdict(0, none, "p");
+        assert!(!unheld.holds && unheld.statement.contains("none left to check it on"), "{}", unheld.statement);
+    }
+
+    #[test]
+    fn the_run_level_bound_counts_runs_not_states() {
+        // Five states from runs 0, 0, 1, 2, 2; one fails in run 2; run 3 could not be evaluated.
+        let r = RunCheck::of(&[0, 0, 1, 2, 2], &[true, true, true, false, true], &[3]);
+        assert_eq!((r.runs, r.failing), (4, 2));
+        assert!((r.rate_upper - crate::eval::stats::binomial_upper(2, 4, RUN_CONFIDENCE)).abs() < 1e-15);
+        // Every state of 32 runs passing: 1 − 0.05^{1/32}, whatever the states per run.
+        let ok = RunCheck::of(&(0..160).map(|i| i / 5).collect::<Vec<_>>(), &[true; 160], &[]);
+        assert_eq!((ok.runs, ok.failing), (32, 0));
+        assert!((ok.rate_upper - (1.0 - 0.05f64.powf(1.0 / 32.0))).abs() < 1e-12, "{ok:?}");
+        assert!(ok.sentence("q").contains("none of the 32 independent runs (q) fails it: at 95 % confidence a fresh run fails it with probability ≤ 8.9 %"), "{}", ok.sentence("q"));
+        assert_eq!(RunCheck::of(&[0, 1], &[false, false], &[]).sentence("q"), "all 2 independent runs (q) fail it");
     }
 
     #[test]

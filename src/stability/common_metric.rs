@@ -89,6 +89,13 @@ pub struct CommonMetric {
     pub passing: usize,
     /// λ_max(M) / λ_min(M) (the transient factor √κ of a contraction in it).
     pub condition: f64,
+    /// Samples the metric was fitted to (equal to `samples` when it is checked on them).
+    pub fitted_on: usize,
+    /// Of those, the ones with ρ_i + γ_i < 1 in it.
+    pub fit_passing: usize,
+    /// ρ_i + γ_i < 1 at each checked sample, in order.
+    #[serde(skip)]
+    pub passes: Vec<bool>,
 }
 
 /// M(θ₀) = Σ θ₀^{−2k} (Fᵀ)ᵏ Fᵏ by doubling (None if it does not converge: ρ(F) ≥ θ₀ or a
@@ -145,7 +152,7 @@ pub fn jsr_lower(fs: &[DMatrix<f64>]) -> f64 {
     let mut leaders: Vec<usize> = (0..n).collect();
     leaders.sort_by(|a, b| radii[*b].total_cmp(&radii[*a]));
     for &a in leaders.iter().take(JSR_PAIR_LEADERS) {
-        for (b, fb) in fs.iter().enumerate().filter(|(b, _)| *b != a) {
+        for (_, fb) in fs.iter().enumerate().filter(|(b, _)| *b != a) {
             best = best.max(spectral_radius(&(&fs[a] * fb)).sqrt());
         }
     }
@@ -239,12 +246,24 @@ fn minimax_metric(fs: &[DMatrix<f64>], mean: &DMatrix<f64>, rho: f64) -> Option<
     Some((best_l, initial))
 }
 
-/// The common-metric small-gain check of `samples` (None without samples, or when the
-/// mean F is not Schur stable, so no initial metric exists).
+/// The common-metric small-gain check of `samples`, in the metric fitted to them (None
+/// without samples, or when the mean F is not Schur stable, so no initial metric exists).
+/// It says nothing beyond these samples: the metric was chosen to pass them.
 pub fn common_metric(samples: &[NearSample]) -> Option<CommonMetric> {
+    common_metric_held_out(samples, samples)
+}
+
+/// The metric fitted to `fit`, checked on `check` (every figure but `fitted_on` and
+/// `fit_passing` is of `check`; the spectral radius and the JSR estimate are of both
+/// together, properties of the samples, not of the metric). With `check` drawn
+/// independently of `fit`, each check sample's pass is a fair trial of the metric.
+pub fn common_metric_held_out(fit: &[NearSample], check: &[NearSample]) -> Option<CommonMetric> {
     let to_d = |x: &Mat12| DMatrix::from_column_slice(12, 12, x.as_slice());
-    let fs: Vec<DMatrix<f64>> = samples.iter().map(|s| to_d(&s.f)).collect();
+    let fs: Vec<DMatrix<f64>> = fit.iter().map(|s| to_d(&s.f)).collect();
     let first = fs.first()?;
+    if check.is_empty() {
+        return None;
+    }
     let mean = fs.iter().fold(DMatrix::zeros(first.nrows(), first.ncols()), |a, f| a + f) / fs.len() as f64;
     let rho = spectral_radius(&mean);
     if !(rho < 1.0) {
@@ -252,15 +271,23 @@ pub fn common_metric(samples: &[NearSample]) -> Option<CommonMetric> {
     }
     let (l, initial_worst_rate) = minimax_metric(&fs, &mean, rho)?;
     let l_inv = l.clone().try_inverse()?;
-    let rates: Vec<f64> = fs.iter().map(|f| metric_norm(&l, &l_inv, f)).collect();
-    let gammas: Vec<f64> = samples.iter().map(|s| s.rows.iter().map(|r| metric_norm(&l, &l_inv, &to_d(r))).sum::<f64>()).collect();
+    let sums_of = |set: &[NearSample]| -> (Vec<f64>, Vec<f64>) {
+        let rates: Vec<f64> = set.iter().map(|s| metric_norm(&l, &l_inv, &to_d(&s.f))).collect();
+        let gammas: Vec<f64> = set.iter().map(|s| s.rows.iter().map(|r| metric_norm(&l, &l_inv, &to_d(r))).sum::<f64>()).collect();
+        (rates, gammas)
+    };
+    let (rates, gammas) = sums_of(check);
     let sums: Vec<f64> = rates.iter().zip(&gammas).map(|(r, g)| r + g).collect();
+    let (fit_rates, fit_gammas) = sums_of(fit);
+    let fit_passing = fit_rates.iter().zip(&fit_gammas).filter(|(r, g)| *r + *g < 1.0).count();
+    let same = std::ptr::eq(fit, check);
+    let all: Vec<DMatrix<f64>> = if same { fs.clone() } else { fs.iter().cloned().chain(check.iter().map(|s| to_d(&s.f))).collect() };
     let eig = (&l * l.transpose()).symmetric_eigenvalues();
     Some(CommonMetric {
-        samples: samples.len(),
+        samples: check.len(),
         mean_spectral_radius: rho,
-        max_spectral_radius: fs.iter().map(spectral_radius).fold(0.0, f64::max),
-        jsr_lower: jsr_lower(&fs),
+        max_spectral_radius: all.iter().map(spectral_radius).fold(0.0, f64::max),
+        jsr_lower: jsr_lower(&all),
         initial_worst_rate,
         worst_rate: rates.iter().copied().fold(0.0, f64::max),
         mean_rate: rates.iter().sum::<f64>() / rates.len() as f64,
@@ -268,6 +295,9 @@ pub fn common_metric(samples: &[NearSample]) -> Option<CommonMetric> {
         margin: 1.0 - sums.iter().copied().fold(0.0, f64::max),
         passing: sums.iter().filter(|s| **s < 1.0).count(),
         condition: eig.max() / eig.min(),
+        fitted_on: fit.len(),
+        fit_passing,
+        passes: sums.iter().map(|s| *s < 1.0).collect(),
     })
 }
 
@@ -343,6 +373,25 @@ mod tests {
         let coupled: Vec<NearSample> = samples.iter().map(|s| NearSample { f: s.f, rows: vec![Mat12::identity() * 0.5] }).collect();
         let d = common_metric(&coupled).unwrap();
         assert!((d.worst_gamma - 0.5).abs() < 1e-9 && d.margin < 0.0, "γ = ‖0.5 I‖_M = 0.5: {d:?}");
+    }
+
+    #[test]
+    fn a_held_out_check_fails_where_the_fitted_metric_does_not_carry_over() {
+        // Fitted to upper shears, the metric stretches the second axis; a held-out lower
+        // shear is then far from contracting in it (every one of them is Schur stable,
+        // ρ = 0.8, and the fitted ones pass in-sample).
+        let fit: Vec<NearSample> = [2.0, 1.5, 1.0].iter().map(|s| NearSample { f: embed(&shear(0.8, *s)), rows: vec![] }).collect();
+        let check: Vec<NearSample> = [-3.0].iter().map(|s| NearSample { f: embed(&DMatrix::from_row_slice(2, 2, &[0.8, 0.0, *s, 0.8])), rows: vec![] }).collect();
+        let in_sample = common_metric(&fit).unwrap();
+        assert!(in_sample.passing == 3 && in_sample.margin > 0.0 && in_sample.fitted_on == 3, "{in_sample:?}");
+        let held = common_metric_held_out(&fit, &check).unwrap();
+        assert_eq!((held.samples, held.fitted_on, held.fit_passing), (1, 3, 3));
+        assert!(held.passing == 0 && held.margin < 0.0 && held.passes == vec![false], "{held:?}");
+        // Checked on samples like the fitted ones, it passes them.
+        let like: Vec<NearSample> = [1.8, 1.2].iter().map(|s| NearSample { f: embed(&shear(0.8, *s)), rows: vec![] }).collect();
+        let ok = common_metric_held_out(&fit, &like).unwrap();
+        assert!(ok.passing == 2 && ok.passes == vec![true, true], "{ok:?}");
+        assert!(common_metric_held_out(&fit, &[]).is_none() && common_metric_held_out(&[], &fit).is_none());
     }
 
     #[test]

@@ -429,6 +429,23 @@ pub fn paper_form_margin(net: &NetworkTight, m: &MpcTight) -> super::Margin {
     super::margin_from(&scalars, m.rho, m.s_y, m.m_min)
 }
 
+/// The metric shift between consecutive steps, carried as a factor (issue 25): Lemma 3
+/// contracts into d_{M_1,k}, the next distance is measured in d_{M_0,k+1} (the DRE at the
+/// next state, with the network's next Q, P), and for every δ
+/// ```text
+/// d_{M_0,k+1}(δ) ≤ c d_{M_1,k}(δ),   c = √λ_max(L⁻¹ M_0,k+1 L⁻ᵀ),   M_1,k = L Lᵀ
+/// ```
+/// (the smallest such c), so a step contracts by c ρ, not ρ, and the static-map condition
+/// becomes 1 − c (ρ + γ) > 0. None if M_1,k is not positive definite.
+pub fn metric_shift(m1: &Mat12, m0_next: &Mat12) -> Option<f64> {
+    let l = nalgebra::Cholesky::new(*m1)?.l();
+    let l_inv = l.try_inverse()?;
+    let x = l_inv * m0_next * l_inv.transpose();
+    let x = 0.5 * (x + x.transpose());
+    let top = x.symmetric_eigenvalues().max();
+    (top.is_finite() && top >= 0.0).then(|| top.sqrt())
+}
+
 /// The static-map small gain (module doc, item 4): (γ, s_static = 1 − ρ − γ).
 pub fn static_margin(net: &NetworkTight, m: &MpcTight) -> (f64, f64) {
     let (a, b) = net.a_b();

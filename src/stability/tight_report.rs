@@ -52,8 +52,30 @@ pub struct TightReport {
     pub static_s: Spread,
     /// Samples with s_static > 0.
     pub static_certified: usize,
+    /// s_static > 0 at each sample, in sampling order (the run-level bound's input).
+    #[serde(skip)]
+    pub static_passes: Vec<bool>,
     /// log₁₀ of the factor by which γ must shrink for s_static > 0 (worst sample).
     pub static_orders_remaining: f64,
+    /// The metric shift c = √λ_max(M_1,k⁻¹ M_0,k+1) over the samples whose next step was
+    /// flown ([`super::tight::metric_shift`]).
+    pub shift: Spread,
+    /// Its part from the DRE's horizon alone: √λ_max(M_1,k⁻¹ M_0,k) at the same sample
+    /// (M_0 has one more step to go than M_1; c would be this if the state did not move).
+    pub shift_horizon: Spread,
+    /// Samples with a measured shift.
+    pub shift_measured: usize,
+    /// Samples whose episode ended at them (no next step of the loop: left out).
+    pub shift_ended: usize,
+    /// Samples whose next state could not be evaluated (they count against).
+    pub shift_unevaluated: usize,
+    /// 1 − c (ρ + γ) over the measured samples.
+    pub shift_s: Spread,
+    /// Measured samples with 1 − c (ρ + γ) > 0.
+    pub shift_certified: usize,
+    /// 1 − c (ρ + γ) > 0 at each measured sample, in sampling order.
+    #[serde(skip)]
+    pub shift_passes: Vec<bool>,
     /// The factors of γ at the sample with the largest γ/(1 − ρ): S_Y, L_Ψ, A_δ + B_δ,
     /// L_Γ, 1/√λ_min(M_0), and 1 − ρ.
     pub static_factors: [f64; 6],
@@ -193,7 +215,16 @@ pub fn tight_report(net: &NetworkTight, mpc: &[MpcTight], sound: &SoundInputs) -
         static_gamma: Spread::of(statics.iter().map(|s| s.0)),
         static_s: Spread::of(statics.iter().map(|s| s.1)),
         static_certified: statics.iter().filter(|s| s.1 > 0.0).count(),
+        static_passes: statics.iter().map(|s| s.1 > 0.0).collect(),
         static_orders_remaining,
+        shift: Spread::of(std::iter::empty()),
+        shift_horizon: Spread::of(std::iter::empty()),
+        shift_measured: 0,
+        shift_ended: 0,
+        shift_unevaluated: 0,
+        shift_s: Spread::of(std::iter::empty()),
+        shift_certified: 0,
+        shift_passes: Vec::new(),
         static_factors: {
             let (a, b) = net.a_b();
             let worst = mpc.iter().zip(&statics).max_by(|x, y| remaining(x.1.0, x.0.rho).total_cmp(&remaining(y.1.0, y.0.rho))).map(|(m, _)| *m);
@@ -331,6 +362,20 @@ pub fn format_tight(t: &TightReport, l: &LocalReport, spread: &LoopSpread, verdi
             "    (on the sampled states, for Lemma 3's model of the MPC: the DRE gain's closed loop; the flown controller's own linearisation is below)"
         );
     }
+    if t.shift_measured > 0 {
+        let _ = writeln!(
+            s,
+            "  metric shift c = √λ_max(M_1,k⁻¹ M_0,k+1) (Lemma 2 as a factor, the next step flown): worst {}, mean {}, min {} over {} samples ({} ended their episode)",
+            e(t.shift.max),
+            e(t.shift.mean),
+            e(t.shift.min),
+            t.shift_measured,
+            t.shift_ended
+        );
+        let _ = writeln!(s, "    of which the DRE's horizon alone (√λ_max(M_1,k⁻¹ M_0,k), the same state): worst {}, mean {}, min {}", e(t.shift_horizon.max), e(t.shift_horizon.mean), e(t.shift_horizon.min));
+        let _ = writeln!(s, "    1 − c (ρ + γ): worst {}, best {}", e(t.shift_s.min), e(t.shift_s.max));
+    }
+    let _ = writeln!(s, "  static-map small gain with the metric shift: {}", said("static-map small gain with the metric shift"));
     let (sound_rem, rho_sound) = (t.sound_static_orders_remaining, t.sound_rho_max);
     let _ = writeln!(s, "\nbound, local and observed (the flown loop, src/stability/local.rs; {} samples)", l.samples);
     let row = |s: &mut String, label: &str, cells: [String; 4]| {

@@ -510,3 +510,29 @@ fn the_variational_equation_matches_two_flown_trajectories_from_nearby_starts() 
     assert!(predicted.norm() > 0.1 * dir.norm(), "the perturbation must survive: {predicted}");
     assert!(err <= 0.02 * predicted.norm(), "after {steps} steps: finite differences {fd} vs the variational equation {predicted} (error {err})");
 }
+
+#[test]
+fn the_metric_shift_is_the_smallest_factor_between_the_two_metrics() {
+    {
+        use super::metric::Mat12;
+        let m = Mat12::from_fn(|i, j| if i == j { 2.0 + i as f64 } else { 0.1 / (1.0 + (i as f64 - j as f64).abs()) });
+        assert!((metric_shift(&m, &m).unwrap() - 1.0).abs() < 1e-12, "the same metric: c = 1");
+        assert!((metric_shift(&m, &(m * 4.0)).unwrap() - 2.0).abs() < 1e-12, "four times the metric: c = 2");
+        // A next metric larger in one direction only: c is that direction's stretch, and
+        // d_{M'}(δ) ≤ c d_M(δ) for every δ, with equality approached.
+        let mut next = m;
+        next[(3, 3)] += 5.0;
+        let c = metric_shift(&m, &next).unwrap();
+        assert!(c > 1.0, "{c}");
+        let d = |x: &Mat12, v: &nalgebra::SVector<f64, 12>| (v.transpose() * x * v)[(0, 0)].sqrt();
+        let mut best: f64 = 0.0;
+        for k in 0..2000 {
+            let v = nalgebra::SVector::<f64, 12>::from_fn(|i, _| (((k * 31 + i * 17) % 23) as f64 - 11.0) * if i == 3 { 5.0 } else { 1.0 });
+            let ratio = d(&next, &v) / d(&m, &v);
+            assert!(ratio <= c * (1.0 + 1e-12), "{ratio} > {c}");
+            best = best.max(ratio);
+        }
+        assert!(best > 0.9 * c, "the bound is reached within 10 %: {best} vs {c}");
+        assert!(metric_shift(&(-m), &m).is_none(), "a metric that is not positive definite");
+    }
+}
