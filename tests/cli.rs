@@ -195,6 +195,10 @@ fn certify_prints_the_table_on_initial_weights() {
         if l.contains("HOLDS on") {
             assert!(l.contains("sampled states in X̃") && l.contains("not over X̃"), "{l}");
         }
+        // A sampled verdict says what its states bound: its independent runs.
+        if l.contains("sampled check of") && !l.starts_with("verdicts (") {
+            assert!(l.contains("independent runs (training resets, 4 steps, 5 snapshots") || l.contains("no independent run reached X̃"), "{l}");
+        }
     }
     let last = short.lines().last().unwrap_or("");
     assert!(last.starts_with("verdicts (") && (last.contains("HOLDS") || last.contains("FAILS")) && last.contains("[sampled check of"), "{short}");
@@ -217,6 +221,20 @@ fn certify_prints_the_table_on_initial_weights() {
     let verdicts = r["verdicts"].as_array().unwrap();
     assert!(!verdicts.is_empty() && verdicts.iter().all(|v| ["domain-bound", "sampled-model", "sampled-flown"].contains(&v["kind"].as_str().unwrap_or(""))), "{verdicts:?}");
     assert!(r["domain"]["tilt_max_rad"].as_f64().unwrap() < std::f64::consts::FRAC_PI_2 && r["coverage"]["evaluated"].as_u64().is_some(), "{}", r["domain"]);
+    // Sampled verdicts carry their run-level bound (2 environments: at most 2 runs), domain bounds none.
+    for v in verdicts {
+        let runs = &v["runs"];
+        if v["kind"] == "domain-bound" {
+            assert!(runs.is_null(), "{v}");
+        } else {
+            let (n, f, u) = (runs["runs"].as_u64().unwrap(), runs["failing"].as_u64().unwrap(), runs["rate_upper"].as_f64().unwrap());
+            assert!(n <= 2 && f <= n && u > 0.0 && u <= 1.0, "{v}");
+        }
+    }
+    // The metric shift is measured at the next flown step of every sample that has one.
+    let t = &r["tight"];
+    assert_eq!(t["shift_measured"].as_u64().unwrap() + t["shift_ended"].as_u64().unwrap() + t["shift_unevaluated"].as_u64().unwrap(), r["coverage"]["evaluated"].as_u64().unwrap(), "{t}");
+    assert!(t["shift_measured"].as_u64().unwrap() == 0 || t["shift"]["min"].as_f64().unwrap() > 0.0, "{t}");
     // The multi-step gains: one per horizon up to the flown steps (10 > 4: only the last).
     let m = &r["multistep"];
     assert_eq!((m["trajectories"].as_u64(), m["horizons"].as_array().map(|h| h.len())), (Some(2), Some(1)), "{m}");

@@ -563,7 +563,15 @@ fn verdicts(
     let shifted = Coverage { evaluated: tight.shift_measured, skipped: c.skipped + tight.shift_unevaluated, ..*c };
     let unevaluated: Vec<usize> = runs.unevaluated.iter().chain(&runs.shift_unevaluated).copied().collect();
     let r = RunCheck::of(&runs.shift_measured, &tight.shift_passes, &unevaluated);
-    let shift_why = (tight.shift_measured > 0).then(|| format!("the metric shift c is up to {:.6} (1 − c ρ ≥ {:.3e} at best)", tight.shift.max, 1.0 - tight.shift.max * tight.rho.min));
+    let shift_why = (tight.shift_measured > 0).then(|| {
+        format!(
+            "the metric shift c is {:.5}–{:.5} against a contraction slack 1 − ρ ≤ {:.2e}; 1 − c (ρ + γ) is {:.3e} at the best sample",
+            tight.shift.min,
+            tight.shift.max,
+            1.0 - tight.rho.min,
+            tight.shift_s.max
+        )
+    });
     let mut sv = Verdict::sampled("static-map small gain with the metric shift 1 − c (ρ + γ) > 0 (tight constants)", VerdictKind::SampledModel, tight.shift_certified, &shifted, r, protocol).blocked(shift_why);
     if tight.shift_ended > 0 {
         sv.statement += &format!("; {} sampled states ended their episode and have no next step, left out", tight.shift_ended);
