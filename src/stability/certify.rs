@@ -479,9 +479,8 @@ fn with_shift(report: &mut TightReport, net: &super::tight::NetworkTight, mpc: &
     for ((m, shift), run) in mpc.iter().zip(shifts).zip(&runs.evaluated) {
         match shift {
             Shift::Measured(c) => {
-                let (gamma, _) = super::tight::static_margin(net, m);
                 cs.push(*c);
-                ss.push(1.0 - c * (m.rho + gamma));
+                ss.push(super::tight::shifted_static_margin(net, m, *c));
                 runs.shift_measured.push(*run);
             }
             Shift::Ended => report.shift_ended += 1,

@@ -446,6 +446,13 @@ pub fn metric_shift(m1: &Mat12, m0_next: &Mat12) -> Option<f64> {
     (top.is_finite() && top >= 0.0).then(|| top.sqrt())
 }
 
+/// The static-map margin with the metric shift `c` carried as a factor: 1 − c (ρ + γ)
+/// ([`metric_shift`]; c = 1 gives [`static_margin`]'s).
+pub fn shifted_static_margin(net: &NetworkTight, m: &MpcTight, c: f64) -> f64 {
+    let (gamma, _) = static_margin(net, m);
+    1.0 - c * (m.rho + gamma)
+}
+
 /// The static-map small gain (module doc, item 4): (γ, s_static = 1 − ρ − γ).
 pub fn static_margin(net: &NetworkTight, m: &MpcTight) -> (f64, f64) {
     let (a, b) = net.a_b();

@@ -536,3 +536,18 @@ fn the_metric_shift_is_the_smallest_factor_between_the_two_metrics() {
         assert!(metric_shift(&(-m), &m).is_none(), "a metric that is not positive definite");
     }
 }
+
+#[test]
+fn the_metric_shift_multiplies_the_whole_step_of_the_static_condition() {
+    let net = NetworkTight { block: None, l_gamma: 0.5, l_psi: 0.02 };
+    let m = MpcTight { rho: 0.99, s_y: 0.1, s_y_inf_lower: 0.0, s_y_inf_upper: 0.0, m_min: 1.0 };
+    let (gamma, s) = static_margin(&net, &m);
+    assert!((gamma - 0.1 * 0.02 * 1.0 * 0.5).abs() < 1e-15 && s > 0.0, "{gamma} {s}");
+    assert!((shifted_static_margin(&net, &m, 1.0) - s).abs() < 1e-15, "c = 1 is the unshifted margin");
+    // The sign flips at c = 1/(ρ + γ) ≈ 1.009: the slack of 0.9 % per step is all a metric
+    // change between steps may take.
+    let c_edge = 1.0 / (m.rho + gamma);
+    assert!(shifted_static_margin(&net, &m, c_edge * (1.0 - 1e-9)) > 0.0);
+    assert!(shifted_static_margin(&net, &m, c_edge * (1.0 + 1e-9)) < 0.0);
+    assert!(shifted_static_margin(&net, &m, 1.01) < 0.0, "a 1 % metric change undoes a 0.9 % contraction");
+}
