@@ -906,7 +906,9 @@ pub fn certify(
         if step < opts.steps || !pending.is_empty() {
             let u = inputs_of(policy, &eval.mean);
             env.step(&u, &mut rng, &mut out)?;
-            for (i, o) in out.iter().enumerate().take(k_var) {
+            // The extra step for the metric shift is past the variational horizon: a
+            // trajectory that ends there flew the whole of it.
+            for (i, o) in out.iter().enumerate().take(k_var).filter(|_| step < opts.steps) {
                 if o.done() {
                     variational.stop(i);
                 }
