@@ -582,7 +582,10 @@ fn verdicts(
     v.push(Verdict::sampled("local certificate of the flown loop s_loc > 0", VerdictKind::SampledFlown, local.certified, &flown, flown_runs(&runs.flown_certified), protocol));
     v.push(Verdict::sampled("flown whole step's linearisation Schur stable (ρ < 1)", VerdictKind::SampledFlown, local.loop_stable, &flown, flown_runs(&runs.flown_stable), protocol));
     let near_passes: Vec<bool> = near.metric.as_ref().map_or_else(|| vec![false; runs.near_held_out.len()], |m| m.passes.clone());
-    let near_runs = RunCheck::of(&runs.near_held_out, &near_passes, &unevaluated);
+    // Only the held-out (odd) runs are the check's trials; an unevaluated state of a fitted
+    // run still fails the verdict (through `flown.skipped`), not a trial.
+    let held_out_unevaluated: Vec<usize> = unevaluated.iter().copied().filter(|r| r % 2 == 1).collect();
+    let near_runs = RunCheck::of(&runs.near_held_out, &near_passes, &held_out_unevaluated);
     v.push(near.verdict(flown.skipped, near_runs, protocol));
     v
 }
@@ -946,12 +949,13 @@ pub fn certify(
     let coverage = Coverage { evaluated: mpc.len(), skipped, outside_tilt: outside[0], outside_yaw: outside[1] };
     // The metric is fitted to the even runs' samples near the target and checked on the odd
     // runs' (a check on the samples it was fitted to bounds nothing beyond them).
-    let (fit, check): (Vec<_>, Vec<_>) = near.iter().zip(&near_run).partition(|(_, r)| *r % 2 == 0);
-    let fit: Vec<_> = fit.into_iter().map(|(s, _)| s.clone()).collect();
-    runs.near_held_out = check.iter().map(|(_, r)| **r).collect();
-    let check: Vec<_> = check.into_iter().map(|(s, _)| s.clone()).collect();
-    let metric = if fit.is_empty() || check.is_empty() { None } else { super::common_metric::common_metric_held_out(&fit, &check) };
-    let near = NearTarget { radius_m: domain.near_radius_m, speed_max_m_s: domain.near_speed_max_m_s, samples: near.len(), farther, held_out: check.len(), metric };
+    let samples = near.len();
+    let (fit, check): (Vec<_>, Vec<_>) = near.into_iter().zip(near_run).partition(|(_, r)| r % 2 == 0);
+    let (fit, _): (Vec<_>, Vec<_>) = fit.into_iter().unzip();
+    let (check, held_out_runs): (Vec<_>, Vec<_>) = check.into_iter().unzip();
+    runs.near_held_out = held_out_runs;
+    let metric = super::common_metric::common_metric_held_out(&fit, &check);
+    let near = NearTarget { radius_m: domain.near_radius_m, speed_max_m_s: domain.near_speed_max_m_s, samples, farther, held_out: check.len(), metric };
     let verdicts = verdicts(&runs, &coverage, block.as_ref(), &net_tight, &sound, &paper, &tight, &local, &near, bounds.block.is_none());
     Ok(CertifyReport {
         model: name.to_string(),

@@ -152,7 +152,7 @@ pub fn jsr_lower(fs: &[DMatrix<f64>]) -> f64 {
     let mut leaders: Vec<usize> = (0..n).collect();
     leaders.sort_by(|a, b| radii[*b].total_cmp(&radii[*a]));
     for &a in leaders.iter().take(JSR_PAIR_LEADERS) {
-        for (_, fb) in fs.iter().enumerate().filter(|(b, _)| *b != a) {
+        for fb in fs.iter().enumerate().filter(|(b, _)| *b != a).map(|(_, f)| f) {
             best = best.max(spectral_radius(&(&fs[a] * fb)).sqrt());
         }
     }
