@@ -181,6 +181,13 @@ pub struct ScenarioConfig {
     pub disturbance: [f64; 12],
     /// Training: the target yaw is drawn from U(−this, this) [rad].
     pub train_yaw_range_rad: f64,
+    /// Training: the fraction of resets drawn from the evaluation geometry (the
+    /// evaluation start, target, yaw and obstacle; fresh noise) instead of the training
+    /// distribution. 0 (default, the paper's and the authors' training) draws none, and
+    /// then draws no random number for it either, so runs at 0 repeat bit for bit.
+    /// An option for issue 24 (the policies trained on random starts fly the 2 m
+    /// evaluation crossing worse the longer they train); not in the paper.
+    pub train_eval_fraction: f64,
     /// Evaluation: target position [m].
     pub eval_target_m: [f64; 3],
     /// Evaluation: target yaw [rad].
@@ -211,6 +218,7 @@ impl Default for ScenarioConfig {
             noise: [0.4; 12],
             disturbance: [0.5; 12],
             train_yaw_range_rad: PI,
+            train_eval_fraction: 0.0,
             eval_target_m: [0.0, 0.0, 0.5],
             eval_yaw_rad: 0.5,
             eval_start_m: None,
@@ -270,6 +278,11 @@ impl ScenarioConfig {
             "scenario.disturbance",
             self.disturbance.iter().all(|b| (0.0..=Self::MAX_BOUND).contains(b)),
             "bounds must lie in [0, 1e6]",
+        )?;
+        field_check(
+            "scenario.train_eval_fraction",
+            (0.0..=1.0).contains(&self.train_eval_fraction),
+            "must lie in [0, 1] (the fraction of training resets drawn from the evaluation geometry)",
         )?;
         field_check("scenario.max_tilt_rad", self.max_tilt_rad > 0.0, "must be positive")?;
         field_check("scenario.success_radius_m", self.success_radius_m > 0.0, "must be positive")?;

@@ -192,7 +192,13 @@ impl Ctx<'_> {
     fn reset(&self, slot: &mut Slot, rng: &mut ChaCha8Rng) {
         let cfg = self.cfg;
         let obstacle_cfg = &cfg.obstacle;
-        let (start, target, obstacle) = match (cfg.kind, self.mode) {
+        // A fraction of training resets may pose the evaluation geometry instead; at 0 no
+        // number is drawn, so the stream (and every run at the default) is unchanged.
+        let mode = match self.mode {
+            ResetMode::Train if cfg.train_eval_fraction > 0.0 && uniform(rng, 0.0, 1.0) < cfg.train_eval_fraction => ResetMode::Eval,
+            mode => mode,
+        };
+        let (start, target, obstacle) = match (cfg.kind, mode) {
             (ScenarioKind::Reach, ResetMode::Train) => {
                 let start = draw_in_arena(rng, cfg);
                 let goal = draw_in_arena(rng, cfg);

@@ -240,3 +240,36 @@ fn mpc_state_gives_the_controllers_the_plant_state_or_the_observed_one() {
     let mut mpc = FixedMpcController::new(crate::mpc::config::MpcConfig::default(), &crate::quadrotor::QuadrotorParams::default());
     assert_eq!(fly(0.4, MpcState::True, &mut mpc), fly(0.0, MpcState::True, &mut mpc));
 }
+
+#[test]
+fn a_fraction_of_training_resets_poses_the_evaluation_geometry() {
+    let m = model();
+    let n = 400;
+    let is_eval = |env: &BatchEnv, cfg: &ScenarioConfig, i: usize| {
+        let eval_start = Vector3::from(cfg.eval_start_m.unwrap());
+        let at_start = (env.state(i).p - eval_start).norm() < 1e-12;
+        let at_target = (env.target(i).p - Vector3::from(cfg.eval_target_m)).norm() < 1e-12 && env.target(i).yaw_rad == cfg.eval_yaw_rad;
+        let sphere = env.obstacle(i).map(|s| (s.centre - Vector3::from(cfg.obstacle.eval_centre_m)).norm() < 1e-12);
+        // All of the evaluation geometry or none of it.
+        assert_eq!(at_start, at_target, "env {i}: start and target disagree on the reset's kind");
+        assert_eq!(Some(at_start), sphere, "env {i}: the obstacle disagrees with the start");
+        at_start
+    };
+    let count = |fraction: f64, seed: u64| {
+        let mut cfg = quiet(ScenarioKind::Obstacle);
+        cfg.train_eval_fraction = fraction;
+        let env = BatchEnv::new(m.clone(), cfg.clone(), ResetMode::Train, n, false, &mut EnvRng::new(seed, n)).unwrap();
+        (0..n).filter(|i| is_eval(&env, &cfg, *i)).count()
+    };
+    assert_eq!(count(0.0, 3), 0);
+    assert_eq!(count(1.0, 3), n);
+    // Binomial(400, 0.25): mean 100, sd 8.7; outside [60, 140] has probability < 1e-5.
+    let quarter = count(0.25, 3);
+    assert!((60..=140).contains(&quarter), "{quarter} of {n} resets posed the evaluation geometry at fraction 0.25");
+    assert_eq!(quarter, count(0.25, 3), "the mix does not follow the seed");
+    // Outside [0, 1] the preset is refused, naming the field.
+    let mut cfg = ScenarioConfig::for_kind(ScenarioKind::Obstacle);
+    cfg.train_eval_fraction = 1.5;
+    let err = cfg.validate().unwrap_err().to_string();
+    assert!(err.contains("train_eval_fraction"), "{err}");
+}
