@@ -146,6 +146,10 @@ fn train_then_resume_then_eval_and_certify_the_checkpoint() {
     // A second fresh run into the same directory is refused: nothing saved is lost.
     let again = stac(&["train", "--model", m, "--out", r]);
     assert!(!again.status.success() && text(&again.stderr).contains("--resume"), "{}", text(&again.stderr));
+    // An override with --resume is refused (the run continues with its saved preset), and the run is untouched.
+    let o = stac(&["train", "--resume", r, "--iterations", "2", "--set", "ppo.target_kl=0.02"]);
+    assert!(!o.status.success() && text(&o.stderr).contains("cannot be used with"), "{}", text(&o.stderr));
+    assert_eq!(std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().count(), 1);
     // Resume to two iterations.
     let o = stac(&["train", "--resume", r, "--iterations", "2"]);
     assert!(o.status.success(), "{}", text(&o.stderr));
