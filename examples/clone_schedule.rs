@@ -5,8 +5,8 @@
 //! position weight R σ((r − d̄)/w), every other raw output 0, so that far from the target it
 //! is fixed-mpc), by least squares on windows flown by fixed-mpc (the critic held to the
 //! checkpoint's values), and writes it as a
-//! checkpoint, so that `stac eval` flies it and `stac certify` computes its certificate like
-//! any trained policy's.
+//! run directory at iteration 0, so that `stac eval` flies it, `stac certify` computes its
+//! certificate like any trained policy's, and `stac train --resume` continues it with PPO.
 //!
 //! ```text
 //! cargo run --release --example clone_schedule [checkpoint = checkpoints/stac-obstacle-cpu] [out = runs/clone-schedule] [k = 10] [radius_m = 0.2] [width_m = 0.03] [adam_steps = 3000] [seed = 5] [gain_weight = 0] [gain_decades = 0]
@@ -30,7 +30,8 @@ use stac_mpc::control::Controller;
 use stac_mpc::control::mpc::FixedMpcController;
 use stac_mpc::device::{DeviceChoice, init_device};
 use stac_mpc::env::{BatchEnv, OBS_DIM, ResetMode, StepOutcome};
-use stac_mpc::ppo::checkpoint::{load_trainer, save};
+use stac_mpc::ppo::checkpoint::save;
+use stac_mpc::ppo::run::{RunDir, RunInfo};
 use stac_mpc::quadrotor::Input;
 use stac_mpc::rng::EnvRng;
 use stac_mpc::stability::tight_reg::{PairCache, log_network_gain};
@@ -57,10 +58,11 @@ fn main() -> anyhow::Result<()> {
     let gain_weight: f64 = arg(&args, 7, 0.0)?;
     let gain_decades: f64 = arg(&args, 8, 0.0)?;
     anyhow::ensure!(k > 0.0 && radius > 0.0 && width > 0.0 && steps > 0, "k, radius_m, width_m and adam_steps must be positive");
-    anyhow::ensure!(!out.join("checkpoint").exists(), "{} already holds a checkpoint: pick another output directory", out.display());
 
+    // Refuse an occupied output directory before minutes of fitting.
+    RunDir::ensure_free(&out)?;
     let device = init_device(DeviceChoice::Ndarray)?;
-    let mut trainer = trainer_of(&ck, device.clone())?;
+    let mut trainer = trainer_of(&ck, device.clone(), seed)?;
     let preset = trainer.preset.clone();
     let l = preset.scenario.history_len;
     let per = l * OBS_DIM;
@@ -197,29 +199,28 @@ fn main() -> anyhow::Result<()> {
     let log_g = log_gain_of(&net, &mut pairs);
     println!("network gain bound of the fit: log G = {log_g:.3}, 10^{:.2} times the checkpoint's", (log_g - log_g0) / std::f64::consts::LN_10);
     trainer.net = net;
-    std::fs::create_dir_all(&out)?;
     let origin = format!("clone of the window schedule k = {k} within {radius} m (width {width} m, gain weight {gain_weight} above 10^{gain_decades} times its gain) on {} ({})", ck.display(), preset_origin_of(&ck));
-    save(&trainer, &out.join("checkpoint"), &origin)?;
-    std::fs::write(out.join("config.toml"), std::fs::read_to_string(out.join("checkpoint").join("preset.toml"))?)?;
-    println!("wrote {}/checkpoint: `stac eval --checkpoint {}`, `stac certify --model {}/config.toml --checkpoint {}`", out.display(), out.display(), out.display(), out.display());
+    // A run directory at iteration 0 whose checkpoint is the clone: `stac train --resume`
+    // continues it with PPO (and the regulariser, if the preset has one).
+    let info = RunInfo::now(origin.clone(), seed, &trainer.preset, "Ndarray");
+    let run = RunDir::create(&out, &trainer, &info, &origin)?;
+    save(&trainer, &run.root().join(RunDir::CHECKPOINT), &origin)?;
+    let o = out.display();
+    println!("wrote the run directory {o}: `stac eval --checkpoint {o}`, `stac certify --model {o}/config.toml --checkpoint {o}`, `stac train --resume {o} --iterations N`");
     Ok(())
 }
 
-/// The checkpoint's trainer; a shipped checkpoint (no optimiser state) gets a fresh Adam
-/// and the checkpoint's network, normalisers and iteration.
-fn trainer_of(ck: &std::path::Path, device: burn::tensor::Device) -> anyhow::Result<stac_mpc::ppo::train::Trainer> {
+/// A fresh trainer of the checkpoint's preset (seed `seed`, fresh Adam states, iteration
+/// 0) with the checkpoint's network and normalisers: a new run that starts from the clone.
+fn trainer_of(ck: &std::path::Path, device: burn::tensor::Device, seed: u64) -> anyhow::Result<stac_mpc::ppo::train::Trainer> {
     use stac_mpc::ppo::checkpoint::{TrainState, load_net, read_meta, resolve};
     let dir = resolve(ck)?;
-    if dir.join("optim.bpk").is_file() {
-        return load_trainer(&dir, device);
-    }
     let (_, preset) = read_meta(&dir)?;
     let state: TrainState = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)?;
-    let mut trainer = stac_mpc::ppo::train::Trainer::new(preset, device, 0)?;
+    let mut trainer = stac_mpc::ppo::train::Trainer::new(preset, device, seed)?;
     trainer.net = load_net(&dir, &trainer.preset, &trainer.ad_device)?;
     trainer.obs_norm = state.obs_norm;
     trainer.ret_norm = state.ret_norm;
-    trainer.iteration = state.iteration;
     Ok(trainer)
 }
 
