@@ -9,18 +9,25 @@
 //! certificate like any trained policy's, and `stac train --resume` continues it with PPO.
 //!
 //! ```text
-//! cargo run --release --example clone_schedule [checkpoint = checkpoints/stac-obstacle-cpu] [out = runs/clone-schedule] [k = 10] [radius_m = 0.2] [width_m = 0.03] [adam_steps = 3000] [seed = 5] [gain_weight = 0] [gain_decades = 0]
+//! cargo run --release --example clone_schedule [checkpoint = checkpoints/stac-obstacle-cpu] [out = runs/clone-schedule] [k = 10] [radius_m = 0.2] [width_m = 0.03] [adam_steps = 3000] [seed = 5] [gain_weight = 0] [gain_decades = 0] [KEY=VALUE ...]
 //! ```
 //!
 //! `gain_weight` β > 0 adds β max(0, log G − log G₀ − D ln 10) to the loss, with G the
 //! network's gain bound of the tight certificate (`log_network_gain`, the regulariser's
 //! network side), G₀ the checkpoint's and D = `gain_decades`: a fit that looks for a network
-//! flying the schedule at no more than 10^D times the checkpoint's gain. The checkpoint must be a run's (with its optimiser state):
-//! the shipped ones are stripped.
+//! flying the schedule at no more than 10^D times the checkpoint's gain. D < 0 with a clone
+//! as the checkpoint shrinks the clone's gain while it keeps flying the schedule.
+//!
+//! `adam_steps = 0` fits nothing and only re-wraps the checkpoint as a fresh run (another
+//! seed, other overrides).
+//!
+//! Trailing `KEY=VALUE` arguments override the run's preset as `stac train --set` does
+//! (e.g. `stability.ratio_target=1e6`): they shape what PPO does when the run is continued,
+//! not the fit.
 //!
 //! The architecture, the observation normaliser and the preset are the checkpoint's; its
-//! weights are only the starting point of the fit. It prints the fit's error on held-out
-//! windows.
+//! weights are only the starting point of the fit. The run starts afresh (fresh Adam
+//! states, fresh environments of `seed`). It prints the fit's error on held-out windows.
 
 use std::path::PathBuf;
 
@@ -57,12 +64,15 @@ fn main() -> anyhow::Result<()> {
     let seed: u64 = arg(&args, 6, 5)?;
     let gain_weight: f64 = arg(&args, 7, 0.0)?;
     let gain_decades: f64 = arg(&args, 8, 0.0)?;
-    anyhow::ensure!(k > 0.0 && radius > 0.0 && width > 0.0 && steps > 0, "k, radius_m, width_m and adam_steps must be positive");
+    let overrides: Vec<String> = args.iter().skip(9).cloned().collect();
+    // adam_steps = 0 fits nothing: it re-wraps the checkpoint as a fresh run (another seed,
+    // other overrides).
+    anyhow::ensure!(k > 0.0 && radius > 0.0 && width > 0.0, "k, radius_m and width_m must be positive");
 
     // Refuse an occupied output directory before minutes of fitting.
     RunDir::ensure_free(&out)?;
     let device = init_device(DeviceChoice::Ndarray)?;
-    let mut trainer = trainer_of(&ck, device.clone(), seed)?;
+    let mut trainer = trainer_of(&ck, device.clone(), seed, &overrides)?;
     let preset = trainer.preset.clone();
     let l = preset.scenario.history_len;
     let per = l * OBS_DIM;
@@ -199,7 +209,7 @@ fn main() -> anyhow::Result<()> {
     let log_g = log_gain_of(&net, &mut pairs);
     println!("network gain bound of the fit: log G = {log_g:.3}, 10^{:.2} times the checkpoint's", (log_g - log_g0) / std::f64::consts::LN_10);
     trainer.net = net;
-    let origin = format!("clone of the window schedule k = {k} within {radius} m (width {width} m, gain weight {gain_weight} above 10^{gain_decades} times its gain) on {} ({})", ck.display(), preset_origin_of(&ck));
+    let origin = format!("clone of the window schedule k = {k} within {radius} m (width {width} m, gain weight {gain_weight} above 10^{gain_decades} times its gain) on {} ({}){}", ck.display(), preset_origin_of(&ck), overrides.iter().map(|o| format!(" --set {o}")).collect::<String>());
     // A run directory at iteration 0 whose checkpoint is the clone: `stac train --resume`
     // continues it with PPO (and the regulariser, if the preset has one).
     let info = RunInfo::now(origin.clone(), seed, &trainer.preset, "Ndarray");
@@ -212,10 +222,11 @@ fn main() -> anyhow::Result<()> {
 
 /// A fresh trainer of the checkpoint's preset (seed `seed`, fresh Adam states, iteration
 /// 0) with the checkpoint's network and normalisers: a new run that starts from the clone.
-fn trainer_of(ck: &std::path::Path, device: burn::tensor::Device, seed: u64) -> anyhow::Result<stac_mpc::ppo::train::Trainer> {
+fn trainer_of(ck: &std::path::Path, device: burn::tensor::Device, seed: u64, overrides: &[String]) -> anyhow::Result<stac_mpc::ppo::train::Trainer> {
     use stac_mpc::ppo::checkpoint::{TrainState, load_net, read_meta, resolve};
     let dir = resolve(ck)?;
     let (_, preset) = read_meta(&dir)?;
+    let preset = preset.with_overrides(overrides)?;
     let state: TrainState = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)?;
     let mut trainer = stac_mpc::ppo::train::Trainer::new(preset, device, seed)?;
     trainer.net = load_net(&dir, &trainer.preset, &trainer.ad_device)?;

@@ -611,10 +611,22 @@ fn differing_fields<T: serde::Serialize>(section: &str, a: &T, b: &T) -> Vec<Str
 pub struct StartsArg {
     /// Where the episodes start: `eval` (the paper's fixed starts and targets) or `train`
     /// (the training reset distribution: random starts and targets, on `obstacle` the
-    /// sphere at their midpoint), to see what the controller does where PPO collects its
-    /// data.
+    /// sphere at their midpoint, without the share of evaluation geometry that
+    /// `scenario.train_eval_fraction` mixes into training), to see what the controller does
+    /// where PPO collects its data.
     #[arg(long = "starts", value_name = "STARTS", value_enum, default_value_t = ResetMode::Eval)]
     pub mode: ResetMode,
+}
+
+impl StartsArg {
+    /// The scenario the episodes are drawn from: `train` is the plain training
+    /// distribution for every policy, whatever share of evaluation geometry the first
+    /// checkpoint's training mixed in.
+    fn apply(&self, cfg: &mut crate::env::ScenarioConfig) {
+        if self.mode == ResetMode::Train {
+            cfg.train_eval_fraction = 0.0;
+        }
+    }
 }
 
 /// How a progress line names a reset distribution.
@@ -636,6 +648,7 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     };
     let mut cfg = preset.scenario.clone();
     override_noise(&mut cfg, args.noise, args.disturbance)?;
+    args.starts.apply(&mut cfg);
     if let Some(m) = args.mpc_state {
         cfg.mpc_state = m;
     }
@@ -954,6 +967,7 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     let base = base.unwrap_or_else(|| Preset::builtin(kind));
     let mut cfg = scenario_of_kind(&base, kind);
     override_noise(&mut cfg, args.noise, args.disturbance)?;
+    args.starts.apply(&mut cfg);
     if let Some(m) = args.mpc_state {
         cfg.mpc_state = m;
     } else if let Some((path, m)) = loops.iter().find(|(_, m)| *m != cfg.mpc_state) {

@@ -107,8 +107,10 @@ pub struct StabilityConfig {
     pub form: RegulariserForm,
     /// Margin the `margin` form asks for.
     pub s_target: f64,
-    /// The `tight` form's aim: γ ≤ ratio_target · (1 − ρ) (in (0, 1]; below 1 leaves room
-    /// for states the training samples missed).
+    /// The `tight` form's aim: γ ≤ ratio_target · (1 − ρ). In (0, 1] it aims at the
+    /// certificate (below 1 leaves room for states the training samples missed). Above 1
+    /// (at most 1e12) it no longer aims at a certificate: it caps how far from one the
+    /// policy may go, at log₁₀ ratio_target orders short (a budget; results/regime §12).
     pub ratio_target: f64,
     /// Block constants in the regulariser and the headline margin: `sound` or `paper`.
     pub bounds: BoundForm,
@@ -146,7 +148,11 @@ impl StabilityConfig {
     pub fn validate(&self) -> Result<(), ConfigError> {
         field_check("stability.coef", self.coef >= 0.0 && self.coef.is_finite(), "must be ≥ 0")?;
         field_check("stability.s_target", self.s_target.is_finite(), "must be finite")?;
-        field_check("stability.ratio_target", self.ratio_target > 0.0 && self.ratio_target <= 1.0, "must lie in (0, 1]")?;
+        field_check(
+            "stability.ratio_target",
+            self.ratio_target > 0.0 && self.ratio_target <= 1e12,
+            "must lie in (0, 1e12] (≤ 1 aims at the certificate, above 1 caps the orders short at log10 of it)",
+        )?;
         field_check("stability.sigma_min", self.sigma_min >= 0.0, "must be ≥ 0")?;
         field_check("stability.max_grad_norm", self.max_grad_norm > 0.0 && self.max_grad_norm.is_finite(), "must be > 0")?;
         self.domain.validate()

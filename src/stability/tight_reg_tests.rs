@@ -198,6 +198,19 @@ fn the_regulariser_is_the_hinge_on_the_log_ratio_and_its_margins_are_the_static_
     let stuck = value(stuck.0);
     assert!(stuck.is_finite() && stuck > 20.0, "ρ = 1: {stuck}");
     assert!(tight_regulariser(log_network_gain(&net, &g, GAIN, &mut PairCache::default()), &[mpc_sample(0.5, f64::NAN)], 1.0, 1.0).is_none());
+    // A budget r* > 1 (orders short ≤ log10 r*): the bad sample (γ/(1 − ρ) = 2000) is
+    // inside a budget of 1e4 and pays nothing; over a budget of 100 it pays log(2000/100).
+    let (loss, _) = tight_regulariser(log_network_gain(&net, &g, GAIN, &mut PairCache::default()), &[ok, bad], 0.1, 1e4).unwrap();
+    let inside = value(loss);
+    assert!(inside.abs() < 1e-9, "inside the budget: {inside}");
+    let (loss, _) = tight_regulariser(log_network_gain(&net, &g, GAIN, &mut PairCache::default()), &[ok, bad], 0.1, 100.0).unwrap();
+    let expect = 0.1 * (2000.0f64 / 100.0).ln() / 2.0;
+    assert!((value(loss) - expect).abs() < 1e-4 * expect, "loss {expect} expected with a budget of 100");
+    // The preset takes budgets up to 1e12 and refuses beyond, naming the field.
+    let mut stab = crate::stability::StabilityConfig { ratio_target: 1e6, ..Default::default() };
+    assert!(stab.validate().is_ok());
+    stab.ratio_target = 1e13;
+    assert!(stab.validate().unwrap_err().to_string().contains("ratio_target"));
 }
 
 #[test]
