@@ -27,6 +27,7 @@ style = {
     "ppo": ("tab:red", "D", "PPO from the clone (30 its.)"),
     "budget": ("tab:purple", "*", "stac, budget 10^6, from the shrunk clone"),
     "budget-vanilla": ("tab:brown", "P", "vanilla from the shrunk clone"),
+    "budget-tighter": ("tab:pink", "*", "stac, budget 10^5 or 10^4, from the shrunk clone"),
 }
 fig, ax = plt.subplots(figsize=(8, 5))
 lo, hi = data["fixed_mpc"]["final_error_m"][1:]
