@@ -33,6 +33,7 @@ use std::path::PathBuf;
 
 use burn::optim::{AdamConfig, GradientsParams};
 use burn::tensor::{Tensor, TensorData};
+use rand::{Rng, SeedableRng};
 use stac_mpc::control::Controller;
 use stac_mpc::control::mpc::FixedMpcController;
 use stac_mpc::device::{DeviceChoice, init_device};
@@ -72,14 +73,11 @@ fn main() -> anyhow::Result<()> {
     // Refuse an occupied output directory before minutes of fitting.
     RunDir::ensure_free(&out)?;
     let device = init_device(DeviceChoice::Ndarray)?;
-    let mut trainer = trainer_of(&ck, device.clone(), seed, &overrides)?;
+    let (mut trainer, ck_origin) = trainer_of(&ck, device.clone(), seed, &overrides)?;
     let preset = trainer.preset.clone();
     let l = preset.scenario.history_len;
     let per = l * OBS_DIM;
-    // raw with q_floor + q_scale softplus(raw) = k q0 (as in gain_schedule.rs).
-    let phi = preset.mpc.q_floor_fraction;
-    let sp = (k - phi) * std::f64::consts::LN_2 / (1.0 - phi);
-    let raw_top = (sp.exp() - 1.0).ln();
+    let raw_top = preset.mpc.raw_for_q_multiple(k).ok_or_else(|| anyhow::anyhow!("k = {k} is not reachable by this preset's cost map (k must exceed q_floor_fraction)"))?;
 
     // Windows flown by fixed-mpc from the training starts, a quarter of them from the
     // evaluation crossing; every step's window of every environment.
@@ -117,7 +115,7 @@ fn main() -> anyhow::Result<()> {
     let targets: Vec<(f64, f32)> = windows.chunks(per).map(target_of).collect();
     let near = targets.iter().filter(|(d, _)| *d < radius).count();
     println!("{count} windows from fixed-mpc ({near} with the window mean within {radius} m); raw position weight up to {raw_top:.3} (k = {k})");
-    let mut normalised = windows.clone();
+    let mut normalised = windows;
     if preset.ppo.normalize_obs {
         trainer.obs_norm.normalize_in_place(&mut normalised)?;
     }
@@ -209,10 +207,10 @@ fn main() -> anyhow::Result<()> {
     let log_g = log_gain_of(&net, &mut pairs);
     println!("network gain bound of the fit: log G = {log_g:.3}, 10^{:.2} times the checkpoint's", (log_g - log_g0) / std::f64::consts::LN_10);
     trainer.net = net;
-    let origin = format!("clone of the window schedule k = {k} within {radius} m (width {width} m, gain weight {gain_weight} above 10^{gain_decades} times its gain) on {} ({}){}", ck.display(), preset_origin_of(&ck), overrides.iter().map(|o| format!(" --set {o}")).collect::<String>());
+    let origin = format!("clone of the window schedule k = {k} within {radius} m (width {width} m, gain weight {gain_weight} above 10^{gain_decades} times its gain) on {} ({ck_origin}){}", ck.display(), overrides.iter().map(|o| format!(" --set {o}")).collect::<String>());
     // A run directory at iteration 0 whose checkpoint is the clone: `stac train --resume`
     // continues it with PPO (and the regulariser, if the preset has one).
-    let info = RunInfo::now(origin.clone(), seed, &trainer.preset, "Ndarray");
+    let info = RunInfo::now(origin.clone(), seed, &trainer.preset, &format!("{device:?}"));
     let run = RunDir::create(&out, &trainer, &info, &origin)?;
     save(&trainer, &run.root().join(RunDir::CHECKPOINT), &origin)?;
     let o = out.display();
@@ -222,25 +220,16 @@ fn main() -> anyhow::Result<()> {
 
 /// A fresh trainer of the checkpoint's preset (seed `seed`, fresh Adam states, iteration
 /// 0) with the checkpoint's network and normalisers: a new run that starts from the clone.
-fn trainer_of(ck: &std::path::Path, device: burn::tensor::Device, seed: u64, overrides: &[String]) -> anyhow::Result<stac_mpc::ppo::train::Trainer> {
+/// Also the checkpoint's preset origin.
+fn trainer_of(ck: &std::path::Path, device: burn::tensor::Device, seed: u64, overrides: &[String]) -> anyhow::Result<(stac_mpc::ppo::train::Trainer, String)> {
     use stac_mpc::ppo::checkpoint::{TrainState, load_net, read_meta, resolve};
     let dir = resolve(ck)?;
-    let (_, preset) = read_meta(&dir)?;
+    let (meta, preset) = read_meta(&dir)?;
     let preset = preset.with_overrides(overrides)?;
     let state: TrainState = serde_json::from_str(&std::fs::read_to_string(dir.join("state.json"))?)?;
     let mut trainer = stac_mpc::ppo::train::Trainer::new(preset, device, seed)?;
     trainer.net = load_net(&dir, &trainer.preset, &trainer.ad_device)?;
     trainer.obs_norm = state.obs_norm;
     trainer.ret_norm = state.ret_norm;
-    Ok(trainer)
+    Ok((trainer, meta.preset_origin))
 }
-
-fn preset_origin_of(ck: &std::path::Path) -> String {
-    stac_mpc::ppo::checkpoint::resolve(ck)
-        .ok()
-        .and_then(|d| stac_mpc::ppo::checkpoint::read_meta(&d).ok())
-        .map(|(m, _)| m.preset_origin)
-        .unwrap_or_default()
-}
-
-use rand::{Rng, SeedableRng};

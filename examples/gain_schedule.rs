@@ -45,10 +45,8 @@ impl Scheduled {
     fn new(cfg: MpcConfig, u_h: &Input, k: f64, radius_m: f64, window: Option<usize>) -> Self {
         let t = cfg.horizon;
         let zeros = vec![VecW::zeros(); t + 1];
-        // raw with q_floor + q_scale softplus(raw) = k q0: softplus(raw) = (k − φ) ln 2 / (1 − φ).
-        let phi = cfg.q_floor_fraction;
-        let sp = (k - phi) * std::f64::consts::LN_2 / (1.0 - phi);
-        let raw_pos = (sp.exp() - 1.0).ln();
+        // raw with q_floor + q_scale softplus(raw) = k q0 (k ≥ 1 is checked in main).
+        let raw_pos = cfg.raw_for_q_multiple(k).expect("k ≥ 1 lies above the floor");
         let raw: Vec<VecW> = (0..=t).map(|_| VecW::from_fn(|j, _| if j < 3 { raw_pos } else { 0.0 })).collect();
         Self { opts: cfg.sqp_options(), base: cfg.parameterise(&zeros, &zeros, u_h), stiff: cfg.parameterise(&raw, &zeros, u_h), cfg, radius_m, window, seen: Vec::new() }
     }

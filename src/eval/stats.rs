@@ -50,15 +50,19 @@ pub fn binomial_cdf(k: usize, n: usize, p: f64) -> f64 {
         return 0.0;
     }
     // ln pmf(i) from ln pmf(0) = n ln(1 − p) by the ratio (n − i)/(i + 1) · p/(1 − p).
+    // A running log-sum-exp: `top` the largest term so far, `sum` the terms scaled by it.
     let (lq, lr) = ((1.0 - p).ln(), (p / (1.0 - p)).ln());
-    let mut terms = Vec::with_capacity(k + 1);
-    let mut l = n as f64 * lq;
+    let (mut l, mut top, mut sum) = (n as f64 * lq, f64::NEG_INFINITY, 0.0);
     for i in 0..=k {
-        terms.push(l);
+        if l > top {
+            sum = sum * (top - l).exp() + 1.0;
+            top = l;
+        } else {
+            sum += (l - top).exp();
+        }
         l += ((n - i) as f64 / (i + 1) as f64).ln() + lr;
     }
-    let top = terms.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-    (top + terms.iter().map(|t| (t - top).exp()).sum::<f64>().ln()).exp().min(1.0)
+    (top + sum.ln()).exp().min(1.0)
 }
 
 /// The one-sided Clopper–Pearson upper confidence bound on a failure probability from
@@ -180,14 +184,11 @@ mod tests {
         // Coverage: with a true rate of 4 % and 40 trials, the bound lies below the truth in at
         // most 5 % of repetitions (a seeded generator, 4000 repetitions; exact coverage of a
         // Clopper–Pearson bound is at least 95 %).
-        let mut state: u64 = 12345;
-        let mut uniform = || {
-            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (state >> 11) as f64 / (1u64 << 53) as f64
-        };
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12345);
         let misses = (0..4000)
             .filter(|_| {
-                let k = (0..40).filter(|_| uniform() < 0.04).count();
+                let k = (0..40).filter(|_| rng.random::<f64>() < 0.04).count();
                 binomial_upper(k, 40, 0.95) < 0.04
             })
             .count();

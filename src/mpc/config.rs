@@ -304,6 +304,19 @@ impl MpcConfig {
         (q0.map(|v| phi * v), q0.map(|v| (1.0 - phi) * v / std::f64::consts::LN_2))
     }
 
+    /// The raw output that scales a Q entry to `k` times its fixed weight under the default
+    /// cost map: q_floor + q_scale softplus(raw) = k q0, i.e. softplus(raw) = (k − φ) ln 2 /
+    /// (1 − φ) with φ = `q_floor_fraction` (the same for every entry and stage). None for
+    /// k ≤ φ, which the map cannot reach, and under the authors' cost map (not of this form).
+    pub fn raw_for_q_multiple(&self, k: f64) -> Option<f64> {
+        if self.cost_map == CostMap::Authors {
+            return None;
+        }
+        let phi = self.q_floor_fraction;
+        let sp = (k - phi) * std::f64::consts::LN_2 / (1.0 - phi);
+        (sp > 0.0).then(|| sp.exp_m1().ln())
+    }
+
     /// Q_i and P_i from raw network outputs (`raw_q[i]`, `raw_p[i]`, i = 0..=T) on the host,
     /// for the vehicle whose hover input is `u_h` (used by [`CostMap::Authors`] only).
     pub fn parameterise(&self, raw_q: &[VecW], raw_p: &[VecW], u_h: &crate::quadrotor::Input) -> (Vec<VecW>, Vec<VecW>) {
@@ -343,6 +356,25 @@ impl MpcConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_raw_for_a_q_multiple_scales_every_entry_and_stage_by_it() {
+        let cfg = MpcConfig::default();
+        let u_h = crate::quadrotor::QuadrotorParams::default().hover_input();
+        let zeros = vec![VecW::zeros(); cfg.horizon + 1];
+        let (q0, _) = cfg.parameterise(&zeros, &zeros, &u_h);
+        for k in [0.5, 1.0, 4.0, 10.0] {
+            let raw = cfg.raw_for_q_multiple(k).unwrap();
+            let (q, _) = cfg.parameterise(&vec![VecW::from_element(raw); cfg.horizon + 1], &zeros, &u_h);
+            for (qi, q0i) in q.iter().zip(&q0) {
+                for j in 0..16 {
+                    assert!((qi[j] - k * q0i[j]).abs() <= 1e-9 * k * q0i[j], "k = {k}, entry {j}: {} against {}", qi[j], k * q0i[j]);
+                }
+            }
+        }
+        assert_eq!(cfg.raw_for_q_multiple(1.0).map(|r| r.abs() < 1e-12), Some(true), "raw 0 is the fixed weight");
+        assert_eq!(cfg.raw_for_q_multiple(cfg.q_floor_fraction), None, "the floor is not reachable");
+    }
 
     #[test]
     fn raw_zero_gives_the_preset_weights_and_the_floor_bounds_q() {
