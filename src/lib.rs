@@ -13,6 +13,7 @@
 //! - [`preset`]: the TOML presets under `model/`;
 //! - [`device`]: backend selection (`--device`);
 //! - [`bench`]: throughput measurements behind `stac bench`;
+//! - [`tblog`]: TensorBoard event files of a training run's scalars;
 //! - [`rng`]: the seeded random streams; [`io`]: atomic file output; [`error`]: typed errors;
 //! - [`cli`]: the `stac` command line.
 
@@ -34,3 +35,4 @@ pub mod quadrotor;
 pub mod reproduce;
 pub mod rng;
 pub mod stability;
+pub mod tblog;

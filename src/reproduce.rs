@@ -199,7 +199,7 @@ fn eval_config(base: &Preset, mode: MpcState) -> crate::env::ScenarioConfig {
 }
 
 /// The model preset of `policy` on `scenario`, resized for `size`.
-fn preset_of(policy: &str, scenario: ScenarioKind, size: Size, overrides: &[String]) -> anyhow::Result<Preset> {
+pub fn preset_of(policy: &str, scenario: ScenarioKind, size: Size, overrides: &[String]) -> anyhow::Result<Preset> {
     let name = match scenario {
         ScenarioKind::Reach => format!("{policy}.toml"),
         ScenarioKind::Obstacle => format!("{policy}-obstacle.toml"),

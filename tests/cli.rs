@@ -155,6 +155,20 @@ fn train_then_resume_then_eval_and_certify_the_checkpoint() {
     assert!(o.status.success(), "{}", text(&o.stderr));
     let lines = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap();
     assert_eq!(lines.lines().count(), 2, "{lines}");
+    // The TensorBoard event file holds the same two iterations, once each, with the log's figures.
+    let (events, torn) = stac_mpc::tblog::read_events(&run.join(stac_mpc::tblog::EVENT_FILE)).unwrap();
+    assert!(!torn);
+    let steps: Vec<_> = events.iter().filter(|e| e.summary.is_some()).collect();
+    assert_eq!(steps.iter().map(|e| e.step).collect::<Vec<_>>(), vec![1, 2]);
+    for (e, line) in steps.iter().zip(lines.lines()) {
+        let m: serde_json::Value = serde_json::from_str(line).unwrap();
+        let values = &e.summary.as_ref().unwrap().value;
+        for key in ["episode_return", "reward_per_step", "approx_kl", "clip_fraction", "regulariser", "crash_rate", "collision_rate"] {
+            let want = m[key].as_f64().map(|x| x as f32);
+            let got = values.iter().find(|v| v.tag.ends_with(&format!("/{key}"))).and_then(|v| v.simple_value);
+            assert_eq!(got, want, "step {} {key}", e.step);
+        }
+    }
     // Evaluate against the baselines.
     let ev = dir.path().join("eval");
     let o = stac(&[

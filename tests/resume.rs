@@ -5,7 +5,8 @@
 //! user would (`--resume` once the directory holds a run, the same command otherwise)
 //! until it finishes. The finished run must equal an uninterrupted one with the same
 //! seed: `metrics.jsonl` (timings aside), the weights, Adam's state and the training
-//! state, for `stac` (regularised) and `vanilla` (every `margin_min` is null).
+//! state, for `stac` (regularised) and `vanilla` (every `margin_min` is null), and the
+//! TensorBoard event file (every step once, in order, with the same values).
 
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -51,6 +52,8 @@ struct Outcome {
     model: Vec<(String, String)>,
     optim: Vec<(String, String)>,
     state: Vec<u8>,
+    /// The event file's (step, [(tag, value bits)]) without the wall-clock scalars.
+    events: Vec<(i64, Vec<(String, u32)>)>,
 }
 
 fn outcome(run: &Path) -> Outcome {
@@ -67,7 +70,17 @@ fn outcome(run: &Path) -> Outcome {
     let read = |f: &str| std::fs::read(ck.join(f)).unwrap_or_else(|e| panic!("{}: {e}", ck.join(f).display()));
     let model = read("model.bpk");
     let ids = param_ids(&model);
-    Outcome { metrics, model: canonical(&model, &ids), optim: canonical(&read("optim.bpk"), &ids), state: read("state.json") }
+    let (events, torn) = stac_mpc::tblog::read_events(&run.join(stac_mpc::tblog::EVENT_FILE)).unwrap();
+    assert!(!torn, "a finished run's event file ends inside a record");
+    assert_eq!(events.first().and_then(|e| e.file_version.as_deref()), Some(stac_mpc::tblog::FILE_VERSION));
+    let events = events
+        .into_iter()
+        .filter_map(|e| {
+            let values = e.summary?.value.into_iter().filter(|v| !v.tag.starts_with("time/")).map(|v| (v.tag, v.simple_value.unwrap().to_bits())).collect();
+            Some((e.step, values))
+        })
+        .collect();
+    Outcome { metrics, model: canonical(&model, &ids), optim: canonical(&read("optim.bpk"), &ids), state: read("state.json"), events }
 }
 
 /// A burnpack record as (name, content) pairs, sorted, with Burn's parameter ids replaced
@@ -146,6 +159,9 @@ fn assert_same(got: &Outcome, want: &Outcome, run: &Path) {
     }
     let first = got.state.iter().zip(&want.state).position(|(a, b)| a != b);
     assert!(got.state == want.state, "{}: checkpoint/state.json differs (first difference at byte {first:?})", run.display());
+    let steps: Vec<i64> = got.events.iter().map(|e| e.0).collect();
+    assert_eq!(steps, (1..=want.metrics.len() as i64).collect::<Vec<_>>(), "{}: TensorBoard steps", run.display());
+    assert!(got.events == want.events, "{}: TensorBoard values differ from the uninterrupted run's", run.display());
 }
 
 /// xorshift64*: the test's own seeded stream of kill moments.

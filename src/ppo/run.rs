@@ -8,6 +8,9 @@
 //! <run>/checkpoint/     the last checkpoint (see [`super::checkpoint`]), holding the
 //!                       metrics lines that belong to it
 //! <run>/learning.png    the learning curves (at the end of each invocation)
+//! <run>/events.out.tfevents.stac
+//!                       the same scalars for TensorBoard (see [`crate::tblog`]): one
+//!                       event per iteration, appended after its metrics line
 //! <run>/.lock           held (flock) by the one process that trains the run
 //! ```
 //!
@@ -36,6 +39,7 @@ use super::checkpoint;
 use super::train::{IterationMetrics, Trainer};
 use crate::io::write_atomic;
 use crate::preset::Preset;
+use crate::tblog::EventLog;
 
 /// `run.json`.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -93,6 +97,8 @@ pub struct RunDir {
     origin: String,
     /// Things the user should be told (recoveries, cut lines), in order.
     notes: Vec<String>,
+    /// The TensorBoard event file (rank 0 only), holding one event per line of the log.
+    events: Option<EventLog>,
     /// Rank 0's lock on the directory; None on the other ranks of a job of several
     /// processes, which never write ([`crate::dist`]).
     _lock: Option<Lock>,
@@ -156,7 +162,7 @@ impl RunDir {
     /// `config.toml`, then `run.json`.
     pub fn create(root: &Path, trainer: &Trainer, info: &RunInfo, origin: &str) -> anyhow::Result<Self> {
         if !crate::dist::Dist::current().is_root() {
-            return Ok(Self { root: root.to_path_buf(), lines: Vec::new(), history: Vec::new(), origin: origin.to_string(), notes: Vec::new(), _lock: None });
+            return Ok(Self { root: root.to_path_buf(), lines: Vec::new(), history: Vec::new(), origin: origin.to_string(), notes: Vec::new(), events: None, _lock: None });
         }
         Self::ensure_free(root)?;
         std::fs::create_dir_all(root).with_context(|| format!("cannot create output directory {}", root.display()))?;
@@ -164,7 +170,8 @@ impl RunDir {
         remove_stale_temporaries(root)?;
         write_atomic(&root.join(Self::CONFIG), toml::to_string(&trainer.preset)?.as_bytes())?;
         write_atomic(&root.join(Self::RUN), serde_json::to_string_pretty(info)?.as_bytes())?;
-        Ok(Self { root: root.to_path_buf(), lines: Vec::new(), history: Vec::new(), origin: origin.to_string(), notes: Vec::new(), _lock: Some(lock) })
+        let (events, _) = EventLog::open(root, &[])?;
+        Ok(Self { root: root.to_path_buf(), lines: Vec::new(), history: Vec::new(), origin: origin.to_string(), notes: Vec::new(), events: Some(events), _lock: Some(lock) })
     }
 
     /// Opens the run in `root` to continue it (see the module doc): recovers an
@@ -293,9 +300,14 @@ impl RunDir {
             .map(|m| m.preset_origin)
             .filter(|o| !o.is_empty())
             .unwrap_or_else(|| format!("{}/{}", root.display(), Self::CONFIG));
-        let dir = Self { root: root.to_path_buf(), lines: owned, history, origin, notes, _lock: lock };
+        let mut dir = Self { root: root.to_path_buf(), lines: owned, history, origin, notes, events: None, _lock: lock };
         if writer {
             dir.write_log()?;
+            // The event file is cut back to the same iterations as the log.
+            let steps = dir.history.iter().map(crate::tblog::scalars_of).collect::<anyhow::Result<Vec<_>>>()?;
+            let (events, note) = EventLog::open(root, &steps)?;
+            dir.events = Some(events);
+            dir.notes.extend(note);
         }
         Ok((dir, trainer, how))
     }
@@ -346,12 +358,16 @@ impl RunDir {
             trainer.iteration
         );
         self.lines.push(serde_json::to_string(&m)?);
+        let (m_iteration, scalars) = (m.iteration, crate::tblog::scalars_of(&m)?);
         self.history.push(m);
         if self._lock.is_none() {
             // A rank other than 0 of a job: rank 0 writes for it.
             return Ok(());
         }
         self.write_log()?;
+        if let Some(events) = &mut self.events {
+            events.append(m_iteration as i64, &scalars)?;
+        }
         crate::io::crash_point("metrics-written");
         if save {
             checkpoint::save_with_log(trainer, &self.checkpoint_path(), &self.origin, Some(&self.lines))?;
