@@ -742,13 +742,28 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
                 args.model.display()
             );
             if ck_preset.mpc != preset.mpc {
-                println!(
-                    "note: certifying with the [mpc] of {}, not the one {} was trained with (they differ in {}); for that one pass --model with the checkpoint's preset.toml",
-                    args.model.display(),
+                // The network's raw outputs are one [32] row per stage of its training horizon:
+                // another horizon is another network.
+                anyhow::ensure!(
+                    ck_preset.mpc.horizon == preset.mpc.horizon,
+                    "{} was trained for an MPC horizon of {} (its network outputs cost weights for {} stages); {} asks for {}:                      certify it with --model {}/config.toml (or without --set mpc.horizon)",
                     path.display(),
-                    differing_fields("mpc", &preset.mpc, &ck_preset.mpc).join(", ")
+                    ck_preset.mpc.horizon,
+                    ck_preset.mpc.horizon + 1,
+                    args.model.display(),
+                    preset.mpc.horizon,
+                    path.display()
+                );
+                println!(
+                    "note: certifying the network of {} with the [mpc] of {} (it differs from the one it was trained with in {}):                      the MPC and the map from the network's outputs to Q, P are both {}'s; for the trained policy pass --model with the checkpoint's config.toml",
+                    path.display(),
+                    args.model.display(),
+                    differing_fields("mpc", &preset.mpc, &ck_preset.mpc).join(", "),
+                    args.model.display()
                 );
             }
+            // One consistent policy: the MPC it flies with and the cost map that feeds it.
+            policy.cost = crate::nets::CostParameterisation::new(&preset.mpc, &model.params);
             policy.mpc = preset.mpc.clone();
             (policy, path.display().to_string())
         }

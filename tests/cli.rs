@@ -189,6 +189,58 @@ fn train_then_resume_then_eval_and_certify_the_checkpoint() {
     assert!(cert.contains("A_δ") && cert.contains("ρ_mpc") && cert.contains("condition s > 0"), "{cert}");
 }
 
+/// `stac certify --model X --checkpoint C` where X's `[mpc]` differs from C's certifies one
+/// consistent policy: its report equals that of C with X's `[mpc]` written into C's own
+/// preset (so that the MPC and the map from the network's outputs to Q, P come from one
+/// preset). A different horizon, which the network's output shape cannot serve, is refused.
+#[test]
+fn certify_with_another_mpc_certifies_one_consistent_policy_or_refuses() {
+    use stac_mpc::preset::Preset;
+    let dir = tempfile::tempdir().unwrap();
+    let model = tiny_model(dir.path());
+    let run = dir.path().join("run");
+    let o = stac(&["train", "--model", model.to_str().unwrap(), "--out", run.to_str().unwrap(), "--iterations", "1"]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let config = run.join("config.toml");
+    let certify = |model: &Path, ck: &Path, set: Option<&str>, json: &Path| {
+        let mut args = vec!["certify", "--model", model.to_str().unwrap(), "--checkpoint", ck.to_str().unwrap()];
+        args.extend(["--samples", "2", "--steps", "4", "--pairs", "64", "--multistep", "0", "--json", json.to_str().unwrap()]);
+        if let Some(s) = set {
+            args.extend(["--set", s]);
+        }
+        let o = stac(&args);
+        assert!(o.status.success(), "{args:?}: {}", text(&o.stderr));
+        let mut r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(json).unwrap()).unwrap();
+        r.as_object_mut().unwrap().remove("model");
+        (r, text(&o.stdout))
+    };
+    for set in ["mpc.q_stage=[30.0, 30.0, 18.0, 3.2, 3.2, 0.6, 0.4, 0.4, 0.1, 0.01, 0.01, 0.01, 0.001, 0.05, 0.05, 0.03]", "mpc.p_form=\"scaled\""] {
+        let (mixed, said) = certify(&config, &run, Some(set), &dir.path().join("mixed.json"));
+        assert!(said.contains("note: certifying the network of"), "{said}");
+        // The same network with the override in its own preset: one policy by construction.
+        let edited = dir.path().join(format!("edited-{}", set.len()));
+        std::fs::create_dir_all(edited.join("checkpoint")).unwrap();
+        for f in std::fs::read_dir(run.join("checkpoint")).unwrap() {
+            let f = f.unwrap();
+            std::fs::copy(f.path(), edited.join("checkpoint").join(f.file_name())).unwrap();
+        }
+        let preset = Preset::load(&config).unwrap().with_overrides(&[set.to_string()]).unwrap();
+        let text_of = toml::to_string(&preset).unwrap();
+        std::fs::write(edited.join("checkpoint/preset.toml"), &text_of).unwrap();
+        std::fs::write(edited.join("config.toml"), &text_of).unwrap();
+        let (whole, said) = certify(&edited.join("config.toml"), &edited, None, &dir.path().join("whole.json"));
+        assert!(!said.contains("note: certifying the network of"), "{said}");
+        assert_eq!(mixed, whole, "--set {set}: the certified policy is not the one its preset describes");
+        // And the override matters: without it the report differs.
+        let (plain, _) = certify(&config, &run, None, &dir.path().join("plain.json"));
+        assert_ne!(plain, mixed, "--set {set} did not reach the certificate");
+    }
+    let o = stac(&["certify", "--model", config.to_str().unwrap(), "--checkpoint", run.to_str().unwrap(), "--set", "mpc.horizon=12", "--samples", "2", "--steps", "4"]);
+    assert!(!o.status.success(), "a horizon the network cannot serve was certified");
+    let err = text(&o.stderr);
+    assert!(err.contains("horizon of 10") && err.contains("asks for 12") && !err.contains("panicked"), "{err}");
+}
+
 #[test]
 fn eval_of_a_missing_or_corrupt_checkpoint_is_a_clear_error() {
     let dir = tempfile::tempdir().unwrap();
