@@ -399,3 +399,32 @@ fn a_renamed_flag_preset_or_field_is_caught() {
         assert!(caught, "`{cmd}` was not caught");
     }
 }
+
+#[test]
+fn every_relative_link_of_the_docs_points_to_a_file_that_exists() {
+    let mut broken = Vec::new();
+    let mut checked = 0;
+    for doc in documents() {
+        let text = std::fs::read_to_string(&doc).unwrap();
+        let base = doc.parent().unwrap();
+        for (k, line) in text.lines().enumerate() {
+            let mut rest = line;
+            while let Some(at) = rest.find("](") {
+                let after = &rest[at + 2..];
+                let Some(end) = after.find(')') else { break };
+                let target = &after[..end];
+                rest = &after[end..];
+                if target.contains("://") || target.starts_with('#') || target.starts_with("mailto:") || target.contains(' ') {
+                    continue;
+                }
+                let path = target.split('#').next().unwrap();
+                checked += 1;
+                if !base.join(path).exists() {
+                    broken.push(format!("{}:{}: ({target})", doc.strip_prefix(root()).unwrap().display(), k + 1));
+                }
+            }
+        }
+    }
+    assert!(checked >= 20, "only {checked} links found: the extraction is broken");
+    assert!(broken.is_empty(), "links to files that do not exist:\n{}", broken.join("\n"));
+}
