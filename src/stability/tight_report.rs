@@ -261,12 +261,12 @@ fn rows(net: &NetworkTight, mpc: &[MpcTight], margin: &MarginReport, statics: &[
     if let (Some(b), Some(t)) = (sound.block, &net.block) {
         push("L_g LayerNorm", Some(b.ln[0]), Some(b.ln[1]), t.ln, true, "ℓ2 row");
         push("α₂ + FFN", Some(b.ffn), Some(b.ffn), t.ffn, true, "spectral");
-        push("L_MHA,z", Some(b.mha_z[0]), Some(b.mha_z[1]), t.mha_z, true, "|·|_{2,∞}, R = √D");
-        push("L_MHA,p", Some(b.mha_p[0]), Some(b.mha_p[1]), t.mha_p, true, "|·|_{2,∞}, R = √D");
+        push("L_MHA,z", Some(b.mha_z[0]), Some(b.mha_z[1]), t.mha_z, true, "|·|_{2,∞}, token radius R = s√D");
+        push("L_MHA,p", Some(b.mha_p[0]), Some(b.mha_p[1]), t.mha_p, true, "|·|_{2,∞}, token radius R = s√D");
         push("A_δ", Some(b.a_delta[0]), Some(b.a_delta[1]), t.a_delta, true, "|·|_{2,∞}");
         push("B_δ", Some(b.b_delta[0]), Some(b.b_delta[1]), t.b_delta, true, "|·|_{2,∞}");
     }
-    push("L_Γ features", Some(sound.net.l_gamma), Some(sound.net.l_gamma), net.l_gamma, true, "ℓ2 state → ℓ2 token (×√2 observation)");
+    push("L_Γ features", Some(sound.net.l_gamma), Some(sound.net.l_gamma), net.l_gamma, true, "ℓ2 state → ℓ2 token, × observation gain √(1 + sec² θ̄) over X̃");
     push("L_Ψ actor head", Some(sound.net.l_psi), Some(sound.net.l_psi), net.l_psi, true, "to raw outputs (slopes in S_Y)");
     push("γ_z (worst)", None, Some(sound.margin.gamma_z.max), margin.gamma_z.max, true, "");
     push("γ_x (worst)", None, Some(sound.margin.gamma_x.max), margin.gamma_x.max, true, "");
