@@ -746,16 +746,17 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
                 // another horizon is another network.
                 anyhow::ensure!(
                     ck_preset.mpc.horizon == preset.mpc.horizon,
-                    "{} was trained for an MPC horizon of {} (its network outputs cost weights for {} stages); {} asks for {}:                      certify it with --model {}/config.toml (or without --set mpc.horizon)",
+                    "{} was trained for an MPC horizon of {} (its network outputs cost weights for {} stages); {} asks for {}: \
+                     certify it with the [mpc] it was trained with (--model set to its run's config.toml, without --set mpc.horizon)",
                     path.display(),
                     ck_preset.mpc.horizon,
                     ck_preset.mpc.horizon + 1,
                     args.model.display(),
-                    preset.mpc.horizon,
-                    path.display()
+                    preset.mpc.horizon
                 );
                 println!(
-                    "note: certifying the network of {} with the [mpc] of {} (it differs from the one it was trained with in {}):                      the MPC and the map from the network's outputs to Q, P are both {}'s; for the trained policy pass --model with the checkpoint's config.toml",
+                    "note: certifying the network of {} with the [mpc] of {} (it differs from the one it was trained with in {}): \
+                     the MPC and the map from the network's outputs to Q, P are both {}'s; for the trained policy pass --model with the checkpoint's config.toml",
                     path.display(),
                     args.model.display(),
                     differing_fields("mpc", &preset.mpc, &ck_preset.mpc).join(", "),

@@ -238,7 +238,7 @@ fn certify_with_another_mpc_certifies_one_consistent_policy_or_refuses() {
     let o = stac(&["certify", "--model", config.to_str().unwrap(), "--checkpoint", run.to_str().unwrap(), "--set", "mpc.horizon=12", "--samples", "2", "--steps", "4"]);
     assert!(!o.status.success(), "a horizon the network cannot serve was certified");
     let err = text(&o.stderr);
-    assert!(err.contains("horizon of 10") && err.contains("asks for 12") && !err.contains("panicked"), "{err}");
+    assert!(err.contains("horizon of 10") && err.contains("asks for 12") && err.contains("config.toml") && !err.contains("panicked"), "{err}");
 }
 
 #[test]

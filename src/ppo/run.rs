@@ -358,15 +358,18 @@ impl RunDir {
             trainer.iteration
         );
         self.lines.push(serde_json::to_string(&m)?);
-        let (m_iteration, scalars) = (m.iteration, crate::tblog::scalars_of(&m)?);
+        let event = match self.events {
+            Some(_) => Some((m.iteration as i64, crate::tblog::scalars_of(&m)?)),
+            None => None,
+        };
         self.history.push(m);
         if self._lock.is_none() {
             // A rank other than 0 of a job: rank 0 writes for it.
             return Ok(());
         }
         self.write_log()?;
-        if let Some(events) = &mut self.events {
-            events.append(m_iteration as i64, &scalars)?;
+        if let (Some(events), Some((step, scalars))) = (&mut self.events, event) {
+            events.append(step, &scalars)?;
         }
         crate::io::crash_point("metrics-written");
         if save {
