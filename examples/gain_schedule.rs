@@ -22,9 +22,9 @@ use stac_mpc::control::Controller;
 use stac_mpc::env::{BatchEnv, Termination};
 use stac_mpc::eval::stats::mean_interval;
 use stac_mpc::eval::{metrics, run_episodes};
-use stac_mpc::mpc::config::MpcConfig;
-use stac_mpc::mpc::problem::{Reference, VecW};
-use stac_mpc::mpc::solver::{MpcInstance, SqpOptions, solve};
+use stac_mpc::mpc::MpcConfig;
+use stac_mpc::mpc::{Reference, VecW};
+use stac_mpc::mpc::{MpcInstance, SqpOptions, solve};
 use stac_mpc::preset::Preset;
 use stac_mpc::quadrotor::{Input, Quadrotor};
 
@@ -86,7 +86,7 @@ impl Controller for Scheduled {
                 let x0 = *env.controller_state(i);
                 let target = env.target(i);
                 let (q, p) = if near[i] { &self.stiff } else { &self.base };
-                let soft = self.cfg.soft_constraints(params, env.obstacle(i).into_iter().copied().collect());
+                let soft = self.cfg.soft_constraints(params, env.obstacle(i).into_iter().map(stac_mpc::mpc::SphereConstraint::from).collect());
                 let inst = MpcInstance { x0, reference: Reference { p: target.p, q_d: target.q_d }, q, p, soft: &soft, warm_start: None };
                 solve(env.model(), &self.opts, &inst).u0
             })

@@ -17,8 +17,8 @@
 use rayon::prelude::*;
 use stac_mpc::bench::mpc_training_problems;
 use stac_mpc::env::ScenarioKind;
-use stac_mpc::mpc::batch::{MpcBatch, backward_batch, first_inputs, solve_batch};
-use stac_mpc::mpc::solver::{GradientPath, gradient_path_counts};
+use stac_mpc::mpc::{MpcBatch, backward_batch, first_inputs, solve_batch};
+use stac_mpc::mpc::{GradientPath, gradient_path_counts};
 
 /// The sphere 0.35 m ahead of x̃ (radius + margin 0.3 m), so that it is active.
 fn sphere_ahead(kind: ScenarioKind) -> Option<f64> {

@@ -16,10 +16,10 @@ use burn::tensor::activation::softplus;
 use burn::tensor::{Tensor, TensorData};
 use nalgebra::Vector3;
 use stac_mpc::device::{DeviceChoice, init_device};
-use stac_mpc::mpc::batch::MpcBatch;
-use stac_mpc::mpc::config::MpcConfig;
-use stac_mpc::mpc::op::mpc_first_input;
-use stac_mpc::mpc::problem::Reference;
+use stac_mpc::mpc::MpcBatch;
+use stac_mpc::mpc::MpcConfig;
+use stac_mpc::mpc::mpc_first_input;
+use stac_mpc::mpc::Reference;
 use stac_mpc::quadrotor::{Quadrotor, QuadrotorParams, State, yaw_quat};
 
 fn main() -> anyhow::Result<()> {

@@ -17,10 +17,10 @@ use std::time::Instant;
 use burn::tensor::{Tensor, TensorData};
 use stac_mpc::bench::mpc_bench_problem;
 use stac_mpc::device::{DeviceChoice, init_device};
-use stac_mpc::mpc::batch::{backward_batch, solve_batch, solve_batch_for_gradients};
-use stac_mpc::mpc::config::MpcConfig;
-use stac_mpc::mpc::op::mpc_first_input;
-use stac_mpc::mpc::solver::MpcSolution;
+use stac_mpc::mpc::{backward_batch, solve_batch, solve_batch_for_gradients};
+use stac_mpc::mpc::MpcConfig;
+use stac_mpc::mpc::mpc_first_input;
+use stac_mpc::mpc::MpcSolution;
 use stac_mpc::quadrotor::{Quadrotor, QuadrotorParams};
 
 fn main() -> anyhow::Result<()> {

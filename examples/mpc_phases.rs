@@ -17,10 +17,10 @@ use std::hint::black_box;
 use std::time::Instant;
 
 use stac_mpc::bench::mpc_bench_problem;
-use stac_mpc::mpc::batch::{backward_batch, solve_batch, solve_batch_for_gradients};
-use stac_mpc::mpc::config::MpcConfig;
+use stac_mpc::mpc::{backward_batch, solve_batch, solve_batch_for_gradients};
+use stac_mpc::mpc::MpcConfig;
 use stac_mpc::mpc::lq::{LANES, LqProblem, StageDynamics, VecX, factorize, factorize_lanes, first_input_response_into, solve_states};
-use stac_mpc::mpc::problem::{VecW, quadratise};
+use stac_mpc::mpc::{VecW, quadratise};
 use stac_mpc::quadrotor::{Quadrotor, QuadrotorParams, State, boxminus};
 
 fn arg(i: usize, default: usize) -> usize {

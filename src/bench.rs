@@ -148,24 +148,24 @@ pub struct MpcBench {
     /// Mean PCG relative residual of the forward solves (NaN with Riccati).
     pub mean_pcg_residual: f64,
     /// How many problems of the batch took each gradient path.
-    pub paths: crate::mpc::solver::GradientPathCounts,
+    pub paths: crate::mpc::GradientPathCounts,
 }
 
 /// A batch of `n` reach problems with the fixed-mpc weights from pseudo-random starts.
 pub fn mpc_bench_problem(
     model: &Quadrotor,
-    cfg: &crate::mpc::config::MpcConfig,
+    cfg: &crate::mpc::MpcConfig,
     n: usize,
     seed: u64,
-) -> (crate::mpc::batch::MpcBatch, Vec<f64>, Vec<f64>, Vec<f64>) {
-    use crate::mpc::problem::Reference;
+) -> (crate::mpc::MpcBatch, Vec<f64>, Vec<f64>, Vec<f64>) {
+    use crate::mpc::Reference;
     use crate::quadrotor::{State, yaw_quat};
     use nalgebra::Vector3;
     use rand::{Rng, SeedableRng};
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let (q, p) = cfg.fixed_weights(&model.params.hover_input());
     let soft = cfg.soft_constraints(&model.params, Vec::new());
-    let batch = crate::mpc::batch::MpcBatch {
+    let batch = crate::mpc::MpcBatch {
         model: model.clone(),
         opts: cfg.sqp_options(),
         horizon: cfg.horizon,
@@ -173,7 +173,7 @@ pub fn mpc_bench_problem(
         soft: vec![soft; n],
         warm_starts: None,
     };
-    let flat = |v: &[crate::mpc::problem::VecW]| v.iter().flat_map(|w| w.iter().cloned().collect::<Vec<_>>()).collect::<Vec<f64>>();
+    let flat = |v: &[crate::mpc::VecW]| v.iter().flat_map(|w| w.iter().cloned().collect::<Vec<_>>()).collect::<Vec<f64>>();
     let (qf, pf) = (flat(&q), flat(&p));
     let qs: Vec<f64> = (0..n).flat_map(|_| qf.iter().cloned()).collect();
     let ps: Vec<f64> = (0..n).flat_map(|_| pf.iter().cloned()).collect();
@@ -203,8 +203,8 @@ pub fn mpc_training_problems(
     seed: u64,
     raw: f64,
     sphere_ahead_m: Option<f64>,
-) -> (crate::mpc::batch::MpcBatch, Vec<f64>, Vec<f64>, Vec<f64>) {
-    use crate::mpc::problem::{Reference, VecW};
+) -> (crate::mpc::MpcBatch, Vec<f64>, Vec<f64>, Vec<f64>) {
+    use crate::mpc::{Reference, VecW};
     use rand::{Rng, SeedableRng};
     let preset = crate::preset::Preset::builtin(kind);
     let model = Quadrotor::new(preset.quadrotor.clone()).expect("shipped presets are valid");
@@ -213,13 +213,13 @@ pub fn mpc_training_problems(
     mpc.iterations = iterations;
     let env = BatchEnv::new(model.clone(), preset.scenario.clone(), ResetMode::Train, n, false, &mut EnvRng::new(seed, n))
         .expect("shipped presets are valid");
-    let batch = crate::mpc::batch::MpcBatch {
+    let batch = crate::mpc::MpcBatch {
         opts: mpc.sqp_options(),
         horizon: mpc.horizon,
         references: (0..n).map(|i| Reference { p: env.target(i).p, q_d: env.target(i).q_d }).collect(),
         soft: (0..n)
             .map(|i| {
-                let mut spheres: Vec<crate::env::Sphere> = env.obstacle(i).into_iter().copied().collect();
+                let mut spheres: Vec<crate::mpc::SphereConstraint> = env.obstacle(i).into_iter().map(crate::mpc::SphereConstraint::from).collect();
                 if let Some(d) = sphere_ahead_m {
                     let from = env.observed(i).p;
                     let to_goal = env.target(i).p - from;
@@ -251,13 +251,13 @@ pub fn mpc_training_problems(
 /// host's after one untimed solve, each of the op's after one untimed batch of its own).
 pub fn bench_mpc(
     model: &Quadrotor,
-    cfg: &crate::mpc::config::MpcConfig,
+    cfg: &crate::mpc::MpcConfig,
     device: &Device,
     n: usize,
     reps: usize,
 ) -> anyhow::Result<MpcBench> {
-    use crate::mpc::batch::{backward_batch, solve_batch, solve_batch_for_gradients};
-    use crate::mpc::op::mpc_first_input;
+    use crate::mpc::{backward_batch, solve_batch, solve_batch_for_gradients};
+    use crate::mpc::mpc_first_input;
     use burn::tensor::TensorData;
     use std::sync::Arc;
     let (batch, q, p, x0) = mpc_bench_problem(model, cfg, n, 0);
@@ -268,7 +268,7 @@ pub fn bench_mpc(
     // (also the rollout's forward).
     let warm = solve_batch(&batch, &q, &p, &x0);
     let warm_lean = solve_batch_for_gradients(&batch, &q, &p, &x0);
-    let paths = crate::mpc::solver::gradient_path_counts(&warm);
+    let paths = crate::mpc::gradient_path_counts(&warm);
     let rate = |f: &dyn Fn()| {
         let t0 = Instant::now();
         for _ in 0..reps {

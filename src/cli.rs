@@ -7,7 +7,7 @@ use anyhow::Context;
 use clap::{Args, Parser, Subcommand, ValueEnum};
 
 use crate::bench::{bench_backends, bench_env, bench_mpc};
-use crate::mpc::solver::LqSolver;
+use crate::mpc::LqSolver;
 use crate::control::{Controller, FixedMpcController, HoverController, PdController};
 use crate::device::{DEFAULT_DEVICE, DeviceChoice, init_device};
 use crate::env::{MpcState, ResetMode, ScenarioKind};
@@ -314,6 +314,48 @@ pub enum BenchCommand {
 }
 
 /// Options of `stac bench mpc`.
+
+/// [`LqSolver`] as a command-line value (the library's enum does not depend on clap).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum LqSolverArg {
+    /// Exact Riccati recursion (default); the backward reuses its factorisation.
+    Riccati,
+    /// Block-Jacobi PCG on the dual Schur complement (src/mpc/pcg.rs), `pcg_max_iters`
+    /// iterations (paper: 20); the backward runs PCG on the adjoint problem. The final
+    /// relative residuals are reported with the solver statistics.
+    Pcg,
+}
+
+/// [`TerminalCost`](crate::mpc::TerminalCost) as a command-line value.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
+pub enum TerminalCostArg {
+    /// ω_Tᵀ diag(Q_T) ω_T + P_Tᵀ ω_T + e_Tᵀ M e_T, with M the DARE solution at hover for
+    /// the running weights `q_stage` (src/mpc/problem.rs, `terminal_metric`): the
+    /// cost-to-go of the infinite-horizon LQR, so the horizon's end stands in for the rest
+    /// of the flight. M is a constant; the network's Q_T and P_T act on top of it.
+    Dare,
+    /// ω_Tᵀ diag(Q_T) ω_T + P_Tᵀ ω_T alone, the paper's form (and that of the checkpoints
+    /// trained before `dare` became the default).
+    Diagonal,
+}
+
+impl From<TerminalCostArg> for crate::mpc::TerminalCost {
+    fn from(a: TerminalCostArg) -> Self {
+        match a {
+            TerminalCostArg::Dare => Self::Dare,
+            TerminalCostArg::Diagonal => Self::Diagonal,
+        }
+    }
+}
+
+impl From<LqSolverArg> for LqSolver {
+    fn from(a: LqSolverArg) -> Self {
+        match a {
+            LqSolverArg::Riccati => LqSolver::Riccati,
+            LqSolverArg::Pcg => LqSolver::Pcg,
+        }
+    }
+}
 #[derive(Debug, Args)]
 pub struct BenchMpcArgs {
     /// Problems per batch.
@@ -323,8 +365,8 @@ pub struct BenchMpcArgs {
     #[arg(long, value_delimiter = ',', default_values_t = [1, 2, 3, 5])]
     pub iterations: Vec<usize>,
     /// LQ solver.
-    #[arg(long, value_enum, default_value_t = LqSolver::Riccati)]
-    pub solver: LqSolver,
+    #[arg(long, value_enum, default_value_t = LqSolverArg::Riccati)]
+    pub solver: LqSolverArg,
     /// PCG iterations (with --solver pcg).
     #[arg(long, default_value_t = 20)]
     pub pcg_iters: usize,
@@ -334,7 +376,7 @@ pub struct BenchMpcArgs {
     /// Terminal cost (default: the reach preset's, `dare`): `diagonal` times the paper's
     /// form alone, to measure what the DARE term costs.
     #[arg(long, value_enum)]
-    pub terminal_cost: Option<crate::mpc::config::TerminalCost>,
+    pub terminal_cost: Option<TerminalCostArg>,
 }
 
 /// Options of `stac bench train`.
@@ -452,9 +494,9 @@ pub fn run() -> anyhow::Result<()> {
             crate::budget::mpc_batch(args.batch, preset.mpc.horizon + 1).check()?;
             let model = Quadrotor::new(preset.quadrotor)?;
             let mut cfg = preset.mpc.clone();
-            cfg.solver = args.solver;
+            cfg.solver = args.solver.into();
             cfg.pcg_max_iters = args.pcg_iters;
-            cfg.terminal_cost = args.terminal_cost.unwrap_or(cfg.terminal_cost);
+            cfg.terminal_cost = args.terminal_cost.map_or(cfg.terminal_cost, Into::into);
             let device = init_device(cli.device)?;
             println!(
                 "bench mpc: batch {}, T = {}, {:?} LQ solver, {:?} terminal cost, device {}, {} rayon threads, mean of {} batches",

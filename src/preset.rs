@@ -17,7 +17,7 @@ use serde::{Deserialize, Serialize};
 use crate::control::PdGains;
 use crate::env::{ScenarioConfig, ScenarioKind};
 use crate::error::ConfigError;
-use crate::mpc::config::MpcConfig;
+use crate::mpc::MpcConfig;
 use crate::nets::NetConfig;
 use crate::ppo::config::PpoConfig;
 use crate::quadrotor::QuadrotorParams;
@@ -318,7 +318,7 @@ mod tests {
     fn overrides_set_fields_broadcast_scalars_and_name_bad_keys() {
         let base = Preset::builtin(ScenarioKind::Obstacle);
         let p = base.with_overrides(&["mpc.p_form=target-offset".into(), "scenario.noise=0".into(), "ppo.n_envs=4".into()]).unwrap();
-        assert_eq!(p.mpc.p_form, crate::mpc::config::PForm::TargetOffset);
+        assert_eq!(p.mpc.p_form, crate::mpc::PForm::TargetOffset);
         assert_eq!(p.scenario.noise, [0.0; 12]);
         assert_eq!(p.ppo.n_envs, 4);
         assert_eq!((p.quadrotor, p.scenario.disturbance), (base.quadrotor.clone(), base.scenario.disturbance));

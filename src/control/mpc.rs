@@ -6,10 +6,17 @@ use rayon::prelude::*;
 
 use super::Controller;
 use crate::env::BatchEnv;
-use crate::mpc::config::{InitialGuess, MpcConfig};
-use crate::mpc::problem::{Reference, VecW};
-use crate::mpc::solver::{MpcInstance, SolveStats, SqpOptions, solve};
+use crate::env::Sphere;
+use crate::mpc::{InitialGuess, MpcConfig, MpcInstance, Reference, SolveStats, SphereConstraint, SqpOptions, VecW, solve};
 use crate::quadrotor::Input;
+
+/// A scenario's obstacle as the MPC's keep-out constraint (the same centre and radius; the
+/// MPC adds its margin).
+impl From<&Sphere> for SphereConstraint {
+    fn from(s: &Sphere) -> Self {
+        Self { centre: s.centre, radius_m: s.radius_m }
+    }
+}
 
 /// Batches below this size are solved on the calling thread.
 const PAR_MIN_BATCH: usize = 16;
@@ -80,7 +87,7 @@ impl Controller for FixedMpcController {
         let previous = &self.previous;
         let solve_one = |i: usize| {
             let target = env.target(i);
-            let soft = self.cfg.soft_constraints(params, env.obstacle(i).into_iter().copied().collect());
+            let soft = self.cfg.soft_constraints(params, env.obstacle(i).into_iter().map(SphereConstraint::from).collect());
             let inst = MpcInstance {
                 x0: *env.controller_state(i),
                 reference: Reference { p: target.p, q_d: target.q_d },

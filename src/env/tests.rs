@@ -237,7 +237,7 @@ fn mpc_state_gives_the_controllers_the_plant_state_or_the_observed_one() {
     let mut pd = PdController { gains: PdGains::default() };
     assert_eq!(fly(0.4, MpcState::True, &mut pd), fly(0.0, MpcState::True, &mut pd));
     assert_ne!(fly(0.4, MpcState::Observed, &mut pd), fly(0.0, MpcState::Observed, &mut pd));
-    let mut mpc = FixedMpcController::new(crate::mpc::config::MpcConfig::default(), &crate::quadrotor::QuadrotorParams::default());
+    let mut mpc = FixedMpcController::new(crate::mpc::MpcConfig::default(), &crate::quadrotor::QuadrotorParams::default());
     assert_eq!(fly(0.4, MpcState::True, &mut mpc), fly(0.0, MpcState::True, &mut mpc));
 }
 

@@ -411,14 +411,14 @@ mod tests {
         use crate::control::FixedMpcController;
         let preset = Preset::builtin(ScenarioKind::Obstacle);
         let model = Quadrotor::new(preset.quadrotor.clone()).unwrap();
-        let collisions = |mpc: crate::mpc::config::MpcConfig| {
+        let collisions = |mpc: crate::mpc::MpcConfig| {
             let mut ctrl = FixedMpcController::new(mpc, &preset.quadrotor);
             let traces = run_episodes_with(&model, &preset.scenario, &mut ctrl, 60, 1, ResetMode::Train, &mut || {}).unwrap();
             metrics("fixed-mpc", &traces, preset.scenario.success_radius_m).collisions
         };
         let shipped = collisions(preset.mpc.clone());
         assert!(shipped <= 4, "shipped weights: {shipped}/60 training episodes collide");
-        let shared = collisions(crate::mpc::config::MpcConfig { obstacle_weight: preset.mpc.soft_weight, ..preset.mpc.clone() });
+        let shared = collisions(crate::mpc::MpcConfig { obstacle_weight: preset.mpc.soft_weight, ..preset.mpc.clone() });
         assert!(shared >= 20, "with the input box's weight only {shared}/60 collide: the test no longer tells the weights apart");
     }
 
@@ -430,7 +430,7 @@ mod tests {
     #[test]
     fn the_default_fixed_mpc_settles_without_noise_and_the_diagonal_terminal_does_not() {
         use crate::control::FixedMpcController;
-        use crate::mpc::config::TerminalCost;
+        use crate::mpc::TerminalCost;
         for (kind, episodes) in [(ScenarioKind::Reach, 12), (ScenarioKind::Obstacle, 1)] {
             let (model, cfg, _) = quiet(kind);
             let mpc = Preset::builtin(kind).mpc;
@@ -440,7 +440,7 @@ mod tests {
             assert_eq!((m.crashes, m.collisions), (0, 0), "{kind:?}: {m:?}");
             assert!(m.settle_tilt_swing_max_rad <= 5e-3, "{kind:?}: last-second tilt swing {:.4} rad", m.settle_tilt_swing_max_rad);
             assert!(m.settle_pos_err_peak_max_m <= 2e-3, "{kind:?}: last-second position error {:.4} m", m.settle_pos_err_peak_max_m);
-            let diagonal = crate::mpc::config::MpcConfig { terminal_cost: TerminalCost::Diagonal, ..mpc };
+            let diagonal = crate::mpc::MpcConfig { terminal_cost: TerminalCost::Diagonal, ..mpc };
             let traces = run_episodes(&model, &cfg, &mut FixedMpcController::new(diagonal, &model.params), episodes, 0).unwrap();
             let swing = traces.iter().filter_map(EpisodeTrace::settling).map(|s| s.tilt_swing_rad).fold(0.0, f64::max);
             assert!(!(swing <= 0.02), "{kind:?}: the diagonal terminal cost settled too (swing {swing:.4} rad)");

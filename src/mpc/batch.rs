@@ -638,7 +638,7 @@ fn zero(gq: &mut [f64], gp: &mut [f64]) {
 
 #[cfg(test)]
 pub(crate) fn test_batch(n: usize, iterations: usize, with_obstacle: bool) -> MpcBatch {
-    use crate::env::Sphere;
+    use crate::mpc::problem::SphereConstraint as Sphere;
     use crate::quadrotor::{QuadrotorParams, yaw_quat};
     let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
     let soft = SoftConstraints {

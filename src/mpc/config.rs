@@ -17,8 +17,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::problem::{SoftConstraints, VecW};
-use crate::env::Sphere;
+use super::problem::{SoftConstraints, SphereConstraint, VecW};
 use crate::quadrotor::QuadrotorParams;
 use super::solver::{LqSolver, SqpOptions};
 use crate::error::{ConfigError, field_check};
@@ -105,7 +104,7 @@ pub mod authors {
 const TARGET_OFFSET_MAX: Weights = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.3, 0.3, 0.3, 1.0, 1.0, 1.0, 2.0, 0.3, 0.3, 0.1];
 
 /// The terminal stage's cost.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum TerminalCost {
     /// ω_Tᵀ diag(Q_T) ω_T + P_Tᵀ ω_T + e_Tᵀ M e_T, with M the DARE solution at hover for
@@ -114,8 +113,8 @@ pub enum TerminalCost {
     /// of the flight. M is a constant; the network's Q_T and P_T act on top of it.
     #[default]
     Dare,
-    /// ω_Tᵀ diag(Q_T) ω_T + P_Tᵀ ω_T alone, the paper's form (and every checkpoint
-    /// trained before issue 29).
+    /// ω_Tᵀ diag(Q_T) ω_T + P_Tᵀ ω_T alone, the paper's form (and that of the checkpoints
+    /// trained before `dare` became the default).
     Diagonal,
 }
 
@@ -270,7 +269,7 @@ impl MpcConfig {
     /// vehicle's input box and the given obstacle spheres (and the terminal metric, which
     /// travels with them). Panics if the DARE has no solution, which
     /// [`crate::preset::Preset::validate`] rules out first.
-    pub fn soft_constraints(&self, params: &QuadrotorParams, spheres: Vec<Sphere>) -> SoftConstraints {
+    pub fn soft_constraints(&self, params: &QuadrotorParams, spheres: Vec<SphereConstraint>) -> SoftConstraints {
         let terminal = self.terminal_metric(params).unwrap_or_else(|e| panic!("{e}"));
         SoftConstraints {
             terminal,

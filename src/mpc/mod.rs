@@ -1,17 +1,39 @@
-//! Differentiable MPC (SPEC §5): the problem and its Gauss-Newton quadratisation
-//! ([`problem`]), the LQ subproblem's Riccati solve, IFT adjoint and a dense KKT oracle
-//! ([`lq`], PCG in [`pcg`]), the SQP solver ([`solver`]), batched solves and their
-//! backward ([`batch`]: one iteration, unrolled iterations in [`unroll`], or the
-//! fixed-point IFT of a converged solve), the second-order terms of the linearisation
-//! ([`tangent`], pulled back in `pullback`) and the Burn op ([`op`]).
+//! Differentiable MPC: a batched SQP solve of a T-step MPC of the quadrotor whose cost
+//! weights (Q, P) come from the caller, its exact gradients by the implicit function theorem
+//! on the KKT system, and a Burn op ([`mpc_first_input`]) that puts both on any backend.
+//!
+//! This module's items are its public API; the files behind it are private:
+//! - the problem and its Gauss-Newton quadratisation (`problem`: [`Reference`],
+//!   [`SoftConstraints`], [`SphereConstraint`], the decision vector ω = [e(x, r); u − u_h]);
+//! - the configuration of a preset's `[mpc]` table (`config`: [`MpcConfig`]);
+//! - the LQ subproblem's Riccati solve, its IFT adjoint and a dense KKT oracle ([`lq`], a
+//!   public layer of its own), PCG as the alternative LQ solver ([`PcgOptions`]);
+//! - the DARE and the DRE of an LQ regulator (`dare`: [`solve_dare`], [`solve_dre`]);
+//! - the SQP solver of one problem (`solver`: [`solve`], [`MpcSolution`]);
+//! - batched solves and their backward (`batch`: [`solve_batch`], [`backward_batch`]: one
+//!   iteration, unrolled iterations in `unroll`, or the fixed-point IFT of a converged
+//!   solve), the second-order terms of the linearisation (`tangent`, pulled back in
+//!   `pullback`);
+//! - the Burn op (`op`: [`mpc_first_input`], [`MpcBackend`]).
 
-pub mod batch;
-pub mod config;
+mod batch;
+mod config;
+mod dare;
 pub mod lq;
-pub mod op;
-pub mod pcg;
-pub mod problem;
-pub(crate) mod pullback;
-pub mod solver;
-pub mod tangent;
-pub mod unroll;
+mod op;
+mod pcg;
+mod problem;
+mod pullback;
+mod solver;
+mod tangent;
+mod unroll;
+
+pub use batch::{BatchGradients, FirstInputSensitivity, MpcBatch, backward_batch, first_inputs, is_lean, solve_batch, solve_batch_for_gradients, with_linearisation};
+#[cfg(test)]
+pub(crate) use batch::{test_batch, test_inputs};
+pub use config::{CostMap, InitialGuess, MpcConfig, PForm, TerminalCost, Weights, authors};
+pub use dare::{Dare, DareOptions, riccati_step, solve_dare, solve_dre};
+pub use op::{MpcBackend, ShapeError, SolutionSlot, mpc_first_input};
+pub use pcg::{PcgError, PcgOptions, PcgStats, solve_pcg};
+pub use problem::{NW, Reference, SoftConstraints, SphereConstraint, VecW, add_terminal, decision, quadratise, split_weights, stage_cost, terminal_metric, terminal_value};
+pub use solver::{DEFAULT_FIXED_POINT_TOL, Fallback, GradientPath, GradientPathCounts, LqSolver, MpcInstance, MpcSolution, SolveStats, SqpOptions, SqpStep, gradient_path_counts, solve};

@@ -41,14 +41,23 @@ use std::sync::{Arc, Mutex};
 
 use nalgebra::{Matrix3, SVector, Vector3};
 
-use super::lq::{MatUU, MatUX, MatXX, StageCost, VecU, VecX};
-use crate::env::Sphere;
+use super::lq::{MatUU, MatUX, MatXX, NU, NX, StageCost, VecU, VecX};
 use crate::quadrotor::{Input, QuadrotorParams, State, attitude_error, skew};
 
 /// Decision dimension per stage: 12 error + 4 input components.
 pub const NW: usize = 16;
 /// Per-stage vector of the decision space.
 pub type VecW = SVector<f64, NW>;
+
+/// A sphere the MPC keeps out of: a soft stage constraint ‖p − c‖ ≥ r + margin on the
+/// position, penalised by So_β like the input box.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct SphereConstraint {
+    /// Centre c [m].
+    pub centre: Vector3<f64>,
+    /// Radius r [m].
+    pub radius_m: f64,
+}
 
 /// Reference of one MPC problem.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -75,7 +84,7 @@ pub struct SoftConstraints {
     /// Input box upper corner.
     pub u_max: Input,
     /// Spheres to keep out of; each uses radius + margin.
-    pub spheres: Vec<Sphere>,
+    pub spheres: Vec<SphereConstraint>,
     /// Safety margin added to every sphere radius [m].
     pub margin_m: f64,
     /// Not a constraint: the DARE terminal cost's M in the yaw-0 frame (module doc), carried
@@ -161,8 +170,8 @@ pub fn terminal_metric(params: &QuadrotorParams, q: &[f64; NW], scale: f64) -> R
     let hover = State { p: Vector3::zeros(), v: Vector3::zeros(), q: nalgebra::UnitQuaternion::identity(), w: Vector3::zeros() };
     let (a, b) = model.jacobians(&hover, &params.hover_input());
     let w = VecW::from_column_slice(q);
-    let (qx, qu) = crate::stability::metric::split_weights(&w);
-    let dare = crate::stability::metric::solve_dare(&a, &b, &qx, &qu, &Default::default())
+    let (qx, qu) = split_weights(&w);
+    let dare = super::dare::solve_dare(&a, &b, &qx, &qu, &Default::default())
         .filter(|d| d.residual.is_finite() && d.residual < 1e-8 && d.x.iter().all(|v| v.is_finite()))
         .ok_or_else(|| "the DARE of the hover linearisation with the running weights `mpc.q_stage` has no stabilising solution the solver found; use positive weights or `mpc.terminal_cost = \"diagonal\"`".to_string())?;
     let m = Arc::new((dare.x + dare.x.transpose()) * (0.5 * scale));
@@ -171,6 +180,11 @@ pub fn terminal_metric(params: &QuadrotorParams, q: &[f64; NW], scale: f64) -> R
     }
     cache.push((params.clone(), *q, scale, m.clone()));
     Ok(m)
+}
+
+/// Q_x (the first NX weights) and Q_u (the last NU) of one stage as diagonal matrices.
+pub fn split_weights(q: &VecW) -> (MatXX, MatUU) {
+    (MatXX::from_diagonal(&q.fixed_rows::<NX>(0).into_owned()), MatUU::from_diagonal(&q.fixed_rows::<NU>(NX).into_owned()))
 }
 
 /// So_β(h) and its derivative σ(βh), overflow-safe.
@@ -296,7 +310,7 @@ mod tests {
             obstacle_sharpness: 20.0,
             u_min: params.input_min(),
             u_max: params.input_max(),
-            spheres: vec![Sphere { centre: Vector3::new(0.0, 0.0, 0.5), radius_m: 0.2 }],
+            spheres: vec![SphereConstraint { centre: Vector3::new(0.0, 0.0, 0.5), radius_m: 0.2 }],
             margin_m: 0.05,
             terminal: None,
         };

@@ -301,7 +301,7 @@ pub(crate) fn pullback_weights(ctx: &StageContext, x: &State, u: &Input, cot: &S
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::env::Sphere;
+    use crate::mpc::problem::SphereConstraint as Sphere;
     use crate::mpc::tangent::{d_data_du, d_jacobians, d_quadratise, d_terminal};
     use crate::quadrotor::{QuadrotorParams, Tangent, yaw_quat};
 

@@ -30,7 +30,7 @@ use super::problem::{Reference, SoftConstraints, VecW, add_terminal, quadratise,
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, boxminus, boxplus};
 
 /// How each LQ subproblem is solved.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum LqSolver {
     /// Exact Riccati recursion (default); the backward reuses its factorisation.

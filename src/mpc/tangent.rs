@@ -20,9 +20,15 @@
 
 use nalgebra::{Matrix3, Vector3};
 
+use crate::quadrotor::skew;
+// The directional derivatives below are the forward-mode references the pullback is tested
+// against; only d J_r is used by the backward itself.
+#[cfg(test)]
 use super::lq::{MatXX, VecX};
+#[cfg(test)]
 use super::problem::{Reference, SoftConstraints, VecW, attitude_error_jacobian, decision, softplus};
-use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, Tangent, quat_exp, right_jacobian, skew};
+#[cfg(test)]
+use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, Tangent, quat_exp, right_jacobian};
 
 /// d J_r(φ)[dφ].
 pub(crate) fn d_right_jacobian(phi: &Vector3<f64>, dphi: &Vector3<f64>) -> Matrix3<f64> {
@@ -51,6 +57,7 @@ pub(crate) fn d_right_jacobian(phi: &Vector3<f64>, dphi: &Vector3<f64>) -> Matri
 }
 
 /// (dA, dB): the directional derivative of [`Quadrotor::jacobians`] at x ⊞ εδ (u fixed).
+#[cfg(test)]
 pub fn d_jacobians(model: &Quadrotor, x: &State, u: &Input, delta: &Tangent) -> (MatA, MatB) {
     let p = &model.params;
     let dt = p.dt_s;
@@ -82,6 +89,7 @@ pub fn d_jacobians(model: &Quadrotor, x: &State, u: &Input, delta: &Tangent) -> 
 
 /// (dH_xx, dg_x): the directional derivative of [`super::problem::quadratise`] at x ⊞ εδ
 /// (u fixed; H_ux, H_uu and g_u do not depend on x).
+#[cfg(test)]
 #[allow(clippy::too_many_arguments)]
 pub fn d_quadratise(
     x: &State,
@@ -143,6 +151,7 @@ pub fn d_quadratise(
 /// (dH_xx, dg_x): the directional derivative at x ⊞ εδ of the DARE terminal term that
 /// [`super::problem::add_terminal`] adds (zero without a terminal metric). With
 /// E = blockdiag(I, I, Θ, I): dg = dEᵀ 2Me + Eᵀ 2M E δ, dH = dEᵀ 2M E + Eᵀ 2M dE.
+#[cfg(test)]
 pub fn d_terminal(x: &State, r: &Reference, soft: &SoftConstraints, delta: &Tangent) -> (MatXX, VecX) {
     let Some(m0) = &soft.terminal else { return (MatXX::zeros(), VecX::zeros()) };
     let m2 = super::problem::rotated_terminal(m0, r) * 2.0;
@@ -166,7 +175,7 @@ pub fn d_terminal(x: &State, r: &Reference, soft: &SoftConstraints, delta: &Tang
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::env::Sphere;
+    use crate::mpc::problem::SphereConstraint as Sphere;
     use crate::mpc::problem::quadratise;
     use crate::quadrotor::{QuadrotorParams, boxplus, yaw_quat};
 
@@ -333,6 +342,7 @@ mod tests {
 /// diagonal input Hessian entry H_uu[k, k] (the softplus box curvature
 /// γβσ(1 − σ) for h = ±(u_k − bound)). B and the x-blocks do not depend on u, and
 /// ∂g_u/∂u_k = H_uu[:, k] (the box constraints are linear in u).
+#[cfg(test)]
 pub fn d_data_du(model: &Quadrotor, x: &State, u: &Input, soft: &SoftConstraints, k: usize) -> (MatA, f64) {
     let mut da = MatA::zeros();
     if k == 0 {

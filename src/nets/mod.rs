@@ -40,10 +40,10 @@ use serde::{Deserialize, Serialize};
 
 use crate::env::OBS_DIM;
 use crate::error::{ConfigError, field_check};
-use crate::mpc::batch::MpcBatch;
-use crate::mpc::config::MpcConfig;
-use crate::mpc::op::{ShapeError, mpc_first_input};
-use crate::mpc::solver::MpcSolution;
+use crate::mpc::MpcBatch;
+use crate::mpc::MpcConfig;
+use crate::mpc::{ShapeError, mpc_first_input};
+use crate::mpc::MpcSolution;
 use crate::quadrotor::QuadrotorParams;
 
 /// Which network.
@@ -361,15 +361,15 @@ impl DissBlock {
 
 /// Q, P from the actor's raw outputs as tensor code (SPEC §5; autodiff covers it):
 /// Q_i = q_floor,i + q_scale,i ⊙ softplus(raw_Q,i), P_i = p_scale ⊙ tanh(raw_P,i), or the
-/// authors' maps ([`crate::mpc::config::CostMap::Authors`]).
+/// authors' maps ([`crate::mpc::CostMap::Authors`]).
 #[derive(Clone, Debug)]
 pub struct CostParameterisation {
     /// T.
     pub horizon: usize,
     /// Which map.
-    pub map: crate::mpc::config::CostMap,
+    pub map: crate::mpc::CostMap,
     /// How P is formed (`ours` map).
-    pub form: crate::mpc::config::PForm,
+    pub form: crate::mpc::PForm,
     /// Per stage, the hover input on the 4 input entries and 0 on the 12 state entries
     /// (the `authors` map's P shift).
     anchor: Vec<f32>,
@@ -410,8 +410,8 @@ impl CostParameterisation {
         let device = raw.device();
         let raw_q = raw.clone().slice([0..b, 0..s, 0..16]);
         let raw_p = raw.slice([0..b, 0..s, 16..32]);
-        if self.map == crate::mpc::config::CostMap::Authors {
-            use crate::mpc::config::authors;
+        if self.map == crate::mpc::CostMap::Authors {
+            use crate::mpc::authors;
             // Q = ½ Q_a (this MPC's cost has no ½), P = P_a + Q_a ⊙ u_h.
             let floor: Vec<f32> = (0..s * 16).map(|j| if j % 16 < 12 { authors::STATE_FLOOR as f32 } else { authors::INPUT_FLOOR as f32 }).collect();
             let qa = sigmoid(raw_q).mul_scalar(authors::Q_SCALE) + self.table(&floor, &device);
@@ -420,8 +420,8 @@ impl CostParameterisation {
         }
         let q = self.table(&self.floor, &device) + self.table(&self.scale, &device) * softplus(raw_q, 1.0);
         let p = match self.form {
-            crate::mpc::config::PForm::Scaled => self.table(&self.p_scale, &device) * tanh::tanh(raw_p),
-            crate::mpc::config::PForm::TargetOffset => (q.clone() * self.table(&self.offset_max, &device) * tanh::tanh(raw_p)).mul_scalar(-2.0),
+            crate::mpc::PForm::Scaled => self.table(&self.p_scale, &device) * tanh::tanh(raw_p),
+            crate::mpc::PForm::TargetOffset => (q.clone() * self.table(&self.offset_max, &device) * tanh::tanh(raw_p)).mul_scalar(-2.0),
         };
         (q, p)
     }

@@ -9,10 +9,10 @@ use burn::tensor::{Device, Tensor, TensorData};
 use super::{ActionScaling, ActorCritic, CostParameterisation};
 use crate::control::Controller;
 use crate::env::{BatchEnv, OBS_DIM, Sphere, Target};
-use crate::mpc::batch::MpcBatch;
-use crate::mpc::config::MpcConfig;
-use crate::mpc::problem::Reference;
-use crate::mpc::solver::MpcSolution;
+use crate::mpc::MpcBatch;
+use crate::mpc::MpcConfig;
+use crate::mpc::Reference;
+use crate::mpc::MpcSolution;
 use crate::ppo::normalize::ObsNormalizer;
 use crate::quadrotor::{Input, Quadrotor};
 
@@ -68,7 +68,7 @@ pub fn mpc_batch(model: &Quadrotor, mpc: &MpcConfig, goals: &[Goal]) -> MpcBatch
         opts: mpc.sqp_options(),
         horizon: mpc.horizon,
         references: goals.iter().map(|(t, _)| Reference { p: t.p, q_d: t.q_d }).collect(),
-        soft: goals.iter().map(|(_, o)| mpc.soft_constraints(&model.params, o.iter().copied().collect())).collect(),
+        soft: goals.iter().map(|(_, o)| mpc.soft_constraints(&model.params, o.iter().map(crate::mpc::SphereConstraint::from).collect())).collect(),
         warm_starts: None,
     }
 }

@@ -56,7 +56,7 @@ fn last_token_shortcut_equals_the_full_block() {
 
 #[test]
 fn tensor_parameterisation_equals_the_host_one() {
-    use crate::mpc::problem::VecW;
+    use crate::mpc::VecW;
     let d = device();
     let cfg = MpcConfig::default();
     let cost = CostParameterisation::new(&cfg, &crate::quadrotor::QuadrotorParams::default());
@@ -80,8 +80,8 @@ fn tensor_parameterisation_equals_the_host_one() {
 /// the actor followed by it holds on random token pairs (and is not vacuous).
 #[test]
 fn target_offset_parameterisation_moves_targets_by_delta_with_exact_gradients_and_a_sound_bound() {
-    use crate::mpc::config::PForm;
-    use crate::mpc::problem::VecW;
+    use crate::mpc::PForm;
+    use crate::mpc::VecW;
     let d = device();
     let cfg = MpcConfig { p_form: PForm::TargetOffset, ..MpcConfig::default() };
     let cost = CostParameterisation::new(&cfg, &crate::quadrotor::QuadrotorParams::default());
@@ -109,7 +109,7 @@ fn target_offset_parameterisation_moves_targets_by_delta_with_exact_gradients_an
 /// parameterisation, and the L_Ψ bound of an actor followed by the map on random token
 /// pairs (holds, and is not vacuous).
 fn map_gradient_and_bound(cfg: &MpcConfig, cost: &CostParameterisation, raw: &[f32], label: &str) {
-    use crate::mpc::problem::VecW;
+    use crate::mpc::VecW;
     let d = device();
     let s = cfg.horizon + 1;
     // Gradient of L = Σ a·Q + b·P through autodiff against central differences (f64 host).
@@ -169,8 +169,8 @@ fn map_gradient_and_bound(cfg: &MpcConfig, cost: &CostParameterisation, raw: &[f
 /// ωᵀQω + Pᵀω (ω_u = u − u_h) up to a constant; exact gradients and a sound L_Ψ.
 #[test]
 fn authors_map_is_their_cost_in_this_mpcs_decision_with_exact_gradients_and_a_sound_bound() {
-    use crate::mpc::config::{CostMap, authors};
-    use crate::mpc::problem::VecW;
+    use crate::mpc::{CostMap, authors};
+    use crate::mpc::VecW;
     let d = device();
     let params = crate::quadrotor::QuadrotorParams::default();
     let u_h = params.hover_input();

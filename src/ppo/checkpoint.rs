@@ -233,7 +233,7 @@ pub fn saved_preset(text: &str, origin: &Path) -> anyhow::Result<Preset> {
         preset.scenario.mpc_state = crate::env::MpcState::Observed;
     }
     if !text.contains("terminal_cost") {
-        preset.mpc.terminal_cost = crate::mpc::config::TerminalCost::Diagonal;
+        preset.mpc.terminal_cost = crate::mpc::TerminalCost::Diagonal;
     }
     Ok(preset)
 }

@@ -82,7 +82,7 @@ fn a_tiny_run_improves_its_return() {
     let mut p = tiny(Variant::Memoryless, 0.0);
     // The scaled P this configuration was made easy with (the shipped presets' target
     // offsets of metres let the initial policy wander across the 1 cm arena).
-    p.mpc.p_form = crate::mpc::config::PForm::Scaled;
+    p.mpc.p_form = crate::mpc::PForm::Scaled;
     p.ppo.n_envs = 64;
     p.ppo.rollout_steps = 20;
     p.scenario.episode_steps = 20;
@@ -421,7 +421,7 @@ fn presets_saved_before_mpc_state_existed_read_as_the_observed_loop() {
 
 #[test]
 fn presets_saved_before_terminal_cost_existed_read_as_the_diagonal_terminal_cost() {
-    use crate::mpc::config::TerminalCost;
+    use crate::mpc::TerminalCost;
     let p = tiny(Variant::Transformer, 0.0);
     assert_eq!(p.mpc.terminal_cost, TerminalCost::Dare, "today's default");
     let text = toml::to_string(&p).unwrap();

@@ -38,9 +38,9 @@ use super::gae::{GaeConfig, Rollout, gae};
 use super::loss::{PpoLossConfig, explained_variance, gaussian_entropy, gaussian_log_prob, normalize_advantages, policy_loss, value_loss};
 use super::normalize::{ObsNormConfig, ObsNormalizer, ReturnNormConfig, ReturnNormalizer};
 use crate::env::{BatchEnv, OBS_DIM, ResetMode, StepOutcome, Termination};
-use crate::mpc::batch::{MpcBatch, with_linearisation};
-use crate::mpc::solver::MpcSolution;
-use crate::mpc::problem::VecW;
+use crate::mpc::{MpcBatch, with_linearisation};
+use crate::mpc::MpcSolution;
+use crate::mpc::VecW;
 use crate::nets::policy::{Goal, goals, mpc_batch, mpc_start_rows};
 use crate::nets::{ActionScaling, ActorCritic, ActorCriticConfig, CostParameterisation};
 use crate::preset::Preset;
@@ -525,7 +525,7 @@ struct PolicyRows<'a> {
     cost: &'a CostParameterisation,
     scaling: &'a ActionScaling,
     model: &'a Quadrotor,
-    mpc: &'a crate::mpc::config::MpcConfig,
+    mpc: &'a crate::mpc::MpcConfig,
     device: &'a Device,
     history_len: usize,
 }
@@ -649,7 +649,7 @@ struct ChunkOut {
     /// Its share of the loss (the regulariser's value included).
     loss: f64,
     metrics: ChunkMetrics,
-    paths: crate::mpc::solver::GradientPathCounts,
+    paths: crate::mpc::GradientPathCounts,
     /// The regulariser's value and margin (the chunk that carries it).
     reg: Option<(f64, f64)>,
 }
@@ -668,7 +668,7 @@ impl ChunkCtx<'_> {
         let t1d = |v: Vec<f32>| Tensor::<1>::from_data(TensorData::new(v, [mc]), dev);
         let actions = Tensor::<2>::from_data(TensorData::new(gather(&b.actions, 4), [mc, 4]), dev);
         let (heads, pm, batch) = self.forward(&net, b, idx)?;
-        let paths = crate::mpc::solver::gradient_path_counts(&pm.solutions);
+        let paths = crate::mpc::gradient_path_counts(&pm.solutions);
         let new_logp = gaussian_log_prob(actions, pm.mean.clone(), net.log_std.val());
         let old_logp = t1d(gather(&b.logp, 1));
         let ratio_dev = if self.first { host((new_logp.clone().detach() - old_logp.clone()).exp().sub_scalar(1.0).abs().max())[0] as f64 } else { 0.0 };
@@ -796,7 +796,7 @@ struct UpdateAcc {
     reg_count: usize,
     margin_min: f64,
     ratio_dev: f64,
-    paths: crate::mpc::solver::GradientPathCounts,
+    paths: crate::mpc::GradientPathCounts,
     /// Warm starts of the tight regulariser's spectral norms (one iteration's update).
     pairs: PairCache,
 }
@@ -985,7 +985,7 @@ impl Trainer {
                 // Measured on the iteration's first minibatch only (every rank knows which).
                 ratio_dev: if first { dist.all_reduce_max(mt.ratio_dev) } else { 0.0 },
             },
-            paths: crate::mpc::solver::GradientPathCounts { unrolled: scalars[6] as usize, fixed_point: scalars[7] as usize, zero: scalars[8] as usize },
+            paths: crate::mpc::GradientPathCounts { unrolled: scalars[6] as usize, fixed_point: scalars[7] as usize, zero: scalars[8] as usize },
             reg: (scalars[9] > 0.0).then_some((scalars[10], scalars[11])),
         }
     }

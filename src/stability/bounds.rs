@@ -88,7 +88,7 @@ pub fn mlp_lipschitz_scaled(mlp: &Mlp, c: &[f32]) -> Tensor<1> {
 /// |r_q,j| ≤ Σ_i |W_ij| + |b_j| and Q_max,j = q_floor,j + q_scale,j softplus(that). An
 /// actor without hidden layers reads unbounded features: then the bound is +∞.
 pub fn actor_lipschitz(mlp: &Mlp, cost: &crate::nets::CostParameterisation) -> Tensor<1> {
-    use crate::mpc::config::{CostMap, PForm, authors};
+    use crate::mpc::{CostMap, PForm, authors};
     if cost.map == CostMap::Authors {
         // Q_j = ½(100 σ(r_q,j) + c_j): slope ≤ 12.5; P_j = 50 tanh(r_p,j) + 2 Q_j u_h,j:
         // |δP_j| ≤ 50 |δr_p,j| + 25 u_h,j |δr_q,j|.

@@ -37,7 +37,7 @@ use super::domain::CertDomain;
 use super::{Margin, NetScalars, StabilityConfig, margin, regulariser};
 use crate::control::Controller;
 use crate::env::{BatchEnv, ResetMode, ScenarioConfig, StepOutcome};
-use crate::mpc::problem::VecW;
+use crate::mpc::VecW;
 use crate::nets::DissBlock;
 use crate::nets::policy::{NetPolicy, PolicyStep};
 use crate::quadrotor::{Input, Quadrotor};

@@ -26,88 +26,14 @@
 
 use nalgebra::{Cholesky, SMatrix, SymmetricEigen, UnitQuaternion, Quaternion};
 
-use crate::mpc::problem::{Reference, VecW, decision};
-use crate::mpc::solver::MpcSolution;
-use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State};
+pub use crate::mpc::DareOptions;
+use crate::mpc::{MpcSolution, Reference, VecW, decision, is_lean, solve_dare, solve_dre, split_weights};
+use crate::quadrotor::{Input, MatB, Quadrotor, State};
 
 /// 12×12.
 pub type Mat12 = SMatrix<f64, 12, 12>;
 /// 4×4.
 pub type Mat4 = SMatrix<f64, 4, 4>;
-
-/// DARE solver settings.
-#[derive(Clone, Copy, Debug, PartialEq)]
-pub struct DareOptions {
-    /// Relative change of the iterate at which SDA stops.
-    pub tol: f64,
-    /// Largest number of doublings.
-    pub max_doublings: usize,
-}
-
-impl Default for DareOptions {
-    fn default() -> Self {
-        Self { tol: 1e-13, max_doublings: 60 }
-    }
-}
-
-/// A DARE solution X = AᵀXA − AᵀXB(R + BᵀXB)⁻¹BᵀXA + Q.
-#[derive(Clone, Debug, PartialEq)]
-pub struct Dare {
-    /// X.
-    pub x: Mat12,
-    /// Doublings run.
-    pub doublings: usize,
-    /// ‖X − Ric(X)‖_F / ‖X‖_F.
-    pub residual: f64,
-}
-
-/// One step of the Riccati map: (Ric(X), K) with K = (R + BᵀXB)⁻¹BᵀXA; None when
-/// R + BᵀXB is not positive definite.
-pub fn riccati_step(x: &Mat12, a: &MatA, b: &MatB, q: &Mat12, r: &Mat4) -> Option<(Mat12, SMatrix<f64, 4, 12>)> {
-    let bx = b.transpose() * x;
-    let s = r + bx * b;
-    let k = Cholesky::new(s)?.solve(&(bx * a));
-    let xa = x * a;
-    let next = a.transpose() * xa - (a.transpose() * x * b) * k + q;
-    Some((0.5 * (next + next.transpose()), k))
-}
-
-/// Solves the DARE by the structure-preserving doubling algorithm:
-/// A₀ = A, G₀ = B R⁻¹ Bᵀ, H₀ = Q; W = I + G_k H_k;
-/// A_{k+1} = A_k W⁻¹ A_k, G_{k+1} = G_k + A_k W⁻¹ G_k A_kᵀ, H_{k+1} = H_k + A_kᵀ H_k W⁻¹ A_k;
-/// H_k → X. None if a step fails (singular W, non-positive-definite R).
-pub fn solve_dare(a: &MatA, b: &MatB, q: &Mat12, r: &Mat4, opts: &DareOptions) -> Option<Dare> {
-    let r_inv = Cholesky::new(*r)?.inverse();
-    let (mut ak, mut g, mut h) = (*a, b * r_inv * b.transpose(), *q);
-    let mut doublings = 0;
-    for _ in 0..opts.max_doublings {
-        doublings += 1;
-        let w = (Mat12::identity() + g * h).lu();
-        let w_a = w.solve(&ak)?;
-        let w_g = w.solve(&g)?;
-        let h_next = h + ak.transpose() * h * w_a;
-        let g_next = g + ak * w_g * ak.transpose();
-        ak *= w_a;
-        let h_next = 0.5 * (h_next + h_next.transpose());
-        let change = (h_next - h).norm() / h_next.norm();
-        h = h_next;
-        g = 0.5 * (g_next + g_next.transpose());
-        if !change.is_finite() {
-            return None;
-        }
-        if change <= opts.tol {
-            break;
-        }
-    }
-    let (ric, _) = riccati_step(&h, a, b, q, r)?;
-    let residual = (h - ric).norm() / h.norm();
-    Some(Dare { x: h, doublings, residual })
-}
-
-/// Q_x (12) and Q_u (4) of one stage as diagonal matrices.
-pub fn split_weights(q: &VecW) -> (Mat12, Mat4) {
-    (Mat12::from_diagonal(&q.fixed_rows::<12>(0).into_owned()), Mat4::from_diagonal(&q.fixed_rows::<4>(12).into_owned()))
-}
 
 /// The terminal target of eq. (11) as a state and an input.
 pub fn terminal_target(q_t: &VecW, p_t: &VecW, reference: &Reference, hover: &Input) -> (State, Input) {
@@ -188,8 +114,8 @@ pub fn mpc_bounds(
     if let Some(f) = &sol.stats.fallback {
         return Err(MetricError::Solve(format!("{f:?}")));
     }
-    if crate::mpc::batch::is_lean(sol) {
-        return Err(MetricError::Solve("a lean solution of solve_batch_for_gradients keeps no dynamics: rebuild them with batch::with_linearisation".into()));
+    if is_lean(sol) {
+        return Err(MetricError::Solve("a lean solution of solve_batch_for_gradients keeps no dynamics: rebuild them with mpc::with_linearisation".into()));
     }
     let dynamics = &sol.lq.dynamics;
     if dynamics.len() != t {
@@ -200,19 +126,11 @@ pub fn mpc_bounds(
     let (a_t, b_t) = model.jacobians(&x_t, &u_t);
     let (qx_t, qu_t) = split_weights(&q[t]);
     let dare = solve_dare(&a_t, &b_t, &qx_t, &qu_t, opts).ok_or(MetricError::Dare)?;
-    let mut m = dare.x;
-    let mut m1 = m;
-    let mut k0 = SMatrix::<f64, 4, 12>::zeros();
-    for i in (0..t).rev() {
+    let stages = (0..t).map(|i| {
         let (qx, qu) = split_weights(&q[i]);
-        let (next, k) = riccati_step(&m, &dynamics[i].a, &dynamics[i].b, &qx, &qu).ok_or(MetricError::Dre(i))?;
-        if i == 0 {
-            m1 = m;
-            k0 = k;
-        }
-        m = next;
-    }
-    let m0 = m;
+        (dynamics[i].a, dynamics[i].b, qx, qu)
+    });
+    let (m0, m1, k0) = solve_dre(&dare.x, stages).map_err(MetricError::Dre)?;
     let eig = SymmetricEigen::new(m0).eigenvalues;
     let (m_min, m_max) = (eig.min(), eig.max());
     let mu2 = q[0].fixed_rows::<12>(0).min();

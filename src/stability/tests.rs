@@ -5,12 +5,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::bounds::{block_bounds, layer_norm_gain_sound, linf, network_bounds, scalar};
-use super::metric::{DareOptions, Mat4, Mat12, mpc_bounds, riccati_step, solve_dare};
+use super::metric::{DareOptions, Mat4, Mat12, mpc_bounds};
+use crate::mpc::{riccati_step, solve_dare};
 use super::*;
 use crate::device::{DeviceChoice, init_device};
-use crate::mpc::batch::{solve_batch, test_batch};
-use crate::mpc::config::MpcConfig;
-use crate::mpc::problem::VecW;
+use crate::mpc::{solve_batch, test_batch};
+use crate::mpc::MpcConfig;
+use crate::mpc::VecW;
 use crate::nets::{ActorCriticConfig, CostParameterisation, DissBlock, DissBlockConfig, NetConfig, Variant};
 use crate::quadrotor::{MatA, MatB};
 
@@ -262,7 +263,7 @@ fn lemma3_contraction_holds_along_sampled_trajectories() {
     let batch = test_batch(12, 1, false);
     let cfg = MpcConfig::default();
     let (q, p) = cfg.fixed_weights(&crate::quadrotor::QuadrotorParams::default().hover_input());
-    let (_, _, x0) = crate::mpc::batch::test_inputs(&batch, 4);
+    let (_, _, x0) = crate::mpc::test_inputs(&batch, 4);
     let flat = |v: &[VecW]| v.iter().flat_map(|s| s.iter().copied()).collect::<Vec<f64>>();
     let (qf, pf) = (flat(&q).repeat(batch.len()), flat(&p).repeat(batch.len()));
     let sols = solve_batch(&batch, &qf, &pf, &x0);
@@ -297,7 +298,7 @@ fn adam_raises_the_margin(form: RegulariserForm) {
     let (q0, p0) = cost.apply(net.heads(obs.clone()).raw);
     let host = |t: Tensor<3>| t.into_data().iter::<f64>().collect::<Vec<f64>>();
     let (qh, ph) = (host(q0), host(p0));
-    let (_, _, x0) = crate::mpc::batch::test_inputs(&batch, 2);
+    let (_, _, x0) = crate::mpc::test_inputs(&batch, 2);
     let sols = solve_batch(&batch, &qh, &ph, &x0);
     let stage = |v: &[f64], b: usize| (0..11).map(|s| VecW::from_fn(|k, _| v[(b * 11 + s) * 16 + k])).collect::<Vec<_>>();
     let mpc: Vec<_> = (0..6)
@@ -355,4 +356,22 @@ fn feature_bound_scales_each_input_by_its_gain() {
     assert_eq!(&g[..13], &[1.0; 13]);
     assert_eq!(&g[13..], &[0.0; 4]);
     assert_eq!(&crate::nets::policy::observation_gains(None, true)[13..], &[1.0, 1.0, 1.0, 0.0]);
+}
+
+/// The certificate needs the solver's linearisation: a lean solution (one Riccati iteration
+/// solved for gradients keeps none) is refused with the call that rebuilds it, and the
+/// rebuilt solution gives bounds.
+#[test]
+fn mpc_bounds_refuses_a_lean_solution_and_names_the_rebuild() {
+    use crate::mpc::{is_lean, solve_batch_for_gradients, with_linearisation};
+    let batch = test_batch(6, 1, false);
+    let (q, p, x0) = crate::mpc::test_inputs(&batch, 4);
+    let t = batch.horizon;
+    let sols = solve_batch_for_gradients(&batch, &q, &p, &x0);
+    let stage = |v: &[f64], b: usize| (0..=t).map(|s| VecW::from_fn(|k, _| v[(b * (t + 1) + s) * 16 + k])).collect::<Vec<_>>();
+    let b = sols.iter().position(is_lean).expect("a lean solution in the batch");
+    let err = mpc_bounds(&batch.model, &sols[b], &stage(&q, b), &stage(&p, b), &batch.references[b], &DareOptions::default()).unwrap_err();
+    assert!(err.to_string().contains("with_linearisation"), "{err}");
+    let full = with_linearisation(&batch, b, &sols[b], &q, &p);
+    mpc_bounds(&batch.model, &full, &stage(&q, b), &stage(&p, b), &batch.references[b], &DareOptions::default()).expect("bounds of the rebuilt solution");
 }

@@ -24,7 +24,7 @@
 //! column bounds ‖B_0 ∇_Y u*₀‖_{∞→M} by √m̄ ‖B_0‖₂ ‖J‖_{∞→2}/(2μ_H) with Y = (Q, P) and
 //! puts the parameterisation's slopes (q_scale, p_scale, 2δ_max Q_max) into L_Ψ. Here the
 //! derivative is the exact one of the op: four IFT backward passes ([`mpc_jacobians`], one
-//! per component of u*₀, through [`crate::mpc::batch::backward_batch`]: the adjoint of the
+//! per component of u*₀, through [`crate::mpc::backward_batch`]: the adjoint of the
 //! forward's factorisation, whichever gradient path the solve recorded) give
 //! J_QP = ∂u*₀/∂(Q, P) (4 × 32(T+1)), and the parameterisation's Jacobian at the sample is
 //! applied once by autodiff (`D = ∂(Q, P)/∂raw`, exact for either `p_form`), so that
@@ -101,8 +101,8 @@ use serde::Serialize;
 use burn::tensor::{Tensor, TensorData};
 
 use super::metric::{Mat4, Mat12, MpcBounds};
-use crate::mpc::batch::{MpcBatch, backward_batch};
-use crate::mpc::solver::MpcSolution;
+use crate::mpc::{MpcBatch, backward_batch};
+use crate::mpc::MpcSolution;
 use crate::nets::{ActorCritic, CostParameterisation, DissBlock, Mlp};
 use crate::quadrotor::MatB;
 

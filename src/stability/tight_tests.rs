@@ -17,9 +17,9 @@ use super::tests::{pairs, rand_block};
 use super::tight::*;
 use crate::device::{DeviceChoice, init_device};
 use crate::env::{OBS_DIM, Target, observe};
-use crate::mpc::batch::{solve_batch, test_batch, test_inputs};
-use crate::mpc::config::{MpcConfig, PForm};
-use crate::mpc::problem::VecW;
+use crate::mpc::{solve_batch, test_batch, test_inputs};
+use crate::mpc::{MpcConfig, PForm};
+use crate::mpc::VecW;
 use crate::nets::{ActorCriticConfig, CostParameterisation, MlpConfig, NetConfig};
 use crate::quadrotor::{State, Tangent, boxminus, boxplus};
 
@@ -134,7 +134,7 @@ fn spectral_mlp_bounds_hold_on_random_pairs_and_a_linear_layer_reaches_its_bound
 }
 
 /// A test batch with network-shaped raw outputs: (batch, parameterisation, raw [B, T+1, 32], Q, P, x0).
-fn solved(n: usize, iterations: usize, form: PForm, seed: u64) -> (crate::mpc::batch::MpcBatch, CostParameterisation, Vec<f32>, Vec<f64>, Vec<f64>, Vec<f64>) {
+fn solved(n: usize, iterations: usize, form: PForm, seed: u64) -> (crate::mpc::MpcBatch, CostParameterisation, Vec<f32>, Vec<f64>, Vec<f64>, Vec<f64>) {
     let batch = test_batch(n, iterations, false);
     let cfg = MpcConfig { p_form: form, ..MpcConfig::default() };
     let cost = CostParameterisation::new(&cfg, &crate::quadrotor::QuadrotorParams::default());

@@ -260,7 +260,7 @@ fn lean_solutions_give_the_full_solutions_gradients_and_linearisation() {
     // solve_batch_for_gradients keeps per problem only the trajectories and the first-input
     // sensitivity: the same forward bit for bit, the same Q/P gradients up to the rounding
     // of a different summation order, and a rebuilt linearisation (hence the x̃ gradient
-    // and the stability bounds) bit for bit the full one. 7 obstacle problems with one
+    // and the stability bounds, tested in `stability`) bit for bit the full one. 7 obstacle problems with one
     // non-finite start; K = 3 solves are kept whole.
     for iterations in [1, 3] {
         let (batch, q, p, x0) = obstacle_problems_with_a_fallback(iterations);
@@ -284,8 +284,6 @@ fn lean_solutions_give_the_full_solutions_gradients_and_linearisation() {
                 assert_eq!(bits(&gains(&r)), bits(&gains(f)), "problem {b}: rebuilt gains");
                 let lq_sol = |x: &MpcSolution| x.lq_solution.iter().flat_map(|s| s.x.iter().flat_map(|v| v.iter().copied()).chain(s.u.iter().flat_map(|v| v.iter().copied()))).collect::<Vec<_>>();
                 assert_eq!(bits(&lq_sol(&r)), bits(&lq_sol(f)), "problem {b}: rebuilt LQ solution");
-                let err = crate::stability::metric::mpc_bounds(&batch.model, l, &stage_vectors(&q, b, t), &stage_vectors(&p, b, t), &batch.references[b], &Default::default()).unwrap_err();
-                assert!(err.to_string().contains("with_linearisation"), "{err}");
             } else {
                 assert!(matches!(with_linearisation(&batch, b, l, &q, &p), std::borrow::Cow::Borrowed(_)));
             }
