@@ -1,4 +1,4 @@
-//! Is the room on `obstacle`'s final error inside what the certificate allows (issue 24)?
+//! Is the room on `obstacle`'s final error inside what the certificate allows?
 //! `examples/gain_schedule.rs` shows that fixed-mpc with its position weights ×k within r of
 //! the mean of the network's own noisy window beats fixed-mpc's final error. This example
 //! fits a network of a checkpoint's own architecture to that schedule (smoothed: the raw

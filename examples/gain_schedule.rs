@@ -1,4 +1,4 @@
-//! How far the cost weights alone can take the final error (issue 24): the fixed MPC with
+//! How far the cost weights alone can take the final error: the fixed MPC with
 //! its position weights scaled by `k` wherever the plant is within `radius` of the target,
 //! and the preset's weights elsewhere. The scaling goes through the network's own
 //! parameterisation (raw outputs, Q = q_floor + q_scale softplus(raw); the DARE terminal

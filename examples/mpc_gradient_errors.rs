@@ -1,11 +1,11 @@
-//! Issue 11's error table: central finite differences of the whole forward
+//! The MPC backward's error table: central finite differences of the whole forward
 //! (`solve_batch` → u*₀ · g for a random g) against `backward_batch`, on training-reset
 //! problems with random raw Q and P (soft box and sphere active), as the largest error
 //! relative to the largest gradient entry, per iteration count.
 //!
-//! "before" is the backward as it was before issue 11, which applied the fixed-point IFT to
-//! every solve of two or more iterations: it is reproduced by marking each solution's
-//! gradient path as [`GradientPath::FixedPoint`]. "after" is the path the solver chose.
+//! "before" is the backward that applies the fixed-point IFT to every solve of two or more
+//! iterations, obtained by marking each solution's gradient path as
+//! [`GradientPath::FixedPoint`]. "after" is the path the solver chose.
 //!
 //! A second table calibrates `mpc.fixed_point_tol`: on many problems, the fixed-point IFT's
 //! deviation from the exact (unrolled) gradient against the solve's relative KKT residual.

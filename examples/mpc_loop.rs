@@ -1,4 +1,4 @@
-//! Issue 12's MPC loop for profilers (`perf record`, `RAYON_NUM_THREADS=1` for a steadier
+//! The MPC loop for profilers (`perf record`, `RAYON_NUM_THREADS=1` for a steadier
 //! figure): one part of `stac bench mpc`'s batch, repeated, with its rate.
 //!
 //! ```text

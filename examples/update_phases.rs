@@ -1,4 +1,4 @@
-//! Issue 12's per-phase profile: one chunk of a PPO minibatch update of `model/stac.toml`'s
+//! A per-phase profile: one chunk of a PPO minibatch update of `model/stac.toml`'s
 //! network, timed phase by phase on one core (a one-thread rayon pool, single-threaded
 //! matmul), so that the phases add up to the chunk's time. Inputs are random normalised
 //! histories and training-reset MPC problems; the phases are those of the trainer's chunk

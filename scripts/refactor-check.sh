@@ -23,6 +23,6 @@ for c in checkpoints/*/; do
   "$STAC" eval --checkpoint "$c" --controller fixed-mpc --episodes 8 --out "$OUT/eval-$n" > /dev/null 2>&1
   python3 -c "import json,sys; m=json.load(open(sys.argv[1])); print(json.dumps(m, sort_keys=True, indent=1))" "$OUT/eval-$n/metrics.json" > "$OUT/eval-$n.json"
   rm -rf "$OUT/eval-$n"
-  "$STAC" certify --checkpoint "$c" --json "$OUT/certify-$n.json" > "$OUT/certify-$n.txt" 2>&1
+  "$STAC" certify --model "$c/config.toml" --checkpoint "$c" --json "$OUT/certify-$n.json" > "$OUT/certify-$n.txt" 2>&1
 done
 echo "captured in $OUT"

@@ -15,9 +15,9 @@
 
 use std::fmt;
 
-/// Bytes one MPC solution keeps per horizon stage (trajectory, factorisation, duals):
-/// about 46 KB for T = 10 from `solve` and 27 KB from `solve_batch`, which keeps no stage
-/// costs (`src/mpc/solver.rs`), taken as 5 KB per stage (an upper bound).
+/// Bytes one MPC solution keeps per horizon stage (trajectory, factorisation, duals), an
+/// upper bound for the solutions of both `solve` and `solve_batch` (which keeps no stage
+/// costs; `src/mpc/solver.rs`).
 pub const MPC_BYTES_PER_STAGE: f64 = 5.0e3;
 
 /// Bytes of one environment step of an evaluation trace (state, input, reward, errors).
@@ -189,9 +189,9 @@ pub fn mpc_batch(batch: usize, stages: usize) -> Estimate {
 
 /// Bytes per sample and per unit of activation width (summed over tokens and layers) of
 /// the network's forward under autodiff: the tape's f32 activations and their gradients.
-/// Calibrated on `stac bench train --model model/paper-stac.toml --steps 8
-/// --minibatches 1` (one 16 384-sample minibatch): 2.84 GB peak resident, where this
-/// estimate gives 3.9 GiB for the update (4.6 GiB for the whole paper-size run).
+/// Calibrated on the peak resident memory of `stac bench train --model
+/// model/paper-stac.toml --steps 8 --minibatches 1` (one 16 384-sample minibatch), which
+/// the estimate exceeds.
 const TAPE_BYTES_PER_UNIT: f64 = 8.0;
 
 /// Parameters of a tanh MLP with these widths.

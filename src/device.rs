@@ -5,7 +5,7 @@
 //! measured faster on a representative workload (see [`DEFAULT_DEVICE`]).
 //!
 //! Only NdArray is always compiled. Flex and wgpu are Cargo features (`--features flex`,
-//! `--features wgpu`): the GPU stack alone is about 110 crates a CPU user need not build.
+//! `--features wgpu`): the GPU stack is a large dependency tree a CPU user need not build.
 //! Every [`DeviceChoice`] stays on the command line and in saved metadata; picking one this
 //! binary was built without is [`DeviceError::NotBuilt`], which says how to rebuild.
 
@@ -28,11 +28,10 @@ pub enum DeviceChoice {
     Wgpu,
 }
 
-/// The default device: NdArray. `stac bench backends` on the 2-core development machine
-/// (MLP 187→256→256→64 tanh, forward + backward, best of 3 × 10 passes) measured
-/// NdArray 140.6 / 35.9 / 9.0 passes/s against Flex 138.0 / 31.8 / 9.0 at batch
-/// 256 / 1024 / 4096: equal or faster everywhere, so it is the default although Burn
-/// marks it deprecated in 0.22. Re-measure when the workload changes (README, "Devices").
+/// The default device: NdArray. `stac bench backends` (MLP 187→256→256→64 tanh, forward +
+/// backward, best of 3 × 10 passes) measures it as fast as Flex or faster at every batch
+/// size (docs/performance.md, "Backends"), so it is the default although Burn marks it
+/// deprecated in 0.22. Re-measure when the workload changes.
 pub const DEFAULT_DEVICE: DeviceChoice = DeviceChoice::Ndarray;
 
 impl DeviceChoice {

@@ -1,11 +1,11 @@
 //! Data-parallel training across processes (Cargo feature `mpi`; `mpirun -n K stac train …`,
-//! docs/training.md "Several processes").
+//! docs/training.md, "Several processes (MPI)").
 //!
 //! The transport is MPI (the `mpi` crate over the system's Open MPI). The design keeps every
 //! rank's run state *replicated* and splits only the expensive work:
 //! - **Rollout.** Every rank holds all N environments and steps the simulator for all of
-//!   them (cheap: a few µs per environment-step against milliseconds for the network and
-//!   the MPC, `stac bench env` / `stac bench train`); the policy (the network and the
+//!   them (cheap against the network and the MPC: `stac bench env` / `stac bench
+//!   train`); the policy (the network and the
 //!   MPC solve) is evaluated on rank r's contiguous share of the environments only, and
 //!   the means and values are all-gathered (5 floats per environment and step). Every
 //!   rank then draws the same exploration noise from the same stream, steps the same

@@ -1,17 +1,31 @@
 //! stac-mpc: Stable Transformer-Actor-Critic Model Predictive Control for a 3D
 //! quadrotor (Marino, Modugno, Cognetti), on Burn 0.22.
 //!
-//! Modules, one concern each:
-//! - [`quadrotor`]: the vehicle model Φ, the tangent chart and its Jacobians (SPEC §3);
-//! - [`env`]: batched `reach` / `obstacle` scenarios with the paper's reward (SPEC §4);
-//! - [`control`]: classical controllers (cascaded PD, hover);
-//! - [`mpc`]: the differentiable MPC (problem, batched solver, Burn op with IFT backward; SPEC §5);
-//! - [`nets`]: the δISS Transformer actor-critic and the memoryless variant (SPEC §6);
-//! - [`stability`]: network bounds, contraction metric, small-gain margin, regulariser (SPEC §7);
-//! - [`ppo`]: PPO building blocks: GAE, running normalisers, global gradient clipping, losses;
-//! - [`eval`]: evaluation episodes, metrics, CSV and PNG output (SPEC §9);
+//! Modules, one concern each (a quoted heading names the section of docs/design.md with
+//! the module's math):
+//! - [`quadrotor`]: the vehicle model Φ, the tangent chart and its Jacobians ("Vehicle and
+//!   tangent chart");
+//! - [`env`]: batched `reach` / `obstacle` scenarios with the paper's reward ("Scenarios,
+//!   noise, reward, observation");
+//! - [`control`]: the `Controller` trait and the baselines (cascaded PD, the fixed-weight
+//!   MPC, hover);
+//! - [`mpc`]: the differentiable MPC (problem, batched solver, Burn op with IFT backward;
+//!   "The differentiable MPC");
+//! - [`nets`]: the δISS Transformer actor-critic and the memoryless variant ("The networks");
+//! - [`stability`]: network bounds, contraction metric, small-gain margin, regulariser and
+//!   `stac certify` ("The certificate");
+//! - [`ppo`]: PPO: GAE, running normalisers, global gradient clipping, losses, the
+//!   gradient combination, the training loop, run directories and checkpoints ("PPO");
+//! - [`eval`]: evaluation episodes, metrics, confidence intervals, CSV, JSON and PNG output
+//!   (docs/evaluation.md);
+//! - [`reproduce`]: `stac reproduce`, the paper's validation (train every policy and seed,
+//!   evaluate them on shared episodes, pool the results) as one resumable job;
 //! - [`preset`]: the TOML presets under `model/`;
 //! - [`device`]: backend selection (`--device`);
+//! - [`dist`]: data-parallel training across MPI processes (Cargo feature `mpi`): the
+//!   process's rank, its shares of the environments and rows, the collectives;
+//! - [`budget`]: memory estimates of a request, checked against the available memory before
+//!   anything large is allocated;
 //! - [`bench`]: throughput measurements behind `stac bench`;
 //! - [`tblog`]: TensorBoard event files of a training run's scalars;
 //! - [`rng`]: the seeded random streams; [`io`]: atomic file output; [`error`]: typed errors;

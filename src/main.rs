@@ -3,12 +3,11 @@
 use std::process::ExitCode;
 
 /// glibc's malloc returns freed memory at the top of the heap to the system (trim) and
-/// serves blocks above 128 KiB by mmap; a batch of MPC solutions (about 27 KB each, 2048
-/// of them) is allocated and freed every step, so both make every batch fault its pages in
-/// again. Keeping the memory (no trim, no mmap for mid-sized blocks) measured 10–20 %
-/// faster `stac bench mpc` when it was added, and about twice as fast since the MPC's
-/// lane factorisation made the rest cheaper (README). Only the binary does this; the
-/// library leaves the allocator alone.
+/// serves blocks above 128 KiB by mmap; a batch of MPC solutions (one mid-sized block per
+/// problem) is allocated and freed every step, so both make every batch fault its pages in
+/// again. Keeping the memory (no trim, no mmap for mid-sized blocks) makes `stac bench mpc`
+/// faster (docs/performance.md, "Memory and threads in the binary"). Only the binary does
+/// this; the library leaves the allocator alone.
 fn tune_allocator() {
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     // SAFETY: mallopt only changes allocator parameters; called before any threads start.
@@ -23,9 +22,9 @@ fn tune_allocator() {
 
 /// matrixmultiply (Burn's NdArray matmul) splits one product over its own helper thread
 /// unless `MATMUL_NUM_THREADS` says otherwise; the trainer already runs its chunks on
-/// every core (`ppo.rollout_chunks`, `ppo.update_chunks`), and the helper then only competes with them
-/// (measured: update 5.6–5.7 k → 6.0–6.4 k samples/s at the CPU preset, README). A value
-/// the user sets is kept. Only the binary does this.
+/// every core (`ppo.rollout_chunks`, `ppo.update_chunks`), and the helper then only
+/// competes with them and slows the update (docs/training.md, "Both cores"). A value the
+/// user sets is kept. Only the binary does this.
 fn single_threaded_matmul() {
     if std::env::var_os("MATMUL_NUM_THREADS").is_none() {
         // SAFETY: called first thing in main, before any other thread exists.

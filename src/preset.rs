@@ -27,24 +27,27 @@ use crate::stability::StabilityConfig;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Preset {
-    /// The vehicle (`[quadrotor]`, SPEC §3); defaults to the authors' model.
+    /// The vehicle (`[quadrotor]`, docs/design.md, "Vehicle and tangent chart"); defaults to
+    /// the authors' model.
     #[serde(default)]
     pub quadrotor: QuadrotorParams,
-    /// The task (`[scenario]`, SPEC §4).
+    /// The task (`[scenario]`, docs/design.md, "Scenarios, noise, reward, observation").
     pub scenario: ScenarioConfig,
     /// Gains of the classical PD baseline (`[pd]`).
     #[serde(default)]
     pub pd: PdGains,
-    /// The MPC and its cost parameterisation (`[mpc]`, SPEC §5).
+    /// The MPC and its cost parameterisation (`[mpc]`, docs/design.md, "The differentiable
+    /// MPC").
     #[serde(default)]
     pub mpc: MpcConfig,
-    /// The policy network (`[net]`, SPEC §6); absent in scenario presets and `fixed-mpc`.
+    /// The policy network (`[net]`, docs/design.md, "The networks"); absent in scenario
+    /// presets and `fixed-mpc`.
     #[serde(default)]
     pub net: Option<NetConfig>,
-    /// The certificate and its regulariser (`[stability]`, SPEC §7).
+    /// The certificate and its regulariser (`[stability]`, docs/design.md, "The certificate").
     #[serde(default)]
     pub stability: StabilityConfig,
-    /// PPO (`[ppo]`, SPEC §8).
+    /// PPO (`[ppo]`, docs/design.md, "PPO").
     #[serde(default)]
     pub ppo: PpoConfig,
 }
@@ -256,8 +259,8 @@ mod tests {
         let obstacle = Preset::builtin(ScenarioKind::Obstacle);
         assert_eq!(obstacle.scenario, ScenarioConfig::for_kind(ScenarioKind::Obstacle));
         assert_eq!(obstacle.pd, PdGains::default());
-        // The one difference: the shipped obstacle weight (10 000, issue 24) against the
-        // default a preset that leaves it out gets (1000, what every older one had).
+        // The one difference: the shipped obstacle weight (10 000) against the default a
+        // preset that leaves it out gets (1000).
         let shipped = MpcConfig { obstacle_weight: 10_000.0, ..MpcConfig::default() };
         assert_eq!(reach.mpc, shipped);
         assert_eq!(obstacle.mpc, shipped);
@@ -276,7 +279,7 @@ mod tests {
             if name.contains("vanilla") || name.contains("acmpc") {
                 assert_eq!(p.stability.coef, 0.0, "{name}");
             } else if wants_net {
-                // The tight static-map log-barrier (issue 13), a scale-free form: coef 1.
+                // The tight static-map log-barrier, a scale-free form: coef 1.
                 assert_eq!((p.stability.coef, p.stability.form), (1.0, crate::stability::RegulariserForm::Tight), "{name}");
             }
         }

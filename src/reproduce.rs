@@ -93,8 +93,8 @@ pub struct EvalRecord {
     pub crashes: usize,
     /// Episodes that ended within the success radius.
     pub successes: usize,
-    /// Standard deviation of the attitude error over every step [rad] (older cached
-    /// records lack it and are evaluated again).
+    /// Standard deviation of the attitude error over every step [rad] (a cached record
+    /// without it is evaluated again).
     #[serde(default)]
     pub attitude_err_std_rad: Option<f64>,
 }

@@ -1,4 +1,4 @@
-//! Data-parallel training under `mpirun` (feature `mpi`, issue 27): two ranks on this
+//! Data-parallel training under `mpirun` (feature `mpi`): two ranks on this
 //! machine train what one process trains (bit for bit when the minibatch chunks fall on
 //! the ranks' shares, to f32 rounding otherwise), and a job whose worker is killed resumes
 //! to exactly the run that was not interrupted.

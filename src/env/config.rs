@@ -1,6 +1,7 @@
-//! Scenario configuration (SPEC §4): arena, episode limits, reset distributions, noise,
-//! disturbance, obstacle and the reward's gains. Every field is read from the `[scenario]`
-//! table of a preset (`model/*.toml`); missing fields take the defaults documented here.
+//! Scenario configuration (docs/design.md, "Scenarios, noise, reward, observation"):
+//! arena, episode limits, reset distributions, noise, disturbance, obstacle and the
+//! reward's gains. Every field is read from the `[scenario]` table of a preset
+//! (`model/*.toml`); missing fields take the defaults documented here.
 
 use std::f64::consts::PI;
 
@@ -159,7 +160,7 @@ pub struct ScenarioConfig {
     pub episode_steps: usize,
     /// The controllers' state: `true` (the plant state, Fig. 1) or `observed` (x̃).
     pub mpc_state: MpcState,
-    /// Observation history length L fed to the network (SPEC: T + 1 = 11).
+    /// Observation history length L fed to the network (default T + 1 = 11).
     pub history_len: usize,
     /// Lower corner of the arena box [m] that starts and targets are drawn from.
     pub arena_min_m: [f64; 3],
@@ -185,8 +186,8 @@ pub struct ScenarioConfig {
     /// evaluation start, target, yaw and obstacle; fresh noise) instead of the training
     /// distribution. 0 (default, the paper's and the authors' training) draws none, and
     /// then draws no random number for it either, so runs at 0 repeat bit for bit.
-    /// An option for issue 24 (the policies trained on random starts fly the 2 m
-    /// evaluation crossing worse the longer they train); not in the paper.
+    /// An option for policies that, trained on random starts alone, fly the 2 m evaluation
+    /// crossing worse the longer they train; not in the paper.
     pub train_eval_fraction: f64,
     /// Evaluation: target position [m].
     pub eval_target_m: [f64; 3],
@@ -230,9 +231,9 @@ impl Default for ScenarioConfig {
 }
 
 impl ScenarioConfig {
-    /// The SPEC §4 defaults for `kind`: `reach` evaluates at target (0, 0, 0.5), yaw
-    /// 0.5 rad from random starts; `obstacle` flies from (0, −1, 0.5) to (0, 1, 0.5), yaw 0,
-    /// past an obstacle at (0, 0, 0.5).
+    /// The defaults for `kind` (docs/design.md, "Scenarios, noise, reward, observation"):
+    /// `reach` evaluates at target (0, 0, 0.5), yaw 0.5 rad from random starts; `obstacle`
+    /// flies from (0, −1, 0.5) to (0, 1, 0.5), yaw 0, past an obstacle at (0, 0, 0.5).
     pub fn for_kind(kind: ScenarioKind) -> Self {
         match kind {
             ScenarioKind::Reach => Self::default(),

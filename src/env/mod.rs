@@ -1,11 +1,11 @@
-//! Batched quadrotor scenarios (SPEC §4): `reach` and `obstacle`, with training and
-//! evaluation resets, the paper's reward, observation noise and process disturbance in
-//! the tangent chart, collisions, termination vs truncation, the fixed-width per-step
-//! observation and an L-step history.
+//! Batched quadrotor scenarios (docs/design.md, "Scenarios, noise, reward, observation"):
+//! `reach` and `obstacle`, with training and evaluation resets, the paper's reward,
+//! observation noise and process disturbance in the tangent chart, collisions, termination
+//! vs truncation, the fixed-width per-step observation and an L-step history.
 //!
 //! One [`BatchEnv::step`] advances every environment:
 //! ```text
-//! u      = sat(u_cmd)                          (actuator box, SPEC §3)
+//! u      = sat(u_cmd)                          (actuator box)
 //! x⁺     = Φ(x, u) ⊞ (Δt d),  d ~ U(−d̄, d̄)¹²   (process disturbance as a rate)
 //! r      = R(x⁺, u, u_last)                    (true state, paper's table)
 //! x̃⁺     = x⁺ ⊞ n,            n ~ U(−n̄, n̄)¹²   (what controllers and networks see)
@@ -15,7 +15,7 @@
 //! step count reaches `episode_steps`. The reward of a terminating step is computed as
 //! usual (0 for a non-finite state); there is no extra crash penalty (the paper has none).
 //!
-//! Per-step observation (17 numbers, all from x̃, SPEC §4):
+//! Per-step observation (17 numbers, all from x̃):
 //! `[p̃ − p_d (3), ṽ (3), θ(q̃; q_d) (3), ω̃ (3), yaw error (1), c − p̃ (3), r (1)]`,
 //! with zeros for the obstacle part when there is none. The history holds the last L
 //! observations, oldest first, filled with the first one at reset.
@@ -157,7 +157,7 @@ pub struct BatchEnv {
     slots: Vec<Slot>,
 }
 
-/// Observation of `x̃` for `target` and `obstacle` (SPEC §4 layout, see module doc).
+/// Observation of `x̃` for `target` and `obstacle` (layout in the module doc).
 pub fn observe(observed: &State, target: &Target, obstacle: Option<&Sphere>) -> [f32; OBS_DIM] {
     let mut o = [0f32; OBS_DIM];
     let dp = observed.p - target.p;
@@ -193,7 +193,7 @@ impl Ctx<'_> {
         let cfg = self.cfg;
         let obstacle_cfg = &cfg.obstacle;
         // A fraction of training resets may pose the evaluation geometry instead; at 0 no
-        // number is drawn, so the stream (and every run at the default) is unchanged.
+        // number is drawn, so the stream is that of a run without this option.
         let mode = match self.mode {
             ResetMode::Train if cfg.train_eval_fraction > 0.0 && uniform(rng, 0.0, 1.0) < cfg.train_eval_fraction => ResetMode::Eval,
             mode => mode,

@@ -1,5 +1,6 @@
-//! Evaluation episodes (SPEC §9): run a controller on the evaluation reset distribution,
-//! record the trajectories, reduce them to metrics, and write CSV, JSON and PNG.
+//! Evaluation episodes (docs/evaluation.md, "The metrics"): run a controller on the
+//! evaluation reset distribution, record the trajectories, reduce them to metrics, and
+//! write CSV, JSON and PNG.
 
 pub mod plot;
 pub mod stats;
@@ -400,12 +401,11 @@ mod tests {
         assert!(m.final_pos_err_max_m < 0.1, "obstacle final error {:.4} m", m.final_pos_err_max_m);
     }
 
-    /// Issue 24: at the *training* starts of `obstacle` (starts and targets ≥ 0.8 m apart,
+    /// At the *training* starts of `obstacle` (starts and targets ≥ 0.8 m apart,
     /// the sphere at their midpoint, so a start can be 0.2 m from its surface) and the
     /// paper's noise, the shipped fixed MPC flies around the sphere: its obstacle weight
     /// (10 000) keeps the DARE cost-to-go from buying its way through. With the input box's
-    /// weight (1000, every preset before) it collides in more than half of them (measured:
-    /// 1–2 of 60 against 34–40 of 60, seeds 1–3).
+    /// weight (1000) it collides in many of them.
     #[test]
     fn the_fixed_mpc_flies_around_the_sphere_at_the_training_starts() {
         use crate::control::FixedMpcController;
@@ -422,10 +422,9 @@ mod tests {
         assert!(shared >= 20, "with the input box's weight only {shared}/60 collide: the test no longer tells the weights apart");
     }
 
-    /// Issue 29: noise-free, the default fixed MPC (T = 10, one SQP iteration, the DARE
+    /// Noise-free, the default fixed MPC (T = 10, one SQP iteration, the DARE
     /// terminal cost) settles at every evaluation start of both scenarios: over the last
-    /// second the tilt swings by at most 5 mrad and the position error stays under 2 mm
-    /// (measured: 0.5 mrad and 0.5 mm on `reach`, 2.0 mrad and 0.9 mm on `obstacle`). The
+    /// second the tilt swings by at most 5 mrad and the position error stays under 2 mm. The
     /// paper's diagonal terminal cost alone, same weights otherwise, limit-cycles.
     #[test]
     fn the_default_fixed_mpc_settles_without_noise_and_the_diagonal_terminal_does_not() {

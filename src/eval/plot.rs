@@ -22,7 +22,7 @@ use super::{EpisodeTrace, mean_std};
 use crate::io::atomic_with;
 
 const FONT: &str = "sans-serif";
-/// Matplotlib's tab10 order (the first six as before): ten policies before a colour repeats
+/// Matplotlib's tab10 order: ten policies before a colour repeats
 /// (a `stac reproduce` figure shows up to seven).
 const PALETTE: [RGBColor; 10] = [
     RGBColor(31, 119, 180),

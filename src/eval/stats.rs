@@ -157,7 +157,7 @@ mod tests {
         let w = wilson(0, 100);
         assert_eq!(w.lo, 0.0);
         assert!((w.hi - 0.036_994).abs() < 1e-5, "{w:?}");
-        // 46 of 100 (the shipped obstacle policy): [0.3656, 0.5573].
+        // 46 of 100: [0.3656, 0.5573].
         let w = wilson(46, 100);
         assert!((w.lo - 0.365_6).abs() < 1e-4 && (w.hi - 0.557_3).abs() < 1e-4, "{w:?}");
         // 3 of 300: [0.0034, 0.0290] (≤ 1 % is not decided by 300 episodes at 3 hits).

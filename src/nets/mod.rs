@@ -1,6 +1,6 @@
-//! The policy networks (SPEC §6, paper §III and the supplementary table), as Burn
-//! modules built from `#[derive(Config)]` structs that the `[net]` section of a model
-//! preset fills ([`NetConfig`]).
+//! The policy networks (docs/design.md, "The networks"; paper §III and the supplementary
+//! table), as Burn modules built from `#[derive(Config)]` structs that the `[net]` section
+//! of a model preset fills ([`NetConfig`]).
 //!
 //! `stac` / `vanilla` (the same network; only the regulariser differs):
 //! ```text
@@ -359,9 +359,9 @@ impl DissBlock {
     }
 }
 
-/// Q, P from the actor's raw outputs as tensor code (SPEC §5; autodiff covers it):
-/// Q_i = q_floor,i + q_scale,i ⊙ softplus(raw_Q,i), P_i = p_scale ⊙ tanh(raw_P,i), or the
-/// authors' maps ([`crate::mpc::CostMap::Authors`]).
+/// Q, P from the actor's raw outputs as tensor code (docs/design.md, "The differentiable
+/// MPC"; autodiff covers it): Q_i = q_floor,i + q_scale,i ⊙ softplus(raw_Q,i),
+/// P_i = p_scale ⊙ tanh(raw_P,i), or the authors' maps ([`crate::mpc::CostMap::Authors`]).
 #[derive(Clone, Debug)]
 pub struct CostParameterisation {
     /// T.

@@ -2,9 +2,9 @@
 //!
 //! Burn 0.22's tanh evaluates f32 inputs in f64 on the NdArray backend (`(x as f64).tanh()`,
 //! glibc's scalar `tanh` through `expm1`), and its autodiff recomputes tanh of the input in
-//! the backward. Measured with `perf` on `stac bench train` (CPU preset, 800-sample
-//! minibatches), `__tanh` and `__expm1_fma` took 18 % of the update (and glibc's `tanhf`
-//! still 9.5 %). This op evaluates f32 tanh on NdArray as a rational function in one
+//! the backward; with it, glibc's `__tanh` and `__expm1_fma` are a large share of the update
+//! in a profile of `stac bench train` (and glibc's `tanhf` would still be a sizeable one).
+//! This op evaluates f32 tanh on NdArray as a rational function in one
 //! vectorised pass ([`tanh_f32`], within a few ulp) and stores y = tanh(x) for the
 //! backward, whose gradient is g ⊙ (1 − y²) in one pass: no tanh is evaluated twice. On the
 //! other backends and dtypes it is Burn's own tanh, with the same stored-output backward.
@@ -49,7 +49,7 @@ fn backward_by_ops<B: Backend>(grad: FloatTensor<B>, y: FloatTensor<B>) -> Float
 
 /// tanh in f32 as a branch-free odd rational function (Eigen's minimax 13/6 form on
 /// [−7.9053, 7.9053], where f32 tanh is within rounding of ±1 outside): it vectorises, and
-/// it is within 4 f32 ulp of tanh (3.34 measured on a dense grid of [−12, 12]).
+/// it is within 4 f32 ulp of tanh.
 #[inline(always)]
 pub fn tanh_f32(x: f32) -> f32 {
     const CLAMP: f32 = 7.905_311;

@@ -78,7 +78,7 @@ pub struct TrainState {
     /// Episode accumulators.
     pub episodes: EpisodeAccumulators,
     /// The next iteration's learning rate, bit for bit (`ppo.lr_schedule = "kl-adaptive"`
-    /// moves it); absent in checkpoints before it: `ppo.learning_rate`.
+    /// moves it); a checkpoint without it continues at `ppo.learning_rate`.
     #[serde(default, with = "crate::io::exact::option")]
     pub lr: Option<f64>,
 }
@@ -222,11 +222,10 @@ pub fn resolve(path: &Path) -> anyhow::Result<PathBuf> {
     anyhow::bail!("{} is not a stac checkpoint (no meta.json in it or in its checkpoint/ subdirectory){hint}", path.display())
 }
 
-/// A preset a run saved (`config.toml`, a checkpoint's `preset.toml`). One written before
-/// `[scenario] mpc_state` existed has no such line and was trained with the MPC on the
-/// observed state: it is read as `observed`, not as today's default. One written before
-/// `[mpc] terminal_cost` existed (issue 29) was trained with the diagonal terminal cost: it
-/// is read as `diagonal`, not as today's `dare`.
+/// A preset a run saved (`config.toml`, a checkpoint's `preset.toml`). One without a
+/// `[scenario] mpc_state` line is read as `observed` (such runs trained with the MPC on the
+/// observed state), not as the default `true`; one without a `[mpc] terminal_cost` line is
+/// read as `diagonal` (the terminal cost such runs trained with), not as the default `dare`.
 pub fn saved_preset(text: &str, origin: &Path) -> anyhow::Result<Preset> {
     let mut preset = Preset::from_toml(text, origin)?;
     if !text.contains("mpc_state") {

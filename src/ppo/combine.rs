@@ -1,28 +1,26 @@
 //! How the PPO gradient and the stability regulariser's gradient make one Adam step
-//! (`[stability] gradient`, issue 24).
+//! (`[stability] gradient`).
 //!
 //! With g_π the gradient of the PPO loss (clipped surrogate, value, entropy) and g_r that
 //! of the regulariser, c_π = `ppo.max_grad_norm` and c_r = `stability.max_grad_norm`:
 //! ```text
-//! shared:     g = clip(g_π + g_r, c_π)                      (one global clip: before issue 24)
+//! shared:     g = clip(g_π + g_r, c_π)                      (one global clip; the default)
 //! separate:   g = clip(g_π, c_π) + clip(g_r, c_r)           (each its own budget)
 //! projected:  g_π' = g_π − min(0, ⟨g_π, g_r⟩)/‖g_r‖² g_r,   g = clip(g_π', c_π) + clip(g_r, c_r)
 //! two-adam:   θ ← Adam_π(θ, clip(g_π, c_π)), then θ ← Adam_r(θ, clip(g_r, c_r))
 //! ```
 //! Adam divides each coordinate by the running RMS of *its own input*, so its step does not
 //! scale with the gradient: clipping the sum to a smaller norm barely shrinks the step
-//! (measured: vanilla with `max_grad_norm` 0.015 instead of 0.5 still has approx-KL 0.014
-//! against 0.044), and under `separate` and `projected` the regulariser's half of the sum
-//! still takes about half of every Adam step (approx-KL 0.003). `two-adam` gives each
-//! gradient an optimiser state of its own: PPO's step is the one vanilla would take, and the
-//! regulariser's step is added to it (both at `ppo.learning_rate`).
-//! `shared` lets a barrier gradient 20× the PPO gradient take ~95 % of every clipped step
-//! (measured on `stac-reach-cpu`: ‖g‖ 66–72 against 2–4 without the regulariser), so the
-//! policy cannot learn from the reward. `separate` gives the reward its full step whatever
-//! the regulariser asks. `projected` (PCGrad, Yu et al. 2020) also removes from the PPO
-//! step the component that would raise the regulariser to first order: the descent
-//! direction −g then satisfies ⟨−g, g_r⟩ ≤ 0, so the step never raises the barrier to first
-//! order, and where the certificate holds (g_r = 0) PPO is untouched.
+//! (the approx-KL stays of the same order), and under `separate` and `projected` the
+//! regulariser's half of the sum still takes about half of every Adam step. `two-adam`
+//! gives each gradient an optimiser state of its own: PPO's step is the one vanilla would
+//! take, and the regulariser's step is added to it (both at `ppo.learning_rate`).
+//! `shared` lets a barrier gradient much larger than the PPO gradient take nearly all of
+//! every clipped step, so the policy cannot learn from the reward. `separate` gives the
+//! reward its full step whatever the regulariser asks. `projected` (PCGrad, Yu et al. 2020)
+//! also removes from the PPO step the component that would raise the regulariser to first
+//! order: the descent direction −g then satisfies ⟨−g, g_r⟩ ≤ 0, so the step never raises
+//! the barrier to first order, and where the certificate holds (g_r = 0) PPO is untouched.
 //!
 //! [`Combined`] reports the two norms before clipping, their cosine, and the PPO share of
 //! the step ‖Δ_π‖/(‖Δ_π‖ + ‖Δ_r‖) of the two clipped contributions.

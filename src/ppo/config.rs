@@ -1,5 +1,5 @@
-//! `[ppo]` of a model preset: the paper's supplementary table (SPEC §8) plus what the
-//! table leaves open.
+//! `[ppo]` of a model preset: the paper's supplementary table (docs/design.md, "PPO") plus
+//! what the table leaves open.
 
 use serde::{Deserialize, Serialize};
 
@@ -50,8 +50,8 @@ pub struct PpoConfig {
     /// `"kl-adaptive"`: after each iteration, divided by 1.5 when its mean approx-KL exceeded
     /// 2 `target_kl`, multiplied by 1.5 when it stayed under `target_kl` / 2, kept in
     /// [`lr_min`, `lr_max`] (the adaptive schedule of rsl_rl's PPO, per iteration instead of
-    /// per minibatch). The paper is silent on it; issue 24 uses it to keep every policy's
-    /// PPO step in a sane KL band over long runs. The regulariser's own Adam
+    /// per minibatch). The paper is silent on it; it keeps every policy's PPO step in a
+    /// sane KL band over long runs. The regulariser's own Adam
     /// (`[stability] gradient = "two-adam"`) keeps `learning_rate`.
     pub lr_schedule: LrSchedule,
     /// The approx-KL per iteration that `"kl-adaptive"` steers to.

@@ -50,8 +50,8 @@ pub struct RunInfo {
     pub model: String,
     /// The seed.
     pub seed: u64,
-    /// The controllers' state the run trains with (`true` or `observed`; older runs
-    /// lack it: they trained with `observed`, and their config.toml says so).
+    /// The controllers' state the run trains with (`true` or `observed`; a record without
+    /// it is of a run that trained with `observed`, as its config.toml says).
     #[serde(default)]
     pub mpc_state: String,
     /// The device it was started on.
@@ -230,7 +230,7 @@ impl RunDir {
             let trainer = checkpoint::load_trainer(&ck, device)?;
             let owned = match read_log(&ck.join(checkpoint::LOG))? {
                 Some(lines) => lines,
-                // A checkpoint written before checkpoints held their lines: the log's first
+                // A checkpoint without its own copy of the log's lines: the log's first
                 // `iteration` lines are its.
                 None => {
                     owned_from = log_path.clone();

@@ -1,6 +1,6 @@
-//! The PPO training loop through the differentiable MPC (SPEC §8; paper's supplementary
-//! table): rollouts of N environments for `rollout_steps` steps with the non-autodiff
-//! network, GAE, then `epochs` × `minibatches` Adam steps on
+//! The PPO training loop through the differentiable MPC (docs/design.md, "PPO"; the
+//! paper's supplementary table): rollouts of N environments for `rollout_steps` steps with
+//! the non-autodiff network, GAE, then `epochs` × `minibatches` Adam steps on
 //! ```text
 //! L = L_clip + c_v L_V − c_e H + coef · mean max(0, s_target − s)
 //! ```
@@ -119,8 +119,8 @@ pub struct IterationMetrics {
     /// Mean global norm of the whole gradient (PPO + regulariser) before clipping.
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub grad_norm: f64,
-    /// Mean norm of the PPO loss's gradient alone, before clipping. Absent from lines of
-    /// runs before issue 24: NaN.
+    /// Mean norm of the PPO loss's gradient alone, before clipping (NaN from a log line
+    /// without it).
     #[serde(default = "nan", deserialize_with = "crate::io::nan_if_null")]
     pub ppo_grad_norm: f64,
     /// Mean norm of the regulariser's gradient alone, before clipping (0 without one).
@@ -143,7 +143,7 @@ pub struct IterationMetrics {
     /// MPC solves that fell back to hover in the rollout.
     pub mpc_fallbacks: usize,
     /// Update solves whose gradient went through their unrolled SQP steps (not converged;
-    /// every solve at one SQP iteration). Absent from lines of older runs: 0.
+    /// every solve at one SQP iteration); 0 from a log line without it.
     #[serde(default)]
     pub mpc_grad_unrolled: usize,
     /// Update solves whose gradient is the fixed-point IFT (converged, see
@@ -156,11 +156,11 @@ pub struct IterationMetrics {
     /// Policy σ (mean over the 4 inputs).
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub action_std: f64,
-    /// The learning rate this iteration's Adam steps took (logs before it: NaN).
+    /// The learning rate this iteration's Adam steps took (NaN from a log line without it).
     #[serde(default = "nan", deserialize_with = "crate::io::nan_if_null")]
     pub learning_rate: f64,
     /// Adam steps this iteration took (epochs × minibatches unless `ppo.kl_early_stop` cut
-    /// it short; logs before it: 0).
+    /// it short; 0 from a log line without it).
     #[serde(default)]
     pub adam_steps: usize,
     /// Rollout wall time [s].

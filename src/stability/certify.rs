@@ -265,7 +265,7 @@ pub struct CertifyReport {
     pub verdicts: Vec<Verdict>,
 }
 
-/// What kind of statement a verdict is (issue 25: none may claim more than it proved).
+/// What kind of statement a verdict is (none may claim more than it proved).
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
 #[serde(rename_all = "kebab-case")]
 pub enum VerdictKind {
@@ -325,7 +325,7 @@ pub struct Verdict {
 /// The confidence of the run-level bound every sampled verdict carries.
 pub const RUN_CONFIDENCE: f64 = 0.95;
 
-/// A sampled verdict at the level of its independent draws (issue 25). The sampled states
+/// A sampled verdict at the level of its independent draws. The sampled states
 /// come from `--samples` environments that fly independently (each its own reset and noise
 /// streams), `--snapshots` states each, so the environments, not the states, are the
 /// independent trials. A run *fails* a check when one of its sampled states in X̃ fails it

@@ -1,4 +1,4 @@
-//! One metric for the flown loop near the target (issue 25): a single constant quadratic
+//! One metric for the flown loop near the target: a single constant quadratic
 //! metric in which the flown closed loop satisfies the static small-gain condition at every
 //! sampled state within `[stability.domain] near_radius_m` of the target.
 //!

@@ -1,4 +1,4 @@
-//! The stated domain X̃ of the certificate (`[stability.domain]`, issue 25) and the
+//! The stated domain X̃ of the certificate (`[stability.domain]`) and the
 //! observation's gain over it.
 //!
 //! X̃ is a set of *observed* states x̃ (the network's input; in Fig. 1's loop the plant
@@ -21,7 +21,7 @@
 //! So on X̃ ‖∂[θ_e; ψ_e]/∂δθ‖₂ ≤ √(1 + sec²θ̄) (σ_max([A; b]) ≤ √(‖A‖² + ‖b‖²)), the δp block
 //! has two 1-Lipschitz groups (√2) and δv, δω one each:
 //! ```text
-//! ‖δo‖₂ ≤ √(1 + sec²θ̄) ‖δx̃‖₂   (≥ √2, the zero-tilt value every checkpoint before used)
+//! ‖δo‖₂ ≤ √(1 + sec²θ̄) ‖δx̃‖₂   (≥ √2, its value at zero tilt)
 //! ```
 //! at every x̃ ∈ X̃. With tilt + |ψ_e| < π on X̃ (θ̄ < π/2, ψ̄ < π/2), w_e > 0 (the rotation
 //! from q_d is by less than π), the yaw error's shortest arc between two states of X̃
@@ -229,7 +229,7 @@ mod tests {
 
     #[test]
     fn without_the_tilt_factor_the_gain_is_exceeded_near_ninety_degrees() {
-        // The zero-tilt value √2 (every checkpoint before issue 25) is exceeded far inside
+        // The zero-tilt value √2 is exceeded far inside
         // a large-tilt domain; at 89° the yaw error's slope alone is about 57.
         let mut rng = ChaCha8Rng::seed_from_u64(5);
         let (x, target) = tilted_with(&mut rng, 89f64.to_radians(), 0.2, 0.0);

@@ -209,8 +209,8 @@ pub fn step_blocks(model: &Quadrotor, step: &SampleStep, du_dx: &SMatrix<f64, 4,
 /// [`step_blocks`] and N S.
 fn step_parts(model: &Quadrotor, step: &SampleStep, du_dx: &SMatrix<f64, 4, 12>, du_dh: &DMatrix<f64>, obs_gain: &[f32]) -> (MatA, MatB, Vec<SMatrix<f64, 12, 12>>, SMatrix<f64, OBS_DIM, 12>) {
     // The plant applies the input clamped to its box (`BatchEnv::step`): a saturated
-    // component does not move with x, so its column of B is zero for the loop (issue 29:
-    // the stiffer MPC saturates the thrust on its way to the target).
+    // component does not move with x, so its column of B is zero for the loop (the MPC
+    // with the DARE terminal cost can saturate the thrust on its way to the target).
     let applied = model.params.clamp_input(step.input);
     let (a, b) = model.jacobians(step.state, &applied);
     let b = MatB::from_fn(|r, c| if applied[c] == step.input[c] { b[(r, c)] } else { 0.0 });

@@ -1,4 +1,5 @@
-//! The stability certificate and its regulariser (SPEC §7, paper Theorems 1–2, Lemmas 2–3).
+//! The stability certificate and its regulariser (docs/design.md, "The certificate"; paper
+//! Theorems 1–2, Lemmas 2–3).
 //!
 //! - [`bounds`]: the networks' Lipschitz constants (A_δ, B_δ, L_Γ, L_Ψ) as tensor code, in
 //!   the paper's form and in sound replacements derived there;
@@ -22,7 +23,7 @@
 //!
 //! Regulariser (`form = "margin"`, the paper's): coef · mean_b max(0, s_target − s_b) over a batch, with gradients through
 //! the network norms and through Q (μ₂ and μ_H are minima of Q's entries); the metric
-//! M_0 (m̄, λ_min), ‖B_0‖₂ and ‖J‖_{∞→2} are held constant (SPEC §7 allows it). With the
+//! M_0 (m̄, λ_min), ‖B_0‖₂ and ‖J‖_{∞→2} are held constant. With the
 //! honest constants s is of order −10²⁵ at initialisation, so the paper's form gives
 //! gradients beyond f32 (the authors' code folds unexplained scale factors into it).
 //! `form = "log-spectral"` penalises the same condition scale-free:
@@ -117,7 +118,7 @@ pub struct StabilityConfig {
     /// σ_min of the paper's LayerNorm term (0 is the sound default).
     pub sigma_min: f64,
     /// How the regulariser's gradient joins the PPO gradient in a step
-    /// ([`crate::ppo::combine`]): `shared` (one global clip, every preset before issue 24),
+    /// ([`crate::ppo::combine`]): `shared` (one global clip; the default),
     /// `separate` or `projected`.
     pub gradient: crate::ppo::combine::RegGradient,
     /// The regulariser gradient's own norm bound under `separate` and `projected`.

@@ -162,7 +162,7 @@ pub fn spectral_norm(w: &DMatrix<f64>) -> Spectral {
 pub fn host_matrix(t: Tensor<2>) -> DMatrix<f64> {
     let [r, c] = t.dims();
     // A parameter's buffer is shared, and NdArray copies a shared buffer out element by
-    // element through a boxed iterator (≈ 30 ns each: 2.9 ms for the actor's last layer);
+    // element through a boxed iterator (slow for a layer of many entries);
     // t·1 (exact) is one vectorised pass that leaves an owned buffer, read as a typed slice.
     let data = (t * 1.0).into_data();
     let v: Vec<f64> = match data.as_slice::<f32>() {
@@ -429,7 +429,7 @@ pub fn paper_form_margin(net: &NetworkTight, m: &MpcTight) -> super::Margin {
     super::margin_from(&scalars, m.rho, m.s_y, m.m_min)
 }
 
-/// The metric shift between consecutive steps, carried as a factor (issue 25): Lemma 3
+/// The metric shift between consecutive steps, carried as a factor: Lemma 3
 /// contracts into d_{M_1,k}, the next distance is measured in d_{M_0,k+1} (the DRE at the
 /// next state, with the network's next Q, P), and for every δ
 /// ```text

@@ -6,7 +6,7 @@
 //! ```
 //! (the static-map theorem of [`super`]'s module doc). The MPC side (ρ, S_Y,2, λ_min(M_0))
 //! is evaluated exactly per sample on the host ([`super::tight::mpc_tight`]) and held
-//! constant, as SPEC §7 allows for the metric; the network side L_N is rebuilt here as
+//! constant (docs/design.md, "The certificate"); the network side L_N is rebuilt here as
 //! tensor code, so that every network weight it depends on receives a gradient:
 //! ```text
 //! loss = coef · mean_b max(0, log r_b − log r*),   log r_b = c_b + log L_N,
@@ -51,8 +51,8 @@ pub const RHO_SLACK_FLOOR: f64 = 1e-12;
 /// on WᵀW with full reorthogonalisation, [`LANCZOS_STEPS`] steps (exact when W has no
 /// more columns) from W's longest row (whose product with the top right singular vector
 /// is σ u_i: not orthogonal to it unless u_i = 0), then one power step. It agrees with an
-/// SVD to 1e-12 relative on the tests' matrices; the full SVDs it replaces were 7–9 % of
-/// the update's profile at the CPU preset. Zero vectors for W = 0.
+/// SVD to 1e-12 relative on the tests' matrices, at a fraction of a full SVD's cost in the
+/// update. Zero vectors for W = 0.
 pub fn top_pair(w: &DMatrix<f64>, start: Option<&DVector<f64>>, iterations: usize) -> (DVector<f64>, DVector<f64>) {
     let (r, c) = w.shape();
     let zeros = || (DVector::zeros(r), DVector::zeros(c));
