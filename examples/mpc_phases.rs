@@ -1,4 +1,4 @@
-//! Issue 12's MPC profile: one SQP iteration of `stac bench mpc`'s reach problems, timed
+//! An MPC profile: one SQP iteration of `stac bench mpc`'s reach problems, timed
 //! phase by phase on one core, so that the phases add up to a solve: the rollout of the
 //! initial guess, the quadratisation of the cost, the chart Jacobians, the Riccati
 //! factorisation (four problems at a time in vector lanes, as `solve_batch` runs it; the
@@ -19,7 +19,8 @@ use std::time::Instant;
 use stac_mpc::bench::mpc_bench_problem;
 use stac_mpc::mpc::{backward_batch, solve_batch, solve_batch_for_gradients};
 use stac_mpc::mpc::MpcConfig;
-use stac_mpc::mpc::lq::{LANES, LqProblem, StageDynamics, VecX, factorize, factorize_lanes, first_input_response_into, solve_states};
+use stac_mpc::mpc::lq::{LANES, LqProblem, StageDynamics, factorize, factorize_lanes, first_input_response_into, solve_states};
+use stac_mpc::quadrotor::Tangent;
 use stac_mpc::mpc::{VecW, quadratise};
 use stac_mpc::quadrotor::{Quadrotor, QuadrotorParams, State, boxminus};
 
@@ -71,15 +72,15 @@ fn run(n: usize, reps: usize) -> anyhow::Result<()> {
     let costs = |b: usize| -> Vec<_> {
         (0..=t).map(|i| quadratise(&xs[b][i], &us[i], &qs[b][i], &ps[b][i], &batch.references[b], &batch.soft[b], &model.params)).collect()
     };
-    let dynamics = |b: usize| -> Vec<StageDynamics> {
+    let dynamics = |b: usize| -> Vec<StageDynamics<12, 4>> {
         (0..t)
             .map(|i| {
                 let (a, bm) = model.jacobians(&xs[b][i], &us[i]);
-                StageDynamics { a, b: bm, c: VecX::zeros() }
+                StageDynamics { a, b: bm, c: Tangent::zeros() }
             })
             .collect()
     };
-    let lqs: Vec<LqProblem> =
+    let lqs: Vec<LqProblem<12, 4>> =
         (0..n).map(|b| LqProblem { costs: costs(b), dynamics: dynamics(b), x_init: boxminus(&starts[b], &xs[b][0]) }).collect();
     let factors: Vec<_> = lqs.iter().map(|lq| factorize(lq, batch.opts.regularisation).unwrap()).collect();
 

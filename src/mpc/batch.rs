@@ -38,10 +38,8 @@
 use nalgebra::{DMatrix, DVector, Quaternion, Vector3};
 use rayon::prelude::*;
 
-use super::lq::{
-    LANES, LaneSolveBuffers, LqError, LqProblem, LqSolution, RiccatiFactor, RiccatiStage, StageResponse, VecU, VecX, adjoint_problem, costates, factorize, factorize_lanes_reusing, factorize_solve_lanes, first_input_response_into,
-    solve_adjoint_inputs, solve_states,
-};
+use super::lq::{LANES, LqError, adjoint_problem, costates, factorize, factorize_lanes_reusing, factorize_solve_lanes, first_input_response_into, solve_adjoint_inputs, solve_states};
+use super::dims::{LaneSolveBuffers, LqProblem, LqSolution, RiccatiFactor, RiccatiStage, StageResponse, VecU, VecX};
 use super::pcg::solve_pcg;
 use super::problem::{NW, Reference, SoftConstraints, VecW, attitude_error_jacobian, decision};
 use super::solver::{GradientPath, LqBuffers, LqSolver, MpcInstance, MpcSolution, SqpOptions, Started, build_costs, build_lq, finish, start};
@@ -322,9 +320,9 @@ impl FirstInputSensitivity {
             // Row k of W_i Ẑ_i: the identity except the attitude rows 6..9, θ times Ẑ's.
             for k in 0..NW {
                 let row = if (6..9).contains(&k) {
-                    std::array::from_fn(|j| (0..3).fold(0.0, |acc, c| acc + theta[(k - 6, c)] * z[6 + c][j]))
+                    std::array::from_fn(|j| (0..3).fold(0.0, |acc, c| acc + theta[(k - 6, c)] * z.x[6 + c][j]))
                 } else {
-                    z[k]
+                    *z.row(k)
                 };
                 entries.push((row.map(|v| -v), w_star[k]));
             }
@@ -497,7 +495,7 @@ fn unrolled_vjp(
     };
     // Each step's LQ data, rebuilt from its nominal once: for its own VJP, then as the
     // "next" Jacobians of the step before.
-    let mut next_lq: Option<super::lq::LqProblem> = None;
+    let mut next_lq: Option<super::dims::LqProblem> = None;
     for j in (0..s.steps.len()).rev() {
         let step = &s.steps[j];
         let lq = build_lq(&batch.model, &inst, &step.states, &step.inputs);

@@ -256,7 +256,7 @@ impl MpcConfig {
 
     /// The DARE terminal metric of this configuration (None for `terminal_cost =
     /// "diagonal"`); an error says why the DARE has no solution.
-    pub fn terminal_metric(&self, params: &QuadrotorParams) -> Result<Option<std::sync::Arc<super::lq::MatXX>>, ConfigError> {
+    pub fn terminal_metric(&self, params: &QuadrotorParams) -> Result<Option<std::sync::Arc<super::dims::MatXX>>, ConfigError> {
         match self.terminal_cost {
             TerminalCost::Diagonal => Ok(None),
             TerminalCost::Dare => super::problem::terminal_metric(params, &self.q_stage, self.terminal_scale)

@@ -1,8 +1,8 @@
 //! The LQ subproblem of one SQP iteration and its exact solve by a Riccati recursion,
 //! plus the adjoint (IFT) solve that reuses the factorisation.
 //!
-//! Problem, stages i = 0..T with z_i = [x_i; u_i] (x ∈ R¹², u ∈ R⁴; here x and u are the
-//! tangent-chart perturbations of the SQP iterate):
+//! Problem, stages i = 0..T with z_i = [x_i; u_i] (x ∈ R^NX, u ∈ R^NU, any dimensions; here x and u
+//! are the tangent-chart perturbations of the SQP iterate):
 //! ```text
 //! min  Σ_{i=0}^{T} ½ z_iᵀ H_i z_i + g_iᵀ z_i
 //! s.t. x_{i+1} = A_i x_i + B_i u_i + c_i   (i = 0..T−1),   x_0 = x_init
@@ -41,69 +41,57 @@ pub use lanes::{LANES, LaneSolve, LaneSolveBuffers, factorize_lanes, factorize_l
 mod response;
 pub use response::{StageResponse, first_input_response_into};
 
-/// State (tangent) dimension.
-pub const NX: usize = 12;
-/// Input dimension.
-pub const NU: usize = 4;
-
-pub type VecX = SVector<f64, NX>;
-pub type VecU = SVector<f64, NU>;
-pub type MatXX = SMatrix<f64, NX, NX>;
-pub type MatXU = SMatrix<f64, NX, NU>;
-pub type MatUX = SMatrix<f64, NU, NX>;
-pub type MatUU = SMatrix<f64, NU, NU>;
-
 /// Cost of one stage: ½ [x;u]ᵀ [[H_xx, H_uxᵀ],[H_ux, H_uu]] [x;u] + g_xᵀx + g_uᵀu.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct StageCost {
-    pub h_xx: MatXX,
-    pub h_ux: MatUX,
-    pub h_uu: MatUU,
-    pub g_x: VecX,
-    pub g_u: VecU,
+pub struct StageCost<const NX: usize, const NU: usize> {
+    pub h_xx: SMatrix<f64, NX, NX>,
+    pub h_ux: SMatrix<f64, NU, NX>,
+    pub h_uu: SMatrix<f64, NU, NU>,
+    pub g_x: SVector<f64, NX>,
+    pub g_u: SVector<f64, NU>,
 }
 
-impl StageCost {
+impl<const NX: usize, const NU: usize> StageCost<NX, NU> {
     /// All zeros.
     pub fn zeros() -> Self {
-        Self { h_xx: MatXX::zeros(), h_ux: MatUX::zeros(), h_uu: MatUU::zeros(), g_x: VecX::zeros(), g_u: VecU::zeros() }
+        Self { h_xx: SMatrix::<f64, NX, NX>::zeros(), h_ux: SMatrix::<f64, NU, NX>::zeros(), h_uu: SMatrix::<f64, NU, NU>::zeros(), g_x: SVector::<f64, NX>::zeros(), g_u: SVector::<f64, NU>::zeros() }
     }
 }
 
 /// Linear dynamics of one transition: x⁺ = A x + B u + c.
 #[derive(Clone, Copy, Debug, PartialEq)]
-pub struct StageDynamics {
-    pub a: MatXX,
-    pub b: MatXU,
-    pub c: VecX,
+pub struct StageDynamics<const NX: usize, const NU: usize> {
+    pub a: SMatrix<f64, NX, NX>,
+    pub b: SMatrix<f64, NX, NU>,
+    pub c: SVector<f64, NX>,
 }
 
 /// An LQ problem over stages 0..=T (`costs.len() == T + 1`, `dynamics.len() == T`).
 #[derive(Clone, Debug, PartialEq)]
-pub struct LqProblem {
-    pub costs: Vec<StageCost>,
-    pub dynamics: Vec<StageDynamics>,
-    pub x_init: VecX,
+pub struct LqProblem<const NX: usize, const NU: usize> {
+    pub costs: Vec<StageCost<NX, NU>>,
+    pub dynamics: Vec<StageDynamics<NX, NU>>,
+    pub x_init: SVector<f64, NX>,
 }
 
 /// Solution of an LQ problem: trajectory and costates.
 #[derive(Clone, Debug, PartialEq)]
-pub struct LqSolution {
+pub struct LqSolution<const NX: usize, const NU: usize> {
     /// x_0..x_T.
-    pub x: Vec<VecX>,
+    pub x: Vec<SVector<f64, NX>>,
     /// u_0..u_T.
-    pub u: Vec<VecU>,
+    pub u: Vec<SVector<f64, NU>>,
     /// λ_0..λ_T, λ_i = V_i x_i + v_i.
-    pub lambda: Vec<VecX>,
+    pub lambda: Vec<SVector<f64, NX>>,
 }
 
 /// One stage of a [`RiccatiFactor`].
 #[derive(Clone, Copy, Debug)]
-pub struct RiccatiStage {
+pub struct RiccatiStage<const NX: usize, const NU: usize> {
     /// Feedback gain K_i.
-    pub gain: MatUX,
+    pub gain: SMatrix<f64, NU, NX>,
     /// Cholesky factor of Q_uu.
-    chol: Chol4,
+    chol: Chol<NU>,
 }
 
 /// The Riccati factorisation of an LQ problem's KKT matrix: everything that does not
@@ -112,21 +100,21 @@ pub struct RiccatiStage {
 /// costates come from the stationarity in x and its defects from a shift of the state
 /// (see [`solve_with`]).
 #[derive(Clone, Debug)]
-pub struct RiccatiFactor {
+pub struct RiccatiFactor<const NX: usize, const NU: usize> {
     /// Stages 0..=T (one allocation for the whole factorisation).
-    pub stages: Vec<RiccatiStage>,
+    pub stages: Vec<RiccatiStage<NX, NU>>,
     /// Stages whose Q_uu needed the regularisation μI to be positive definite.
     pub regularised_stages: usize,
 }
 
-impl RiccatiFactor {
+impl<const NX: usize, const NU: usize> RiccatiFactor<NX, NU> {
     /// The feedback gain K_i.
-    pub fn gain(&self, i: usize) -> &MatUX {
+    pub fn gain(&self, i: usize) -> &SMatrix<f64, NU, NX> {
         &self.stages[i].gain
     }
 
     /// Q_uu,i⁻¹ b with stage i's (regularised) Q_uu, from its Cholesky factor.
-    pub fn solve_uu(&self, i: usize, b: &VecU) -> VecU {
+    pub fn solve_uu(&self, i: usize, b: &SVector<f64, NU>) -> SVector<f64, NU> {
         self.stages[i].chol.solve(b)
     }
 }
@@ -156,17 +144,17 @@ impl Default for Regularisation {
 /// The Cholesky factor L (lower triangular, Q_uu = L Lᵀ) of a 4×4 Q_uu, with the
 /// reciprocals of its diagonal so that the triangular solves multiply instead of divide.
 #[derive(Clone, Copy, Debug)]
-struct Chol4 {
+struct Chol<const NU: usize> {
     l: [[f64; NU]; NU], // l[r][c], r ≥ c
     inv_diag: [f64; NU],
 }
 
 // The triangular recursions read clearest with explicit indices.
 #[allow(clippy::needless_range_loop)]
-impl Chol4 {
+impl<const NU: usize> Chol<NU> {
     /// The factor of `m` (its lower triangle is read), or None if a pivot is not positive
     /// (or not a number).
-    fn new(m: &MatUU) -> Option<Self> {
+    fn new(m: &SMatrix<f64, NU, NU>) -> Option<Self> {
         let mut l = [[0.0; NU]; NU];
         let mut inv_diag = [0.0; NU];
         for j in 0..NU {
@@ -218,8 +206,8 @@ impl Chol4 {
     }
 
     /// Q_uu⁻¹ b.
-    fn solve(&self, b: &VecU) -> VecU {
-        VecU::from(self.solve_upper(&self.solve_lower(&b.data.0[0])))
+    fn solve(&self, b: &SVector<f64, NU>) -> SVector<f64, NU> {
+        SVector::<f64, NU>::from(self.solve_upper(&self.solve_lower(&b.data.0[0])))
     }
 }
 
@@ -227,13 +215,13 @@ impl Chol4 {
 /// are block-sparse (A: 54 of 144 entries nonzero, B: 9 of 48, see [`crate::quadrotor`]),
 /// so the Riccati products that skip the zeros save most of the dense work; any other
 /// matrix goes through the same code (a dense one keeps all its entries).
-struct SparseCols<const N: usize> {
+struct SparseCols<const NX: usize, const N: usize> {
     len: [u8; N],
     rows: [[u8; NX]; N],
     vals: [[f64; NX]; N],
 }
 
-impl<const N: usize> SparseCols<N> {
+impl<const NX: usize, const N: usize> SparseCols<NX, N> {
     fn new(m: &SMatrix<f64, NX, N>) -> Self {
         let mut out = Self { len: [0; N], rows: [[0; NX]; N], vals: [[0.0; NX]; N] };
         for (c, col) in m.data.0.iter().enumerate() {
@@ -257,7 +245,7 @@ impl<const N: usize> SparseCols<N> {
     }
 
     /// M S for a 12×12 M: column c is Σ_k S[k, c] M[:, k].
-    fn right_mul(&self, m: &MatXX) -> SMatrix<f64, NX, N> {
+    fn right_mul(&self, m: &SMatrix<f64, NX, NX>) -> SMatrix<f64, NX, N> {
         let mc = &m.data.0;
         let mut out = SMatrix::<f64, NX, N>::zeros();
         for (c, oc) in out.data.0.iter_mut().enumerate() {
@@ -286,7 +274,7 @@ impl<const N: usize> SparseCols<N> {
 /// KKT residual there): with λ_T = g_x,T and λ_i = g_x,i + A_iᵀλ_{i+1}, the entries of
 /// g_u,i + B_iᵀλ_{i+1} (and of g_u,T). The products skip the exact zeros, in the order the
 /// lanes repeat ([`factorize_solve_lanes`]).
-pub fn reduced_gradient_norm(lq: &LqProblem) -> f64 {
+pub fn reduced_gradient_norm<const NX: usize, const NU: usize>(lq: &LqProblem<NX, NU>) -> f64 {
     let t = lq.dynamics.len();
     let mut lambda = lq.costs[t].g_x;
     let mut worst = lq.costs[t].g_u.amax();
@@ -301,13 +289,13 @@ pub fn reduced_gradient_norm(lq: &LqProblem) -> f64 {
 
 /// Sᵀ v for a 12×N S: entry c is Σ_k S[k, c] v_k over S's nonzeros in k order, a sum
 /// from −0 as `Iterator::sum`'s ([`solve_states`]'s order, which the lanes repeat).
-fn tr_mul_nonzeros<const N: usize>(s: &SMatrix<f64, NX, N>, v: &VecX) -> SVector<f64, N> {
+fn tr_mul_nonzeros<const NX: usize, const N: usize>(s: &SMatrix<f64, NX, N>, v: &SVector<f64, NX>) -> SVector<f64, N> {
     SVector::from(s.data.0.map(|col| col.iter().zip(v.iter()).map(|(a, x)| if *a != 0.0 { a * x } else { -0.0 }).sum()))
 }
 
 /// S x = Σ_c x_c S[:, c] over S's nonzeros, column by column from +0.
-fn mul_nonzeros<const N: usize>(s: &SMatrix<f64, NX, N>, x: &SVector<f64, N>) -> VecX {
-    let mut out = VecX::zeros();
+fn mul_nonzeros<const NX: usize, const N: usize>(s: &SMatrix<f64, NX, N>, x: &SVector<f64, N>) -> SVector<f64, NX> {
+    let mut out = SVector::<f64, NX>::zeros();
     for (col, xc) in s.data.0.iter().zip(x.iter()) {
         for (o, a) in out.iter_mut().zip(col) {
             if *a != 0.0 {
@@ -319,13 +307,13 @@ fn mul_nonzeros<const N: usize>(s: &SMatrix<f64, NX, N>, x: &SVector<f64, N>) ->
 }
 
 /// Kᵀ q for a gain K: entry c is Σ_r K[r, c] q_r, a sum from −0.
-fn gain_tr_mul(k: &MatUX, q: &VecU) -> VecX {
-    VecX::from(k.data.0.map(|col| (0..NU).map(|r| col[r] * q[r]).sum()))
+fn gain_tr_mul<const NX: usize, const NU: usize>(k: &SMatrix<f64, NU, NX>, q: &SVector<f64, NU>) -> SVector<f64, NX> {
+    SVector::<f64, NX>::from(k.data.0.map(|col| (0..NU).map(|r| col[r] * q[r]).sum()))
 }
 
 /// K x = Σ_c x_c K[:, c], column by column from +0.
-fn gain_mul(k: &MatUX, x: &VecX) -> VecU {
-    let mut out = VecU::zeros();
+fn gain_mul<const NX: usize, const NU: usize>(k: &SMatrix<f64, NU, NX>, x: &SVector<f64, NX>) -> SVector<f64, NU> {
+    let mut out = SVector::<f64, NU>::zeros();
     for (col, xc) in k.data.0.iter().zip(x.iter()) {
         for r in 0..NU {
             out[r] += col[r] * xc;
@@ -338,14 +326,14 @@ fn gain_mul(k: &MatUX, x: &VecX) -> VecU {
 ///
 /// Per stage, with Q_uu = L Lᵀ and Y = L⁻¹ Q_ux: K = −L⁻ᵀ Y and Q_uxᵀ K = −Yᵀ Y, so
 /// V_i = Q_xx − YᵀY is symmetric by construction (only Q_xx is symmetrised).
-pub fn factorize(p: &LqProblem, reg: Regularisation) -> Result<RiccatiFactor, LqError> {
+pub fn factorize<const NX: usize, const NU: usize>(p: &LqProblem<NX, NU>, reg: Regularisation) -> Result<RiccatiFactor<NX, NU>, LqError> {
     let t = p.dynamics.len();
     assert_eq!(p.costs.len(), t + 1, "LqProblem: costs must have one more stage than dynamics");
-    let zero_stage = RiccatiStage { gain: MatUX::zeros(), chol: Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] } };
+    let zero_stage = RiccatiStage { gain: SMatrix::<f64, NU, NX>::zeros(), chol: Chol { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] } };
     let mut stages = vec![zero_stage; t + 1];
     let mut regularised = 0;
     // V_{i+1} while stage i is factorised (V_T comes from stage T alone).
-    let mut value = MatXX::zeros();
+    let mut value = SMatrix::<f64, NX, NX>::zeros();
     for i in (0..=t).rev() {
         let c = &p.costs[i];
         let (q_xx, q_ux, q_uu) = if i == t {
@@ -363,7 +351,7 @@ pub fn factorize(p: &LqProblem, reg: Regularisation) -> Result<RiccatiFactor, Lq
         regularised += was_reg as usize;
         let stage = &mut stages[i];
         // Y = L⁻¹ Q_ux and K = −L⁻ᵀ Y, column by column.
-        let mut y = MatUX::zeros();
+        let mut y = SMatrix::<f64, NU, NX>::zeros();
         for ((yc, kc), qc) in y.data.0.iter_mut().zip(stage.gain.data.0.iter_mut()).zip(&q_ux.data.0) {
             *yc = chol.solve_lower(qc);
             *kc = chol.solve_upper(yc).map(|v| -v);
@@ -383,16 +371,16 @@ pub fn factorize(p: &LqProblem, reg: Regularisation) -> Result<RiccatiFactor, Lq
     Ok(RiccatiFactor { stages, regularised_stages: regularised })
 }
 
-fn cholesky_regularised(m: &MatUU, reg: Regularisation) -> Option<(Chol4, bool)> {
+fn cholesky_regularised<const NU: usize>(m: &SMatrix<f64, NU, NU>, reg: Regularisation) -> Option<(Chol<NU>, bool)> {
     if m.iter().any(|v| !v.is_finite()) {
         return None;
     }
-    if let Some(c) = Chol4::new(m) {
+    if let Some(c) = Chol::new(m) {
         return Some((c, false));
     }
     let mut mu = reg.mu0;
     while mu <= reg.mu_max {
-        if let Some(c) = Chol4::new(&(m + MatUU::identity() * mu)) {
+        if let Some(c) = Chol::new(&(m + SMatrix::<f64, NU, NU>::identity() * mu)) {
             return Some((c, true));
         }
         mu *= 10.0;
@@ -402,7 +390,7 @@ fn cholesky_regularised(m: &MatUU, reg: Regularisation) -> Option<(Chol4, bool)>
 
 /// Solves the LQ problem with a factorisation of its KKT matrix (from [`factorize`] on
 /// the same H, A, B; g, c and x_init may differ from the factorised problem's).
-pub fn solve_with(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
+pub fn solve_with<const NX: usize, const NU: usize>(f: &RiccatiFactor<NX, NU>, p: &LqProblem<NX, NU>) -> LqSolution<NX, NU> {
     let mut sol = solve_states(f, p);
     sol.lambda = costates(p, &sol.x, &sol.u, |i| p.costs[i].g_x);
     sol
@@ -414,13 +402,13 @@ pub fn solve_with(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
 /// Defects are removed by a shift of the state: with d_0 = 0, d_{i+1} = A_i d_i + c_i and
 /// x = x̃ + d, x̃ follows x̃_{i+1} = A x̃ + B u (x̃_0 = x_init) and meets the gradients
 /// g_x + H_xx d, g_u + H_ux d.
-pub fn solve_states(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
+pub fn solve_states<const NX: usize, const NU: usize>(f: &RiccatiFactor<NX, NU>, p: &LqProblem<NX, NU>) -> LqSolution<NX, NU> {
     if p.dynamics.iter().all(|d| d.c.iter().all(|v| *v == 0.0)) {
-        return solve_rhs::<true>(f, p, |i| (p.costs[i].g_x, p.costs[i].g_u), &p.x_init, false);
+        return solve_rhs::<NX, NU, true>(f, p, |i| (p.costs[i].g_x, p.costs[i].g_u), &p.x_init, false);
     }
     let t = p.dynamics.len();
     let mut shift = Vec::with_capacity(t + 1);
-    shift.push(VecX::zeros());
+    shift.push(SVector::<f64, NX>::zeros());
     for (i, d) in p.dynamics.iter().enumerate() {
         shift.push(d.a * shift[i] + d.c);
     }
@@ -428,7 +416,7 @@ pub fn solve_states(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
         let c = &p.costs[i];
         (c.g_x + c.h_xx * shift[i], c.g_u + c.h_ux * shift[i])
     };
-    let mut sol = solve_rhs::<true>(f, p, g_shifted, &p.x_init, false);
+    let mut sol = solve_rhs::<NX, NU, true>(f, p, g_shifted, &p.x_init, false);
     for (x, d) in sol.x.iter_mut().zip(&shift) {
         *x += d;
     }
@@ -437,22 +425,22 @@ pub fn solve_states(f: &RiccatiFactor, p: &LqProblem) -> LqSolution {
 
 /// The adjoint solution η̂ = K⁻¹ ∂ℓ/∂η of `p` (the solution of [`adjoint_problem`]) from
 /// the factorisation `f`, without building the adjoint problem.
-pub fn solve_adjoint(f: &RiccatiFactor, p: &LqProblem, dl_dx: &[VecX], dl_du: &[VecU]) -> LqSolution {
-    solve_rhs::<false>(f, p, |i| (-dl_dx[i], -dl_du[i]), &VecX::zeros(), true)
+pub fn solve_adjoint<const NX: usize, const NU: usize>(f: &RiccatiFactor<NX, NU>, p: &LqProblem<NX, NU>, dl_dx: &[SVector<f64, NX>], dl_du: &[SVector<f64, NU>]) -> LqSolution<NX, NU> {
+    solve_rhs::<NX, NU, false>(f, p, |i| (-dl_dx[i], -dl_du[i]), &SVector::<f64, NX>::zeros(), true)
 }
 
 /// [`solve_adjoint`] for a loss on the inputs only (∂ℓ/∂x = 0). Without `costates` the
 /// returned `lambda` is empty (saves a pass when only x̂, û are needed).
-pub fn solve_adjoint_inputs(f: &RiccatiFactor, p: &LqProblem, dl_du: &[VecU], costates: bool) -> LqSolution {
-    solve_rhs::<false>(f, p, |i| (VecX::zeros(), -dl_du[i]), &VecX::zeros(), costates)
+pub fn solve_adjoint_inputs<const NX: usize, const NU: usize>(f: &RiccatiFactor<NX, NU>, p: &LqProblem<NX, NU>, dl_du: &[SVector<f64, NU>], costates: bool) -> LqSolution<NX, NU> {
+    solve_rhs::<NX, NU, false>(f, p, |i| (SVector::<f64, NX>::zeros(), -dl_du[i]), &SVector::<f64, NX>::zeros(), costates)
 }
 
 /// The costates λ_0..λ_T of `p` at its solution (x, u) (with the linear terms `g_x(i)`),
 /// from the stationarity in x: λ_T = H_xx x_T + H_uxᵀu_T + g_x,T and
 /// λ_i = H_xx x_i + H_uxᵀu_i + g_x,i + A_iᵀλ_{i+1} (equal to V_i x_i + v_i).
-pub fn costates(p: &LqProblem, x: &[VecX], u: &[VecU], g_x: impl Fn(usize) -> VecX) -> Vec<VecX> {
+pub fn costates<const NX: usize, const NU: usize>(p: &LqProblem<NX, NU>, x: &[SVector<f64, NX>], u: &[SVector<f64, NU>], g_x: impl Fn(usize) -> SVector<f64, NX>) -> Vec<SVector<f64, NX>> {
     let t = p.dynamics.len();
-    let mut lambda = vec![VecX::zeros(); t + 1];
+    let mut lambda = vec![SVector::<f64, NX>::zeros(); t + 1];
     for i in (0..=t).rev() {
         let c = &p.costs[i];
         let mut l = c.h_xx * x[i] + c.h_ux.tr_mul(&u[i]) + g_x(i);
@@ -470,14 +458,14 @@ pub fn costates(p: &LqProblem, x: &[VecX], u: &[VecU], g_x: impl Fn(usize) -> Ve
 /// with A, B and K skip A's and B's exact zeros and every sum runs in a fixed order, which
 /// the lanes' solve ([`factorize_solve_lanes`]) repeats bit for bit; without (the adjoint
 /// solves, which no lane repeats) they are nalgebra's, whose vectorised sums are faster.
-fn solve_rhs<const NONZEROS: bool>(f: &RiccatiFactor, p: &LqProblem, g: impl Fn(usize) -> (VecX, VecU), x_init: &VecX, costates_too: bool) -> LqSolution {
+fn solve_rhs<const NX: usize, const NU: usize, const NONZEROS: bool>(f: &RiccatiFactor<NX, NU>, p: &LqProblem<NX, NU>, g: impl Fn(usize) -> (SVector<f64, NX>, SVector<f64, NU>), x_init: &SVector<f64, NX>, costates_too: bool) -> LqSolution<NX, NU> {
     let dynamics = &p.dynamics;
     let t = dynamics.len();
     let st = &f.stages;
     // Backward: the affine terms k_i (kept in `u` until the forward pass turns them into
     // u_i = K_i x_i + k_i) and v_i.
-    let mut u = vec![VecU::zeros(); t + 1];
-    let mut v_next = VecX::zeros();
+    let mut u = vec![SVector::<f64, NU>::zeros(); t + 1];
+    let mut v_next = SVector::<f64, NX>::zeros();
     // While everything from stage i on has zero data, k_i = 0 and v_i = 0 (an adjoint for a
     // loss on u_0 only has a single nonzero right-hand side).
     let mut zero_tail = true;
@@ -519,28 +507,28 @@ fn solve_rhs<const NONZEROS: bool>(f: &RiccatiFactor, p: &LqProblem, g: impl Fn(
 
 /// Gradients of a loss ℓ(z*) with respect to the LQ data, from the IFT.
 #[derive(Clone, Debug)]
-pub struct LqGradients {
+pub struct LqGradients<const NX: usize, const NU: usize> {
     /// ∂ℓ/∂H_i as the pair (∂ℓ/∂H_xx, ∂ℓ/∂H_ux, ∂ℓ/∂H_uu) of a *symmetric* parameterisation
     /// (the full 16×16 gradient −ẑ zᵀ symmetrised).
-    pub h_xx: Vec<MatXX>,
-    pub h_ux: Vec<MatUX>,
-    pub h_uu: Vec<MatUU>,
+    pub h_xx: Vec<SMatrix<f64, NX, NX>>,
+    pub h_ux: Vec<SMatrix<f64, NU, NX>>,
+    pub h_uu: Vec<SMatrix<f64, NU, NU>>,
     /// ∂ℓ/∂g_x,i and ∂ℓ/∂g_u,i.
-    pub g_x: Vec<VecX>,
-    pub g_u: Vec<VecU>,
+    pub g_x: Vec<SVector<f64, NX>>,
+    pub g_u: Vec<SVector<f64, NU>>,
     /// ∂ℓ/∂A_i, ∂ℓ/∂B_i, ∂ℓ/∂c_i.
-    pub a: Vec<MatXX>,
-    pub b: Vec<MatXU>,
-    pub c: Vec<VecX>,
+    pub a: Vec<SMatrix<f64, NX, NX>>,
+    pub b: Vec<SMatrix<f64, NX, NU>>,
+    pub c: Vec<SVector<f64, NX>>,
     /// ∂ℓ/∂x_init.
-    pub x_init: VecX,
+    pub x_init: SVector<f64, NX>,
     /// The adjoint solution η̂ (for callers that chain further).
-    pub adjoint: LqSolution,
+    pub adjoint: LqSolution<NX, NU>,
 }
 
 /// The adjoint LQ problem of `p` for a loss with `dl_dx[i] = ∂ℓ/∂x_i*`, `dl_du[i] = ∂ℓ/∂u_i*`:
 /// same H, A, B; g := −∂ℓ/∂z; c := 0; x_init := 0. Its solution is η̂ = K⁻¹ ∂ℓ/∂η.
-pub fn adjoint_problem(p: &LqProblem, dl_dx: &[VecX], dl_du: &[VecU]) -> LqProblem {
+pub fn adjoint_problem<const NX: usize, const NU: usize>(p: &LqProblem<NX, NU>, dl_dx: &[SVector<f64, NX>], dl_du: &[SVector<f64, NU>]) -> LqProblem<NX, NU> {
     LqProblem {
         costs: p
             .costs
@@ -548,20 +536,20 @@ pub fn adjoint_problem(p: &LqProblem, dl_dx: &[VecX], dl_du: &[VecU]) -> LqProbl
             .enumerate()
             .map(|(i, c)| StageCost { g_x: -dl_dx[i], g_u: -dl_du[i], ..*c })
             .collect(),
-        dynamics: p.dynamics.iter().map(|d| StageDynamics { c: VecX::zeros(), ..*d }).collect(),
-        x_init: VecX::zeros(),
+        dynamics: p.dynamics.iter().map(|d| StageDynamics { c: SVector::<f64, NX>::zeros(), ..*d }).collect(),
+        x_init: SVector::<f64, NX>::zeros(),
     }
 }
 
 /// IFT backward of the LQ solve: `dl_dx[i] = ∂ℓ/∂x_i*`, `dl_du[i] = ∂ℓ/∂u_i*`; reuses
 /// the factorisation `f` of `p` and its solution `sol`.
-pub fn backward(f: &RiccatiFactor, p: &LqProblem, sol: &LqSolution, dl_dx: &[VecX], dl_du: &[VecU]) -> LqGradients {
+pub fn backward<const NX: usize, const NU: usize>(f: &RiccatiFactor<NX, NU>, p: &LqProblem<NX, NU>, sol: &LqSolution<NX, NU>, dl_dx: &[SVector<f64, NX>], dl_du: &[SVector<f64, NU>]) -> LqGradients<NX, NU> {
     gradients_from_adjoint(p, sol, solve_adjoint(f, p, dl_dx, dl_du))
 }
 
 /// The IFT gradients from the solution `sol` and the adjoint solution `adj` (however
 /// the adjoint problem was solved: Riccati or PCG).
-pub fn gradients_from_adjoint(p: &LqProblem, sol: &LqSolution, adj: LqSolution) -> LqGradients {
+pub fn gradients_from_adjoint<const NX: usize, const NU: usize>(p: &LqProblem<NX, NU>, sol: &LqSolution<NX, NU>, adj: LqSolution<NX, NU>) -> LqGradients<NX, NU> {
     let t = p.dynamics.len();
     let mut h_xx = Vec::with_capacity(t + 1);
     let mut h_ux = Vec::with_capacity(t + 1);
@@ -599,7 +587,7 @@ pub fn gradients_from_adjoint(p: &LqProblem, sol: &LqSolution, adj: LqSolution) 
 /// Independent oracle: builds the full KKT matrix of `p` with nalgebra and solves it
 /// densely (LU). Returns the same [`LqSolution`] layout (costates with the sign of
 /// [`solve_with`]). Used by the tests only; O((T·16)³).
-pub fn dense_kkt_solve(p: &LqProblem) -> LqSolution {
+pub fn dense_kkt_solve<const NX: usize, const NU: usize>(p: &LqProblem<NX, NU>) -> LqSolution<NX, NU> {
     use nalgebra::{DMatrix, DVector};
     let t = p.dynamics.len();
     let nz = (t + 1) * (NX + NU);
@@ -621,7 +609,7 @@ pub fn dense_kkt_solve(p: &LqProblem) -> LqSolution {
     // A_i x_i + B_i u_i − x_{i+1} = −c_i. With L = cost + Σ ν_jᵀ(G z − b) the costate
     // convention of the Riccati solve is λ_j = ν_j.
     let row = |j: usize| nz + j * NX;
-    let eye = MatXX::identity();
+    let eye = SMatrix::<f64, NX, NX>::identity();
     k.view_mut((row(0), zx(0)), (NX, NX)).copy_from(&(-eye));
     r.rows_mut(row(0), NX).copy_from(&(-p.x_init));
     for (i, d) in p.dynamics.iter().enumerate() {
@@ -635,10 +623,10 @@ pub fn dense_kkt_solve(p: &LqProblem) -> LqSolution {
     let g = k.view((nz, 0), (nc, nz)).into_owned();
     k.view_mut((0, nz), (nz, nc)).copy_from(&g.transpose());
     let eta = k.lu().solve(&r).expect("dense KKT matrix is singular");
-    let x = (0..=t).map(|i| VecX::from_iterator(eta.rows(zx(i), NX).iter().cloned())).collect();
-    let u = (0..=t).map(|i| VecU::from_iterator(eta.rows(zu(i), NU).iter().cloned())).collect();
+    let x = (0..=t).map(|i| SVector::<f64, NX>::from_iterator(eta.rows(zx(i), NX).iter().cloned())).collect();
+    let u = (0..=t).map(|i| SVector::<f64, NU>::from_iterator(eta.rows(zu(i), NU).iter().cloned())).collect();
     // Stationarity in x_i: H z + g + A_iᵀν_{i+1} − ν_i = 0, so ν_i = ∂(cost-to-go)/∂x_i = λ_i.
-    let lambda = (0..=t).map(|j| VecX::from_iterator(eta.rows(row(j), NX).iter().cloned())).collect();
+    let lambda = (0..=t).map(|j| SVector::<f64, NX>::from_iterator(eta.rows(row(j), NX).iter().cloned())).collect();
     LqSolution { x, u, lambda }
 }
 

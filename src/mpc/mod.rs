@@ -6,7 +6,8 @@
 //! - the problem and its Gauss-Newton quadratisation (`problem`: [`Reference`],
 //!   [`SoftConstraints`], [`SphereConstraint`], the decision vector ω = [e(x, r); u − u_h]);
 //! - the configuration of a preset's `[mpc]` table (`config`: [`MpcConfig`]);
-//! - the LQ subproblem's Riccati solve, its IFT adjoint and a dense KKT oracle ([`lq`], a
+//! - the LQ subproblem's Riccati solve, its IFT adjoint and a dense KKT oracle for any
+//!   dimensions ([`lq`], a
 //!   public layer of its own), PCG as the alternative LQ solver ([`PcgOptions`]);
 //! - the DARE and the DRE of an LQ regulator (`dare`: [`solve_dare`], [`solve_dre`]);
 //! - the SQP solver of one problem (`solver`: [`solve`], [`MpcSolution`]);
@@ -19,6 +20,7 @@
 mod batch;
 mod config;
 mod dare;
+mod dims;
 pub mod lq;
 mod op;
 mod pcg;

@@ -40,7 +40,7 @@
 
 use nalgebra::{Cholesky, Const, SMatrix, SVector};
 
-use super::lq::{LqProblem, LqSolution, MatXX, VecU, VecX, NU, NX};
+use super::dims::{LqProblem, LqSolution, MatXX, VecU, VecX, NU, NX};
 
 const NZ: usize = NX + NU;
 type MatZZ = SMatrix<f64, NZ, NZ>;

@@ -41,7 +41,7 @@ use std::sync::{Arc, Mutex};
 
 use nalgebra::{Matrix3, SVector, Vector3};
 
-use super::lq::{MatUU, MatUX, MatXX, NU, NX, StageCost, VecU, VecX};
+use super::dims::{MatUU, MatUX, MatXX, NU, NX, StageCost, VecU, VecX};
 use crate::quadrotor::{Input, QuadrotorParams, State, attitude_error, skew};
 
 /// Decision dimension per stage: 12 error + 4 input components.

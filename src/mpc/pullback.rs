@@ -30,9 +30,9 @@
 
 use nalgebra::{Matrix3, SMatrix, Vector3};
 
-use super::lq::{MatUU, VecU, VecX};
+use super::dims::{MatUU, VecU, VecX};
 #[cfg(test)]
-use super::lq::{MatXU, MatXX};
+use super::dims::{MatXU, MatXX};
 use super::problem::{Reference, SoftConstraints, VecW, attitude_error_jacobian, decision, softplus};
 use super::tangent::d_right_jacobian;
 use crate::quadrotor::{Input, Quadrotor, State, quat_exp, right_jacobian, skew};
@@ -251,7 +251,7 @@ pub(crate) fn pullback(
 #[allow(clippy::too_many_arguments)]
 fn terminal_pullback(
     c: &mut VecX,
-    m0: &super::lq::MatXX,
+    m0: &super::dims::MatXX,
     x: &State,
     reference: &Reference,
     theta: Matrix3<f64>,

@@ -24,7 +24,8 @@
 //! non-finite result → the output is the hover input and `fallback` says why.
 //! Q_uu made positive definite by μI is counted in `regularised_stages`.
 
-use super::lq::{LqError, LqProblem, LqSolution, Regularisation, RiccatiFactor, StageCost, StageDynamics, VecX, factorize, reduced_gradient_norm, solve_states};
+use super::lq::{LqError, Regularisation, factorize, reduced_gradient_norm, solve_states};
+use super::dims::{LqProblem, LqSolution, RiccatiFactor, StageCost, StageDynamics, VecX};
 use super::pcg::{PcgOptions, solve_pcg};
 use super::problem::{Reference, SoftConstraints, VecW, add_terminal, quadratise, stage_cost, terminal_value};
 use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, boxminus, boxplus};

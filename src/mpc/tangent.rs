@@ -24,7 +24,7 @@ use crate::quadrotor::skew;
 // The directional derivatives below are the forward-mode references the pullback is tested
 // against; only d J_r is used by the backward itself.
 #[cfg(test)]
-use super::lq::{MatXX, VecX};
+use super::dims::{MatXX, VecX};
 #[cfg(test)]
 use super::problem::{Reference, SoftConstraints, VecW, attitude_error_jacobian, decision, softplus};
 #[cfg(test)]
@@ -293,7 +293,7 @@ mod tests {
     /// reference, so every block of the rotation and of Θ is exercised).
     #[test]
     fn the_terminal_term_and_its_derivative_match_central_differences() {
-        use crate::mpc::lq::StageCost;
+        use crate::mpc::dims::StageCost;
         use crate::mpc::problem::{add_terminal, terminal_metric, terminal_value};
         let params = QuadrotorParams::default();
         let mut w = [1.0; 16];

@@ -39,7 +39,7 @@
 
 use nalgebra::Matrix3;
 
-use super::lq::{LqProblem, RiccatiFactor, StageDynamics, VecU, VecX};
+use super::dims::{LqProblem, RiccatiFactor, StageDynamics, VecU, VecX};
 use super::problem::{NW, VecW};
 use super::pullback::{StageContext, StageCotangent, pullback, pullback_weights};
 use super::solver::SqpStep;

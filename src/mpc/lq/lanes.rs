@@ -11,7 +11,9 @@
 //! (tested), whichever instruction set ran.
 
 use super::response::{StageResponse, first_input_response_into};
-use super::{Chol4, LqError, LqProblem, LqSolution, MatUU, MatUX, NU, NX, Regularisation, RiccatiFactor, RiccatiStage, VecU, VecX, cholesky_regularised, reduced_gradient_norm, solve_states};
+use nalgebra::{SMatrix, SVector};
+
+use super::{Chol, LqError, LqProblem, LqSolution, Regularisation, RiccatiFactor, RiccatiStage, cholesky_regularised, reduced_gradient_norm, solve_states};
 
 /// Problems per call of [`factorize_lanes`].
 pub const LANES: usize = 4;
@@ -29,10 +31,10 @@ fn mul_add(acc: &mut V, a: &V, b: &V) {
     }
 }
 
-/// A 12×N matrix of the problems, column by column (`cols[c][r]` = entry (r, c)), with the
+/// An NX×N matrix of the problems, column by column (`cols[c][r]` = entry (r, c)), with the
 /// rows of column c that are nonzero in at least one lane.
 #[derive(Clone, Copy)]
-struct LaneCols<const N: usize> {
+struct LaneCols<const NX: usize, const N: usize> {
     cols: [[V; NX]; N],
     len: [u8; N],
     rows: [[u8; NX]; N],
@@ -40,12 +42,13 @@ struct LaneCols<const N: usize> {
 
 // The column and row loops read clearest with explicit indices.
 #[allow(clippy::needless_range_loop)]
-impl<const N: usize> LaneCols<N> {
-    /// Gathers the lanes' column-major 12×N matrices and finds the rows of each column
+impl<const NX: usize, const N: usize> LaneCols<NX, N> {
+    /// Gathers the lanes' column-major NX×N matrices and finds the rows of each column
     /// that some lane has nonzero (NaN counts as nonzero, as in the scalar code).
     #[inline(always)]
     fn gather<const AVX: bool>(&mut self, m: [&[[f64; NX]; N]; LANES]) {
-        let mut masks = [0u16; N];
+        const { assert!(NX <= 64, "the lanes' row masks hold at most 64 rows (NX ≤ 64)") };
+        let mut masks = [0u64; N];
         gather::<AVX, NX, N>(m, &mut self.cols, Some(&mut masks));
         for c in 0..N {
             let mut n = 0;
@@ -137,14 +140,13 @@ impl<const N: usize> LaneCols<N> {
     }
 }
 
-/// `out[c][r][l] = m[l][c][r]`: the lanes' column-major R×N matrices (R a multiple of 4)
-/// in the lane layout; with `masks`, bit r of `masks[c]` says whether some lane's entry
-/// (r, c) is nonzero. With `AVX` by 4×4 register transposes (the caller must have
-/// checked the CPU), otherwise one scalar at a time.
+/// `out[c][r][l] = m[l][c][r]`: the lanes' column-major R×N matrices in the lane layout; with `masks`, bit r of `masks[c]` says whether some lane's entry
+/// (r, c) is nonzero. With `AVX` and R a multiple of 4 by 4×4 register transposes (the
+/// caller must have checked the CPU), otherwise one scalar at a time.
 #[inline(always)]
-fn gather<const AVX: bool, const R: usize, const N: usize>(m: [&[[f64; R]; N]; LANES], out: &mut [[V; R]; N], masks: Option<&mut [u16; N]>) {
+fn gather<const AVX: bool, const R: usize, const N: usize>(m: [&[[f64; R]; N]; LANES], out: &mut [[V; R]; N], masks: Option<&mut [u64; N]>) {
     #[cfg(target_arch = "x86_64")]
-    if AVX {
+    if AVX && R.is_multiple_of(4) {
         // SAFETY: AVX is only requested by `factorize_avx2`, after the CPU check.
         return unsafe { gather_avx(m, out, masks) };
     }
@@ -157,7 +159,7 @@ fn gather<const AVX: bool, const R: usize, const N: usize>(m: [&[[f64; R]; N]; L
     }
     if let Some(masks) = masks {
         for c in 0..N {
-            masks[c] = (0..R).map(|r| (out[c][r].iter().any(|v| *v != 0.0) as u16) << r).sum();
+            masks[c] = (0..R).map(|r| (out[c][r].iter().any(|v| *v != 0.0) as u64) << r).sum();
         }
     }
 }
@@ -167,10 +169,10 @@ fn gather<const AVX: bool, const R: usize, const N: usize>(m: [&[[f64; R]; N]; L
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
 #[inline]
-fn gather_avx<const R: usize, const N: usize>(m: [&[[f64; R]; N]; LANES], out: &mut [[V; R]; N], masks: Option<&mut [u16; N]>) {
+fn gather_avx<const R: usize, const N: usize>(m: [&[[f64; R]; N]; LANES], out: &mut [[V; R]; N], masks: Option<&mut [u64; N]>) {
     use std::arch::x86_64::*;
-    const { assert!(R.is_multiple_of(4) && LANES == 4) };
-    let mut bits = [0u16; N];
+    assert!(R.is_multiple_of(4) && LANES == 4, "4×4 register transposes need R a multiple of 4");
+    let mut bits = [0u64; N];
     for c in 0..N {
         for r in (0..R).step_by(4) {
             // SAFETY: every pointer addresses 4 in-bounds f64 (r + 4 ≤ R); unaligned
@@ -180,7 +182,7 @@ fn gather_avx<const R: usize, const N: usize>(m: [&[[f64; R]; N]; LANES], out: &
                 for (k, v) in rows.into_iter().enumerate() {
                     _mm256_storeu_pd(out[c][r + k].as_mut_ptr(), v);
                     let nonzero = _mm256_movemask_pd(_mm256_cmp_pd(v, _mm256_setzero_pd(), _CMP_NEQ_UQ)) != 0;
-                    bits[c] |= (nonzero as u16) << (r + k);
+                    bits[c] |= (nonzero as u64) << (r + k);
                 }
             }
         }
@@ -212,7 +214,7 @@ fn transpose4(r: [std::arch::x86_64::__m256d; 4]) -> [std::arch::x86_64::__m256d
 #[inline(always)]
 fn scatter<const AVX: bool, const R: usize, const N: usize>(src: &[[V; R]; N], m: [&mut [[f64; R]; N]; LANES]) {
     #[cfg(target_arch = "x86_64")]
-    if AVX {
+    if AVX && R.is_multiple_of(4) {
         // SAFETY: AVX is only requested by `factorize_avx2`, after the CPU check.
         return unsafe { scatter_avx(src, m) };
     }
@@ -232,7 +234,7 @@ fn scatter<const AVX: bool, const R: usize, const N: usize>(src: &[[V; R]; N], m
 #[inline]
 fn scatter_avx<const R: usize, const N: usize>(src: &[[V; R]; N], m: [&mut [[f64; R]; N]; LANES]) {
     use std::arch::x86_64::*;
-    const { assert!(R.is_multiple_of(4) && LANES == 4) };
+    assert!(R.is_multiple_of(4) && LANES == 4, "4×4 register transposes need R a multiple of 4");
     let [m0, m1, m2, m3] = m;
     for c in 0..N {
         for r in (0..R).step_by(4) {
@@ -251,15 +253,15 @@ fn scatter_avx<const R: usize, const N: usize>(src: &[[V; R]; N], m: [&mut [[f64
 
 /// The Cholesky factors of the lanes' Q_uu, lane by lane in the vector layout.
 #[derive(Clone, Copy)]
-struct LaneChol {
+struct LaneChol<const NU: usize> {
     l: [[V; NU]; NU],
     inv_diag: [V; NU],
 }
 
 // The triangular recursions read clearest with explicit indices.
 #[allow(clippy::needless_range_loop)]
-impl LaneChol {
-    fn pack(chols: &[Chol4; LANES]) -> Self {
+impl<const NU: usize> LaneChol<NU> {
+    fn pack(chols: &[Chol<NU>; LANES]) -> Self {
         let mut out = Self { l: [[ZERO; NU]; NU], inv_diag: [ZERO; NU] };
         for (lane, ch) in chols.iter().enumerate() {
             for r in 0..NU {
@@ -272,7 +274,7 @@ impl LaneChol {
         out
     }
 
-    /// [`Chol4::new`] of every lane's symmetric `m` (`m[c][r]` = entry (r, c)) with the
+    /// [`Chol::new`] of every lane's symmetric `m` (`m[c][r]` = entry (r, c)) with the
     /// scalar code's operations, or None when some entry is not finite or some lane's
     /// pivot is not positive (that lane needs the regularisation: the caller goes lane by
     /// lane).
@@ -312,8 +314,8 @@ impl LaneChol {
         Some(out)
     }
 
-    /// The lanes' factors as scalar [`Chol4`]s.
-    fn unpack(&self, chols: &mut [Chol4; LANES]) {
+    /// The lanes' factors as scalar [`Chol`]s.
+    fn unpack(&self, chols: &mut [Chol<NU>; LANES]) {
         for (lane, ch) in chols.iter_mut().enumerate() {
             for r in 0..NU {
                 ch.inv_diag[r] = self.inv_diag[r][lane];
@@ -324,7 +326,7 @@ impl LaneChol {
         }
     }
 
-    /// L⁻¹ b, as [`Chol4::solve_lower`].
+    /// L⁻¹ b, as [`Chol::solve_lower`].
     #[inline(always)]
     fn solve_lower(&self, b: &[V; NU]) -> [V; NU] {
         let mut y = [ZERO; NU];
@@ -342,7 +344,7 @@ impl LaneChol {
         y
     }
 
-    /// L⁻ᵀ y, as [`Chol4::solve_upper`].
+    /// L⁻ᵀ y, as [`Chol::solve_upper`].
     #[inline(always)]
     fn solve_upper(&self, y: &[V; NU]) -> [V; NU] {
         let mut x = [ZERO; NU];
@@ -364,22 +366,22 @@ impl LaneChol {
 /// [`factorize`](super::factorize) of up to [`LANES`] problems of one horizon, each
 /// result bit for bit the scalar one. A problem whose Q_uu stays indefinite gets its
 /// error without disturbing the other lanes.
-pub fn factorize_lanes(problems: &[&LqProblem], reg: Regularisation) -> Vec<Result<RiccatiFactor, LqError>> {
+pub fn factorize_lanes<const NX: usize, const NU: usize>(problems: &[&LqProblem<NX, NU>], reg: Regularisation) -> Vec<Result<RiccatiFactor<NX, NU>, LqError>> {
     factorize_lanes_reusing(problems, reg, &mut [])
 }
 
 /// [`factorize_lanes`] that builds problem l's stages in `spare[l]`'s allocation where
 /// there is one (taken; the values do not matter): a batch recycles the stages of the
 /// factorisations it has done with ([`crate::mpc::batch`]'s lean solutions).
-pub fn factorize_lanes_reusing(problems: &[&LqProblem], reg: Regularisation, spare: &mut [Vec<RiccatiStage>]) -> Vec<Result<RiccatiFactor, LqError>> {
+pub fn factorize_lanes_reusing<const NX: usize, const NU: usize>(problems: &[&LqProblem<NX, NU>], reg: Regularisation, spare: &mut [Vec<RiccatiStage<NX, NU>>]) -> Vec<Result<RiccatiFactor<NX, NU>, LqError>> {
     factorize_lanes_with(problems, reg, spare, &mut LaneSolveBuffers::default(), false).0
 }
 
 /// The lanes' stage data that the forward pass of [`factorize_solve_lanes`] reads again.
 #[derive(Clone, Copy)]
-struct LaneStage {
-    a: LaneCols<NX>,
-    b: LaneCols<NU>,
+struct LaneStage<const NX: usize, const NU: usize> {
+    a: LaneCols<NX, NX>,
+    b: LaneCols<NX, NU>,
     /// K_i, `gain[c][r]` = entry (r, c).
     gain: [[V; NU]; NX],
     /// k_i = −Q_uu⁻¹ q_u.
@@ -389,22 +391,22 @@ struct LaneStage {
 /// The per-stage buffers of [`factorize_solve_lanes`] (about 8 kB a stage), reused from
 /// one call to the next.
 #[derive(Default)]
-pub struct LaneSolveBuffers {
-    stages: Vec<LaneStage>,
+pub struct LaneSolveBuffers<const NX: usize, const NU: usize> {
+    stages: Vec<LaneStage<NX, NU>>,
     /// Stage 0's Cholesky factors (the response's U_0).
-    chol0: Option<LaneChol>,
+    chol0: Option<LaneChol<NU>>,
 }
 
 // The response's recursions read clearest with explicit indices, as the scalar code's.
 #[allow(clippy::needless_range_loop)]
-impl LaneSolveBuffers {
+impl<const NX: usize, const NU: usize> LaneSolveBuffers<NX, NU> {
     /// [`first_input_response_into`] of every lane from the last call's stages (horizon
     /// `t`), written into `out[l]` for the live lanes: the same operations in the same
     /// order per lane, the products with A and B over the lanes' union pattern (an added
     /// 0·v is ±0 and leaves these sums from +0 unchanged). Rows are (X_i; U_i), one entry
     /// per direction j. Returns per lane whether every entry is finite (where one is not,
     /// a product the scalar code forms and the lanes skip could differ: 0·∞).
-    fn responses(&self, t: usize, out: &mut [Vec<StageResponse>]) -> [bool; LANES] {
+    fn responses(&self, t: usize, out: &mut [Vec<StageResponse<NX, NU>>]) -> [bool; LANES] {
         #[cfg(target_arch = "x86_64")]
         if std::is_x86_feature_detected!("avx2") {
             // SAFETY: the CPU has AVX2 (checked above); the function only needs that feature.
@@ -415,36 +417,38 @@ impl LaneSolveBuffers {
 
     #[cfg(target_arch = "x86_64")]
     #[target_feature(enable = "avx2")]
-    fn responses_avx2(&self, t: usize, out: &mut [Vec<StageResponse>]) -> [bool; LANES] {
+    fn responses_avx2(&self, t: usize, out: &mut [Vec<StageResponse<NX, NU>>]) -> [bool; LANES] {
         self.responses_generic::<true>(t, out)
     }
 
     /// The body of [`Self::responses`] (inlined into each instruction-set variant).
     #[inline(always)]
-    fn responses_generic<const AVX: bool>(&self, t: usize, out: &mut [Vec<StageResponse>]) -> [bool; LANES] {
+    fn responses_generic<const AVX: bool>(&self, t: usize, out: &mut [Vec<StageResponse<NX, NU>>]) -> [bool; LANES] {
         let lc = self.chol0.as_ref().expect("responses follow a solve");
         // U_0 = Q_uu,0⁻¹ column by column, as the scalar −Q_uu⁻¹(−e_j) (−e_j's zeros are −0).
-        let mut cur = [[ZERO; NU]; NX + NU];
+        // (X_i; U_i) in the lanes, X and U apart.
+        let mut cur_x = [[ZERO; NU]; NX];
+        let mut cur_u = [[ZERO; NU]; NU];
         for j in 0..NU {
             let mut e = [[-0.0; LANES]; NU];
             e[j] = [-1.0; LANES];
             let col = lc.solve_upper(&lc.solve_lower(&e));
             for r in 0..NU {
-                cur[NX + r][j] = col[r].map(|v| -v);
+                cur_u[r][j] = col[r].map(|v| -v);
             }
         }
         for o in out.iter_mut() {
             o.clear();
-            o.resize(t + 1, [[0.0; NU]; NX + NU]);
+            o.resize(t + 1, StageResponse::ZERO);
         }
         let n = out.len().min(LANES);
         // The sum of every entry: finite where they all are (short of an overflow, which
         // only sends the lane to the scalar code).
         let mut sum = ZERO;
         // Where the short group's spare lanes go.
-        let mut spare = [[[0.0; NU]; NX + NU]; LANES];
+        let mut spare = [StageResponse::<NX, NU>::ZERO; LANES];
         for i in 0..=t {
-            for row in &cur {
+            for row in cur_x.iter().chain(&cur_u) {
                 for v in row {
                     for l in 0..LANES {
                         sum[l] += v[l];
@@ -454,8 +458,9 @@ impl LaneSolveBuffers {
             {
                 let mut dst = spare.iter_mut();
                 let mut live = out[..n].iter_mut().map(|o| &mut o[i]);
-                let targets: [&mut StageResponse; LANES] = std::array::from_fn(|_| live.next().unwrap_or_else(|| dst.next().expect("LANES spare rows")));
-                scatter::<AVX, NU, { NX + NU }>(&cur, targets);
+                let mut targets: [&mut StageResponse<NX, NU>; LANES] = std::array::from_fn(|_| live.next().unwrap_or_else(|| dst.next().expect("LANES spare rows")));
+                scatter::<AVX, NU, NX>(&cur_x, targets.each_mut().map(|t| &mut t.x));
+                scatter::<AVX, NU, NU>(&cur_u, targets.each_mut().map(|t| &mut t.u));
             }
             if i == t {
                 break;
@@ -466,14 +471,14 @@ impl LaneSolveBuffers {
             for c in 0..NX {
                 for (k, s) in st.a.col(c) {
                     for j in 0..NU {
-                        mul_add(&mut x[k][j], s, &cur[c][j]);
+                        mul_add(&mut x[k][j], s, &cur_x[c][j]);
                     }
                 }
             }
             for c in 0..NU {
                 for (k, s) in st.b.col(c) {
                     for j in 0..NU {
-                        mul_add(&mut x[k][j], s, &cur[NX + c][j]);
+                        mul_add(&mut x[k][j], s, &cur_u[c][j]);
                     }
                 }
             }
@@ -483,10 +488,10 @@ impl LaneSolveBuffers {
                     for c in 0..NX {
                         mul_add(&mut acc, &next.gain[c][r], &x[c][j]);
                     }
-                    cur[NX + r][j] = acc;
+                    cur_u[r][j] = acc;
                 }
             }
-            cur[..NX].copy_from_slice(&x);
+            cur_x = x;
         }
         sum.map(f64::is_finite)
     }
@@ -494,9 +499,9 @@ impl LaneSolveBuffers {
 
 /// One problem's result of [`factorize_solve_lanes`].
 #[derive(Debug)]
-pub struct LaneSolve {
+pub struct LaneSolve<const NX: usize, const NU: usize> {
     /// Its factorisation and [`solve_states`](super::solve_states) with it.
-    pub first: Result<(RiccatiFactor, LqSolution), LqError>,
+    pub first: Result<(RiccatiFactor<NX, NU>, LqSolution<NX, NU>), LqError>,
     /// Its [`reduced_gradient_norm`](super::reduced_gradient_norm) (also when the
     /// factorisation failed).
     pub kkt_residual: f64,
@@ -515,13 +520,13 @@ pub struct LaneSolve {
 /// [`first_input_response_into`] in its buffer after the rollout, bit for bit the scalar
 /// one too (a lane whose response is not finite gets the scalar one; a failed lane's
 /// buffer holds no meaning).
-pub fn factorize_solve_lanes(
-    problems: &[&LqProblem],
+pub fn factorize_solve_lanes<const NX: usize, const NU: usize>(
+    problems: &[&LqProblem<NX, NU>],
     reg: Regularisation,
-    spare: &mut [Vec<RiccatiStage>],
-    buffers: &mut LaneSolveBuffers,
-    mut responses: Option<&mut [Vec<StageResponse>]>,
-) -> Vec<LaneSolve> {
+    spare: &mut [Vec<RiccatiStage<NX, NU>>],
+    buffers: &mut LaneSolveBuffers<NX, NU>,
+    mut responses: Option<&mut [Vec<StageResponse<NX, NU>>]>,
+) -> Vec<LaneSolve<NX, NU>> {
     if let Some(r) = &responses {
         assert!(r.len() >= problems.len(), "factorize_solve_lanes: one response buffer per problem");
     }
@@ -555,13 +560,13 @@ pub fn factorize_solve_lanes(
 
 /// The factorisations of [`factorize_lanes_reusing`] and, with `solve`, the lanes'
 /// defect-free solutions and KKT residuals (empty otherwise).
-fn factorize_lanes_with(
-    problems: &[&LqProblem],
+fn factorize_lanes_with<const NX: usize, const NU: usize>(
+    problems: &[&LqProblem<NX, NU>],
     reg: Regularisation,
-    spare: &mut [Vec<RiccatiStage>],
-    buffers: &mut LaneSolveBuffers,
+    spare: &mut [Vec<RiccatiStage<NX, NU>>],
+    buffers: &mut LaneSolveBuffers<NX, NU>,
     solve: bool,
-) -> LaneResults {
+) -> LaneResults<NX, NU> {
     assert!(!problems.is_empty() && problems.len() <= LANES, "factorize_lanes: 1 to {LANES} problems");
     let t = problems[0].dynamics.len();
     for p in problems {
@@ -569,29 +574,29 @@ fn factorize_lanes_with(
         assert_eq!(p.costs.len(), t + 1, "LqProblem: costs must have one more stage than dynamics");
     }
     // Short groups repeat their last problem in the spare lanes (results dropped).
-    let lanes: [&LqProblem; LANES] = std::array::from_fn(|l| problems[l.min(problems.len() - 1)]);
+    let lanes: [&LqProblem<NX, NU>; LANES] = std::array::from_fn(|l| problems[l.min(problems.len() - 1)]);
     #[cfg(target_arch = "x86_64")]
     if std::is_x86_feature_detected!("avx2") {
         // SAFETY: the CPU has AVX2 (checked above); the function only needs that feature.
         return unsafe { factorize_avx2(&lanes, problems.len(), t, reg, spare, buffers, solve) };
     }
-    factorize_generic::<false>(&lanes, problems.len(), t, reg, spare, buffers, solve)
+    factorize_generic::<NX, NU, false>(&lanes, problems.len(), t, reg, spare, buffers, solve)
 }
 
-type LaneResults = (Vec<Result<RiccatiFactor, LqError>>, Vec<LqSolution>, Vec<f64>);
+type LaneResults<const NX: usize, const NU: usize> = (Vec<Result<RiccatiFactor<NX, NU>, LqError>>, Vec<LqSolution<NX, NU>>, Vec<f64>);
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn factorize_avx2(
-    lanes: &[&LqProblem; LANES],
+fn factorize_avx2<const NX: usize, const NU: usize>(
+    lanes: &[&LqProblem<NX, NU>; LANES],
     n: usize,
     t: usize,
     reg: Regularisation,
-    spare: &mut [Vec<RiccatiStage>],
-    buffers: &mut LaneSolveBuffers,
+    spare: &mut [Vec<RiccatiStage<NX, NU>>],
+    buffers: &mut LaneSolveBuffers<NX, NU>,
     solve: bool,
-) -> LaneResults {
-    factorize_generic::<true>(lanes, n, t, reg, spare, buffers, solve)
+) -> LaneResults<NX, NU> {
+    factorize_generic::<NX, NU, true>(lanes, n, t, reg, spare, buffers, solve)
 }
 
 /// The body of [`factorize_lanes`] for `n` ≤ [`LANES`] live lanes (inlined into each
@@ -599,18 +604,18 @@ fn factorize_avx2(
 // The recursion reads clearest with explicit indices, as the scalar code's.
 #[allow(clippy::needless_range_loop)]
 #[inline(always)]
-fn factorize_generic<const AVX: bool>(
-    lanes: &[&LqProblem; LANES],
+fn factorize_generic<const NX: usize, const NU: usize, const AVX: bool>(
+    lanes: &[&LqProblem<NX, NU>; LANES],
     n: usize,
     t: usize,
     reg: Regularisation,
-    spare: &mut [Vec<RiccatiStage>],
-    buffers: &mut LaneSolveBuffers,
+    spare: &mut [Vec<RiccatiStage<NX, NU>>],
+    buffers: &mut LaneSolveBuffers<NX, NU>,
     solve: bool,
-) -> LaneResults {
+) -> LaneResults<NX, NU> {
     let lane = |l: usize| lanes[l];
-    let zero_stage = RiccatiStage { gain: MatUX::zeros(), chol: Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] } };
-    let mut stages: Vec<Vec<RiccatiStage>> = (0..n)
+    let zero_stage = RiccatiStage { gain: SMatrix::<f64, NU, NX>::zeros(), chol: Chol { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] } };
+    let mut stages: Vec<Vec<RiccatiStage<NX, NU>>> = (0..n)
         .map(|l| {
             let mut st = spare.get_mut(l).map(std::mem::take).unwrap_or_default();
             st.clear();
@@ -630,8 +635,8 @@ fn factorize_generic<const AVX: bool>(
     let mut y = [[ZERO; NU]; NX];
     // Q_uu symmetrised, its factors (and somewhere to put the spare lanes' gains).
     let mut sym = [[ZERO; NU]; NU];
-    let mut chols = [Chol4 { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] }; LANES];
-    let mut spare = [MatUX::zeros(); LANES];
+    let mut chols = [Chol { l: [[0.0; NU]; NU], inv_diag: [0.0; NU] }; LANES];
+    let mut spare = [SMatrix::<f64, NU, NX>::zeros(); LANES];
     // A, B and K of stage i, in `buffers.stages[i]` when the forward pass reads them again
     // (`solve`), otherwise in one slot. Every stage writes its slot before anything reads
     // it, so the slots keep the last call's values until then.
@@ -681,7 +686,7 @@ fn factorize_generic<const AVX: bool>(
             }
             None => {
                 for (l, chol) in chols.iter_mut().enumerate() {
-                    let m = MatUU::from_fn(|r, c| sym[c][r][l]);
+                    let m = SMatrix::<f64, NU, NU>::from_fn(|r, c| sym[c][r][l]);
                     match cholesky_regularised(&m, reg) {
                         Some((ch, was_reg)) => {
                             *chol = ch;
@@ -692,7 +697,7 @@ fn factorize_generic<const AVX: bool>(
                                 failed[l] = Some(LqError::NotPositiveDefinite { stage: i, mu: reg.mu_max });
                             }
                             // A failed lane goes on with the identity (its result is the error).
-                            *chol = Chol4::new(&MatUU::identity()).expect("the identity is positive definite");
+                            *chol = Chol::new(&SMatrix::<f64, NU, NU>::identity()).expect("the identity is positive definite");
                         }
                     }
                 }
@@ -729,7 +734,7 @@ fn factorize_generic<const AVX: bool>(
                 let (mut gu, mut next) = (g_u[0], g_x[0]);
                 b.add_tr_mul_vec(&lambda, &mut gu);
                 for (l, w) in worst.iter_mut().enumerate() {
-                    *w = w.max(VecU::from_fn(|r, _| gu[r][l]).amax());
+                    *w = w.max(SVector::<f64, NU>::from_fn(|r, _| gu[r][l]).amax());
                 }
                 a.add_tr_mul_vec(&lambda, &mut next);
                 lambda = next;
@@ -739,7 +744,7 @@ fn factorize_generic<const AVX: bool>(
             } else {
                 lambda = g_x[0];
                 for (l, w) in worst.iter_mut().enumerate() {
-                    *w = VecU::from_fn(|r, _| g_u[0][r][l]).amax();
+                    *w = SVector::<f64, NU>::from_fn(|r, _| g_u[0][r][l]).amax();
                 }
             }
             for (c, v) in v_next.iter_mut().enumerate() {
@@ -783,7 +788,7 @@ fn factorize_generic<const AVX: bool>(
         }
     }
     // The forward rollout (`solve`): u_i = k_i + K_i x_i, x_{i+1} = A_i x_i + B_i u_i.
-    let mut solutions: Vec<LqSolution> = Vec::new();
+    let mut solutions: Vec<LqSolution<NX, NU>> = Vec::new();
     if solve {
         solutions = (0..n).map(|_| LqSolution { x: Vec::with_capacity(t + 1), u: Vec::with_capacity(t + 1), lambda: Vec::new() }).collect();
         let mut x = [[ZERO; NX]; 1];
@@ -798,8 +803,8 @@ fn factorize_generic<const AVX: bool>(
             }
             let u: [V; NU] = std::array::from_fn(|r| std::array::from_fn(|l| st.k[r][l] + kx[r][l]));
             for (l, sol) in solutions.iter_mut().enumerate() {
-                sol.x.push(VecX::from_fn(|r, _| x[r][l]));
-                sol.u.push(VecU::from_fn(|r, _| u[r][l]));
+                sol.x.push(SVector::<f64, NX>::from_fn(|r, _| x[r][l]));
+                sol.u.push(SVector::<f64, NU>::from_fn(|r, _| u[r][l]));
             }
             if i < t {
                 let (mut ax, mut bu) = ([ZERO; NX], [ZERO; NX]);

@@ -18,28 +18,44 @@
 //! The responses contracted with ḡ equal the adjoint of [`solve_adjoint_inputs`](super::solve_adjoint_inputs)
 //! up to the rounding of a different summation order (tested to 1e-12).
 
-use super::{LqProblem, NU, NX, RiccatiFactor, VecU};
+use nalgebra::SVector;
 
-/// One row of a response matrix: its entry for each input direction j (one lane each).
-pub type Row = [f64; NU];
+use super::{LqProblem, RiccatiFactor};
 
 /// Per stage i = 0..=T, the adjoint's response to a unit cotangent on each input at
-/// stage 0: rows 0..12 are X_i (x̂_i per direction), rows 12..16 are U_i (û_i).
-pub type StageResponse = [Row; NX + NU];
+/// stage 0: X_i (x̂_i per direction, NX rows) and U_i (û_i, NU rows); a row holds its entry
+/// for each input direction j.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct StageResponse<const NX: usize, const NU: usize> {
+    /// X_i, row by row.
+    pub x: [[f64; NU]; NX],
+    /// U_i, row by row.
+    pub u: [[f64; NU]; NU],
+}
+
+impl<const NX: usize, const NU: usize> StageResponse<NX, NU> {
+    /// All zeros.
+    pub const ZERO: Self = Self { x: [[0.0; NU]; NX], u: [[0.0; NU]; NU] };
+
+    /// Row k of (X_i; U_i): k < NX a row of X_i, else row k − NX of U_i.
+    pub fn row(&self, k: usize) -> &[f64; NU] {
+        if k < NX { &self.x[k] } else { &self.u[k - NX] }
+    }
+}
 
 /// The responses (X_i; U_i) of every stage of `p` with its factorisation `f` (see the
 /// module text), written into `out` (its values replaced, its allocation reused: the
 /// batch forms one problem's response after another in one buffer).
-pub fn first_input_response_into(f: &RiccatiFactor, p: &LqProblem, out: &mut Vec<StageResponse>) {
+pub fn first_input_response_into<const NX: usize, const NU: usize>(f: &RiccatiFactor<NX, NU>, p: &LqProblem<NX, NU>, out: &mut Vec<StageResponse<NX, NU>>) {
     let t = p.dynamics.len();
     assert_eq!(f.stages.len(), t + 1, "first_input_response_into: the factorisation has {} stages, the problem {}", f.stages.len(), t + 1);
     out.clear();
-    out.resize(t + 1, [[0.0; NU]; NX + NU]);
+    out.resize(t + 1, StageResponse::ZERO);
     // U_0 = Q_uu,0⁻¹, column by column, with the adjoint solve's own operations
     // (û_0 = −Q_uu⁻¹ q_u with q_u = −e_j).
     for j in 0..NU {
-        let col = -f.solve_uu(0, &-VecU::ith(j, 1.0));
-        for (row, v) in out[0][NX..].iter_mut().zip(col.iter()) {
+        let col = -f.solve_uu(0, &-SVector::<f64, NU>::from_fn(|r, _| if r == j { 1.0 } else { 0.0 }));
+        for (row, v) in out[0].u.iter_mut().zip(col.iter()) {
             row[j] = *v;
         }
     }
@@ -54,7 +70,7 @@ pub fn first_input_response_into(f: &RiccatiFactor, p: &LqProblem, out: &mut Vec
 
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx2")]
-fn propagate_avx2(f: &RiccatiFactor, p: &LqProblem, out: &mut [StageResponse]) {
+fn propagate_avx2<const NX: usize, const NU: usize>(f: &RiccatiFactor<NX, NU>, p: &LqProblem<NX, NU>, out: &mut [StageResponse<NX, NU>]) {
     propagate(f, p, out);
 }
 
@@ -63,14 +79,14 @@ fn propagate_avx2(f: &RiccatiFactor, p: &LqProblem, out: &mut [StageResponse]) {
 /// test per entry costs more than the multiply it would skip. Multiplies and adds are
 /// not fused, so every instruction set gives the same numbers.
 #[inline(always)]
-fn propagate(f: &RiccatiFactor, p: &LqProblem, out: &mut [StageResponse]) {
+fn propagate<const NX: usize, const NU: usize>(f: &RiccatiFactor<NX, NU>, p: &LqProblem<NX, NU>, out: &mut [StageResponse<NX, NU>]) {
     let t = p.dynamics.len();
     for i in 0..t {
         let d = &p.dynamics[i];
         let cur = &out[i];
         let mut x = [[0.0; NU]; NX];
         // Column c of A_i (column-major storage) times row c of X_i, then of B_i and U_i.
-        for (col, row) in d.a.as_slice().chunks_exact(NX).zip(&cur[..NX]).chain(d.b.as_slice().chunks_exact(NX).zip(&cur[NX..])) {
+        for (col, row) in d.a.as_slice().chunks_exact(NX).zip(&cur.x).chain(d.b.as_slice().chunks_exact(NX).zip(&cur.u)) {
             for (xr, &a) in x.iter_mut().zip(col) {
                 for j in 0..NU {
                     xr[j] += a * row[j];
@@ -87,8 +103,8 @@ fn propagate(f: &RiccatiFactor, p: &LqProblem, out: &mut [StageResponse]) {
                     acc[j] += g * xc[j];
                 }
             }
-            next[NX + r] = acc;
+            next.u[r] = acc;
         }
-        next[..NX].copy_from_slice(&x);
+        next.x = x;
     }
 }

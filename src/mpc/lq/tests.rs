@@ -2,31 +2,34 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use super::*;
+use crate::mpc::lq;
+use crate::mpc::dims::{LqProblem, LqSolution, MatUU, MatUX, MatXX, NU, NX, VecU, VecX};
 
 pub(crate) fn rand_mat<const R: usize, const C: usize>(rng: &mut ChaCha8Rng, scale: f64) -> SMatrix<f64, R, C> {
     SMatrix::<f64, R, C>::from_fn(|_, _| scale * (2.0 * rng.random::<f64>() - 1.0))
 }
 
 /// A random LQ problem with positive definite stage Hessians and A near the identity
-/// (like a discretised plant).
-pub(crate) fn random_problem(rng: &mut ChaCha8Rng, t: usize) -> LqProblem {
+/// (like a discretised plant), of any dimensions.
+pub(crate) fn random_problem<const NX: usize, const NU: usize>(rng: &mut ChaCha8Rng, t: usize) -> lq::LqProblem<NX, NU> {
+    let n = NX + NU;
     let costs = (0..=t)
         .map(|_| {
-            let m: SMatrix<f64, 16, 16> = rand_mat(rng, 1.0);
-            let h = m * m.transpose() * 0.2 + SMatrix::<f64, 16, 16>::identity() * 0.1;
-            StageCost {
-                h_xx: h.fixed_view::<NX, NX>(0, 0).into_owned(),
-                h_ux: h.fixed_view::<NU, NX>(NX, 0).into_owned(),
-                h_uu: h.fixed_view::<NU, NU>(NX, NX).into_owned(),
+            let m = nalgebra::DMatrix::<f64>::from_fn(n, n, |_, _| 2.0 * rng.random::<f64>() - 1.0);
+            let h = &m * m.transpose() * 0.2 + nalgebra::DMatrix::<f64>::identity(n, n) * 0.1;
+            lq::StageCost {
+                h_xx: SMatrix::from_fn(|r, c| h[(r, c)]),
+                h_ux: SMatrix::from_fn(|r, c| h[(NX + r, c)]),
+                h_uu: SMatrix::from_fn(|r, c| h[(NX + r, NX + c)]),
                 g_x: rand_mat(rng, 1.0),
                 g_u: rand_mat(rng, 1.0),
             }
         })
         .collect();
     let dynamics = (0..t)
-        .map(|_| StageDynamics { a: MatXX::identity() + rand_mat::<NX, NX>(rng, 0.1), b: rand_mat(rng, 0.3), c: rand_mat(rng, 0.1) })
+        .map(|_| lq::StageDynamics { a: SMatrix::<f64, NX, NX>::identity() + rand_mat::<NX, NX>(rng, 0.1), b: rand_mat(rng, 0.3), c: rand_mat(rng, 0.1) })
         .collect();
-    LqProblem { costs, dynamics, x_init: rand_mat(rng, 1.0) }
+    lq::LqProblem { costs, dynamics, x_init: rand_mat(rng, 1.0) }
 }
 
 pub(crate) fn rel(a: &[f64], b: &[f64]) -> f64 {
@@ -35,7 +38,7 @@ pub(crate) fn rel(a: &[f64], b: &[f64]) -> f64 {
     num / den.max(1e-300)
 }
 
-fn flat(s: &LqSolution) -> Vec<f64> {
+fn flat<const NX: usize, const NU: usize>(s: &lq::LqSolution<NX, NU>) -> Vec<f64> {
     s.x.iter().flat_map(|v| v.iter().cloned()).chain(s.u.iter().flat_map(|v| v.iter().cloned())).collect()
 }
 
@@ -44,7 +47,7 @@ fn riccati_matches_dense_kkt() {
     let mut rng = ChaCha8Rng::seed_from_u64(1);
     for t in [1, 3, 10] {
         for _ in 0..5 {
-            let p = random_problem(&mut rng, t);
+            let p: LqProblem = random_problem(&mut rng, t);
             let f = factorize(&p, Regularisation::default()).unwrap();
             assert_eq!(f.regularised_stages, 0);
             let s = solve_with(&f, &p);
@@ -102,12 +105,12 @@ fn small_cholesky_matches_nalgebra() {
         let m: MatUU = rand_mat(&mut rng, 1.0);
         let m = m * m.transpose() + MatUU::identity() * 0.01;
         let b: VecU = rand_mat(&mut rng, 1.0);
-        let ours = Chol4::new(&m).unwrap().solve(&b);
+        let ours = Chol::new(&m).unwrap().solve(&b);
         let theirs = nalgebra::Cholesky::new(m).unwrap().solve(&b);
         assert!((ours - theirs).amax() <= 1e-9 * theirs.amax(), "{ours} vs {theirs}");
     }
-    assert!(Chol4::new(&MatUU::from_diagonal(&VecU::new(1.0, 1.0, 0.0, 1.0))).is_none());
-    assert!(Chol4::new(&(MatUU::identity() * f64::NAN)).is_none());
+    assert!(Chol::new(&MatUU::from_diagonal(&VecU::new(1.0, 1.0, 0.0, 1.0))).is_none());
+    assert!(Chol::new(&(MatUU::identity() * f64::NAN)).is_none());
 }
 
 /// ℓ(z*) = wᵀ u_0 + Σ_i w_iᵀ x_i: a loss that sees the first input (as the MPC op does)
@@ -204,7 +207,7 @@ fn indefinite_input_hessian_is_regularised_and_counted() {
 }
 
 /// Bit patterns of a factorisation: gains, Cholesky factors, regularised count.
-fn factor_bits(f: &RiccatiFactor) -> Vec<u64> {
+fn factor_bits<const NX: usize, const NU: usize>(f: &lq::RiccatiFactor<NX, NU>) -> Vec<u64> {
     let mut out = vec![f.regularised_stages as u64];
     for s in &f.stages {
         out.extend(s.gain.iter().map(|v| v.to_bits()));
@@ -215,11 +218,11 @@ fn factor_bits(f: &RiccatiFactor) -> Vec<u64> {
 
 /// Every lane's result equals the scalar `factorize` of its problem bit for bit, also
 /// when the stages are built in recycled buffers (of other lengths, holding NaN, or none).
-fn assert_lanes_equal_scalar(problems: &[LqProblem], what: &str) {
+fn assert_lanes_equal_scalar<const NX: usize, const NU: usize>(problems: &[lq::LqProblem<NX, NU>], what: &str) {
     let reg = Regularisation::default();
-    let nan_stage = RiccatiStage { gain: MatUX::repeat(f64::NAN), chol: Chol4 { l: [[f64::NAN; NU]; NU], inv_diag: [f64::NAN; NU] } };
+    let nan_stage = lq::RiccatiStage { gain: SMatrix::<f64, NU, NX>::repeat(f64::NAN), chol: Chol { l: [[f64::NAN; NU]; NU], inv_diag: [f64::NAN; NU] } };
     for group in problems.chunks(LANES) {
-        let refs: Vec<&LqProblem> = group.iter().collect();
+        let refs: Vec<&lq::LqProblem<NX, NU>> = group.iter().collect();
         let mut spare = vec![vec![nan_stage; 3], Vec::new(), vec![nan_stage; 40]];
         for (how, lanes) in [("fresh", factorize_lanes(&refs, reg)), ("recycled", factorize_lanes_reusing(&refs, reg, &mut spare))] {
             assert_eq!(lanes.len(), group.len(), "{what}: one result per problem");
@@ -235,9 +238,9 @@ fn assert_lanes_equal_scalar(problems: &[LqProblem], what: &str) {
         // problem, each KKT residual its `reduced_gradient_norm` and each first-input
         // response the scalar one (buffers reused from a call on other problems, response
         // buffers of other lengths holding NaN).
-        let mut buffers = LaneSolveBuffers::default();
+        let mut buffers = lq::LaneSolveBuffers::default();
         let _ = factorize_solve_lanes(&[&random_problem(&mut ChaCha8Rng::seed_from_u64(1), 13)], reg, &mut [], &mut buffers, None);
-        let mut responses: Vec<Vec<StageResponse>> = (0..group.len()).map(|l| vec![[[f64::NAN; NU]; NX + NU]; 3 * l]).collect();
+        let mut responses: Vec<Vec<lq::StageResponse<NX, NU>>> = (0..group.len()).map(|l| vec![lq::StageResponse { x: [[f64::NAN; NU]; NX], u: [[f64::NAN; NU]; NU] }; 3 * l]).collect();
         let solved = factorize_solve_lanes(&refs, reg, &mut spare, &mut buffers, Some(&mut responses));
         assert_eq!(solved.len(), group.len(), "{what}: one solve per problem");
         for (k, (lane, p)) in solved.iter().zip(group).enumerate() {
@@ -250,7 +253,7 @@ fn assert_lanes_equal_scalar(problems: &[LqProblem], what: &str) {
                     assert!(solution_bits(ls) == solution_bits(&scalar), "{what}: lane {k}'s solution differs from the scalar solve_states");
                     let mut response = Vec::new();
                     first_input_response_into(&s, p, &mut response);
-                    let bits = |r: &[StageResponse]| r.iter().flatten().flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
+                    let bits = |r: &[lq::StageResponse<NX, NU>]| r.iter().flat_map(|z| z.x.iter().chain(&z.u)).flatten().map(|v| v.to_bits()).collect::<Vec<_>>();
                     assert!(bits(&responses[k]) == bits(&response), "{what}: lane {k}'s response differs from the scalar one");
                 }
                 (Err(l), Err(s)) => assert_eq!(*l, s, "{what}, solved: lane {k}"),
@@ -261,7 +264,7 @@ fn assert_lanes_equal_scalar(problems: &[LqProblem], what: &str) {
 }
 
 /// Bit patterns of an LQ solution's x and u.
-fn solution_bits(s: &LqSolution) -> Vec<u64> {
+fn solution_bits<const NX: usize, const NU: usize>(s: &lq::LqSolution<NX, NU>) -> Vec<u64> {
     s.x.iter().flat_map(|v| v.iter()).chain(s.u.iter().flat_map(|v| v.iter())).map(|v| v.to_bits()).collect()
 }
 
@@ -318,4 +321,114 @@ fn lane_factorisation_equals_the_scalar_one_bit_for_bit() {
     assert!(matches!(lanes[2], Err(LqError::NotPositiveDefinite { stage: 2, .. })), "{:?}", lanes[2].as_ref().err());
     assert!(lanes[3].is_err());
     assert_lanes_equal_scalar(&mixed, "mixed");
+}
+
+/// The LQ core at other dimensions than the quadrotor's: a cart-pole's 4 × 1, 3 × 2 (rows
+/// not a multiple of the AVX transposes' 4), 6 × 3 and 20 × 5. At each, the Riccati solve
+/// matches the dense KKT, the IFT gradients match central differences, the lanes equal the
+/// scalar code bit for bit, and the first-input response equals the adjoint solve.
+#[test]
+fn lq_core_is_exact_at_other_dimensions() {
+    check_dimensions::<4, 1>(21);
+    check_dimensions::<3, 2>(22);
+    check_dimensions::<6, 3>(23);
+    check_dimensions::<20, 5>(24);
+}
+
+fn check_dimensions<const NX: usize, const NU: usize>(seed: u64) {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let reg = Regularisation::default();
+    for t in [1, 3, 10] {
+        let p = random_problem::<NX, NU>(&mut rng, t);
+        let s = solve_with(&factorize(&p, reg).unwrap(), &p);
+        let d = dense_kkt_solve(&p);
+        let e = rel(&flat(&s), &flat(&d));
+        assert!(e <= 1e-9, "{NX}×{NU}, T = {t}: primal rel err {e:e}");
+        let lambda = |s: &lq::LqSolution<NX, NU>| s.lambda.iter().flat_map(|v| v.iter().copied()).collect::<Vec<_>>();
+        assert!(rel(&lambda(&s), &lambda(&d)) <= 1e-9, "{NX}×{NU}, T = {t}: costates");
+    }
+    // ℓ = wᵀu_0 + Σ w_iᵀx_i; every entry of g, c and x_init, and H, A, B entries spread over
+    // their blocks, against central differences.
+    let t = 4;
+    let p = random_problem::<NX, NU>(&mut rng, t);
+    let w_u0: SVector<f64, NU> = rand_mat(&mut rng, 1.0);
+    let w_x: Vec<SVector<f64, NX>> = (0..=t).map(|_| rand_mat(&mut rng, 1.0)).collect();
+    let value = |q: &lq::LqProblem<NX, NU>| {
+        let s = solve_with(&factorize(q, reg).unwrap(), q);
+        w_u0.dot(&s.u[0]) + s.x.iter().zip(&w_x).map(|(x, w)| w.dot(x)).sum::<f64>()
+    };
+    let f = factorize(&p, reg).unwrap();
+    let mut dl_du = vec![SVector::<f64, NU>::zeros(); t + 1];
+    dl_du[0] = w_u0;
+    let g = backward(&f, &p, &solve_with(&f, &p), &w_x, &dl_du);
+    let h = 1e-6;
+    let fd = |perturb: &dyn Fn(&mut lq::LqProblem<NX, NU>, f64)| {
+        let (mut a, mut b) = (p.clone(), p.clone());
+        perturb(&mut a, h);
+        perturb(&mut b, -h);
+        (value(&a) - value(&b)) / (2.0 * h)
+    };
+    let (mut analytic, mut numeric) = (Vec::new(), Vec::new());
+    for i in 0..=t {
+        for j in 0..NX {
+            analytic.push(g.g_x[i][j]);
+            numeric.push(fd(&|q, e| q.costs[i].g_x[j] += e));
+            let k = (j + 1) % NX;
+            analytic.push(if j == k { g.h_xx[i][(j, j)] } else { 2.0 * g.h_xx[i][(j, k)] });
+            numeric.push(fd(&|q, e| {
+                q.costs[i].h_xx[(j, k)] += e;
+                if j != k {
+                    q.costs[i].h_xx[(k, j)] += e;
+                }
+            }));
+        }
+        for j in 0..NU {
+            analytic.push(g.g_u[i][j]);
+            numeric.push(fd(&|q, e| q.costs[i].g_u[j] += e));
+            analytic.push(g.h_ux[i][(j, j % NX)]);
+            numeric.push(fd(&|q, e| q.costs[i].h_ux[(j, j % NX)] += e));
+            analytic.push(g.h_uu[i][(j, j)]);
+            numeric.push(fd(&|q, e| q.costs[i].h_uu[(j, j)] += e));
+        }
+    }
+    for i in 0..t {
+        for r in 0..NX {
+            let c = (r * 3 + i) % NX;
+            analytic.push(g.a[i][(r, c)]);
+            numeric.push(fd(&|q, e| q.dynamics[i].a[(r, c)] += e));
+            analytic.push(g.b[i][(r, r % NU)]);
+            numeric.push(fd(&|q, e| q.dynamics[i].b[(r, r % NU)] += e));
+            analytic.push(g.c[i][r]);
+            numeric.push(fd(&|q, e| q.dynamics[i].c[r] += e));
+        }
+    }
+    for j in 0..NX {
+        analytic.push(g.x_init[j]);
+        numeric.push(fd(&|q, e| q.x_init[j] += e));
+    }
+    for (k, (a, n)) in analytic.iter().zip(&numeric).enumerate() {
+        assert!((a - n).abs() <= 1e-6 * (1.0 + n.abs()), "{NX}×{NU}, entry {k}: IFT {a} vs FD {n}");
+    }
+    // The lanes (full and short groups) and the first-input response.
+    let problems: Vec<lq::LqProblem<NX, NU>> = (0..7).map(|_| random_problem(&mut rng, 10)).collect();
+    assert_lanes_equal_scalar(&problems, &format!("{NX}×{NU}"));
+    for p in &problems[..2] {
+        let f = factorize(p, reg).unwrap();
+        let mut response = Vec::new();
+        first_input_response_into(&f, p, &mut response);
+        for j in 0..NU {
+            let mut dl_du = vec![SVector::<f64, NU>::zeros(); p.costs.len()];
+            dl_du[0][j] = 1.0;
+            let adj = solve_adjoint_inputs(&f, p, &dl_du, false);
+            let scale = adj.x.iter().flat_map(|v| v.iter()).chain(adj.u.iter().flat_map(|v| v.iter())).fold(0.0f64, |m, v| m.max(v.abs()));
+            for (i, z) in response.iter().enumerate() {
+                for k in 0..NX {
+                    assert!((z.x[k][j] - adj.x[i][k]).abs() <= 1e-12 * scale, "{NX}×{NU}: X_{i}[{k}, {j}]");
+                }
+                for k in 0..NU {
+                    assert!((z.u[k][j] - adj.u[i][k]).abs() <= 1e-12 * scale, "{NX}×{NU}: U_{i}[{k}, {j}]");
+                }
+            }
+        }
+    }
 }
