@@ -233,8 +233,9 @@ pub struct CertifyArgs {
     /// Also write the report as JSON to this file.
     #[arg(long)]
     pub json: Option<PathBuf>,
-    /// Print the full table (every constant of every column); by default a short report:
-    /// what kind of check it is, each verdict with what blocks it, ending on the verdict.
+    /// Print the full table (every constant of every column); by default one screen: the
+    /// domain, a table of the verdicts (kind, result, states, runs, ε, what blocks each),
+    /// ending on one line saying what holds and of what kind.
     #[arg(long)]
     pub full: bool,
     /// Preset override (repeatable), KEY=VALUE with KEY a dotted field: what a preset
@@ -822,45 +823,12 @@ fn certify(device: DeviceChoice, args: &CertifyArgs) -> anyhow::Result<()> {
     let report = certify(&name, &mut policy, &model, &preset.scenario, &preset.stability, &opts)?;
     eprintln!("stac certify: done in {:.1} s", started.elapsed().as_secs_f64());
     let full = format_report(&report);
-    print!("{}", if args.full { full } else { certify_summary(&full, &report) });
+    print!("{}", if args.full { full } else { crate::stability::summary::summary(&report) });
     if let Some(path) = &args.json {
         write_atomic(path, serde_json::to_string_pretty(&report)?.as_bytes())?;
         println!("wrote {}", path.display());
     }
     Ok(())
-}
-
-/// The short report of `stac certify`: the header, what kind of check it is, the domain
-/// and the states it covers, every verdict with its kind (and what blocks the sampled
-/// ones, with the orders remaining), the measured loop spread, and last the verdicts again
-/// on one line.
-fn certify_summary(full: &str, r: &crate::stability::certify::CertifyReport) -> String {
-    let mut s = String::new();
-    if let Some(head) = full.lines().next() {
-        s += head;
-        s.push('\n');
-    }
-    s += "kind: every verdict says its own. The network's constants are bounds over the domain X̃; the MPC's (ρ, S_Y, λ_min(M_0)) are evaluated at sampled states of the flown loop in X̃, for the paper's model of the MPC (the DRE gain's closed loop) or for the flown controller's own linearisation, so a HOLDS there holds on those states, not over X̃. Each sampled verdict also counts its independent runs (one per sampled environment) and bounds, at 95 % confidence (Clopper–Pearson), the probability that a fresh run of the same protocol fails it; the one-metric check is fitted to the even runs and checked on the odd ones.\n";
-    for l in full.lines().skip(1) {
-        if l.starts_with("domain ") || l.trim_start().starts_with("sampled states:") {
-            s += l;
-            s.push('\n');
-        }
-    }
-    for v in &r.verdicts {
-        s += &format!("  {}\n", v.line());
-        if let Some(why) = &v.blocked_by {
-            s += &format!("    blocked by: {why}\n");
-        }
-    }
-    let keep = ["orders remaining", "where the whole step is", "observed (measured)"];
-    for l in full.lines().skip(1).filter(|l| keep.iter().any(|k| l.contains(k))) {
-        s += l;
-        s.push('\n');
-    }
-    let short: Vec<String> = r.verdicts.iter().map(|v| format!("{} {} [{}]", v.name, if v.holds { "HOLDS" } else { "FAILS" }, v.kind.describe())).collect();
-    s += &format!("(every constant: --full)\nverdicts ({} sampled states in X̃): {}\n", r.coverage.evaluated + r.coverage.skipped, short.join("; "));
-    s
 }
 
 /// A one-line progress display on stderr when it is a terminal.

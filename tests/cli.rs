@@ -257,22 +257,26 @@ fn certify_prints_the_table_on_initial_weights() {
     let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--pairs", "64"]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let short = text(&o.stdout);
-    assert!(short.contains("kind: every verdict says its own") && short.contains("blocked by") && !short.contains("κ(M_0)"), "{short}");
-    assert!(short.contains("domain X̃ = ") && short.contains("sampled states:"), "{short}");
-    // Every verdict line names its kind; a sampled HOLDS says on how many states.
-    for l in short.lines().filter(|l| (l.contains("HOLDS") || l.contains("FAILS")) && !l.starts_with("kind:")) {
-        assert!(l.contains("bound over the domain") || l.contains("sampled check of"), "a verdict without its kind: {l}");
-        if l.contains("HOLDS on") {
-            assert!(l.contains("sampled states in X̃") && l.contains("not over X̃"), "{l}");
+    let lines: Vec<&str> = short.lines().collect();
+    assert!(lines.len() <= 30 && lines.iter().all(|l| l.chars().count() <= 120), "the short report must fit one screen:\n{short}");
+    assert!(short.contains("domain X̃ = ") && short.contains("sampled states in X̃") && short.contains("kind: domain = ") && !short.contains("κ(M_0)"), "{short}");
+    // One table row per verdict, each naming its kind and result; sampled rows carry their
+    // runs (2 environments: at most 2) and ε; what blocks a failure is a footnote.
+    let header = lines.iter().position(|l| l.starts_with("  verdict ") && l.contains(" kind ")).expect("the verdict table's header");
+    let table: Vec<&str> = lines[header + 1..].iter().copied().take_while(|l| l.starts_with("  ") && !l.starts_with("  [")).collect();
+    assert!(table.iter().all(|r| [" domain ", " model ", " flown "].iter().any(|k| r.contains(k)) && (r.contains(" HOLDS ") || r.contains(" FAILS "))), "{short}");
+    for row in table.iter().filter(|r| !r.contains(" domain ")) {
+        // The runs column (after the 38-character verdict, kind, result and states columns).
+        let runs: String = row.chars().skip(70).take(10).collect();
+        if runs.trim() == "no run" {
+            continue;
         }
-        // A sampled verdict says what its states bound: its independent runs.
-        if l.contains("sampled check of") && !l.starts_with("verdicts (") {
-            assert!(l.contains("independent runs (training resets, 4 steps, 5 snapshots") || l.contains("no independent run reached X̃"), "{l}");
-        }
+        let (failing, of) = runs.trim().split_once(" / ").unwrap_or_else(|| panic!("a sampled row without its runs: {row}"));
+        assert!(failing.parse::<usize>().unwrap() <= of.parse::<usize>().unwrap() && of.parse::<usize>().unwrap() <= 2, "{row}");
     }
-    let last = short.lines().last().unwrap_or("");
-    assert!(last.starts_with("verdicts (") && (last.contains("HOLDS") || last.contains("FAILS")) && last.contains("[sampled check of"), "{short}");
-    assert!(short.lines().count() < 30, "the short report has {} lines", short.lines().count());
+    assert!(short.contains("[1] blocked by: "), "{short}");
+    let last = lines.last().copied().unwrap_or("");
+    assert!(last.starts_with("verdict: "), "the last line is the verdict: {short}");
     let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--pairs", "64", "--full", "--json", json.to_str().unwrap()]);
     assert!(o.status.success(), "{}", text(&o.stderr));
     let s = text(&o.stdout);
@@ -291,6 +295,11 @@ fn certify_prints_the_table_on_initial_weights() {
     let verdicts = r["verdicts"].as_array().unwrap();
     assert!(!verdicts.is_empty() && verdicts.iter().all(|v| ["domain-bound", "sampled-model", "sampled-flown"].contains(&v["kind"].as_str().unwrap_or(""))), "{verdicts:?}");
     assert!(r["domain"]["tilt_max_rad"].as_f64().unwrap() < std::f64::consts::FRAC_PI_2 && r["coverage"]["evaluated"].as_u64().is_some(), "{}", r["domain"]);
+    // The short report's table has a row for each, and its last line counts what holds.
+    assert_eq!(table.len(), verdicts.len(), "{short}");
+    let holding = verdicts.iter().filter(|v| v["holds"] == true).count();
+    assert!(holding > 0 || last.contains("nothing holds"), "{last}");
+    assert!(holding == 0 || last.starts_with("verdict: HOLDS") || last.contains(&format!("{holding} of {}", verdicts.len())), "{last}");
     // Sampled verdicts carry their run-level bound (2 environments: at most 2 runs), domain bounds none.
     for v in verdicts {
         let runs = &v["runs"];

@@ -320,6 +320,15 @@ pub struct Verdict {
     pub blocked_by: Option<String>,
     /// A sampled verdict at the level of its independent runs (None for a domain bound).
     pub runs: Option<RunCheck>,
+    /// A short name for the summary's table (at most 38 characters).
+    #[serde(skip)]
+    pub label: String,
+    /// The states a sampled verdict checks (0 for a domain bound).
+    #[serde(skip)]
+    pub checked: usize,
+    /// The value a domain bound rests on ("A_δ = 7.475e-1").
+    #[serde(skip)]
+    pub value: Option<String>,
 }
 
 /// The confidence of the run-level bound every sampled verdict carries.
@@ -371,12 +380,13 @@ impl RunCheck {
 }
 
 impl Verdict {
-    fn domain_bound(name: &str, holds: bool, detail: String) -> Self {
+    pub(crate) fn domain_bound(name: &str, holds: bool, detail: String) -> Self {
         let statement = format!("{} ({}{})", if holds { "HOLDS" } else { "FAILS" }, VerdictKind::DomainBound.describe(), detail);
-        Self { name: name.to_string(), kind: VerdictKind::DomainBound, holds, passed: 0, statement, blocked_by: None, runs: None }
+        let value = (!detail.is_empty()).then(|| detail.trim_start_matches(", ").to_string());
+        Self { name: name.to_string(), kind: VerdictKind::DomainBound, holds, passed: 0, statement, blocked_by: None, runs: None, label: name.to_string(), checked: 0, value }
     }
 
-    fn sampled(name: &str, kind: VerdictKind, passed: usize, c: &Coverage, runs: RunCheck, protocol: &str) -> Self {
+    pub(crate) fn sampled(name: &str, kind: VerdictKind, passed: usize, c: &Coverage, runs: RunCheck, protocol: &str) -> Self {
         let total = c.evaluated + c.skipped;
         let holds = c.evaluated > 0 && c.skipped == 0 && passed == c.evaluated;
         let mut statement = if holds {
@@ -392,7 +402,13 @@ impl Verdict {
             statement += &format!("; {out} more lie outside X̃, not covered");
         }
         statement += &format!("; {}", runs.sentence(protocol));
-        Self { name: name.to_string(), kind, holds, passed, statement, blocked_by: None, runs: Some(runs) }
+        Self { name: name.to_string(), kind, holds, passed, statement, blocked_by: None, runs: Some(runs), label: name.to_string(), checked: total, value: None }
+    }
+
+    /// With the summary table's short name.
+    pub(crate) fn labelled(mut self, label: &str) -> Self {
+        self.label = label.to_string();
+        self
     }
 
     fn blocked(mut self, why: Option<String>) -> Self {
@@ -456,7 +472,8 @@ impl NearTarget {
             statement += &format!("; {} more sampled states in X̃ lie outside X̃_near, not covered", self.farther);
         }
         statement += &format!("; {}", runs.sentence(&format!("{protocol}, held out")));
-        Verdict { name, kind, holds, passed, statement, blocked_by: None, runs: Some(runs) }
+        let label = "one metric near target: 1 − ρ − γ > 0".to_string();
+        Verdict { name, kind, holds, passed, statement, blocked_by: None, runs: Some(runs), label, checked: self.held_out, value: None }
     }
 }
 
@@ -539,26 +556,27 @@ fn verdicts(
     let mut v = Vec::new();
     if let Some(b) = block {
         let a = b.a_delta[1];
-        v.push(Verdict::domain_bound("Theorem 1, sound block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")));
+        v.push(Verdict::domain_bound("Theorem 1, sound block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")).labelled("Theorem 1, sound constants: A_δ < 1"));
     }
     if let Some(t) = &net_tight.block {
         let a = t.a_delta;
-        v.push(Verdict::domain_bound("Theorem 1, tight block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")));
+        v.push(Verdict::domain_bound("Theorem 1, tight block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")).labelled("Theorem 1, tight constants: A_δ < 1"));
     }
     let protocol = runs.protocol.as_str();
     let model_runs = |passes: &[bool]| RunCheck::of(&runs.evaluated, passes, &runs.unevaluated);
-    let forms: &[(&str, &MarginReport)] = if memoryless { &[("memoryless", sound)] } else { &[("sound block constants", sound), ("paper block constants", paper)] };
-    for (label, m) in forms {
-        v.push(Verdict::sampled(&format!("Theorem 2, {label}: s > 0 (metric shift left out)"), VerdictKind::SampledModel, m.certified_samples, c, model_runs(&m.passes), protocol).blocked(m.blocking.clone()));
+    let forms: &[(&str, &str, &MarginReport)] = if memoryless { &[("memoryless", "memoryless", sound)] } else { &[("sound block constants", "sound", sound), ("paper block constants", "paper", paper)] };
+    for (name, short, m) in forms {
+        let verdict = Verdict::sampled(&format!("Theorem 2, {name}: s > 0 (metric shift left out)"), VerdictKind::SampledModel, m.certified_samples, c, model_runs(&m.passes), protocol);
+        v.push(verdict.labelled(&format!("Theorem 2, {short} constants: s > 0")).blocked(m.blocking.clone()));
     }
     if !memoryless {
         let r = model_runs(&tight.margin.passes);
-        v.push(Verdict::sampled("Theorem 2's form, tight constants: s > 0 (metric shift left out)", VerdictKind::SampledModel, tight.margin.certified_samples, c, r, protocol).blocked(tight.margin.blocking.clone()));
+        v.push(Verdict::sampled("Theorem 2's form, tight constants: s > 0 (metric shift left out)", VerdictKind::SampledModel, tight.margin.certified_samples, c, r, protocol).labelled("Theorem 2's form, tight: s > 0").blocked(tight.margin.blocking.clone()));
     }
     let orders = tight.static_orders_remaining;
     let static_why = (orders > 0.0).then(|| format!("γ must shrink by 10^{orders:.3} at the worst sampled state"));
     let r = model_runs(&tight.static_passes);
-    v.push(Verdict::sampled("static-map small gain 1 − ρ − γ > 0 (tight constants, metric shift left out)", VerdictKind::SampledModel, tight.static_certified, c, r, protocol).blocked(static_why));
+    v.push(Verdict::sampled("static-map small gain 1 − ρ − γ > 0 (tight constants, metric shift left out)", VerdictKind::SampledModel, tight.static_certified, c, r, protocol).labelled("static small gain: 1 − ρ − γ > 0").blocked(static_why));
     let shifted = Coverage { evaluated: tight.shift_measured, skipped: c.skipped + tight.shift_unevaluated, ..*c };
     let unevaluated: Vec<usize> = runs.unevaluated.iter().chain(&runs.shift_unevaluated).copied().collect();
     let r = RunCheck::of(&runs.shift_measured, &tight.shift_passes, &unevaluated);
@@ -571,7 +589,7 @@ fn verdicts(
             tight.shift_s.max
         )
     });
-    let mut sv = Verdict::sampled("static-map small gain with the metric shift 1 − c (ρ + γ) > 0 (tight constants)", VerdictKind::SampledModel, tight.shift_certified, &shifted, r, protocol).blocked(shift_why);
+    let mut sv = Verdict::sampled("static-map small gain with the metric shift 1 − c (ρ + γ) > 0 (tight constants)", VerdictKind::SampledModel, tight.shift_certified, &shifted, r, protocol).labelled("static, metric shift: 1 − c(ρ + γ) > 0").blocked(shift_why);
     if tight.shift_ended > 0 {
         sv.statement += &format!("; {} sampled states ended their episode and have no next step, left out", tight.shift_ended);
     }
@@ -579,8 +597,8 @@ fn verdicts(
     let flown = Coverage { evaluated: local.samples, skipped: c.skipped + c.evaluated.saturating_sub(local.samples), ..*c };
     let unevaluated: Vec<usize> = runs.unevaluated.iter().chain(&runs.flown_missing).copied().collect();
     let flown_runs = |passes: &[bool]| RunCheck::of(&runs.flown, passes, &unevaluated);
-    v.push(Verdict::sampled("local certificate of the flown loop s_loc > 0", VerdictKind::SampledFlown, local.certified, &flown, flown_runs(&runs.flown_certified), protocol));
-    v.push(Verdict::sampled("flown whole step's linearisation Schur stable (ρ < 1)", VerdictKind::SampledFlown, local.loop_stable, &flown, flown_runs(&runs.flown_stable), protocol));
+    v.push(Verdict::sampled("local certificate of the flown loop s_loc > 0", VerdictKind::SampledFlown, local.certified, &flown, flown_runs(&runs.flown_certified), protocol).labelled("local certificate: s_loc > 0"));
+    v.push(Verdict::sampled("flown whole step's linearisation Schur stable (ρ < 1)", VerdictKind::SampledFlown, local.loop_stable, &flown, flown_runs(&runs.flown_stable), protocol).labelled("whole step Schur stable: ρ < 1"));
     let near_passes: Vec<bool> = near.metric.as_ref().map_or_else(|| vec![false; runs.near_held_out.len()], |m| m.passes.clone());
     // Only the held-out (odd) runs are the check's trials; an unevaluated state of a fitted
     // run still fails the verdict (through `flown.skipped`), not a trial.
