@@ -51,3 +51,24 @@ pub enum DeviceError {
     )]
     NotBuilt { name: &'static str },
 }
+
+/// A flat batch argument whose length does not fit the shape it should have.
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum ShapeError {
+    /// A slice has the wrong number of entries.
+    #[error("{what}: expected {expected} values ({shape}), got {got}")]
+    Length { what: &'static str, shape: String, expected: usize, got: usize },
+    /// A flat `[n, width]` batch whose length is not a multiple of the width.
+    #[error("{what}: {got} values are not whole rows of width {width}")]
+    Rows { what: &'static str, width: usize, got: usize },
+}
+
+/// `Ok(())` when `got == expected`, else [`ShapeError::Length`].
+pub(crate) fn check_len(what: &'static str, shape: impl FnOnce() -> String, expected: usize, got: usize) -> Result<(), ShapeError> {
+    if got == expected { Ok(()) } else { Err(ShapeError::Length { what, shape: shape(), expected, got }) }
+}
+
+/// Number of rows of a flat `[n, width]` batch, or [`ShapeError::Rows`].
+pub(crate) fn rows(what: &'static str, len: usize, width: usize) -> Result<usize, ShapeError> {
+    if width > 0 && len.is_multiple_of(width) { Ok(len / width) } else { Err(ShapeError::Rows { what, width, got: len }) }
+}

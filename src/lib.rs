@@ -43,6 +43,7 @@ pub mod eval;
 pub mod io;
 pub mod mpc;
 pub mod nets;
+pub mod normalize;
 pub mod ppo;
 pub mod preset;
 pub mod quadrotor;

@@ -19,7 +19,9 @@ use crate::env::{ScenarioConfig, ScenarioKind};
 use crate::error::ConfigError;
 use crate::mpc::MpcConfig;
 use crate::nets::NetConfig;
-use crate::ppo::config::PpoConfig;
+pub mod ppo;
+
+use ppo::PpoConfig;
 use crate::quadrotor::QuadrotorParams;
 use crate::stability::StabilityConfig;
 

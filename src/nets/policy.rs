@@ -13,7 +13,7 @@ use crate::mpc::MpcBatch;
 use crate::mpc::MpcConfig;
 use crate::mpc::Reference;
 use crate::mpc::MpcSolution;
-use crate::ppo::normalize::ObsNormalizer;
+use crate::normalize::ObsNormalizer;
 use crate::quadrotor::{Input, Quadrotor};
 
 /// One evaluation of the policy on every environment.

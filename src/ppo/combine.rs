@@ -27,25 +27,10 @@
 
 use burn::module::Module;
 use burn::optim::GradientsParams;
-use serde::{Deserialize, Serialize};
 
 use super::clip::{add_scaled, clip_known_norm, global_grad_norm, grad_dot};
 
-/// `[stability] gradient`: how the two gradients are combined.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
-#[serde(rename_all = "kebab-case")]
-pub enum RegGradient {
-    /// One global clip of the sum (the behaviour before issue 24; every older preset).
-    #[default]
-    Shared,
-    /// Each gradient clipped to its own norm, then summed.
-    Separate,
-    /// The PPO gradient's conflicting component along the regulariser's removed, then as
-    /// `separate`.
-    Projected,
-    /// Each gradient (clipped to its own norm) steps its own Adam state.
-    TwoAdam,
-}
+pub use crate::stability::RegGradient;
 
 /// What the combination did (per minibatch).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]

@@ -29,33 +29,17 @@
 pub mod checkpoint;
 pub mod clip;
 pub mod combine;
-pub mod config;
 pub mod gae;
 pub mod loss;
-pub mod normalize;
 pub mod run;
 pub mod train;
 
-/// A flat batch argument whose length does not fit the shape it should have.
-#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
-pub enum ShapeError {
-    /// A slice has the wrong number of entries.
-    #[error("{what}: expected {expected} values ({shape}), got {got}")]
-    Length { what: &'static str, shape: String, expected: usize, got: usize },
-    /// A flat `[n, width]` batch whose length is not a multiple of the width.
-    #[error("{what}: {got} values are not whole rows of width {width}")]
-    Rows { what: &'static str, width: usize, got: usize },
-}
-
-/// `Ok(())` when `got == expected`, else [`ShapeError::Length`].
-pub(crate) fn check_len(what: &'static str, shape: impl FnOnce() -> String, expected: usize, got: usize) -> Result<(), ShapeError> {
-    if got == expected { Ok(()) } else { Err(ShapeError::Length { what, shape: shape(), expected, got }) }
-}
-
-/// Number of rows of a flat `[n, width]` batch, or [`ShapeError::Rows`].
-pub(crate) fn rows(what: &'static str, len: usize, width: usize) -> Result<usize, ShapeError> {
-    if width > 0 && len.is_multiple_of(width) { Ok(len / width) } else { Err(ShapeError::Rows { what, width, got: len }) }
-}
+pub use crate::error::ShapeError;
+pub(crate) use crate::error::check_len;
+/// The normalisers, kept under `ppo::` too.
+pub use crate::normalize;
+/// The `[ppo]` configuration, kept under `ppo::` too.
+pub use crate::preset::ppo as config;
 
 #[cfg(test)]
 mod tests;

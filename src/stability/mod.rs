@@ -99,6 +99,22 @@ pub enum RegulariserForm {
     Tight,
 }
 
+/// `[stability] gradient`: how the two gradients are combined.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum RegGradient {
+    /// One global clip of the sum (the default, and what a preset without the key gets).
+    #[default]
+    Shared,
+    /// Each gradient clipped to its own norm, then summed.
+    Separate,
+    /// The PPO gradient's conflicting component along the regulariser's removed, then as
+    /// `separate`.
+    Projected,
+    /// Each gradient (clipped to its own norm) steps its own Adam state.
+    TwoAdam,
+}
+
 /// `[stability]` of a model preset.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -121,7 +137,7 @@ pub struct StabilityConfig {
     /// How the regulariser's gradient joins the PPO gradient in a step
     /// ([`crate::ppo::combine`]): `shared` (one global clip; the default),
     /// `separate` or `projected`.
-    pub gradient: crate::ppo::combine::RegGradient,
+    pub gradient: RegGradient,
     /// The regulariser gradient's own norm bound under `separate` and `projected`.
     pub max_grad_norm: f64,
     /// `[stability.domain]`: the observed states the certificate covers and the
@@ -138,7 +154,7 @@ impl Default for StabilityConfig {
             ratio_target: 0.5,
             bounds: BoundForm::Sound,
             sigma_min: 0.0,
-            gradient: crate::ppo::combine::RegGradient::Shared,
+            gradient: RegGradient::Shared,
             max_grad_norm: 0.5,
             domain: domain::CertDomain::default(),
         }

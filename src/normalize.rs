@@ -21,7 +21,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::{ShapeError, check_len, rows};
+use crate::error::{ShapeError, check_len, rows};
 
 /// The count a [`RunningMeanStd`] starts with (SB3's `epsilon=1e-4`).
 pub const INITIAL_COUNT: f64 = 1e-4;
