@@ -73,6 +73,7 @@ pub mod common_metric;
 pub mod domain;
 pub mod local;
 pub mod metric;
+pub mod report;
 pub mod summary;
 pub mod tight;
 pub mod tight_reg;

@@ -8,7 +8,7 @@ use std::fmt::Write;
 use serde::Serialize;
 
 use super::NetScalars;
-use super::certify::{BlockReport, LoopSpread, MarginReport, Spread, margin_summary};
+use super::report::{BlockReport, LoopSpread, MarginReport, Spread, margin_summary};
 use super::local::LocalSample;
 use super::metric::MpcBounds;
 use super::tight::{MpcTight, NetworkTight, paper_form_margin, static_margin};
