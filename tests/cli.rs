@@ -500,3 +500,39 @@ fn reproduce_resumes_a_half_finished_directory_without_redoing_finished_work() {
     let r = stac(&["train", "--model", "model/stac.toml", "--set", "mpc.nope=1", "--out", out.join("t").to_str().unwrap()]);
     assert!(!r.status.success() && text(&r.stderr).contains("--set mpc.nope=1") && !out.join("t").exists(), "{}", text(&r.stderr));
 }
+
+/// A checkpoint shipped for evaluation only keeps, of its state.json, the observation
+/// normaliser: `stac eval` flies it exactly as the whole checkpoint, and `stac train
+/// --resume` refuses it with what to do instead.
+#[test]
+fn an_evaluation_only_checkpoint_evaluates_as_the_whole_one_and_refuses_to_resume() {
+    let dir = tempfile::tempdir().unwrap();
+    let copy = |name: &str| {
+        let to = dir.path().join(name);
+        std::fs::create_dir_all(to.join("checkpoint")).unwrap();
+        for f in ["config.toml", "run.json", "metrics.jsonl"] {
+            std::fs::copy(format!("checkpoints/stac-reach-cpu/{f}"), to.join(f)).unwrap();
+        }
+        for e in std::fs::read_dir("checkpoints/stac-reach-cpu/checkpoint").unwrap() {
+            let e = e.unwrap();
+            std::fs::copy(e.path(), to.join("checkpoint").join(e.file_name())).unwrap();
+        }
+        to
+    };
+    let (whole, lean) = (copy("whole"), copy("lean"));
+    let state: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(lean.join("checkpoint/state.json")).unwrap()).unwrap();
+    let kept = serde_json::json!({ "iteration": state["iteration"], "obs_norm": state["obs_norm"] });
+    std::fs::write(lean.join("checkpoint/state.json"), kept.to_string()).unwrap();
+    let metrics = |ck: &std::path::Path, out: &str| {
+        let out = dir.path().join(out);
+        let o = stac(&["eval", "--checkpoint", ck.to_str().unwrap(), "--episodes", "2", "--out", out.to_str().unwrap()]);
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        let m: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("metrics.json")).unwrap()).unwrap();
+        m["metrics"].clone()
+    };
+    let (a, b) = (metrics(&whole, "eval-whole"), metrics(&lean, "eval-lean"));
+    assert!(a.is_array() && !a.as_array().unwrap().is_empty(), "{a}");
+    assert_eq!(a.to_string().replace("whole", "X"), b.to_string().replace("lean", "X"));
+    let o = stac(&["train", "--resume", lean.to_str().unwrap(), "--iterations", "91"]);
+    assert!(!o.status.success() && text(&o.stderr).contains("evaluation only") && !text(&o.stderr).contains("panicked"), "{}", text(&o.stderr));
+}

@@ -83,6 +83,13 @@ pub struct TrainState {
     pub lr: Option<f64>,
 }
 
+/// The part of `state.json` a policy needs (`stac eval`, `stac certify`): its observation
+/// normaliser. A checkpoint shipped for evaluation only may keep nothing else.
+#[derive(Deserialize)]
+struct PolicyState {
+    obs_norm: ObsNormalizer,
+}
+
 fn read(path: &Path) -> anyhow::Result<String> {
     std::fs::read_to_string(path).with_context(|| format!("cannot read {} (is this a stac checkpoint directory?)", path.display()))
 }
@@ -260,7 +267,7 @@ pub fn load_policy(path: &Path, device: &Device, name: &str) -> anyhow::Result<(
     let dir = resolve(path)?;
     let (meta, preset) = read_meta(&dir)?;
     let net = load_net(&dir, &preset, device)?;
-    let state: TrainState = serde_json::from_str(&read(&dir.join("state.json"))?).with_context(|| format!("{}/state.json is corrupt", dir.display()))?;
+    let state: PolicyState = serde_json::from_str(&read(&dir.join("state.json"))?).with_context(|| format!("{}/state.json is corrupt", dir.display()))?;
     let model = Quadrotor::new(preset.quadrotor.clone())?;
     let mut policy = NetPolicy::new(net, device.clone(), preset.mpc.clone(), &model.params, name);
     if preset.ppo.normalize_obs {
@@ -273,7 +280,14 @@ pub fn load_policy(path: &Path, device: &Device, name: &str) -> anyhow::Result<(
 pub fn load_trainer(path: &Path, device: Device) -> anyhow::Result<Trainer> {
     let dir = resolve(path)?;
     let (_, preset) = read_meta(&dir)?;
-    let state: TrainState = serde_json::from_str(&read(&dir.join("state.json"))?).with_context(|| format!("{}/state.json is corrupt", dir.display()))?;
+    let text = read(&dir.join("state.json"))?;
+    let state: TrainState = serde_json::from_str(&text).with_context(|| {
+        if serde_json::from_str::<PolicyState>(&text).is_ok() {
+            format!("{} holds a policy for evaluation only (its state.json keeps no environments or optimiser): it cannot be resumed; train from its preset instead", dir.display())
+        } else {
+            format!("{}/state.json is corrupt", dir.display())
+        }
+    })?;
     let mut trainer = Trainer::new(preset, device, 0)?;
     trainer.net = load_net(&dir, &trainer.preset, &trainer.ad_device)?;
     let optim = burn::optim::AdamConfig::new().init();
