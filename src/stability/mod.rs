@@ -78,6 +78,7 @@ pub mod summary;
 pub mod tight;
 pub mod tight_reg;
 pub mod tight_report;
+pub mod verdict;
 
 use burn::tensor::activation::relu;
 use burn::tensor::{Tensor, TensorData};
