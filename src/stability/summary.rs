@@ -91,6 +91,9 @@ pub fn summary(r: &CertifyReport) -> String {
     );
     let _ = writeln!(s, "kind: domain = a bound over every input of X̃; model = the paper's model of the MPC (the DRE gain's loop) and");
     let _ = writeln!(s, "      flown = the flown loop's linearisation, both at the sampled states: a sampled HOLDS holds there, not over X̃");
+    if !r.memoryless {
+        let _ = writeln!(s, "norms: sound and paper block constants in |·|_max (entrywise), tight ones in |·|₂,∞ (largest row ℓ2 norm)");
+    }
     let _ = writeln!(s, "runs: independent runs (one per sampled environment) failing it; ε: {:.0} % bound on a fresh run failing it", 100.0 * RUN_CONFIDENCE);
     let _ = writeln!(s, "  {:<38} {:<6} {:<6} {:<14} {:<10} {}", "verdict", "kind", "result", "states pass", "runs fail", "ε");
     let mut notes: Vec<String> = Vec::new();

@@ -260,11 +260,11 @@ pub(super) fn verdicts(
     let mut v = Vec::new();
     if let Some(b) = block {
         let a = b.a_delta[1];
-        v.push(Verdict::domain_bound("Theorem 1, sound block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")).labelled("Theorem 1, sound constants: A_δ < 1"));
+        v.push(Verdict::domain_bound("Theorem 1, sound block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")).labelled("Theorem 1, sound, |·|_max: A_δ < 1"));
     }
     if let Some(t) = &net_tight.block {
         let a = t.a_delta;
-        v.push(Verdict::domain_bound("Theorem 1, tight block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")).labelled("Theorem 1, tight constants: A_δ < 1"));
+        v.push(Verdict::domain_bound("Theorem 1, tight block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")).labelled("Theorem 1, tight, |·|₂,∞: A_δ < 1"));
     }
     let protocol = runs.protocol.as_str();
     let model_runs = |passes: &[bool]| RunCheck::of(&runs.evaluated, passes, &runs.unevaluated);
