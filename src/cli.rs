@@ -266,9 +266,9 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
         None => (Preset::builtin(args.scenario), format!("model/{}.toml (built in)", args.scenario.name())),
     };
     let mut cfg = preset.scenario.clone();
-    override_noise(&mut cfg, args.noise, args.disturbance)?;
-    args.starts.apply(&mut cfg);
-    if let Some(m) = args.mpc_state {
+    override_noise(&mut cfg, args.flight.noise, args.flight.disturbance)?;
+    args.flight.starts.apply(&mut cfg);
+    if let Some(m) = args.flight.mpc_state {
         cfg.mpc_state = m;
     }
     let stages = if args.controller == FlyController::FixedMpc { preset.mpc.horizon + 1 } else { 0 };
@@ -290,13 +290,13 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
         cfg.kind.name(),
         name,
         args.episodes,
-        args.seed,
+        args.flight.seed,
         noise_max,
         dist_max,
         cfg.mpc_state.describe(),
         origin
     );
-    let traces = run_episodes_with(&model, &cfg, controller.as_mut(), args.episodes, args.seed, args.starts.mode, &mut first_step_line("stac fly"))?;
+    let traces = run_episodes_with(&model, &cfg, controller.as_mut(), args.episodes, args.flight.seed, args.flight.starts.mode, &mut first_step_line("stac fly"))?;
     let m = metrics(&name, &traces, cfg.success_radius_m);
     print!("{}", metrics_table(std::slice::from_ref(&m)));
     if let Some(line) = controller.summary() {
@@ -308,9 +308,9 @@ fn fly(device: DeviceChoice, args: &FlyArgs) -> anyhow::Result<()> {
     let json = out.join("metrics.json");
     let record = serde_json::json!({
         "scenario": cfg.kind.name(),
-        "seed": args.seed,
+        "seed": args.flight.seed,
         "mpc_state": cfg.mpc_state.name(),
-        "starts": args.starts.mode,
+        "starts": args.flight.starts.mode,
         "noise": cfg.noise,
         "disturbance": cfg.disturbance,
         "preset": origin,
@@ -568,9 +568,9 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     let kind = args.scenario.or(base.as_ref().map(|p| p.scenario.kind)).unwrap_or(ScenarioKind::Reach);
     let base = base.unwrap_or_else(|| Preset::builtin(kind));
     let mut cfg = scenario_of_kind(&base, kind);
-    override_noise(&mut cfg, args.noise, args.disturbance)?;
-    args.starts.apply(&mut cfg);
-    if let Some(m) = args.mpc_state {
+    override_noise(&mut cfg, args.flight.noise, args.flight.disturbance)?;
+    args.flight.starts.apply(&mut cfg);
+    if let Some(m) = args.flight.mpc_state {
         cfg.mpc_state = m;
     } else if let Some((path, m)) = loops.iter().find(|(_, m)| *m != cfg.mpc_state) {
         println!(
@@ -600,9 +600,9 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     println!(
         "stac eval: scenario {} ({} starts), {} episodes per policy, seed {}, noise ≤ {noise_max}, disturbance ≤ {dist_max}, {} (mpc_state = {})",
         kind.name(),
-        starts_name(args.starts.mode),
+        starts_name(args.flight.starts.mode),
         args.episodes,
-        args.seed,
+        args.flight.seed,
         cfg.mpc_state.describe(),
         cfg.mpc_state.name()
     );
@@ -610,9 +610,9 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     let mut all_traces = Vec::new();
     for (k, (label, ctrl)) in policies.iter_mut().enumerate() {
         let traces = if k == 0 {
-            run_episodes_with(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed, args.starts.mode, &mut first_step_line("stac eval"))?
+            run_episodes_with(&model, &cfg, ctrl.as_mut(), args.episodes, args.flight.seed, args.flight.starts.mode, &mut first_step_line("stac eval"))?
         } else {
-            run_episodes_with(&model, &cfg, ctrl.as_mut(), args.episodes, args.seed, args.starts.mode, &mut || {})?
+            run_episodes_with(&model, &cfg, ctrl.as_mut(), args.episodes, args.flight.seed, args.flight.starts.mode, &mut || {})?
         };
         rows.push(metrics(label, &traces, cfg.success_radius_m));
         if let Some(line) = ctrl.summary() {
@@ -627,9 +627,9 @@ fn eval(device: DeviceChoice, args: &EvalArgs) -> anyhow::Result<()> {
     let record = serde_json::json!({
         "scenario": kind.name(),
         "episodes": args.episodes,
-        "seed": args.seed,
+        "seed": args.flight.seed,
         "mpc_state": cfg.mpc_state.name(),
-        "starts": args.starts.mode,
+        "starts": args.flight.starts.mode,
         "noise": cfg.noise,
         "disturbance": cfg.disturbance,
         "checkpoints": args.checkpoint.iter().map(|p| p.display().to_string()).collect::<Vec<_>>(),

@@ -145,22 +145,8 @@ pub struct EvalArgs {
     /// Evaluation episodes per policy (the same starts and noise for every policy).
     #[arg(long, default_value_t = 10)]
     pub episodes: usize,
-    /// Observation noise bound X for every component; default: the preset's (paper: 0.4).
-    #[arg(long)]
-    pub noise: Option<f64>,
-    /// Disturbance bound X for every component; default: the preset's (paper: 0.5).
-    #[arg(long)]
-    pub disturbance: Option<f64>,
-    /// Seed of the starts and the noise.
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// The controllers' state: `true` (the plant state: Fig. 1's loop, the noise only on
-    /// the network's input) or `observed` (x̃: the noise reaches the MPC too); default: the
-    /// preset's (a checkpoint's: the loop it was trained for).
-    #[arg(long, value_enum)]
-    pub mpc_state: Option<MpcState>,
     #[command(flatten)]
-    pub starts: StartsArg,
+    pub flight: FlightArgs,
     /// Output directory for metrics.json, eval.png and trajectories; default runs/eval-<scenario>.
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -252,24 +238,8 @@ pub struct FlyArgs {
     /// Number of evaluation episodes (run as one batch).
     #[arg(long, default_value_t = 10)]
     pub episodes: usize,
-    /// Observation-noise bound for all 12 tangent components (x̃ = x ⊞ n, n ~ U(−X, X));
-    /// default: the preset's (paper: 0.4).
-    #[arg(long, value_name = "X")]
-    pub noise: Option<f64>,
-    /// Process-disturbance bound for all 12 tangent components (x⁺ = Φ(x, u) ⊞ Δt·d,
-    /// d ~ U(−X, X)); default: the preset's (paper: 0.5).
-    #[arg(long, value_name = "X")]
-    pub disturbance: Option<f64>,
-    /// Seed of every random draw (starts, noise, disturbance).
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// The controllers' state: `true` (the plant state: Fig. 1's loop, the noise only on
-    /// the network's input) or `observed` (x̃: the noise reaches the MPC too); default: the
-    /// preset's (a checkpoint's: the loop it was trained for).
-    #[arg(long, value_enum)]
-    pub mpc_state: Option<MpcState>,
     #[command(flatten)]
-    pub starts: StartsArg,
+    pub flight: FlightArgs,
 
     /// Output directory (created); default runs/fly-<scenario>-<controller>.
     #[arg(long, value_name = "DIR")]
@@ -409,6 +379,30 @@ pub struct BenchBackendsArgs {
     /// Also time wgpu (skipped with its reason when no adapter is usable).
     #[arg(long)]
     pub wgpu: bool,
+}
+
+/// The flight conditions `stac fly` and `stac eval` share: noise, disturbance, seed, loop
+/// and starts.
+#[derive(Args, Clone, Copy, Debug)]
+pub struct FlightArgs {
+    /// Observation-noise bound for all 12 tangent components (x̃ = x ⊞ n, n ~ U(−X, X));
+    /// default: the preset's (paper: 0.4).
+    #[arg(long, value_name = "X")]
+    pub noise: Option<f64>,
+    /// Process-disturbance bound for all 12 tangent components (x⁺ = Φ(x, u) ⊞ Δt·d,
+    /// d ~ U(−X, X)); default: the preset's (paper: 0.5).
+    #[arg(long, value_name = "X")]
+    pub disturbance: Option<f64>,
+    /// Seed of every random draw (starts, noise, disturbance).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// The controllers' state: `true` (the plant state: Fig. 1's loop, the noise only on
+    /// the network's input) or `observed` (x̃: the noise reaches the MPC too); default: the
+    /// preset's (a checkpoint's: the loop it was trained for).
+    #[arg(long, value_enum)]
+    pub mpc_state: Option<MpcState>,
+    #[command(flatten)]
+    pub starts: StartsArg,
 }
 
 /// `--starts` of `stac fly` and `stac eval`.
