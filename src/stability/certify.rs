@@ -698,7 +698,7 @@ mod verdict_tests {
         let v = Verdict::sampled("x > 0", VerdictKind::SampledFlown, 40, &outside, pass, "p");
         assert!(v.holds && v.statement.contains("7 more lie outside X̃"), "{}", v.statement);
         assert!(v.line().contains("sampled check of the flown loop's linearisation"));
-        let d = Verdict::domain_bound("A_δ < 1", false, String::new());
+        let d = Verdict::domain_bound("A_δ < 1", false, None);
         assert!(!d.holds && d.statement.contains("bound over the domain"));
     }
 

@@ -163,7 +163,7 @@ mod tests {
 
     #[test]
     fn the_verdict_line_names_what_holds_and_its_kind() {
-        let bound = Verdict::domain_bound("A", true, ", A_δ = 0.5".into()).labelled("Theorem 1: A_δ < 1");
+        let bound = Verdict::domain_bound("A", true, Some("A_δ = 0.5".into())).labelled("Theorem 1: A_δ < 1");
         let failing = sampled("Theorem 2: s > 0", 1);
         assert!(!failing.holds && bound.holds && sampled("x", 4).holds);
         assert_eq!(verdict_line(&[failing.clone()]), "verdict: nothing holds: all 1 checks fail (what blocks each: the footnotes above)");

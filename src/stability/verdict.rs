@@ -122,9 +122,10 @@ impl RunCheck {
 }
 
 impl Verdict {
-    pub(crate) fn domain_bound(name: &str, holds: bool, detail: String) -> Self {
+    /// A bound over the domain; `value` is what it rests on ("A_δ = 7.475e-1").
+    pub(crate) fn domain_bound(name: &str, holds: bool, value: Option<String>) -> Self {
+        let detail = value.as_ref().map_or(String::new(), |v| format!(", {v}"));
         let statement = format!("{} ({}{})", if holds { "HOLDS" } else { "FAILS" }, VerdictKind::DomainBound.describe(), detail);
-        let value = (!detail.is_empty()).then(|| detail.trim_start_matches(", ").to_string());
         Self { name: name.to_string(), kind: VerdictKind::DomainBound, holds, passed: 0, statement, blocked_by: None, runs: None, label: name.to_string(), checked: 0, value }
     }
 
@@ -260,11 +261,11 @@ pub(super) fn verdicts(
     let mut v = Vec::new();
     if let Some(b) = block {
         let a = b.a_delta[1];
-        v.push(Verdict::domain_bound("Theorem 1, sound block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")).labelled("Theorem 1, sound, |·|_max: A_δ < 1"));
+        v.push(Verdict::domain_bound("Theorem 1, sound block constants: A_δ < 1", a < 1.0, Some(format!("A_δ = {a:.3e}"))).labelled("Theorem 1, sound, |·|_max: A_δ < 1"));
     }
     if let Some(t) = &net_tight.block {
         let a = t.a_delta;
-        v.push(Verdict::domain_bound("Theorem 1, tight block constants: A_δ < 1", a < 1.0, format!(", A_δ = {a:.3e}")).labelled("Theorem 1, tight, |·|₂,∞: A_δ < 1"));
+        v.push(Verdict::domain_bound("Theorem 1, tight block constants: A_δ < 1", a < 1.0, Some(format!("A_δ = {a:.3e}"))).labelled("Theorem 1, tight, |·|₂,∞: A_δ < 1"));
     }
     let protocol = runs.protocol.as_str();
     let model_runs = |passes: &[bool]| RunCheck::of(&runs.evaluated, passes, &runs.unevaluated);
