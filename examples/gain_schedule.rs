@@ -23,7 +23,12 @@ use stac_mpc::env::{BatchEnv, Termination};
 use stac_mpc::eval::stats::mean_interval;
 use stac_mpc::eval::{metrics, run_episodes};
 use stac_mpc::mpc::MpcConfig;
-use stac_mpc::mpc::{Reference, VecW};
+use stac_mpc::mpc::{Reference, VecW, flat_weights};
+
+/// The per-stage weights flat, as an MPC instance takes them.
+fn flat((q, p): (Vec<VecW>, Vec<VecW>)) -> (Vec<f64>, Vec<f64>) {
+    (flat_weights(&q), flat_weights(&p))
+}
 use stac_mpc::mpc::{MpcInstance, SqpOptions, solve};
 use stac_mpc::preset::Preset;
 use stac_mpc::quadrotor::{Input, Quadrotor};
@@ -32,8 +37,8 @@ use stac_mpc::quadrotor::{Input, Quadrotor};
 struct Scheduled {
     cfg: MpcConfig,
     opts: SqpOptions,
-    base: (Vec<VecW>, Vec<VecW>),
-    stiff: (Vec<VecW>, Vec<VecW>),
+    base: (Vec<f64>, Vec<f64>),
+    stiff: (Vec<f64>, Vec<f64>),
     radius_m: f64,
     /// `Some(L)`: schedule on the mean of the last L observed positions, else on the plant's.
     window: Option<usize>,
@@ -48,7 +53,7 @@ impl Scheduled {
         // raw with q_floor + q_scale softplus(raw) = k q0 (k ≥ 1 is checked in main).
         let raw_pos = cfg.raw_for_q_multiple(k).expect("k ≥ 1 lies above the floor");
         let raw: Vec<VecW> = (0..=t).map(|_| VecW::from_fn(|j, _| if j < 3 { raw_pos } else { 0.0 })).collect();
-        Self { opts: cfg.sqp_options(), base: cfg.parameterise(&zeros, &zeros, u_h), stiff: cfg.parameterise(&raw, &zeros, u_h), cfg, radius_m, window, seen: Vec::new() }
+        Self { opts: cfg.sqp_options(), base: flat(cfg.parameterise(&zeros, &zeros, u_h)), stiff: flat(cfg.parameterise(&raw, &zeros, u_h)), cfg, radius_m, window, seen: Vec::new() }
     }
 }
 

@@ -7,7 +7,7 @@ use rayon::prelude::*;
 use super::Controller;
 use crate::env::BatchEnv;
 use crate::env::Sphere;
-use crate::mpc::{InitialGuess, MpcConfig, MpcInstance, Reference, SolveStats, SphereConstraint, SqpOptions, VecW, solve};
+use crate::mpc::{InitialGuess, MpcConfig, MpcInstance, Reference, SolveStats, SphereConstraint, SqpOptions, flat_weights, solve};
 use crate::quadrotor::Input;
 
 /// A scenario's obstacle as the MPC's keep-out constraint (the same centre and radius; the
@@ -50,8 +50,9 @@ impl MpcTotals {
 pub struct FixedMpcController {
     cfg: MpcConfig,
     opts: SqpOptions,
-    q: Vec<VecW>,
-    p: Vec<VecW>,
+    /// diag(Q_i) and P_i, flat (16 per stage).
+    q: Vec<f64>,
+    p: Vec<f64>,
     /// Solver statistics so far.
     pub totals: MpcTotals,
     /// Previous predicted inputs per environment (for the shifted initial guess).
@@ -62,6 +63,7 @@ impl FixedMpcController {
     /// The controller of `cfg` (raw network outputs = 0) for the vehicle `params`.
     pub fn new(cfg: MpcConfig, params: &crate::quadrotor::QuadrotorParams) -> Self {
         let (q, p) = cfg.fixed_weights(&params.hover_input());
+        let (q, p) = (flat_weights(&q), flat_weights(&p));
         Self { opts: cfg.sqp_options(), cfg, q, p, totals: MpcTotals::default(), previous: Vec::new() }
     }
 }

@@ -17,7 +17,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use super::problem::{SoftConstraints, SphereConstraint, VecW};
+use super::quadrotor::problem::{SoftConstraints, SphereConstraint, VecW};
 use crate::quadrotor::QuadrotorParams;
 use super::solver::{LqSolver, SqpOptions};
 use crate::error::{ConfigError, field_check};
@@ -256,10 +256,10 @@ impl MpcConfig {
 
     /// The DARE terminal metric of this configuration (None for `terminal_cost =
     /// "diagonal"`); an error says why the DARE has no solution.
-    pub fn terminal_metric(&self, params: &QuadrotorParams) -> Result<Option<std::sync::Arc<super::dims::MatXX>>, ConfigError> {
+    pub fn terminal_metric(&self, params: &QuadrotorParams) -> Result<Option<std::sync::Arc<super::quadrotor::dims::MatXX>>, ConfigError> {
         match self.terminal_cost {
             TerminalCost::Diagonal => Ok(None),
-            TerminalCost::Dare => super::problem::terminal_metric(params, &self.q_stage, self.terminal_scale)
+            TerminalCost::Dare => super::quadrotor::problem::terminal_metric(params, &self.q_stage, self.terminal_scale)
                 .map(Some)
                 .map_err(|reason| ConfigError::InvalidField { field: "mpc.terminal_cost".into(), reason }),
         }

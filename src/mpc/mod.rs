@@ -20,22 +20,22 @@
 mod batch;
 mod config;
 mod dare;
-mod dims;
 pub mod lq;
 mod op;
 mod pcg;
-mod problem;
-mod pullback;
+mod plant;
+mod quadrotor;
 mod solver;
-mod tangent;
 mod unroll;
 
-pub use batch::{BatchGradients, FirstInputSensitivity, MpcBatch, backward_batch, first_inputs, is_lean, solve_batch, solve_batch_for_gradients, with_linearisation};
+pub use batch::{Batch, BatchGradients, FirstInputSensitivity, MpcBatch, backward_batch, first_inputs, is_lean, solve_batch, solve_batch_for_gradients, with_linearisation};
 #[cfg(test)]
 pub(crate) use batch::{test_batch, test_inputs};
 pub use config::{CostMap, InitialGuess, MpcConfig, PForm, TerminalCost, Weights, authors};
 pub use dare::{Dare, DareOptions, riccati_step, solve_dare, solve_dre};
-pub use op::{MpcBackend, ShapeError, SolutionSlot, mpc_first_input};
+pub use op::{HostBatch, MpcBackend, ShapeError, SolutionSlot, Solutions, mpc_first_input};
 pub use pcg::{PcgError, PcgOptions, PcgStats, solve_pcg};
-pub use problem::{NW, Reference, SoftConstraints, SphereConstraint, VecW, add_terminal, decision, quadratise, split_weights, stage_cost, terminal_metric, terminal_value};
-pub use solver::{DEFAULT_FIXED_POINT_TOL, Fallback, GradientPath, GradientPathCounts, LqSolver, MpcInstance, MpcSolution, SolveStats, SqpOptions, SqpStep, gradient_path_counts, solve};
+pub use plant::{Cotangent, DenseCotangent, FD_STEP, InputBox, Matrix, MpcProblem, Plant, ReferenceOf, StateOf, Tracking, Vector, unit};
+pub use quadrotor::pullback::StageCotangent as QuadrotorCotangent;
+pub use quadrotor::problem::{NW, Reference, SoftConstraints, SphereConstraint, VecW, add_terminal, decision, flat_weights, quadratise, split_weights, stage_cost, terminal_metric, terminal_value};
+pub use solver::{DEFAULT_FIXED_POINT_TOL, Fallback, GradientPath, GradientPathCounts, Instance, LqSolver, MpcInstance, MpcSolution, Solution, SolveStats, SqpOptions, SqpStep, Step, gradient_path_counts, solve};

@@ -1,6 +1,7 @@
 //! The differentiable MPC as a Burn operation: `u*_0 = mpc(Q diag, P, x̃)` with its IFT
 //! backward ([`super::batch`]), on every backend (NdArray, Flex, Cube/wgpu) and under
-//! Autodiff.
+//! Autodiff, for a [`Batch`] of any [`MpcProblem`] (the backend extension sees it through
+//! the object-safe [`HostBatch`], its shapes known at run time).
 //!
 //! Forward and backward run on the host in f64, in parallel over the batch: the op reads
 //! its inputs from the device, solves, and writes u*_0 back in the input's dtype. The
@@ -31,11 +32,65 @@ use burn::backend::Flex;
 use burn::backend::{Autodiff, Backend, Dispatch, NdArray, TensorMetadata, backend_extension};
 use burn::tensor::{DType, Tensor, TensorData, try_read_sync};
 
-use super::batch::{MpcBatch, backward_batch, first_inputs, solve_batch, solve_batch_for_gradients};
-use super::solver::MpcSolution;
+use std::any::Any;
+
+use super::batch::{Batch, BatchGradients, backward_batch, first_inputs, solve_batch, solve_batch_for_gradients};
+use super::plant::{MpcProblem, Plant};
+use super::solver::Solution;
+
+/// A batch's solutions behind the op: a `Vec<Solution<M, NX, NU>>` of the batch's problem.
+pub type Solutions = Arc<dyn Any + Send + Sync>;
 
 /// Where the op leaves its solutions for the caller.
-pub type SolutionSlot = Arc<Mutex<Arc<Vec<MpcSolution>>>>;
+pub type SolutionSlot = Arc<Mutex<Solutions>>;
+
+/// What the op needs of a batch, without its types: [`Batch`] of any problem implements it.
+pub trait HostBatch: Send + Sync + std::fmt::Debug + 'static {
+    /// Problems B.
+    fn len(&self) -> usize;
+    /// Stages T + 1.
+    fn stages(&self) -> usize;
+    /// (weights per stage NX + NU, flat state length, inputs NU).
+    fn dims(&self) -> (usize, usize, usize);
+    /// Solves on the host: u*_0 `[B, NU]` and the solutions (lean ones when a backward
+    /// follows and x̃ needs no gradient: `for_gradients`).
+    fn solve(&self, q: &[f64], p: &[f64], x0: &[f64], for_gradients: bool) -> (Vec<f64>, Solutions);
+    /// The IFT backward of [`HostBatch::solve`]'s solutions.
+    fn backward(&self, solutions: &Solutions, q: &[f64], p: &[f64], grad_u0: &[f64], want_x0: bool) -> BatchGradients;
+    /// Frees the solutions in parallel when `solutions` holds the last reference.
+    fn release(&self, solutions: &mut Solutions);
+}
+
+fn typed<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(solutions: &Solutions) -> &Vec<Solution<M, NX, NU>> {
+    solutions.downcast_ref::<Vec<Solution<M, NX, NU>>>().expect("the MPC op's solutions are its batch's")
+}
+
+impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> HostBatch for Batch<M, NX, NU> {
+    fn len(&self) -> usize {
+        Batch::len(self)
+    }
+    fn stages(&self) -> usize {
+        self.horizon + 1
+    }
+    fn dims(&self) -> (usize, usize, usize) {
+        (NX + NU, <M::Plant as Plant<NX, NU>>::STATE_LEN, NU)
+    }
+    fn solve(&self, q: &[f64], p: &[f64], x0: &[f64], for_gradients: bool) -> (Vec<f64>, Solutions) {
+        let solve = if for_gradients { solve_batch_for_gradients } else { solve_batch };
+        let solutions = solve(self, q, p, x0);
+        (first_inputs(&solutions), Arc::new(solutions))
+    }
+    fn backward(&self, solutions: &Solutions, q: &[f64], p: &[f64], grad_u0: &[f64], want_x0: bool) -> BatchGradients {
+        backward_batch(self, typed::<M, NX, NU>(solutions), q, p, grad_u0, want_x0)
+    }
+    /// A batch of 2048 is ten thousand allocations, which freed one by one on the thread
+    /// that ran the backward left the other core idle.
+    fn release(&self, solutions: &mut Solutions) {
+        if let Some(v) = Arc::get_mut(solutions).and_then(|a| a.downcast_mut::<Vec<Solution<M, NX, NU>>>()) {
+            std::mem::take(v).into_par_iter().with_min_len(64).for_each(drop);
+        }
+    }
+}
 
 /// Elements per rayon task in the host↔device conversions (smaller ones stay serial: the
 /// rollout's 32-env batches).
@@ -83,34 +138,34 @@ fn host_forward<B: Backend>(
     q_diag: FloatTensor<B>,
     p: FloatTensor<B>,
     x0: FloatTensor<B>,
-    batch: &MpcBatch,
+    batch: &dyn HostBatch,
     slot: &SolutionSlot,
     for_gradients: bool,
-) -> (FloatTensor<B>, Arc<Vec<MpcSolution>>, Vec<f64>, Vec<f64>) {
+) -> (FloatTensor<B>, Solutions, Vec<f64>, Vec<f64>) {
     let dtype = q_diag.dtype();
     let device = q_diag.device();
     let q_host = read_host::<B>(q_diag);
     let p_host = read_host::<B>(p);
     let x0_host = read_host::<B>(x0);
-    let solve = if for_gradients { solve_batch_for_gradients } else { solve_batch };
-    let solutions = Arc::new(solve(batch, &q_host, &p_host, &x0_host));
+    let (u0, solutions) = batch.solve(&q_host, &p_host, &x0_host, for_gradients);
     *slot.lock().expect("MPC solution slot poisoned") = solutions.clone();
-    let out = to_device::<B>(first_inputs(&solutions), vec![batch.len(), 4], dtype, &device);
+    let out = to_device::<B>(u0, vec![batch.len(), batch.dims().2], dtype, &device);
     (out, solutions, q_host, p_host)
 }
 
 /// Backends that can run the MPC op.
 #[backend_extension(NdArray, Flex: cfg(feature = "flex"), Cube: cfg(feature = "wgpu"), Autodiff)]
 pub trait MpcBackend: Backend {
-    /// u*_0 `[B, 4]` of the batch for `q_diag`, `p` `[B, T+1, 16]` and `x0` `[B, 13]`.
+    /// u*_0 `[B, NU]` of the batch for `q_diag`, `p` `[B, T+1, NX+NU]` and `x0`
+    /// `[B, STATE_LEN]`.
     fn mpc_first_input(
         q_diag: FloatTensor<Self>,
         p: FloatTensor<Self>,
         x0: FloatTensor<Self>,
-        batch: Arc<MpcBatch>,
+        batch: Arc<dyn HostBatch>,
         slot: SolutionSlot,
     ) -> FloatTensor<Self> {
-        host_forward::<Self>(q_diag, p, x0, &batch, &slot, false).0
+        host_forward::<Self>(q_diag, p, x0, &*batch, &slot, false).0
     }
 }
 
@@ -123,21 +178,17 @@ impl MpcBackend for Cube {}
 /// State kept for the backward: the batch, its solutions and the host copies of Q, P.
 #[derive(Clone, Debug)]
 struct MpcState {
-    batch: Arc<MpcBatch>,
-    solutions: Arc<Vec<MpcSolution>>,
+    batch: Arc<dyn HostBatch>,
+    solutions: Solutions,
     q: Arc<Vec<f64>>,
     p: Arc<Vec<f64>>,
     dtype: DType,
 }
 
 impl Drop for MpcState {
-    /// The last holder of the solutions frees them in parallel: a batch of 2048 is ten
-    /// thousand allocations, which freed one by one on the thread that ran the backward
-    /// left the other core idle.
+    /// The last holder of the solutions frees them in parallel ([`HostBatch::release`]).
     fn drop(&mut self) {
-        if let Some(solutions) = Arc::get_mut(&mut self.solutions) {
-            std::mem::take(solutions).into_par_iter().with_min_len(64).for_each(drop);
-        }
+        self.batch.release(&mut self.solutions);
     }
 }
 
@@ -152,17 +203,16 @@ impl<B: Backend> Backward<B, 3> for MpcBackward {
         let grad = grads.consume::<B>(&ops.node);
         let device = grad.device();
         let state = ops.state;
-        let g = backward_batch(&state.batch, &state.solutions, &state.q, &state.p, &read_host::<B>(grad), node_x.is_some());
-        let n = state.batch.len();
-        let stages = state.batch.horizon + 1;
+        let g = state.batch.backward(&state.solutions, &state.q, &state.p, &read_host::<B>(grad), node_x.is_some());
+        let (n, stages, (nw, ns, _)) = (state.batch.len(), state.batch.stages(), state.batch.dims());
         if let Some(node) = node_q {
-            grads.register::<B>(node.id, to_device::<B>(g.q, vec![n, stages, 16], state.dtype, &device));
+            grads.register::<B>(node.id, to_device::<B>(g.q, vec![n, stages, nw], state.dtype, &device));
         }
         if let Some(node) = node_p {
-            grads.register::<B>(node.id, to_device::<B>(g.p, vec![n, stages, 16], state.dtype, &device));
+            grads.register::<B>(node.id, to_device::<B>(g.p, vec![n, stages, nw], state.dtype, &device));
         }
         if let Some(node) = node_x {
-            grads.register::<B>(node.id, to_device::<B>(g.x0, vec![n, 13], state.dtype, &device));
+            grads.register::<B>(node.id, to_device::<B>(g.x0, vec![n, ns], state.dtype, &device));
         }
     }
 }
@@ -172,7 +222,7 @@ impl<B: Backend + MpcBackend, C: CheckpointStrategy> MpcBackend for Autodiff<B, 
         q_diag: FloatTensor<Self>,
         p: FloatTensor<Self>,
         x0: FloatTensor<Self>,
-        batch: Arc<MpcBatch>,
+        batch: Arc<dyn HostBatch>,
         slot: SolutionSlot,
     ) -> FloatTensor<Self> {
         let dtype = q_diag.dtype();
@@ -186,10 +236,10 @@ impl<B: Backend + MpcBackend, C: CheckpointStrategy> MpcBackend for Autodiff<B, 
         // The same host solve as the inner backend's, keeping Q and P for the backward.
         match MpcBackward.prepare::<C>(guards).compute_bound().stateful() {
             OpsKind::Tracked(prep) => {
-                let (out, solutions, q_host, p_host) = host_forward::<B>(q_diag, p, x0, &batch, &slot, lean);
+                let (out, solutions, q_host, p_host) = host_forward::<B>(q_diag, p, x0, &*batch, &slot, lean);
                 prep.finish(MpcState { batch, solutions, q: Arc::new(q_host), p: Arc::new(p_host), dtype }, out)
             }
-            OpsKind::UnTracked(prep) => prep.finish(host_forward::<B>(q_diag, p, x0, &batch, &slot, false).0),
+            OpsKind::UnTracked(prep) => prep.finish(host_forward::<B>(q_diag, p, x0, &*batch, &slot, false).0),
         }
     }
 }
@@ -203,36 +253,34 @@ pub struct ShapeError {
     expected: Vec<usize>,
 }
 
-/// The differentiable MPC on tensors: u*_0 `[B, 4]` for `q_diag` `[B, T+1, 16]` (already ≥
-/// its floor), `p` `[B, T+1, 16]` and `x0` `[B, 13]`. Gradients flow to every input that
-/// requires them. The solutions (trajectory, linearisation, statistics) are returned too;
-/// under autodiff they may be lean ([`super::batch::is_lean`]).
-pub fn mpc_first_input(
+/// The differentiable MPC on tensors: u*_0 `[B, NU]` for `q_diag` `[B, T+1, NX+NU]`
+/// (already ≥ its floor), `p` `[B, T+1, NX+NU]` and `x0` `[B, STATE_LEN]` (the quadrotor's
+/// `[B, 4]`, `[B, T+1, 16]`, `[B, 13]`). Gradients flow to every input that requires them.
+/// The solutions (trajectory, linearisation, statistics) are returned too; under autodiff
+/// they may be lean ([`super::batch::is_lean`]).
+pub fn mpc_first_input<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
     q_diag: Tensor<3>,
     p: Tensor<3>,
     x0: Tensor<2>,
-    batch: Arc<MpcBatch>,
-) -> Result<(Tensor<2>, Arc<Vec<MpcSolution>>), ShapeError> {
+    batch: Arc<Batch<M, NX, NU>>,
+) -> Result<(Tensor<2>, Arc<Vec<Solution<M, NX, NU>>>), ShapeError> {
     let n = batch.len();
     let stages = batch.horizon + 1;
+    let (nw, ns, _) = HostBatch::dims(&*batch);
     for (what, got, expected) in [
-        ("q_diag", q_diag.dims().to_vec(), vec![n, stages, 16]),
-        ("p", p.dims().to_vec(), vec![n, stages, 16]),
-        ("x0", x0.dims().to_vec(), vec![n, 13]),
+        ("q_diag", q_diag.dims().to_vec(), vec![n, stages, nw]),
+        ("p", p.dims().to_vec(), vec![n, stages, nw]),
+        ("x0", x0.dims().to_vec(), vec![n, ns]),
     ] {
         if got != expected {
             return Err(ShapeError { what, got, expected });
         }
     }
-    let slot: SolutionSlot = Arc::new(Mutex::new(Arc::new(Vec::new())));
-    let out = <Dispatch as MpcBackend>::mpc_first_input(
-        q_diag.into_dispatch(),
-        p.into_dispatch(),
-        x0.into_dispatch(),
-        batch,
-        slot.clone(),
-    );
+    let empty: Solutions = Arc::new(Vec::<Solution<M, NX, NU>>::new());
+    let slot: SolutionSlot = Arc::new(Mutex::new(empty));
+    let out = <Dispatch as MpcBackend>::mpc_first_input(q_diag.into_dispatch(), p.into_dispatch(), x0.into_dispatch(), batch, slot.clone());
     let solutions = slot.lock().expect("MPC solution slot poisoned").clone();
+    let solutions = solutions.downcast::<Vec<Solution<M, NX, NU>>>().unwrap_or_else(|_| unreachable!("the op leaves its batch's solutions"));
     Ok((Tensor::from_dispatch(out), solutions))
 }
 

@@ -38,15 +38,14 @@
 //! replacement). The reported residual is always the true one of the returned λ.
 //! The loop allocates nothing: its five vectors (λ, r, M⁻¹r, p, Sp) are allocated before it.
 
-use nalgebra::{Cholesky, Const, SMatrix, SVector};
+use nalgebra::{Cholesky, Const, DMatrix, DVector, Dyn, SMatrix, SVector};
 
-use super::dims::{LqProblem, LqSolution, MatXX, VecU, VecX, NU, NX};
+use super::lq::{LqProblem, LqSolution};
 
-const NZ: usize = NX + NU;
-type MatZZ = SMatrix<f64, NZ, NZ>;
-type MatZX = SMatrix<f64, NZ, NX>;
-type MatXZ = SMatrix<f64, NX, NZ>;
-type VecZ = SVector<f64, NZ>;
+// The stacked z = [x; u] has NX + NU rows, a length stable Rust cannot name from NX and NU:
+// the 16×16-sized parts are dynamic matrices.
+type MatZZ = DMatrix<f64>;
+type VecZ = DVector<f64>;
 
 /// Options of [`solve_pcg`].
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -99,7 +98,7 @@ fn finite<const R: usize, const C: usize>(m: &SMatrix<f64, R, C>) -> bool {
     m.iter().all(|v| v.is_finite())
 }
 
-fn check_finite(p: &LqProblem) -> Result<(), PcgError> {
+fn check_finite<const NX: usize, const NU: usize>(p: &LqProblem<NX, NU>) -> Result<(), PcgError> {
     let bad = |stage, what| Err(PcgError::NonFinite { stage, what });
     for (i, c) in p.costs.iter().enumerate() {
         if !(finite(&c.h_xx) && finite(&c.h_ux) && finite(&c.h_uu) && finite(&c.g_x) && finite(&c.g_u)) {
@@ -112,31 +111,36 @@ fn check_finite(p: &LqProblem) -> Result<(), PcgError> {
     if finite(&p.x_init) { Ok(()) } else { bad(0, "x_init") }
 }
 
-/// D_i = [A_i B_i] (12×16).
-fn d_mat(p: &LqProblem, i: usize) -> MatXZ {
+/// D_i = [A_i B_i] (NX × (NX + NU)).
+fn d_mat<const NX: usize, const NU: usize>(p: &LqProblem<NX, NU>, i: usize) -> DMatrix<f64> {
     let d = &p.dynamics[i];
-    MatXZ::from_fn(|r, k| if k < NX { d.a[(r, k)] } else { d.b[(r, k - NX)] })
+    DMatrix::from_fn(NX, NX + NU, |r, k| if k < NX { d.a[(r, k)] } else { d.b[(r, k - NX)] })
 }
 
-/// [x; u] ∈ R¹⁶.
-fn stack(x: &VecX, u: &VecU) -> VecZ {
-    VecZ::from_iterator(x.iter().chain(u.iter()).cloned())
+/// [x; u] ∈ R^(NX+NU).
+fn stack<const NX: usize, const NU: usize>(x: &SVector<f64, NX>, u: &SVector<f64, NU>) -> VecZ {
+    VecZ::from_iterator(NX + NU, x.iter().chain(u.iter()).cloned())
 }
 
-fn top(v: &VecZ) -> VecX {
-    v.fixed_rows::<NX>(0).into_owned()
+fn top<const NX: usize>(v: &VecZ) -> SVector<f64, NX> {
+    SVector::<f64, NX>::from_fn(|r, _| v[r])
 }
 
-fn dot(a: &[VecX], b: &[VecX]) -> f64 {
+/// The top NX × NX block of a dynamic matrix.
+fn top_block<const NX: usize>(m: &DMatrix<f64>) -> SMatrix<f64, NX, NX> {
+    SMatrix::<f64, NX, NX>::from_fn(|r, c| m[(r, c)])
+}
+
+fn dot<const NX: usize>(a: &[SVector<f64, NX>], b: &[SVector<f64, NX>]) -> f64 {
     a.iter().zip(b).map(|(x, y)| x.dot(y)).sum()
 }
 
-fn norm(a: &[VecX]) -> f64 {
+fn norm<const NX: usize>(a: &[SVector<f64, NX>]) -> f64 {
     dot(a, a).sqrt()
 }
 
 /// out = S v for the block tridiagonal S (`diag[k]` = S_kk, `off[k]` = S_{k,k+1}).
-fn apply_s(diag: &[MatXX], off: &[MatXX], v: &[VecX], out: &mut [VecX]) {
+fn apply_s<const NX: usize>(diag: &[SMatrix<f64, NX, NX>], off: &[SMatrix<f64, NX, NX>], v: &[SVector<f64, NX>], out: &mut [SVector<f64, NX>]) {
     for k in 0..diag.len() {
         let mut o = diag[k] * v[k];
         if k > 0 {
@@ -149,7 +153,7 @@ fn apply_s(diag: &[MatXX], off: &[MatXX], v: &[VecX], out: &mut [VecX]) {
     }
 }
 
-fn precondition(m: &[Cholesky<f64, Const<NX>>], r: &[VecX], z: &mut [VecX]) {
+fn precondition<const NX: usize>(m: &[Cholesky<f64, Const<NX>>], r: &[SVector<f64, NX>], z: &mut [SVector<f64, NX>]) {
     for ((f, ri), zi) in m.iter().zip(r).zip(z.iter_mut()) {
         *zi = f.solve(ri);
     }
@@ -161,7 +165,7 @@ fn precondition(m: &[Cholesky<f64, Const<NX>>], r: &[VecX], z: &mut [VecX]) {
 /// [`super::lq::solve_with`]; vectors of R¹², R⁴, R¹² in the units of the LQ data,
 /// T + 1 each) and the run's [`PcgStats`]. A truncated run (not
 /// `converged`) still returns its iterate; its x need not satisfy the dynamics exactly.
-pub fn solve_pcg(p: &LqProblem, opts: &PcgOptions) -> Result<(LqSolution, PcgStats), PcgError> {
+pub fn solve_pcg<const NX: usize, const NU: usize>(p: &LqProblem<NX, NU>, opts: &PcgOptions) -> Result<(LqSolution<NX, NU>, PcgStats), PcgError> {
     let t = p.dynamics.len();
     if p.costs.len() != t + 1 {
         return Err(PcgError::ShapeMismatch { costs: p.costs.len(), dynamics: t });
@@ -171,36 +175,37 @@ pub fn solve_pcg(p: &LqProblem, opts: &PcgOptions) -> Result<(LqSolution, PcgSta
     }
     check_finite(p)?;
     let n = t + 1;
-    let e_t = MatZX::from_fn(|r, k| if r == k { 1.0 } else { 0.0 }); // Eᵀ
+    let nz = NX + NU;
+    let e_t = DMatrix::<f64>::from_fn(nz, NX, |r, k| if r == k { 1.0 } else { 0.0 }); // Eᵀ
 
     // Factor the stage Hessians; assemble the blocks of S and γ.
     let mut chol_h = Vec::with_capacity(n);
     for (i, c) in p.costs.iter().enumerate() {
-        let h = MatZZ::from_fn(|r, k| match (r < NX, k < NX) {
+        let h = MatZZ::from_fn(nz, nz, |r, k| match (r < NX, k < NX) {
             (true, true) => c.h_xx[(r, k)],
             (false, true) => c.h_ux[(r - NX, k)],
             (true, false) => c.h_ux[(k - NX, r)],
             (false, false) => c.h_uu[(r - NX, k - NX)],
         });
-        let h = (h + h.transpose()) * 0.5;
-        chol_h.push(Cholesky::new(h).ok_or(PcgError::HessianNotPositiveDefinite { stage: i })?);
+        let h = (&h + h.transpose()) * 0.5;
+        chol_h.push(Cholesky::<f64, Dyn>::new(h).ok_or(PcgError::HessianNotPositiveDefinite { stage: i })?);
     }
-    let mut diag = vec![MatXX::zeros(); n];
-    let mut off = vec![MatXX::zeros(); t];
-    let mut gamma = vec![VecX::zeros(); n];
+    let mut diag = vec![SMatrix::<f64, NX, NX>::zeros(); n];
+    let mut off = vec![SMatrix::<f64, NX, NX>::zeros(); t];
+    let mut gamma = vec![SVector::<f64, NX>::zeros(); n];
     gamma[0] = p.x_init;
     for i in 0..n {
         let f = &chol_h[i];
         let c = &p.costs[i];
         let w = f.solve(&stack(&c.g_x, &c.g_u));
-        diag[i] += f.solve(&e_t).fixed_view::<NX, NX>(0, 0);
-        gamma[i] += top(&w);
+        diag[i] += top_block::<NX>(&f.solve(&e_t));
+        gamma[i] += top::<NX>(&w);
         if i < t {
             let d = d_mat(p, i);
-            let pdt = f.solve(&d.transpose()); // P_i D_iᵀ (16×12)
-            diag[i + 1] += d * pdt;
-            off[i] = -pdt.fixed_view::<NX, NX>(0, 0);
-            gamma[i + 1] += p.dynamics[i].c - d * w;
+            let pdt = f.solve(&d.transpose()); // P_i D_iᵀ ((NX + NU) × NX)
+            diag[i + 1] += top_block::<NX>(&(&d * &pdt));
+            off[i] = -top_block::<NX>(&pdt);
+            gamma[i + 1] += p.dynamics[i].c - top::<NX>(&(&d * &w));
         }
     }
     let mut precond = Vec::with_capacity(n);
@@ -210,14 +215,14 @@ pub fn solve_pcg(p: &LqProblem, opts: &PcgOptions) -> Result<(LqSolution, PcgSta
     }
 
     // PCG on S λ = γ from λ = 0. All loop vectors are allocated here.
-    let mut lambda = vec![VecX::zeros(); n];
+    let mut lambda = vec![SVector::<f64, NX>::zeros(); n];
     let gnorm = norm(&gamma);
     let (iterations, relative_residual) = if gnorm == 0.0 {
         (0, 0.0)
     } else {
         let mut r = gamma.clone();
-        let mut z = vec![VecX::zeros(); n];
-        let mut q = vec![VecX::zeros(); n];
+        let mut z = vec![SVector::<f64, NX>::zeros(); n];
+        let mut q = vec![SVector::<f64, NX>::zeros(); n];
         precondition(&precond, &r, &mut z);
         let mut dir = z.clone();
         let mut rz = dot(&r, &z);
@@ -270,8 +275,8 @@ pub fn solve_pcg(p: &LqProblem, opts: &PcgOptions) -> Result<(LqSolution, PcgSta
             rhs += d_mat(p, i).tr_mul(&lambda[i + 1]);
         }
         let zi = -chol_h[i].solve(&rhs);
-        x.push(top(&zi));
-        u.push(zi.fixed_rows::<NU>(NX).into_owned());
+        x.push(top::<NX>(&zi));
+        u.push(SVector::<f64, NU>::from_fn(|r, _| zi[NX + r]));
     }
     let converged = relative_residual <= opts.tol;
     Ok((LqSolution { x, u, lambda }, PcgStats { iterations, relative_residual, converged }))
@@ -287,6 +292,9 @@ mod tests {
     use super::*;
 
     use super::super::lq::tests::{random_problem, rel};
+    use crate::mpc::quadrotor::dims::{LqProblem, MatXX, NU, NX, VecU, VecX};
+
+    const NZ: usize = NX + NU;
 
     fn flat<const D: usize>(v: &[SVector<f64, D>]) -> Vec<f64> {
         v.iter().flat_map(|x| x.iter().cloned()).collect()
@@ -299,7 +307,7 @@ mod tests {
         for t in [1, 3, 10] {
             let mut needed = Vec::new();
             for _ in 0..5 {
-                let p = random_problem(&mut rng, t);
+                let p: LqProblem = random_problem(&mut rng, t);
                 let reference = solve_with(&factorize(&p, Regularisation::default()).unwrap(), &p);
                 let (s, st) = solve_pcg(&p, &PcgOptions { max_iters: 200, tol: 1e-14 }).unwrap();
                 assert!(st.relative_residual <= 1e-10, "T={t}: residual {:e}", st.relative_residual);
@@ -350,7 +358,7 @@ mod tests {
     #[test]
     fn pcg_reports_its_residual_when_truncated() {
         let mut rng = ChaCha8Rng::seed_from_u64(12);
-        let p = random_problem(&mut rng, 10);
+        let p: LqProblem = random_problem(&mut rng, 10);
         let (s_dense, gamma) = dense_schur(&p);
         // The dense definitions are consistent with the KKT oracle's costates.
         let lam_kkt = DVector::from_vec(flat(&dense_kkt_solve(&p).lambda));
@@ -377,7 +385,7 @@ mod tests {
     #[test]
     fn pcg_rejects_indefinite_or_nan_stage_hessians() {
         let mut rng = ChaCha8Rng::seed_from_u64(13);
-        let p = random_problem(&mut rng, 3);
+        let p: LqProblem = random_problem(&mut rng, 3);
         let o = PcgOptions::default();
         assert!(solve_pcg(&p, &o).is_ok());
         let err = |edit: &dyn Fn(&mut LqProblem)| {
@@ -398,7 +406,7 @@ mod tests {
     #[test]
     fn zero_right_hand_side_gives_zero_duals() {
         let mut rng = ChaCha8Rng::seed_from_u64(14);
-        let mut p = random_problem(&mut rng, 4);
+        let mut p: LqProblem = random_problem(&mut rng, 4);
         p.x_init = VecX::zeros();
         p.costs.iter_mut().for_each(|c| (c.g_x, c.g_u) = (VecX::zeros(), VecU::zeros()));
         p.dynamics.iter_mut().for_each(|d| d.c = VecX::zeros());

@@ -1,4 +1,5 @@
-//! Gauss-Newton SQP for the MPC problem of [`super::problem`], on the host in f64.
+//! Gauss-Newton SQP for the MPC of any [`MpcProblem`] (the quadrotor's, [`super::Tracking`]
+//! of a [`super::Plant`]), on the host in f64.
 //!
 //! Iterate: nominal (x̄_i, ū_i) from a rollout of x̃ (initial guess: the hover input, or a
 //! caller's input sequence shifted by one step). Each iteration linearises Φ (A_i, B_i in
@@ -24,11 +25,9 @@
 //! non-finite result → the output is the hover input and `fallback` says why.
 //! Q_uu made positive definite by μI is counted in `regularised_stages`.
 
-use super::lq::{LqError, Regularisation, factorize, reduced_gradient_norm, solve_states};
-use super::dims::{LqProblem, LqSolution, RiccatiFactor, StageCost, StageDynamics, VecX};
+use super::lq::{LqError, LqProblem, LqSolution, Regularisation, RiccatiFactor, StageCost, StageDynamics, factorize, reduced_gradient_norm, solve_states};
 use super::pcg::{PcgOptions, solve_pcg};
-use super::problem::{Reference, SoftConstraints, VecW, add_terminal, quadratise, stage_cost, terminal_value};
-use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, boxminus, boxplus};
+use super::plant::{MpcProblem, Plant, ReferenceOf, StateOf, Vector};
 
 /// How each LQ subproblem is solved.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
@@ -123,7 +122,7 @@ impl GradientPathCounts {
 }
 
 /// Counts the gradient path of every solution.
-pub fn gradient_path_counts(solutions: &[MpcSolution]) -> GradientPathCounts {
+pub fn gradient_path_counts<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(solutions: &[Solution<M, NX, NU>]) -> GradientPathCounts {
     let mut c = GradientPathCounts::default();
     for s in solutions {
         match s.stats.gradient_path {
@@ -168,55 +167,109 @@ pub struct SolveStats {
 }
 
 /// One MPC problem instance.
-#[derive(Clone, Debug)]
-pub struct MpcInstance<'a> {
+pub struct Instance<'a, M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// Observed state x̃ (= x_0).
-    pub x0: State,
+    pub x0: StateOf<M, NX, NU>,
     /// Reference.
-    pub reference: Reference,
-    /// diag(Q_i), i = 0..T (already ≥ its floor).
-    pub q: &'a [VecW],
-    /// P_i, i = 0..T.
-    pub p: &'a [VecW],
-    /// Soft constraints.
-    pub soft: &'a SoftConstraints,
+    pub reference: ReferenceOf<M, NX, NU>,
+    /// diag(Q_i), i = 0..T (already ≥ its floor), flat: stage i's NX + NU values at
+    /// i (NX + NU).
+    pub q: &'a [f64],
+    /// P_i, i = 0..T, flat like `q`.
+    pub p: &'a [f64],
+    /// The problem's constants (soft constraints, terminal metric).
+    pub soft: &'a M::Constraints,
     /// Optional previous input sequence u_0..u_T to shift as the initial guess.
-    pub warm_start: Option<&'a [Input]>,
+    pub warm_start: Option<&'a [Vector<NU>]>,
 }
 
+impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> Clone for Instance<'_, M, NX, NU> {
+    fn clone(&self) -> Self {
+        Self { ..*self }
+    }
+}
+
+impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> std::fmt::Debug for Instance<'_, M, NX, NU> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Instance").field("x0", &self.x0).field("reference", &self.reference).field("q", &self.q).field("p", &self.p).field("soft", self.soft).finish_non_exhaustive()
+    }
+}
+
+impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> Instance<'_, M, NX, NU> {
+    /// The horizon T (stages 0..=T).
+    pub fn horizon(&self) -> usize {
+        self.q.len() / (NX + NU) - 1
+    }
+
+    /// Stage i's Q diagonal and P.
+    pub fn weights(&self, i: usize) -> (&[f64], &[f64]) {
+        let nw = NX + NU;
+        (&self.q[i * nw..(i + 1) * nw], &self.p[i * nw..(i + 1) * nw])
+    }
+}
+
+/// The quadrotor's MPC instance.
+pub type MpcInstance<'a> = Instance<'a, crate::quadrotor::Quadrotor, 12, 4>;
+
 /// The solution with everything the IFT backward and the certificate need.
-#[derive(Clone, Debug)]
-pub struct MpcSolution {
+pub struct Solution<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// u*_0, the input to apply.
-    pub u0: Input,
+    pub u0: Vector<NU>,
     /// Predicted states x̄_i ⊞ δx*_i, i = 0..T.
-    pub states: Vec<State>,
+    pub states: Vec<StateOf<M, NX, NU>>,
     /// Predicted inputs ū_i + δu*_i, i = 0..T.
-    pub inputs: Vec<Input>,
+    pub inputs: Vec<Vector<NU>>,
     /// The nominal (linearisation) trajectory of the last iteration.
-    pub nominal_states: Vec<State>,
+    pub nominal_states: Vec<StateOf<M, NX, NU>>,
     /// Its inputs.
-    pub nominal_inputs: Vec<Input>,
+    pub nominal_inputs: Vec<Vector<NU>>,
     /// The last LQ subproblem (A_i, B_i, H_i, g_i). [`super::batch::solve_batch`] with the
     /// Riccati solver leaves `lq.costs` empty: they are 40 % of a solution's memory and
     /// only the x̃ and multi-iteration gradients read them, which rebuild them from the
     /// nominal ([`build_costs`], the same numbers).
-    pub lq: LqProblem,
+    pub lq: LqProblem<NX, NU>,
     /// Its Riccati factorisation, reused by the backward (None with the PCG solver, whose
     /// backward runs PCG on the adjoint problem, and after a fallback).
-    pub factor: Option<RiccatiFactor>,
+    pub factor: Option<RiccatiFactor<NX, NU>>,
     /// Its solution (δx*, δu*, λ). With the Riccati solver `lambda` is left empty (only the
     /// x̃ and multi-iteration gradients read it; [`super::lq::costates`] forms it).
-    pub lq_solution: Option<LqSolution>,
+    pub lq_solution: Option<LqSolution<NX, NU>>,
     /// Solver statistics.
     pub stats: SolveStats,
     /// The iterations before the last, in order, for the unrolled backward (empty with one
     /// iteration, for a converged solve and after a fallback).
-    pub steps: Vec<SqpStep>,
+    pub steps: Vec<Step<M, NX, NU>>,
     /// The backward's data for a loss on u*_0, formed in the forward when asked for
     /// ([`super::batch::solve_batch_for_gradients`]; None otherwise).
-    pub sensitivity: Option<super::batch::FirstInputSensitivity>,
+    pub sensitivity: Option<super::batch::FirstInputSensitivity<NU>>,
 }
+
+impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> Clone for Solution<M, NX, NU> {
+    fn clone(&self) -> Self {
+        Self {
+            u0: self.u0,
+            states: self.states.clone(),
+            inputs: self.inputs.clone(),
+            nominal_states: self.nominal_states.clone(),
+            nominal_inputs: self.nominal_inputs.clone(),
+            lq: self.lq.clone(),
+            factor: self.factor.clone(),
+            lq_solution: self.lq_solution.clone(),
+            stats: self.stats.clone(),
+            steps: self.steps.clone(),
+            sensitivity: self.sensitivity.clone(),
+        }
+    }
+}
+
+impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> std::fmt::Debug for Solution<M, NX, NU> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Solution").field("u0", &self.u0).field("states", &self.states).field("inputs", &self.inputs).field("stats", &self.stats).finish_non_exhaustive()
+    }
+}
+
+/// The quadrotor's MPC solution.
+pub type MpcSolution = Solution<crate::quadrotor::Quadrotor, 12, 4>;
 
 /// One SQP iteration that another followed: what its derivative needs.
 ///
@@ -224,84 +277,123 @@ pub struct MpcSolution {
 /// k_i = δu*_i − K_i δx*_i; its nominal is the next step's (or the solution's) nominal.
 /// The LQ data are not kept: the backward rebuilds them from the nominal (about 12 % of the
 /// step's backward), so that a step holds about 9 kB at T = 10 instead of 45 kB.
-#[derive(Clone, Debug)]
-pub struct SqpStep {
+pub struct Step<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// Nominal states x̄_i of this iteration, i = 0..T.
-    pub states: Vec<State>,
+    pub states: Vec<StateOf<M, NX, NU>>,
     /// Nominal inputs ū_i.
-    pub inputs: Vec<Input>,
+    pub inputs: Vec<Vector<NU>>,
     /// The Riccati factorisation of the LQ subproblem at the nominal (the gains K_i of the
     /// update).
-    pub factor: RiccatiFactor,
+    pub factor: RiccatiFactor<NX, NU>,
     /// Its solution (δx*, δu*; λ empty).
-    pub solution: LqSolution,
+    pub solution: LqSolution<NX, NU>,
     /// The accepted step size α; None when the line search found no decrease and the
     /// iterate was kept.
     pub alpha: Option<f64>,
 }
 
-fn rollout(model: &Quadrotor, x0: &State, inputs: &[Input]) -> Vec<State> {
+impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> Clone for Step<M, NX, NU> {
+    fn clone(&self) -> Self {
+        Self { states: self.states.clone(), inputs: self.inputs.clone(), factor: self.factor.clone(), solution: self.solution.clone(), alpha: self.alpha }
+    }
+}
+
+impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> std::fmt::Debug for Step<M, NX, NU> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Step").field("states", &self.states).field("inputs", &self.inputs).field("alpha", &self.alpha).finish_non_exhaustive()
+    }
+}
+
+/// The quadrotor's SQP step.
+pub type SqpStep = Step<crate::quadrotor::Quadrotor, 12, 4>;
+
+fn rollout<P: Plant<NX, NU>, const NX: usize, const NU: usize>(plant: &P, x0: &P::State, inputs: &[Vector<NU>]) -> Vec<P::State> {
     let mut xs = Vec::with_capacity(inputs.len());
     xs.push(*x0);
     for u in &inputs[..inputs.len() - 1] {
-        let next = model.step(xs.last().unwrap(), u);
+        let next = plant.step(xs.last().unwrap(), u);
         xs.push(next);
     }
     xs
 }
 
-fn total_cost(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> f64 {
+fn total_cost<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(model: &M, inst: &Instance<M, NX, NU>, xs: &[StateOf<M, NX, NU>], us: &[Vector<NU>]) -> f64 {
     let t = xs.len() - 1;
-    (0..xs.len()).map(|i| stage_cost(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)).sum::<f64>()
-        + terminal_value(&xs[t], &inst.reference, inst.soft)
+    (0..xs.len())
+        .map(|i| {
+            let (q, p) = inst.weights(i);
+            model.stage_cost(&xs[i], &us[i], q, p, &inst.reference, inst.soft)
+        })
+        .sum::<f64>()
+        + model.terminal_value(&xs[t], &inst.reference, inst.soft)
 }
 
 /// The LQ subproblem of the iteration at the nominal (xs, us) (deterministic: the backward
 /// rebuilds the one of an [`SqpStep`] from its nominal).
-pub(crate) fn build_lq(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> LqProblem {
+pub(crate) fn build_lq<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(model: &M, inst: &Instance<M, NX, NU>, xs: &[StateOf<M, NX, NU>], us: &[Vector<NU>]) -> LqProblem<NX, NU> {
     build_lq_reusing(model, inst, xs, us, (Vec::new(), Vec::new()))
 }
 
 /// [`build_lq`] written into the buffers of `spare` (cleared first; their capacity is
 /// reused, so a caller that recycles them allocates nothing for the LQ data).
-fn build_lq_reusing(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input], spare: LqBuffers) -> LqProblem {
+fn build_lq_reusing<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
+    model: &M,
+    inst: &Instance<M, NX, NU>,
+    xs: &[StateOf<M, NX, NU>],
+    us: &[Vector<NU>],
+    spare: LqBuffers<NX, NU>,
+) -> LqProblem<NX, NU> {
     let t = xs.len() - 1;
     let (mut costs, mut dynamics) = spare;
     fill_costs(model, inst, xs, us, &mut costs);
     dynamics.clear();
     dynamics.extend((0..t).map(|i| {
-        let (a, b): (MatA, MatB) = model.jacobians(&xs[i], &us[i]);
-        StageDynamics { a, b, c: VecX::zeros() }
+        let (a, b) = model.plant().jacobians(&xs[i], &us[i]);
+        StageDynamics { a, b, c: Vector::<NX>::zeros() }
     }));
-    LqProblem { costs, dynamics, x_init: boxminus(&inst.x0, &xs[0]) }
+    LqProblem { costs, dynamics, x_init: model.plant().boxminus(&inst.x0, &xs[0]) }
 }
 
 /// Buffers for an LQ subproblem's stage costs and dynamics, recycled by
 /// [`super::batch::solve_batch`] (empty ones allocate as needed).
-pub(crate) type LqBuffers = (Vec<StageCost>, Vec<StageDynamics>);
+pub(crate) type LqBuffers<const NX: usize, const NU: usize> = (Vec<StageCost<NX, NU>>, Vec<StageDynamics<NX, NU>>);
 
 /// The stage costs of [`build_lq`] alone (only `inst`'s Q, P, reference and soft
 /// constraints are read).
-pub(crate) fn build_costs(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input]) -> Vec<StageCost> {
+pub(crate) fn build_costs<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
+    model: &M,
+    inst: &Instance<M, NX, NU>,
+    xs: &[StateOf<M, NX, NU>],
+    us: &[Vector<NU>],
+) -> Vec<StageCost<NX, NU>> {
     let mut costs = Vec::new();
     fill_costs(model, inst, xs, us, &mut costs);
     costs
 }
 
 /// Replaces `costs` by the stage costs at the nominal (xs, us).
-fn fill_costs(model: &Quadrotor, inst: &MpcInstance, xs: &[State], us: &[Input], costs: &mut Vec<StageCost>) {
+fn fill_costs<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
+    model: &M,
+    inst: &Instance<M, NX, NU>,
+    xs: &[StateOf<M, NX, NU>],
+    us: &[Vector<NU>],
+    costs: &mut Vec<StageCost<NX, NU>>,
+) {
     costs.clear();
-    costs.extend((0..xs.len()).map(|i| quadratise(&xs[i], &us[i], &inst.q[i], &inst.p[i], &inst.reference, inst.soft, &model.params)));
+    costs.extend((0..xs.len()).map(|i| {
+        let (q, p) = inst.weights(i);
+        model.quadratise(&xs[i], &us[i], q, p, &inst.reference, inst.soft)
+    }));
     let t = xs.len() - 1;
-    add_terminal(&mut costs[t], &xs[t], &inst.reference, inst.soft);
+    model.add_terminal(&mut costs[t], &xs[t], &inst.reference, inst.soft);
 }
 
-fn finite_instance(inst: &MpcInstance) -> bool {
-    inst.x0.is_finite() && inst.q.iter().chain(inst.p).all(|v| v.iter().all(|x| x.is_finite()))
+fn finite_instance<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(model: &M, inst: &Instance<M, NX, NU>) -> bool {
+    model.plant().is_finite(&inst.x0) && inst.q.iter().chain(inst.p).all(|x| x.is_finite())
 }
 
 /// Solves one MPC problem (horizon T = `inst.q.len() − 1`).
-pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSolution {
+pub fn solve<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(model: &M, opts: &SqpOptions, inst: &Instance<M, NX, NU>) -> Solution<M, NX, NU> {
     match start(model, opts, inst, Default::default(), true) {
         Ok(started) => finish(model, opts, inst, started, None, None),
         Err(fallback) => *fallback,
@@ -310,16 +402,16 @@ pub fn solve(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance) -> MpcSol
 
 /// A solve up to its first factorisation: the initial guess, its rollout, its cost (for
 /// the line search) and the first LQ subproblem.
-pub(crate) struct Started {
-    xs: Vec<State>,
-    us: Vec<Input>,
+pub(crate) struct Started<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
+    xs: Vec<StateOf<M, NX, NU>>,
+    us: Vec<Vector<NU>>,
     cost: f64,
     stats: SolveStats,
     /// The first iteration's LQ subproblem.
-    pub lq: LqProblem,
+    pub lq: LqProblem<NX, NU>,
 }
 
-impl Started {
+impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> Started<M, NX, NU> {
     /// The residual of the first LQ subproblem, [`reduced_gradient_norm`] of `lq` (the
     /// statistics' kkt_residual and initial_kkt_residual).
     pub fn set_kkt_residual(&mut self, r: f64) {
@@ -339,21 +431,29 @@ impl Started {
 /// buffers `spare` (their capacity reused: [`super::batch::solve_batch`] recycles them).
 /// Without `kkt_residual` its residual is left to the caller ([`Started::set_kkt_residual`]:
 /// the batch's lanes form it beside the factorisation).
-pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance, spare: LqBuffers, kkt_residual: bool) -> Result<Started, Box<MpcSolution>> {
-    let t = inst.q.len() - 1;
-    assert!(t >= 1 && inst.p.len() == t + 1, "MPC instance: q and p need T + 1 ≥ 2 stages");
-    let hover = model.params.hover_input();
+pub(crate) fn start<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
+    model: &M,
+    opts: &SqpOptions,
+    inst: &Instance<M, NX, NU>,
+    spare: LqBuffers<NX, NU>,
+    kkt_residual: bool,
+) -> Result<Started<M, NX, NU>, Box<Solution<M, NX, NU>>> {
+    let nw = NX + NU;
+    assert!(inst.q.len() % nw == 0 && inst.q.len() >= 2 * nw && inst.p.len() == inst.q.len(), "MPC instance: q and p need T + 1 ≥ 2 stages of {nw} weights");
+    let t = inst.horizon();
+    let plant = model.plant();
+    let hover = plant.nominal_input();
     let hover_guess = || vec![hover; t + 1];
     // A warm start is the previous plan shifted by one step, its inputs clamped to the
     // vehicle's box (the soft box lets a plan leave it, and an open-loop rollout of such
     // inputs from a new state can tumble). It is used only where its rollout costs no more
     // than the hover rollout's: a one-iteration Gauss-Newton step from a tumbling nominal
     // is what made the shifted guess diverge (issue 29), and the hover guess bounds it.
-    let us: Vec<Input> = match inst.warm_start {
-        Some(w) if w.len() == t + 1 && finite_instance(inst) => {
-            let warm: Vec<Input> = (0..=t).map(|i| model.params.clamp_input(&w[(i + 1).min(t)])).collect();
+    let us: Vec<Vector<NU>> = match inst.warm_start {
+        Some(w) if w.len() == t + 1 && finite_instance(model, inst) => {
+            let warm: Vec<Vector<NU>> = (0..=t).map(|i| plant.clamp_input(&w[(i + 1).min(t)])).collect();
             let hover_us = hover_guess();
-            let cost_of = |us: &[Input]| total_cost(model, inst, &rollout(model, &inst.x0, us), us);
+            let cost_of = |us: &[Vector<NU>]| total_cost(model, inst, &rollout(plant, &inst.x0, us), us);
             let warm_cost = cost_of(&warm);
             if warm_cost.is_finite() && warm_cost <= cost_of(&hover_us) { warm } else { hover_us }
         }
@@ -369,11 +469,11 @@ pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance, sp
         pcg_residual: f64::NAN,
         gradient_path: GradientPath::Unrolled,
     };
-    if !finite_instance(inst) {
-        let empty_lq = LqProblem { costs: Vec::new(), dynamics: Vec::new(), x_init: VecX::zeros() };
+    if !finite_instance(model, inst) {
+        let empty_lq = LqProblem { costs: Vec::new(), dynamics: Vec::new(), x_init: Vector::<NX>::zeros() };
         return Err(Box::new(fallback(model, vec![inst.x0; t + 1], us, empty_lq, stats, Fallback::NonFiniteInput)));
     }
-    let xs = rollout(model, &inst.x0, &us);
+    let xs = rollout(plant, &inst.x0, &us);
     // The cost is only needed by the line search between iterations.
     let cost = if opts.iterations > 1 { total_cost(model, inst, &xs, &us) } else { f64::NAN };
     let lq = build_lq_reusing(model, inst, &xs, &us, spare);
@@ -385,11 +485,18 @@ pub(crate) fn start(model: &Quadrotor, opts: &SqpOptions, inst: &MpcInstance, sp
 }
 
 /// The hover fallback of a solve that failed for `why`.
-fn fallback(model: &Quadrotor, xs: Vec<State>, us: Vec<Input>, lq: LqProblem, mut stats: SolveStats, why: Fallback) -> MpcSolution {
+fn fallback<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
+    model: &M,
+    xs: Vec<StateOf<M, NX, NU>>,
+    us: Vec<Vector<NU>>,
+    lq: LqProblem<NX, NU>,
+    mut stats: SolveStats,
+    why: Fallback,
+) -> Solution<M, NX, NU> {
     stats.fallback = Some(why);
     stats.gradient_path = GradientPath::Zero;
-    MpcSolution {
-        u0: model.params.hover_input(),
+    Solution {
+        u0: model.plant().nominal_input(),
         states: xs.clone(),
         inputs: us.clone(),
         nominal_states: xs,
@@ -407,18 +514,19 @@ fn fallback(model: &Quadrotor, xs: Vec<State>, us: Vec<Input>, lq: LqProblem, mu
 /// given, is the factorisation of `started.lq` (by [`super::lq::factorize`] or its lane
 /// form, bit for bit the same), computed by the caller; `first_solution`, when given, is
 /// [`solve_states`] of `started.lq` with that factor (or its lane form, the same bits).
-pub(crate) fn finish(
-    model: &Quadrotor,
+pub(crate) fn finish<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
+    model: &M,
     opts: &SqpOptions,
-    inst: &MpcInstance,
-    started: Started,
-    mut first_factor: Option<Result<RiccatiFactor, LqError>>,
-    mut first_solution: Option<LqSolution>,
-) -> MpcSolution {
-    let t = inst.q.len() - 1;
+    inst: &Instance<M, NX, NU>,
+    started: Started<M, NX, NU>,
+    mut first_factor: Option<Result<RiccatiFactor<NX, NU>, LqError>>,
+    mut first_solution: Option<LqSolution<NX, NU>>,
+) -> Solution<M, NX, NU> {
+    let t = inst.horizon();
+    let plant = model.plant();
     let Started { mut xs, mut us, mut cost, mut stats, lq } = started;
     let mut first_lq = Some(lq);
-    let mut steps: Vec<SqpStep> = Vec::with_capacity(opts.iterations.saturating_sub(1));
+    let mut steps: Vec<Step<M, NX, NU>> = Vec::with_capacity(opts.iterations.saturating_sub(1));
     loop {
         let lq = match first_lq.take() {
             Some(lq) => lq,
@@ -454,8 +562,8 @@ pub(crate) fn finish(
         };
         stats.iterations += 1;
         if last {
-            let states: Vec<State> = (0..=t).map(|i| boxplus(&xs[i], &sol.x[i])).collect();
-            let inputs: Vec<Input> = (0..=t).map(|i| us[i] + sol.u[i]).collect();
+            let states: Vec<StateOf<M, NX, NU>> = (0..=t).map(|i| plant.boxplus(&xs[i], &sol.x[i])).collect();
+            let inputs: Vec<Vector<NU>> = (0..=t).map(|i| us[i] + sol.u[i]).collect();
             let u0 = inputs[0];
             if !u0.iter().all(|v| v.is_finite()) {
                 return fallback(model, xs, us, lq, stats, Fallback::NonFiniteOutput);
@@ -465,7 +573,7 @@ pub(crate) fn finish(
                 stats.gradient_path = GradientPath::FixedPoint;
                 steps = Vec::new();
             }
-            return MpcSolution {
+            return Solution {
                 u0,
                 states,
                 inputs,
@@ -488,12 +596,12 @@ pub(crate) fn finish(
             let mut new_u = Vec::with_capacity(t + 1);
             new_x.push(inst.x0);
             for i in 0..=t {
-                let dx = boxminus(&new_x[i], &xs[i]);
+                let dx = plant.boxminus(&new_x[i], &xs[i]);
                 let k_ff = sol.u[i] - factor.gain(i) * sol.x[i];
                 let u = us[i] + k_ff * alpha + factor.gain(i) * dx;
                 new_u.push(u);
                 if i < t {
-                    new_x.push(model.step(&new_x[i], &u));
+                    new_x.push(plant.step(&new_x[i], &u));
                 }
             }
             let c = total_cost(model, inst, &new_x, &new_u);
@@ -517,7 +625,7 @@ pub(crate) fn finish(
                 (xs.clone(), us.clone(), None)
             }
         };
-        steps.push(SqpStep { states, inputs, factor, solution: sol, alpha });
+        steps.push(Step { states, inputs, factor, solution: sol, alpha });
     }
 }
 
@@ -527,11 +635,13 @@ mod tests {
 
     use super::*;
     use crate::mpc::config::MpcConfig;
-    use crate::quadrotor::{QuadrotorParams, yaw_quat};
+    use crate::mpc::quadrotor::problem::{NW, Reference, SoftConstraints, flat_weights};
+    use crate::quadrotor::{Input, Quadrotor, QuadrotorParams, State, boxminus, boxplus, yaw_quat};
 
-    fn problem() -> (Quadrotor, Vec<VecW>, Vec<VecW>, SoftConstraints) {
+    fn problem() -> (Quadrotor, Vec<f64>, Vec<f64>, SoftConstraints) {
         let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
         let (q, p) = MpcConfig::default().fixed_weights(&crate::quadrotor::QuadrotorParams::default().hover_input());
+        let (q, p) = (flat_weights(&q), flat_weights(&p));
         let soft = SoftConstraints {
             weight: 20.0,
             obstacle_weight: 50.0,
@@ -546,7 +656,7 @@ mod tests {
         (model, q, p, soft)
     }
 
-    fn instance<'a>(q: &'a [VecW], p: &'a [VecW], soft: &'a SoftConstraints) -> MpcInstance<'a> {
+    fn instance<'a>(q: &'a [f64], p: &'a [f64], soft: &'a SoftConstraints) -> MpcInstance<'a> {
         MpcInstance {
             x0: State::at_rest(Vector3::new(0.15, -0.1, 0.45), 0.1),
             reference: Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.2) },
@@ -582,7 +692,7 @@ mod tests {
         assert_eq!(s.stats.fallback, Some(Fallback::NonFiniteInput));
         assert_eq!(s.u0, model.params.hover_input());
         let mut bad_q = q.clone();
-        bad_q[3][2] = f64::INFINITY;
+        bad_q[3 * NW + 2] = f64::INFINITY;
         let inst = MpcInstance { q: &bad_q, ..instance(&q, &p, &soft) };
         assert_eq!(solve(&model, &SqpOptions::default(), &inst).stats.fallback, Some(Fallback::NonFiniteInput));
     }
@@ -610,6 +720,7 @@ mod tests {
         let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
         let cfg = MpcConfig::default();
         let (q, p) = cfg.fixed_weights(&crate::quadrotor::QuadrotorParams::default().hover_input());
+        let (q, p) = (flat_weights(&q), flat_weights(&p));
         let soft = cfg.soft_constraints(&model.params, Vec::new());
         let opts = cfg.sqp_options();
         let reference = Reference { p: Vector3::new(1.0, -0.8, 1.2), q_d: yaw_quat(2.5) };

@@ -37,46 +37,33 @@
 //! the cotangent of ū^{j+1} to that of ūʲ, adding its ∂/∂Q, ∂/∂P and ∂/∂x̃. The initial
 //! guess (hover, or a supplied warm start) is a constant.
 
-use nalgebra::Matrix3;
-
-use super::dims::{LqProblem, RiccatiFactor, StageDynamics, VecU, VecX};
-use super::problem::{NW, VecW};
-use super::pullback::{StageContext, StageCotangent, pullback, pullback_weights};
-use super::solver::SqpStep;
-use crate::quadrotor::{State, boxminus, quat_log, right_jacobian};
-
-/// The attitude blocks of the chart Jacobians of w = y ⊟ x at φ = Log(q_x⁻¹ q_y):
-/// ∂w_θ/∂δy_θ = J_r(φ)⁻¹ and ∂w_θ/∂δx_θ = −J_l(φ)⁻¹ = −J_r(φ)⁻ᵀ (the position, velocity and
-/// rate blocks are I and −I).
-pub(crate) fn boxminus_attitude_jacobians(y: &State, x: &State) -> (Matrix3<f64>, Matrix3<f64>) {
-    let phi = quat_log(&(x.q.inverse() * y.q));
-    let inv = right_jacobian(&phi).try_inverse().expect("J_r(φ) is invertible for |φ| ≤ π");
-    (inv, -inv.transpose())
-}
+use super::lq::{LqProblem, RiccatiFactor, StageDynamics};
+use super::plant::{Cotangent, MpcProblem, Plant, StateOf, Vector};
+use super::solver::{Instance, Step};
 
 /// The work vectors of [`tail_vjp`], stages 0..=T.
-struct TailData {
-    /// Whether H_ux is nonzero (it is zero in this problem; kept for a general LQ).
+struct TailData<const NX: usize, const NU: usize> {
+    /// Whether H_ux is nonzero (it is zero in these problems; kept for a general LQ).
     h_ux: Vec<bool>,
-    x: Vec<VecX>,
-    u: Vec<VecU>,
-    xh: Vec<VecX>,
-    uh: Vec<VecU>,
-    lam: Vec<VecX>,
-    lamh: Vec<VecX>,
+    x: Vec<Vector<NX>>,
+    u: Vec<Vector<NU>>,
+    xh: Vec<Vector<NX>>,
+    uh: Vec<Vector<NU>>,
+    lam: Vec<Vector<NX>>,
+    lamh: Vec<Vector<NX>>,
 }
 
-impl TailData {
-    fn new(lq: &LqProblem) -> Self {
+impl<const NX: usize, const NU: usize> TailData<NX, NU> {
+    fn new(lq: &LqProblem<NX, NU>) -> Self {
         let t = lq.dynamics.len();
         Self {
             h_ux: lq.costs.iter().map(|c| c.h_ux.iter().any(|v| *v != 0.0)).collect(),
-            x: vec![VecX::zeros(); t + 1],
-            u: vec![VecU::zeros(); t + 1],
-            xh: vec![VecX::zeros(); t + 1],
-            uh: vec![VecU::zeros(); t + 1],
-            lam: vec![VecX::zeros(); t + 2],
-            lamh: vec![VecX::zeros(); t + 2],
+            x: vec![Vector::<NX>::zeros(); t + 1],
+            u: vec![Vector::<NU>::zeros(); t + 1],
+            xh: vec![Vector::<NX>::zeros(); t + 1],
+            uh: vec![Vector::<NU>::zeros(); t + 1],
+            lam: vec![Vector::<NX>::zeros(); t + 2],
+            lamh: vec![Vector::<NX>::zeros(); t + 2],
         }
     }
 }
@@ -84,21 +71,21 @@ impl TailData {
 /// Adds to `cot` the data cotangent of ζᵀ(α k_i + K_i w) (w held fixed): the IFT of the LQ
 /// tail problem from stage i with initial state w and linear terms α g (module doc).
 #[allow(clippy::too_many_arguments)]
-fn tail_vjp(
-    lq: &LqProblem,
-    f: &RiccatiFactor,
-    kff: &[VecU],
+fn tail_vjp<C: Cotangent<NX, NU>, const NX: usize, const NU: usize>(
+    lq: &LqProblem<NX, NU>,
+    f: &RiccatiFactor<NX, NU>,
+    kff: &[Vector<NU>],
     alpha: f64,
     i: usize,
-    w: &VecX,
-    zeta: &VecU,
-    cot: &mut [StageCotangent],
-    d: &mut TailData,
+    w: &Vector<NX>,
+    zeta: &Vector<NU>,
+    cot: &mut [C],
+    d: &mut TailData<NX, NU>,
 ) {
     let t = lq.dynamics.len();
     let TailData { h_ux, x, u, xh, uh, lam, lamh } = d;
     x[i] = *w;
-    xh[i] = VecX::zeros();
+    xh[i] = Vector::<NX>::zeros();
     for m in i..=t {
         let k = f.gain(m);
         u[m] = k * x[m] + kff[m] * alpha;
@@ -110,8 +97,8 @@ fn tail_vjp(
         }
     }
     // Costates λ_m, λ̂_m for m = i+1..T (stationarity in x_m, as in `lq::costates`).
-    lam[t + 1] = VecX::zeros();
-    lamh[t + 1] = VecX::zeros();
+    lam[t + 1] = Vector::<NX>::zeros();
+    lamh[t + 1] = Vector::<NX>::zeros();
     for m in (i + 1..=t).rev() {
         let h_xx = &lq.costs[m].h_xx;
         let mut l = h_xx * x[m] + lq.costs[m].g_x * alpha;
@@ -132,10 +119,10 @@ fn tail_vjp(
         let cm = &mut cot[m];
         if m > i {
             cm.sub_sym_outer_x(&xh[m], &x[m]);
-            cm.g_x -= xh[m] * alpha;
+            cm.sub_g_x(&(xh[m] * alpha));
         }
         cm.sub_sym_outer_u(&uh[m], &u[m]);
-        cm.g_u -= uh[m] * alpha;
+        cm.sub_g_u(&(uh[m] * alpha));
         if m < t {
             cm.sub_outer_a(&lamh[m + 1], &x[m]);
             cm.sub_outer_a(&lam[m + 1], &xh[m]);
@@ -147,51 +134,48 @@ fn tail_vjp(
 
 /// One step's VJP: for the cotangent `zeta_in` of the next iterate's inputs ū^{j+1}
 /// (`next_states`, `next_dynamics`: its nominal and Jacobians), returns the cotangent of
-/// this step's nominal inputs ūʲ and adds ∂ℓ/∂Q, ∂ℓ/∂P (flat `[T+1, 16]`) to `gq`, `gp`
-/// and the chart ∂ℓ/∂x̃ to `x0`. `lq` is the step's LQ subproblem (rebuilt from its nominal).
+/// this step's nominal inputs ūʲ and adds ∂ℓ/∂Q, ∂ℓ/∂P (flat `[T+1, NX+NU]`) to `gq`,
+/// `gp` and the chart ∂ℓ/∂x̃ to `x0`. `lq` is the step's LQ subproblem (rebuilt from its
+/// nominal); `inst` gives the weights, the reference and the constants.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn step_vjp(
-    ctx: &StageContext,
-    q: &[VecW],
-    p: &[VecW],
-    step: &SqpStep,
-    lq: &LqProblem,
-    next_states: &[State],
-    next_dynamics: &[StageDynamics],
-    zeta_in: &[VecU],
+pub(crate) fn step_vjp<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
+    model: &M,
+    inst: &Instance<M, NX, NU>,
+    step: &Step<M, NX, NU>,
+    lq: &LqProblem<NX, NU>,
+    next_states: &[StateOf<M, NX, NU>],
+    next_dynamics: &[StageDynamics<NX, NU>],
+    zeta_in: &[Vector<NU>],
     gq: &mut [f64],
     gp: &mut [f64],
-    x0: &mut VecX,
-) -> Vec<VecU> {
+    x0: &mut Vector<NX>,
+) -> Vec<Vector<NU>> {
     let Some(alpha) = step.alpha else { return zeta_in.to_vec() };
     let t = lq.dynamics.len();
+    let nw = NX + NU;
+    let plant = model.plant();
     let f = &step.factor;
     let sol = &step.solution;
-    let kff: Vec<VecU> = (0..=t).map(|m| sol.u[m] - f.gain(m) * sol.x[m]).collect();
-    let mut cot = vec![StageCotangent::default(); t + 1];
-    let mut u_cot = vec![VecU::zeros(); t + 1];
-    let mut xbar_cot = vec![VecX::zeros(); t + 1];
+    let kff: Vec<Vector<NU>> = (0..=t).map(|m| sol.u[m] - f.gain(m) * sol.x[m]).collect();
+    let mut cot = vec![M::Cotangent::default(); t + 1];
+    let mut u_cot = vec![Vector::<NU>::zeros(); t + 1];
+    let mut xbar_cot = vec![Vector::<NX>::zeros(); t + 1];
     let mut tails = TailData::new(lq);
     // Reverse of the closed-loop rollout; ξ is the cotangent of its state x_{i+1}.
-    let mut xi = VecX::zeros();
+    let mut xi = Vector::<NX>::zeros();
     for i in (0..=t).rev() {
         let mut zeta = zeta_in[i];
-        let mut xi_prev = VecX::zeros();
+        let mut xi_prev = Vector::<NX>::zeros();
         if i < t {
             zeta += next_dynamics[i].b.tr_mul(&xi);
             xi_prev = next_dynamics[i].a.tr_mul(&xi);
         }
         u_cot[i] += zeta;
         if zeta.iter().any(|v| *v != 0.0) {
-            let w = boxminus(&next_states[i], &step.states[i]);
+            let w = plant.boxminus(&next_states[i], &step.states[i]);
             tail_vjp(lq, f, &kff, alpha, i, &w, &zeta, &mut cot, &mut tails);
             let wbar = f.gain(i).tr_mul(&zeta);
-            let (jy, jx) = boxminus_attitude_jacobians(&next_states[i], &step.states[i]);
-            let wth = wbar.fixed_rows::<3>(6).into_owned();
-            let mut gy = wbar;
-            gy.fixed_rows_mut::<3>(6).copy_from(&(jy.transpose() * wth));
-            let mut gx = -wbar;
-            gx.fixed_rows_mut::<3>(6).copy_from(&(jx.transpose() * wth));
+            let (gy, gx) = plant.boxminus_vjp(&next_states[i], &step.states[i], &wbar);
             xi_prev += gy;
             xbar_cot[i] += gx;
         }
@@ -201,17 +185,14 @@ pub(crate) fn step_vjp(
     *x0 += xi;
     for m in 0..=t {
         let (x, u) = (&step.states[m], &step.inputs[m]);
-        let (qb, pb) = pullback_weights(ctx, x, u, &cot[m]);
-        for k in 0..NW {
-            gq[m * NW + k] += qb[k];
-            gp[m * NW + k] += pb[k];
-        }
-        let (cx, cu) = pullback(ctx, x, u, &q[m], &p[m], &lq.costs[m].h_uu, &cot[m], m == t, true);
+        model.pullback_weights(x, u, &inst.reference, &cot[m], &mut gq[m * nw..(m + 1) * nw], &mut gp[m * nw..(m + 1) * nw]);
+        let (q, p) = inst.weights(m);
+        let (cx, cu) = model.pullback(x, u, q, p, &inst.reference, inst.soft, &lq.costs[m].h_uu, &cot[m], m == t, true);
         xbar_cot[m] += cx;
         u_cot[m] += cu;
     }
     // The nominal is the rollout of ūʲ from x̃.
-    let mut mu = VecX::zeros();
+    let mut mu = Vector::<NX>::zeros();
     for m in (0..=t).rev() {
         if m < t {
             let d = &lq.dynamics[m];

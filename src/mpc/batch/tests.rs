@@ -1,6 +1,11 @@
 //! Finite-difference and oracle tests of the batched solve and its backward.
 
+use nalgebra::Vector3;
+
 use super::*;
+use crate::mpc::quadrotor::problem::NW;
+use crate::mpc::solver::{MpcInstance, MpcSolution};
+use crate::quadrotor::State;
 
 fn loss(batch: &MpcBatch, w: &[f64], q: &[f64], p: &[f64], x0: &[f64]) -> f64 {
     first_inputs(&solve_batch(batch, q, p, x0)).iter().zip(w).map(|(a, b)| a * b).sum()
@@ -231,14 +236,14 @@ fn the_batch_equals_one_solve_at_a_time_bit_for_bit() {
         let t = batch.horizon;
         let sols = solve_batch(&batch, &q, &p, &x0);
         for (b, s) in sols.iter().enumerate() {
-            let (qb, pb) = (stage_vectors(&q, b, t), stage_vectors(&p, b, t));
+            let (qb, pb) = (rows::<12, 4>(&q, b, t), rows::<12, 4>(&p, b, t));
             let a: [f64; 13] = x0[b * 13..(b + 1) * 13].try_into().unwrap();
             let state = State::from_array(&a).unwrap_or_else(|| {
                 let mut s = State::at_rest(Vector3::zeros(), 0.0);
                 s.p.x = f64::NAN;
                 s
             });
-            let inst = MpcInstance { x0: state, reference: batch.references[b], q: &qb, p: &pb, soft: &batch.soft[b], warm_start: None };
+            let inst = MpcInstance { x0: state, reference: batch.references[b], q: qb, p: pb, soft: &batch.soft[b], warm_start: None };
             let one = super::super::solver::solve(&batch.model, &batch.opts, &inst);
             let what = format!("K = {iterations}, problem {b}");
             assert_eq!(bits(s.u0.as_slice()), bits(one.u0.as_slice()), "{what}: u0");
@@ -276,8 +281,8 @@ fn lean_solutions_give_the_full_solutions_gradients_and_linearisation() {
                 assert!(l.lq.dynamics.is_empty() && l.factor.is_none() && l.lq_solution.is_none());
                 // Formed in the batch's recycled buffers (the second group's in the first's):
                 // the sensitivity of the whole solution, formed afresh.
-                let fresh = FirstInputSensitivity::of(&batch, &batch.references[b], f, &mut Vec::new()).expect("a one-iteration Riccati solve");
-                let entry_bits = |s: &FirstInputSensitivity| bits(&s.entries.iter().flat_map(|(row, w)| row.iter().chain([w]).copied()).collect::<Vec<_>>());
+                let fresh = FirstInputSensitivity::of(&batch, &batch.references[b], f, &mut Vec::new(), &mut [[0.0; 4]; NW]).expect("a one-iteration Riccati solve");
+                let entry_bits = |s: &FirstInputSensitivity<4>| bits(&s.entries.iter().flat_map(|(row, w)| row.iter().chain([w]).copied()).collect::<Vec<_>>());
                 assert_eq!(entry_bits(l.sensitivity.as_ref().unwrap()), entry_bits(&fresh), "problem {b}: sensitivity");
                 let r = with_linearisation(&batch, b, l, &q, &p);
                 assert_eq!(r.lq.dynamics, f.lq.dynamics, "problem {b}: rebuilt dynamics");

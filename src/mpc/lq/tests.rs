@@ -3,7 +3,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::*;
 use crate::mpc::lq;
-use crate::mpc::dims::{LqProblem, LqSolution, MatUU, MatUX, MatXX, NU, NX, VecU, VecX};
+use crate::mpc::quadrotor::dims::{LqProblem, LqSolution, MatUU, MatUX, MatXX, NU, NX, VecU, VecX};
 
 pub(crate) fn rand_mat<const R: usize, const C: usize>(rng: &mut ChaCha8Rng, scale: f64) -> SMatrix<f64, R, C> {
     SMatrix::<f64, R, C>::from_fn(|_, _| scale * (2.0 * rng.random::<f64>() - 1.0))

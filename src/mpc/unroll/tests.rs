@@ -5,12 +5,13 @@
 use nalgebra::Vector3;
 use rayon::prelude::*;
 
-use super::*;
 use crate::env::ScenarioKind;
 use crate::mpc::batch::{MpcBatch, backward_batch, backward_batch_with, first_inputs, solve_batch};
-use crate::mpc::problem::softplus;
+use crate::mpc::quadrotor::problem::softplus;
 use crate::mpc::solver::{GradientPath, MpcSolution, gradient_path_counts};
-use crate::quadrotor::boxplus;
+use crate::mpc::plant::Plant;
+use crate::mpc::quadrotor::problem::NW;
+use crate::quadrotor::{Quadrotor, QuadrotorParams, State, boxminus, boxplus};
 
 /// Training resets of `kind` with random raw Q, P in ±`raw`; in `obstacle` the sphere is
 /// moved to 0.35 m ahead of x̃ on the way to the target, so that it is active.
@@ -204,7 +205,8 @@ fn boxminus_attitude_jacobians_match_central_differences() {
     use crate::quadrotor::{Tangent, quat_exp};
     let x = State { p: Vector3::new(0.1, 0.2, 0.3), v: Vector3::zeros(), q: quat_exp(&Vector3::new(0.3, -0.2, 1.0)), w: Vector3::zeros() };
     let y = State { q: quat_exp(&Vector3::new(-0.4, 0.5, 0.2)), ..x };
-    let (jy, jx) = boxminus_attitude_jacobians(&y, &x);
+    let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
+    let (jy, jx) = <Quadrotor as Plant<12, 4>>::boxminus_jacobians(&model, &y, &x);
     let h = 1e-6;
     for k in 0..3 {
         let mut d = Tangent::zeros();
@@ -212,8 +214,8 @@ fn boxminus_attitude_jacobians_match_central_differences() {
         let fy = (boxminus(&boxplus(&y, &d), &x) - boxminus(&boxplus(&y, &-d), &x)) / (2.0 * h);
         let fx = (boxminus(&y, &boxplus(&x, &d)) - boxminus(&y, &boxplus(&x, &-d))) / (2.0 * h);
         for r in 0..3 {
-            assert!((fy[6 + r] - jy[(r, k)]).abs() < 1e-8, "∂/∂y ({r}, {k})");
-            assert!((fx[6 + r] - jx[(r, k)]).abs() < 1e-8, "∂/∂x ({r}, {k})");
+            assert!((fy[6 + r] - jy[(6 + r, 6 + k)]).abs() < 1e-8, "∂/∂y ({r}, {k})");
+            assert!((fx[6 + r] - jx[(6 + r, 6 + k)]).abs() < 1e-8, "∂/∂x ({r}, {k})");
         }
     }
 }

@@ -171,7 +171,7 @@ pub fn terminal_metric(params: &QuadrotorParams, q: &[f64; NW], scale: f64) -> R
     let (a, b) = model.jacobians(&hover, &params.hover_input());
     let w = VecW::from_column_slice(q);
     let (qx, qu) = split_weights(&w);
-    let dare = super::dare::solve_dare(&a, &b, &qx, &qu, &Default::default())
+    let dare = crate::mpc::solve_dare(&a, &b, &qx, &qu, &Default::default())
         .filter(|d| d.residual.is_finite() && d.residual < 1e-8 && d.x.iter().all(|v| v.is_finite()))
         .ok_or_else(|| "the DARE of the hover linearisation with the running weights `mpc.q_stage` has no stabilising solution the solver found; use positive weights or `mpc.terminal_cost = \"diagonal\"`".to_string())?;
     let m = Arc::new((dare.x + dare.x.transpose()) * (0.5 * scale));
@@ -185,6 +185,12 @@ pub fn terminal_metric(params: &QuadrotorParams, q: &[f64; NW], scale: f64) -> R
 /// Q_x (the first NX weights) and Q_u (the last NU) of one stage as diagonal matrices.
 pub fn split_weights(q: &VecW) -> (MatXX, MatUU) {
     (MatXX::from_diagonal(&q.fixed_rows::<NX>(0).into_owned()), MatUU::from_diagonal(&q.fixed_rows::<NU>(NX).into_owned()))
+}
+
+/// Per-stage weight vectors laid out flat, as [`crate::mpc::MpcInstance`] and the batch
+/// take them (16 per stage).
+pub fn flat_weights(w: &[VecW]) -> Vec<f64> {
+    w.iter().flat_map(|v| v.iter().copied()).collect()
 }
 
 /// So_β(h) and its derivative σ(βh), overflow-safe.

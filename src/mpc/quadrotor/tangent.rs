@@ -1,6 +1,6 @@
 //! Directional derivatives of the SQP linearisation with respect to the linearisation
 //! point: the second-order terms of the exact ∂u*₀/∂x̃ of a one-iteration solve and of the
-//! chain between iterates of an unrolled solve ([`super::unroll`]). The backward uses their
+//! chain between iterates of an unrolled solve ([`crate::mpc`]). The backward uses their
 //! transpose, contracted block by block (`pullback`, tested against these).
 //!
 //! With one SQP iteration from the hover rollout, x̄_0 = x̃ and x̄_{i+1} = Φ(x̄_i, u_h), so
@@ -9,7 +9,7 @@
 //! ```text
 //! dℓ/dx̃ = μ_0,   μ_T = c_T,   μ_i = c_i + A_iᵀ μ_{i+1},   c_i[k] = ⟨∂ℓ/∂D_i, ∂D_i[e_k]⟩
 //! ```
-//! with ∂ℓ/∂D_i from the IFT ([`super::lq::gradients_from_adjoint`]) and ∂D_i[δ] the
+//! with ∂ℓ/∂D_i from the IFT ([`crate::mpc::lq::gradients_from_adjoint`]) and ∂D_i[δ] the
 //! directional derivative of the data at x̄_i ⊞ εδ computed here, analytically:
 //! ```text
 //! dR = R[δθ]×        d(R_ω) = R_ω[J_r(φ) dφ]×  (φ = ωΔt, dφ = δω Δt)
@@ -20,15 +20,14 @@
 
 use nalgebra::{Matrix3, Vector3};
 
-use crate::quadrotor::skew;
+use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, Tangent, quat_exp, right_jacobian, skew};
 // The directional derivatives below are the forward-mode references the pullback is tested
-// against; only d J_r is used by the backward itself.
+// against; the backward itself uses d J_r, and `d_jacobians` is the quadrotor's
+// `Plant::d_jacobians`.
 #[cfg(test)]
 use super::dims::{MatXX, VecX};
 #[cfg(test)]
 use super::problem::{Reference, SoftConstraints, VecW, attitude_error_jacobian, decision, softplus};
-#[cfg(test)]
-use crate::quadrotor::{Input, MatA, MatB, Quadrotor, State, Tangent, quat_exp, right_jacobian};
 
 /// d J_r(φ)[dφ].
 pub(crate) fn d_right_jacobian(phi: &Vector3<f64>, dphi: &Vector3<f64>) -> Matrix3<f64> {
@@ -57,7 +56,6 @@ pub(crate) fn d_right_jacobian(phi: &Vector3<f64>, dphi: &Vector3<f64>) -> Matri
 }
 
 /// (dA, dB): the directional derivative of [`Quadrotor::jacobians`] at x ⊞ εδ (u fixed).
-#[cfg(test)]
 pub fn d_jacobians(model: &Quadrotor, x: &State, u: &Input, delta: &Tangent) -> (MatA, MatB) {
     let p = &model.params;
     let dt = p.dt_s;
@@ -175,8 +173,8 @@ pub fn d_terminal(x: &State, r: &Reference, soft: &SoftConstraints, delta: &Tang
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mpc::problem::SphereConstraint as Sphere;
-    use crate::mpc::problem::quadratise;
+    use crate::mpc::quadrotor::problem::SphereConstraint as Sphere;
+    use crate::mpc::quadrotor::problem::quadratise;
     use crate::quadrotor::{QuadrotorParams, boxplus, yaw_quat};
 
     fn state() -> State {
@@ -293,8 +291,8 @@ mod tests {
     /// reference, so every block of the rotation and of Θ is exercised).
     #[test]
     fn the_terminal_term_and_its_derivative_match_central_differences() {
-        use crate::mpc::dims::StageCost;
-        use crate::mpc::problem::{add_terminal, terminal_metric, terminal_value};
+        use crate::mpc::quadrotor::dims::StageCost;
+        use crate::mpc::quadrotor::problem::{add_terminal, terminal_metric, terminal_value};
         let params = QuadrotorParams::default();
         let mut w = [1.0; 16];
         w[0] = 30.0;

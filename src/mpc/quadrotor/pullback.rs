@@ -35,11 +35,11 @@ use super::dims::{MatUU, VecU, VecX};
 use super::dims::{MatXU, MatXX};
 use super::problem::{Reference, SoftConstraints, VecW, attitude_error_jacobian, decision, softplus};
 use super::tangent::d_right_jacobian;
-use crate::quadrotor::{Input, Quadrotor, State, quat_exp, right_jacobian, skew};
+use crate::quadrotor::{Input, Quadrotor, QuadrotorParams, State, quat_exp, right_jacobian, skew};
 
 /// ∂ℓ/∂D_i restricted to the blocks the data depend on (module doc).
 #[derive(Clone, Copy, Debug, Default, PartialEq)]
-pub(crate) struct StageCotangent {
+pub struct StageCotangent {
     /// Diagonal of ∂ℓ/∂H_xx.
     pub h_diag: VecX,
     /// ∂ℓ/∂H_xx, position block (rows, columns 0..3).
@@ -276,9 +276,9 @@ fn terminal_pullback(
 /// Pulls a data cotangent back to Q_i and P_i: with W = blockdiag(E, I₄) and ω̄ the nominal
 /// decision, H = Wᵀ 2 diag(Q) W + (soft terms) and g = Wᵀ(2 Q ω̄ + P) + (soft terms), so
 /// ∂ℓ/∂Q_k = 2 (W H̄ Wᵀ)_kk + 2 ω̄_k (W ḡ)_k and ∂ℓ/∂P_k = (W ḡ)_k.
-pub(crate) fn pullback_weights(ctx: &StageContext, x: &State, u: &Input, cot: &StageCotangent) -> (VecW, VecW) {
-    let w = decision(x, u, ctx.reference, &ctx.model.params);
-    let theta = attitude_error_jacobian(x, ctx.reference);
+pub(crate) fn pullback_weights(x: &State, u: &Input, reference: &Reference, params: &QuadrotorParams, cot: &StageCotangent) -> (VecW, VecW) {
+    let w = decision(x, u, reference, params);
+    let theta = attitude_error_jacobian(x, reference);
     let mut wg = VecW::zeros();
     let mut diag = VecW::zeros();
     for k in 0..12 {
@@ -301,8 +301,8 @@ pub(crate) fn pullback_weights(ctx: &StageContext, x: &State, u: &Input, cot: &S
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::mpc::problem::SphereConstraint as Sphere;
-    use crate::mpc::tangent::{d_data_du, d_jacobians, d_quadratise, d_terminal};
+    use crate::mpc::quadrotor::problem::SphereConstraint as Sphere;
+    use crate::mpc::quadrotor::tangent::{d_data_du, d_jacobians, d_quadratise, d_terminal};
     use crate::quadrotor::{QuadrotorParams, Tangent, yaw_quat};
 
     /// The generic contraction of the directional derivatives of `tangent` with a full
@@ -369,7 +369,7 @@ mod tests {
         };
         // The same constants with the DARE terminal term (of the default running weights).
         let with_terminal = SoftConstraints {
-            terminal: Some(crate::mpc::problem::terminal_metric(&model.params, &crate::mpc::config::MpcConfig::default().q_stage, 1.0).unwrap()),
+            terminal: Some(crate::mpc::quadrotor::problem::terminal_metric(&model.params, &crate::mpc::config::MpcConfig::default().q_stage, 1.0).unwrap()),
             ..plain.clone()
         };
         for soft in [plain, with_terminal] {
