@@ -18,6 +18,8 @@
 //! - the Burn op (`op`: [`mpc_first_input`], [`MpcBackend`]).
 
 mod batch;
+mod cartpole;
+mod check;
 mod config;
 mod dare;
 pub mod lq;
@@ -31,6 +33,8 @@ mod unroll;
 pub use batch::{Batch, BatchGradients, FirstInputSensitivity, MpcBatch, backward_batch, first_inputs, is_lean, solve_batch, solve_batch_for_gradients, with_linearisation};
 #[cfg(test)]
 pub(crate) use batch::{test_batch, test_inputs};
+pub use cartpole::CartPole;
+pub use check::{PlantCheck, PlantCheckError, TermCheck, check_plant};
 pub use config::{CostMap, InitialGuess, MpcConfig, PForm, TerminalCost, Weights, authors};
 pub use dare::{Dare, DareOptions, riccati_step, solve_dare, solve_dre};
 pub use op::{HostBatch, MpcBackend, ShapeError, SolutionSlot, Solutions, mpc_first_input};
