@@ -44,7 +44,7 @@ pub type MatB = SMatrix<f64, 12, 4>;
 
 
 /// Physical parameters of the quadrotor. Defaults are the authors' public code
-/// ("Mikrokopter" model) as fixed by SPEC §3.
+/// ("Mikrokopter" model; docs/design.md, "Vehicle and tangent chart").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct QuadrotorParams {

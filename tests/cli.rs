@@ -235,6 +235,15 @@ fn certify_with_another_mpc_certifies_one_consistent_policy_or_refuses() {
         let (plain, _) = certify(&config, &run, None, &dir.path().join("plain.json"));
         assert_ne!(plain, mixed, "--set {set} did not reach the certificate");
     }
+    // Without --model, the checkpoint's own preset (not model/stac.toml, whose [net] this
+    // tiny network does not have): the report of --model with its config.toml.
+    let (plain, _) = certify(&config, &run, None, &dir.path().join("plain.json"));
+    let own = dir.path().join("own.json");
+    let o = stac(&["certify", "--checkpoint", run.to_str().unwrap(), "--samples", "2", "--steps", "4", "--pairs", "64", "--multistep", "0", "--json", own.to_str().unwrap()]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let mut r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&own).unwrap()).unwrap();
+    r.as_object_mut().unwrap().remove("model");
+    assert_eq!(r, plain, "certify --checkpoint alone does not certify with the checkpoint's preset");
     let o = stac(&["certify", "--model", config.to_str().unwrap(), "--checkpoint", run.to_str().unwrap(), "--set", "mpc.horizon=12", "--samples", "2", "--steps", "4"]);
     assert!(!o.status.success(), "a horizon the network cannot serve was certified");
     let err = text(&o.stderr);

@@ -290,7 +290,16 @@ fn semantic_problems(cli: &Cli) -> Vec<String> {
                 check(preset(&a.model, &a.overrides));
             }
         }
-        Command::Certify(a) => check(preset(&a.model, &a.overrides)),
+        // Without --model, certify uses the checkpoint's own preset (its run directory's
+        // config.toml), or model/stac.toml without a checkpoint.
+        Command::Certify(a) => match (&a.model, &a.checkpoint) {
+            (Some(m), _) => check(preset(m, &a.overrides)),
+            (None, Some(c)) => {
+                let run = if c.ends_with("checkpoint") || c.extension().is_some() { c.parent().unwrap_or(c).to_path_buf() } else { c.clone() };
+                check(preset(&run.join("config.toml"), &a.overrides))
+            }
+            (None, None) => check(preset(Path::new("model/stac.toml"), &a.overrides)),
+        },
         Command::Fly(a) => {
             if let Some(m) = &a.preset {
                 check(preset(m, &[]));

@@ -156,12 +156,14 @@ pub struct EvalArgs {
 #[derive(Debug, Args)]
 pub struct CertifyArgs {
     /// Model preset (`model/stac.toml`, `model/vanilla.toml`, `model/acmpc.toml`, or a
-    /// file of your own); a shipped preset's name works from any directory.
-    #[arg(long, default_value = "model/stac.toml")]
-    pub model: PathBuf,
+    /// file of your own); a shipped preset's name works from any directory. Default: the
+    /// preset the --checkpoint was trained with, or `model/stac.toml` without one.
+    #[arg(long)]
+    pub model: Option<PathBuf>,
     /// Network weights to certify: a checkpoint (a run directory such as
     /// checkpoints/stac-reach-cpu, its checkpoint/ directory, or its model.bpk); default:
-    /// the preset's initial weights drawn from --seed. The MPC is --model's.
+    /// the preset's initial weights drawn from --seed. The MPC is --model's (the
+    /// checkpoint's own without --model).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
     /// Scenario to sample states from; default: the preset's.
@@ -281,7 +283,7 @@ pub enum LqSolverArg {
 #[derive(Clone, Copy, Debug, PartialEq, Eq, ValueEnum)]
 pub enum TerminalCostArg {
     /// ω_Tᵀ diag(Q_T) ω_T + P_Tᵀ ω_T + e_Tᵀ M e_T, with M the DARE solution at hover for
-    /// the running weights `q_stage` (src/mpc/problem.rs, `terminal_metric`): the
+    /// the running weights `q_stage` (src/mpc/quadrotor/problem.rs, `terminal_metric`): the
     /// cost-to-go of the infinite-horizon LQR, so the horizon's end stands in for the rest
     /// of the flight. M is a constant; the network's Q_T and P_T act on top of it.
     Dare,

@@ -36,7 +36,8 @@ pub enum ResetMode {
     /// Training distribution (random starts and targets; `obstacle`: the sphere at their
     /// midpoint).
     Train,
-    /// Evaluation distribution (the paper's fixed starts and targets, SPEC §4).
+    /// Evaluation distribution (the paper's fixed starts and targets; docs/design.md,
+    /// "Scenarios, noise, reward, observation").
     Eval,
 }
 

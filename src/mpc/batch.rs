@@ -24,7 +24,7 @@
 //!   cotangent of its nominal inputs chained back through the K − 1 earlier iterations
 //!   ([`super::unroll`]): the exact derivative of the K iterations that ran, line-search
 //!   step sizes held fixed;
-//! - a converged solve: the fixed-point IFT of the SQP map (see [`backward_batch`]);
+//! - a converged solve: the fixed-point IFT of the SQP map (see [`super::backward_batch`]);
 //! - a fallback: zero gradients.
 //!
 //! The x̃ gradient of one iteration pulls every stage's data cotangent back to its
@@ -37,17 +37,14 @@
 //! ([`FirstInputSensitivity`]), and the solution keeps that instead of its linearisation
 //! (a lean solution; [`with_linearisation`] rebuilds the rest, bit for bit).
 
-use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 
 use super::lq::{
-    LANES, LaneSolveBuffers, LqError, LqProblem, LqSolution, RiccatiFactor, RiccatiStage, StageResponse, adjoint_problem, costates, factorize, factorize_lanes_reusing,
-    factorize_solve_lanes, first_input_response_into, solve_adjoint_inputs, solve_states,
+    LANES, LaneSolveBuffers, LqError, LqProblem, LqSolution, RiccatiFactor, RiccatiStage, StageResponse, factorize, factorize_lanes_reusing,
+    factorize_solve_lanes, first_input_response_into, solve_states,
 };
-use super::pcg::solve_pcg;
-use super::plant::{Cotangent, MpcProblem, Plant, ReferenceOf, StateOf, Vector};
-use super::solver::{GradientPath, Instance, LqBuffers, LqSolver, Solution, SqpOptions, Started, build_costs, build_lq, finish, start};
-use super::unroll::step_vjp;
+use super::plant::{MpcProblem, Plant, ReferenceOf, StateOf, Vector};
+use super::solver::{GradientPath, Instance, LqBuffers, LqSolver, Solution, SqpOptions, Started, build_lq, finish, start};
 
 /// Host data of one batch that is not a tensor.
 pub struct Batch<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
@@ -62,7 +59,7 @@ pub struct Batch<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// Per environment: the problem's constants (soft constraints, terminal metric).
     pub soft: Vec<M::Constraints>,
     /// Optional per environment: a previous input sequence u_0..u_T, shifted by one step
-    /// as the initial guess (SPEC §5's warm start). Absent: the hover rollout from x̃,
+    /// as the initial guess (the warm start of docs/design.md, "SQP"). Absent: the hover rollout from x̃,
     /// which PPO needs so that the update recomputes the rollout's action exactly. The
     /// gradients hold the supplied sequence fixed (it does not depend on Q, P or x̃).
     pub warm_starts: Option<Vec<Vec<Vector<NU>>>>,
@@ -103,7 +100,7 @@ impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> Batch<M, NX, NU> {
 }
 
 /// Problem `b`'s rows of a flat `[B, T+1, NX+NU]` weight array.
-fn rows<const NX: usize, const NU: usize>(flat: &[f64], b: usize, t: usize) -> &[f64] {
+pub(super) fn rows<const NX: usize, const NU: usize>(flat: &[f64], b: usize, t: usize) -> &[f64] {
     let per = (t + 1) * (NX + NU);
     &flat[b * per..(b + 1) * per]
 }
@@ -118,13 +115,13 @@ pub fn solve_batch<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(batc
 
 /// [`solve_batch`] for a backward to follow (what the op does under autodiff): each
 /// one-iteration Riccati solve also forms its [`FirstInputSensitivity`], which
-/// [`backward_batch`] reads instead of the factorisation and the dynamics, and keeps only
+/// [`super::backward_batch`] reads instead of the factorisation and the dynamics, and keeps only
 /// its trajectories, statistics and sensitivity: a *lean* solution, without `lq.dynamics`,
 /// `factor` and `lq_solution`. [`with_linearisation`] rebuilds those, bit for bit, for
 /// the callers that read them (the x̃ backward, the stability bounds). Every other solve
 /// (fallbacks, more iterations, PCG) is kept whole.
 ///
-/// The reason is memory traffic: a batch of 2048 whole solutions is 55 MB, more than the
+/// The reason is memory traffic: a training batch of whole solutions is larger than the
 /// last-level cache, and reading it back was most of the backward's time.
 pub fn solve_batch_for_gradients<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(batch: &Batch<M, NX, NU>, q: &[f64], p: &[f64], x0: &[f64]) -> Vec<Solution<M, NX, NU>> {
     solve_batch_with(batch, q, p, x0, true)
@@ -253,8 +250,8 @@ fn solve_batch_with<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(bat
                                 };
                                 // A lean solution: what the backward of a loss on u*_0 reads
                                 // is in the sensitivity; the rest is rebuilt on demand
-                                // (`with_linearisation`), so that the batch keeps 10 kB per
-                                // problem instead of 27 kB. The buffers of the dynamics and
+                                // (`with_linearisation`), so that the batch keeps per problem
+                                // only what its backward reads. The buffers of the dynamics and
                                 // the factorisation serve the job's next group.
                                 if sol.sensitivity.is_some() {
                                     spare.1 = std::mem::take(&mut sol.lq.dynamics);
@@ -308,8 +305,8 @@ struct GroupBuffers<const NX: usize, const NU: usize> {
 /// ```text
 /// ∂ℓ/∂P_i,k = −(W_i Ẑ_i ḡ)_k        ∂ℓ/∂Q_i,k = 2 (∂ℓ/∂P_i,k) w*_i,k
 /// ```
-/// The backward then reads 7 kB per problem (T = 10) instead of the 25 kB of the
-/// factorisation, the dynamics and the trajectories.
+/// The backward then reads these entries instead of the factorisation, the dynamics and
+/// the trajectories (a third of the bytes).
 #[derive(Clone, Debug, PartialEq)]
 pub struct FirstInputSensitivity<const NU: usize> {
     /// Per (stage, coordinate): the row of ∂(∂ℓ/∂P)/∂ḡ and w*.
@@ -367,7 +364,7 @@ impl<const NU: usize> FirstInputSensitivity<NU> {
 
 /// w* = ω̄ + W (δx, δu), written to `w_star` (`step` is a buffer).
 #[allow(clippy::too_many_arguments)]
-fn decision_at<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
+pub(super) fn decision_at<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
     model: &M,
     x: &StateOf<M, NX, NU>,
     u: &Vector<NU>,
@@ -387,300 +384,6 @@ fn decision_at<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
 /// The first inputs u*_0 of solved problems, `[B, NU]`.
 pub fn first_inputs<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(solutions: &[Solution<M, NX, NU>]) -> Vec<f64> {
     solutions.iter().flat_map(|s| s.u0.iter().copied()).collect()
-}
-
-/// Gradients of ℓ with respect to the op's inputs.
-#[derive(Clone, Debug, PartialEq)]
-pub struct BatchGradients {
-    /// ∂ℓ/∂Q diag, `[B, T+1, NX+NU]`.
-    pub q: Vec<f64>,
-    /// ∂ℓ/∂P, `[B, T+1, NX+NU]`.
-    pub p: Vec<f64>,
-    /// ∂ℓ/∂x̃, `[B, STATE_LEN]`.
-    pub x0: Vec<f64>,
-}
-
-/// One problem's vector-Jacobian product through the final LQ subproblem, for a cotangent
-/// `dl_du[i]` on every predicted input: ∂/∂Q, ∂/∂P are written to the flat `[T+1, NX+NU]`
-/// slices `gq`, `gp`; when asked, ∂/∂x̃ in the chart (`want_x`) and the cotangent of the
-/// nominal inputs ū (`want_u`, otherwise empty) are returned.
-struct Vjp<const NX: usize, const NU: usize> {
-    x0: Vector<NX>,
-    u_nominal: Vec<Vector<NU>>,
-}
-
-#[allow(clippy::too_many_arguments)]
-fn problem_vjp<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
-    batch: &Batch<M, NX, NU>,
-    b: usize,
-    s: &Solution<M, NX, NU>,
-    qb: &[f64],
-    pb: &[f64],
-    dl_du: &[Vector<NU>],
-    want_x: bool,
-    want_u: bool,
-    gq: &mut [f64],
-    gp: &mut [f64],
-) -> Option<Vjp<NX, NU>> {
-    let t = batch.horizon;
-    let nw = NX + NU;
-    let model = &batch.model;
-    let sol = s.lq_solution.as_ref()?;
-    let reference = &batch.references[b];
-    // The x̃ and ū paths read the stage costs, which `solve_batch` does not keep with the
-    // Riccati solver: rebuilt from the nominal, the same numbers.
-    let rebuilt;
-    let lq = if (want_x || want_u) && s.lq.costs.is_empty() {
-        let inst = Instance::<M, NX, NU> { x0: s.nominal_states[0], reference: *reference, q: qb, p: pb, soft: &batch.soft[b], warm_start: None };
-        let costs = build_costs(model, &inst, &s.nominal_states, &s.nominal_inputs);
-        rebuilt = LqProblem { costs, dynamics: s.lq.dynamics.clone(), x_init: s.lq.x_init };
-        &rebuilt
-    } else {
-        &s.lq
-    };
-    // The adjoint solve uses the forward's solver: the Riccati factorisation again, or PCG
-    // on the adjoint system. Its costates λ̂ are only read by the x̃ and ū paths.
-    let adj = match (batch.opts.solver, &s.factor) {
-        (LqSolver::Riccati, Some(f)) => solve_adjoint_inputs(f, lq, dl_du, want_x || want_u),
-        (LqSolver::Riccati, None) => return None,
-        (LqSolver::Pcg, _) => {
-            let dl_dx = vec![Vector::<NX>::zeros(); t + 1];
-            solve_pcg(&adjoint_problem(lq, &dl_dx, dl_du), &batch.opts.pcg).ok()?.0
-        }
-    };
-    let (mut w_hat, mut w_star, mut w_step) = (vec![0.0; nw], vec![0.0; nw], vec![0.0; nw]);
-    for i in 0..=t {
-        let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
-        model.chart_to_decision(xn, reference, &adj.x[i], &adj.u[i], &mut w_hat);
-        decision_at(model, xn, un, reference, &sol.x[i], &sol.u[i], &mut w_star, &mut w_step);
-        for k in 0..nw {
-            gq[i * nw + k] = -2.0 * w_hat[k] * w_star[k];
-            gp[i * nw + k] = -w_hat[k];
-        }
-    }
-    let mut out = Vjp { x0: Vector::<NX>::zeros(), u_nominal: if want_u { vec![Vector::<NU>::zeros(); t + 1] } else { Vec::new() } };
-    if !(want_x || want_u) {
-        return Some(out);
-    }
-    // The data D_i move with the nominal x̄_i (and ū_i): pull ∂ℓ/∂D_i back to the nominal
-    // point (`pullback`, the transpose of `tangent`) and run the recursion back along the rollout,
-    // μ_i = c_i + A_iᵀ μ_{i+1}; the ū_i cotangent is c^u_i + B_iᵀ μ_{i+1}.
-    let with_costates;
-    let sol = if sol.lambda.is_empty() {
-        let lambda = costates(lq, &sol.x, &sol.u, |i| lq.costs[i].g_x);
-        with_costates = LqSolution { x: sol.x.clone(), u: sol.u.clone(), lambda };
-        &with_costates
-    } else {
-        sol
-    };
-    let soft = &batch.soft[b];
-    let mut mu = Vector::<NX>::zeros();
-    for i in (0..=t).rev() {
-        let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
-        let last = i == t;
-        // ∂ℓ/∂D_i of the IFT (`lq::gradients_from_adjoint`), on the entries the data depend on.
-        let mut cot = M::Cotangent::from_gradient(-adj.x[i], -adj.u[i]);
-        cot.sub_sym_outer_x(&adj.x[i], &sol.x[i]);
-        cot.sub_sym_outer_u(&adj.u[i], &sol.u[i]);
-        if !last {
-            cot.sub_outer_a(&adj.lambda[i + 1], &sol.x[i]);
-            cot.sub_outer_a(&sol.lambda[i + 1], &adj.x[i]);
-            cot.sub_outer_b(&adj.lambda[i + 1], &sol.u[i]);
-            cot.sub_outer_b(&sol.lambda[i + 1], &adj.u[i]);
-        }
-        let (q_i, p_i) = (&qb[i * nw..(i + 1) * nw], &pb[i * nw..(i + 1) * nw]);
-        let (c, cu) = model.pullback(xn, un, q_i, p_i, reference, soft, &lq.costs[i].h_uu, &cot, last, want_u);
-        if want_u {
-            let bt_mu = if last { Vector::<NU>::zeros() } else { lq.dynamics[i].b.tr_mul(&mu) };
-            out.u_nominal[i] = cu + bt_mu;
-        }
-        mu = if last { c } else { c + lq.dynamics[i].a.tr_mul(&mu) };
-    }
-    out.x0 = mu;
-    Some(out)
-}
-
-/// The unrolled VJP of a solve of K ≥ 2 iterations ([`super::unroll`]): the last
-/// iteration's VJP with the cotangent of its nominal inputs, then every earlier step in
-/// reverse. Writes ∂/∂Q, ∂/∂P to `gq`, `gp`; returns the chart ∂ℓ/∂x̃. `chain = false`
-/// drops the chain between iterates (the last LQ step with its nominal held fixed; what
-/// the backward computed before issue 11), for the tests' mutation check only.
-#[allow(clippy::too_many_arguments)]
-fn unrolled_vjp<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
-    batch: &Batch<M, NX, NU>,
-    b: usize,
-    s: &Solution<M, NX, NU>,
-    qb: &[f64],
-    pb: &[f64],
-    g0: &Vector<NU>,
-    chain: bool,
-    gq: &mut [f64],
-    gp: &mut [f64],
-) -> Option<Vector<NX>> {
-    let t = batch.horizon;
-    let mut dl_du = vec![Vector::<NU>::zeros(); t + 1];
-    dl_du[0] = *g0;
-    let v = problem_vjp(batch, b, s, qb, pb, &dl_du, true, chain, gq, gp)?;
-    let mut x0 = v.x0;
-    if !chain {
-        return Some(x0);
-    }
-    // u*_0 = ū_0 + δu*_0: the identity part of the last iteration's output.
-    let mut zeta = v.u_nominal;
-    zeta[0] += g0;
-    let inst = Instance::<M, NX, NU> {
-        x0: s.nominal_states[0],
-        reference: batch.references[b],
-        q: qb,
-        p: pb,
-        soft: &batch.soft[b],
-        warm_start: None,
-    };
-    // Each step's LQ data, rebuilt from its nominal once: for its own VJP, then as the
-    // "next" Jacobians of the step before.
-    let mut next_lq: Option<LqProblem<NX, NU>> = None;
-    for j in (0..s.steps.len()).rev() {
-        let step = &s.steps[j];
-        let lq = build_lq(&batch.model, &inst, &step.states, &step.inputs);
-        let (next_states, next_dynamics) = match (&next_lq, s.steps.get(j + 1)) {
-            (Some(next), Some(n)) => (&n.states, &next.dynamics),
-            _ => (&s.nominal_states, &s.lq.dynamics),
-        };
-        zeta = step_vjp(&batch.model, &inst, step, &lq, next_states, next_dynamics, &zeta, gq, gp, &mut x0);
-        next_lq = Some(lq);
-    }
-    Some(x0)
-}
-
-/// IFT backward of [`solve_batch`] for the incoming gradient `grad_u0` `[B, NU]`, given the
-/// forward's `q`, `p` `[B, T+1, NX+NU]`. `want_x0` adds ∂ℓ/∂x̃ (otherwise zeros; with two or
-/// more unrolled iterations it comes at no extra cost and is always filled). Each problem
-/// takes the path its solve recorded ([`GradientPath`]):
-///
-/// - [`GradientPath::Unrolled`]: one iteration, the VJP through the LQ subproblem at the
-///   initial guess; K ≥ 2 iterations, the derivative of the K iterations themselves
-///   ([`super::unroll`], line-search step sizes held fixed).
-/// - [`GradientPath::FixedPoint`] (converged): the IFT of the fixed point u* = G(u*; θ) of
-///   the SQP map G(ū) = ū + δu*(ū): the cotangent w solves (I − ∂G/∂ū)ᵀ w = ḡ (a dense
-///   (T+1)·NU system built from (T+1)·NU VJPs), then ∂ℓ/∂θ = (∂G/∂θ)ᵀ w. This treats the last
-///   nominal as the fixed point; the solver only records this path when the relative KKT
-///   residual is below [`SqpOptions::fixed_point_tol`].
-/// - [`GradientPath::Zero`] (fallback to hover): zero gradients (the output does not
-///   depend on the inputs).
-pub fn backward_batch<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
-    batch: &Batch<M, NX, NU>,
-    solutions: &[Solution<M, NX, NU>],
-    q: &[f64],
-    p: &[f64],
-    grad_u0: &[f64],
-    want_x0: bool,
-) -> BatchGradients {
-    backward_batch_with(batch, solutions, q, p, grad_u0, want_x0, true)
-}
-
-/// [`backward_batch`] with the chain between iterates optionally dropped (`chain = false`,
-/// the tests' mutation check).
-pub(crate) fn backward_batch_with<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
-    batch: &Batch<M, NX, NU>,
-    solutions: &[Solution<M, NX, NU>],
-    q: &[f64],
-    p: &[f64],
-    grad_u0: &[f64],
-    want_x0: bool,
-    chain: bool,
-) -> BatchGradients {
-    let n = solutions.len();
-    let t = batch.horizon;
-    assert_eq!(grad_u0.len(), n * NU, "grad_u0: expected [{n}, {NU}]");
-    let nu = (t + 1) * NU;
-    let per = (t + 1) * (NX + NU);
-    let ns = <M::Plant as Plant<NX, NU>>::STATE_LEN;
-    // Each problem writes its rows of the outputs in place (zeros where it fell back). The
-    // rows start zeroed, in parallel.
-    let zeros = |len: usize| {
-        let mut v = Vec::with_capacity(len);
-        v.par_extend(rayon::iter::repeat_n(0.0, len));
-        v
-    };
-    let mut out = BatchGradients { q: zeros(n * per), p: zeros(n * per), x0: vec![0.0; n * ns] };
-    out.q
-        .par_chunks_mut(per)
-        .zip(out.p.par_chunks_mut(per))
-        .zip(out.x0.par_chunks_mut(ns))
-        .zip(solutions.par_iter())
-        .enumerate()
-        .with_min_len(8)
-        .for_each(|(b, (((gq, gp), gx), s))| {
-            let g0 = Vector::<NU>::from_column_slice(&grad_u0[b * NU..(b + 1) * NU]);
-            let path = s.stats.gradient_path;
-            if path == GradientPath::Zero || s.stats.fallback.is_some() {
-                return zero(gq, gp);
-            }
-            if let (Some(sens), false) = (&s.sensitivity, want_x0) {
-                // ∂ℓ/∂P = −Ŵ ḡ and ∂ℓ/∂Q = 2 (∂ℓ/∂P) ⊙ w* ([`FirstInputSensitivity`]).
-                for ((a, b), (row, w_star)) in gq.iter_mut().zip(gp.iter_mut()).zip(&sens.entries) {
-                    *b = dot_row(row, &g0);
-                    *a = 2.0 * *b * w_star;
-                }
-                return;
-            }
-            // The x̃ gradient needs the linearisation that a lean solution does not keep.
-            let full = with_linearisation(batch, b, s, q, p);
-            let s = &*full;
-            let unrolled = path == GradientPath::Unrolled && !s.steps.is_empty();
-            // Q and P per stage are only read by the directional derivatives (x̃, ū paths).
-            let needs_stages = want_x0 || unrolled || path == GradientPath::FixedPoint;
-            let (qb, pb): (&[f64], &[f64]) = if needs_stages { (rows::<NX, NU>(q, b, t), rows::<NX, NU>(p, b, t)) } else { (&[], &[]) };
-            let x0_chart = if unrolled {
-                let Some(x) = unrolled_vjp(batch, b, s, qb, pb, &g0, chain, gq, gp) else { return zero(gq, gp) };
-                x
-            } else {
-                let mut dl_du = vec![Vector::<NU>::zeros(); t + 1];
-                dl_du[0] = g0;
-                if path == GradientPath::FixedPoint {
-                    // (I − ∂G/∂ū)ᵀ = −(∂δu/∂ū)ᵀ, column j = −(VJP of δu in ū for e_j).
-                    let mut m = DMatrix::<f64>::zeros(nu, nu);
-                    for j in 0..nu {
-                        let mut e = vec![Vector::<NU>::zeros(); t + 1];
-                        e[j / NU][j % NU] = 1.0;
-                        let Some(v) = problem_vjp(batch, b, s, qb, pb, &e, false, true, gq, gp) else { return zero(gq, gp) };
-                        for (i, r) in v.u_nominal.iter().enumerate() {
-                            for k in 0..NU {
-                                m[(i * NU + k, j)] = -r[k];
-                            }
-                        }
-                    }
-                    let gbar = DVector::from_iterator(nu, dl_du.iter().flat_map(|v| v.iter().cloned().collect::<Vec<_>>()));
-                    // m = −(∂δu/∂ū)ᵀ = (I − ∂G/∂ū)ᵀ, so m w = ḡ.
-                    let Some(w) = m.lu().solve(&gbar) else { return zero(gq, gp) };
-                    for i in 0..=t {
-                        dl_du[i] = Vector::<NU>::from_fn(|k, _| w[i * NU + k]);
-                    }
-                }
-                let Some(v) = problem_vjp(batch, b, s, qb, pb, &dl_du, want_x0, false, gq, gp) else { return zero(gq, gp) };
-                v.x0
-            };
-            if want_x0 || unrolled {
-                batch.model.plant().gradient_to_flat(&s.nominal_states[0], &x0_chart, gx);
-            }
-        });
-    out
-}
-
-/// rowᵀ g for a sensitivity row and an incoming gradient on u*_0 (left to right, as the
-/// quadrotor's four products were summed).
-fn dot_row<const NU: usize>(row: &[f64; NU], g: &Vector<NU>) -> f64 {
-    let mut acc = row[0] * g[0];
-    for k in 1..NU {
-        acc += row[k] * g[k];
-    }
-    acc
-}
-
-/// Zeros the ∂/∂Q, ∂/∂P rows of a problem without a usable solution.
-fn zero(gq: &mut [f64], gp: &mut [f64]) {
-    gq.fill(0.0);
-    gp.fill(0.0);
 }
 
 #[cfg(test)]

@@ -1,5 +1,5 @@
 //! MPC configuration (`[mpc]` in a preset) and the parameterisation of network outputs
-//! into cost weights (SPEC §5):
+//! into cost weights (docs/design.md, "Cost parameterisation"):
 //! ```text
 //! Q_i = diag(q_floor + q_scale ⊙ softplus(raw_Q,i))
 //! P_i = p_scale ⊙ tanh(raw_P,i)                    (p_form = "scaled")
@@ -27,16 +27,9 @@ pub type Weights = [f64; 16];
 
 /// Default weights at raw = 0 for the running stages (and [`TERMINAL_Q`] for the last).
 ///
-/// Chosen with the DARE terminal cost ([`TerminalCost::Dare`], issue 29) by sweeps of
-/// `stac fly --controller fixed-mpc` over the position, altitude and velocity weights
-/// ({40…600} × {90, 180} × {4…32}), with `soft_weight` = 1000 and `input_sharpness` = 1,
-/// on two criteria: noise-free settling (last second of every episode: tilt swing
-/// ≤ 0.5 mrad and position error ≤ 0.5 mm over 250 `reach` episodes, seeds 1–5) and, with
-/// the paper's noise in Fig. 1's loop, no collision on `obstacle` (0 of 300 episodes,
-/// seeds 11–13; the neighbours with a position/velocity ratio near 19 flip at the 2 m
-/// start, those near 5–10 with lighter weights collide in 1–3 %). The weights of the
-/// diagonal terminal cost before issue 29 were [75, 75, 90, 4, 4, 6, …]: with them the
-/// T = 10 MPC limit-cycled at hover (tilt swing 0.195 rad).
+/// Chosen with the DARE terminal cost ([`TerminalCost::Dare`]) for noise-free settling on
+/// `reach` and no collision on `obstacle` under the paper's noise; the sweeps and their
+/// criteria are in docs/design.md ("Default weights").
 ///
 /// With one Gauss-Newton iteration linearised at the hover input, the softplus input box
 /// acts mostly through its curvature there: γβσ(1 − σ) ≈ 45 per N m² per torque bound,
@@ -108,7 +101,7 @@ const TARGET_OFFSET_MAX: Weights = [1.0, 1.0, 1.0, 0.5, 0.5, 0.5, 0.3, 0.3, 0.3,
 #[serde(rename_all = "kebab-case")]
 pub enum TerminalCost {
     /// ω_Tᵀ diag(Q_T) ω_T + P_Tᵀ ω_T + e_Tᵀ M e_T, with M the DARE solution at hover for
-    /// the running weights `q_stage` (src/mpc/problem.rs, `terminal_metric`): the
+    /// the running weights `q_stage` (src/mpc/quadrotor/problem.rs, `terminal_metric`): the
     /// cost-to-go of the infinite-horizon LQR, so the horizon's end stands in for the rest
     /// of the flight. M is a constant; the network's Q_T and P_T act on top of it.
     #[default]

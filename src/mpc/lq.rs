@@ -7,7 +7,7 @@
 //! min  Σ_{i=0}^{T} ½ z_iᵀ H_i z_i + g_iᵀ z_i
 //! s.t. x_{i+1} = A_i x_i + B_i u_i + c_i   (i = 0..T−1),   x_0 = x_init
 //! ```
-//! The last stage keeps its input u_T (it only meets its own cost), as in SPEC §5.
+//! The last stage keeps its input u_T (it only meets its own cost), as in the MPC of docs/design.md.
 //!
 //! Riccati recursion (backward, V_T from stage T alone; for i < T with the value
 //! function ½ xᵀV_{i+1}x + v_{i+1}ᵀx of the next stage):
@@ -40,6 +40,8 @@ mod lanes;
 pub use lanes::{LANES, LaneSolve, LaneSolveBuffers, factorize_lanes, factorize_lanes_reusing, factorize_solve_lanes};
 mod response;
 pub use response::{StageResponse, first_input_response_into};
+mod dense;
+pub use dense::dense_kkt_solve;
 
 /// Cost of one stage: ½ [x;u]ᵀ [[H_xx, H_uxᵀ],[H_ux, H_uu]] [x;u] + g_xᵀx + g_uᵀu.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -582,52 +584,6 @@ pub fn gradients_from_adjoint<const NX: usize, const NU: usize>(p: &LqProblem<NX
         x_init: -adj.lambda[0],
         adjoint: adj,
     }
-}
-
-/// Independent oracle: builds the full KKT matrix of `p` with nalgebra and solves it
-/// densely (LU). Returns the same [`LqSolution`] layout (costates with the sign of
-/// [`solve_with`]). Used by the tests only; O((T·16)³).
-pub fn dense_kkt_solve<const NX: usize, const NU: usize>(p: &LqProblem<NX, NU>) -> LqSolution<NX, NU> {
-    use nalgebra::{DMatrix, DVector};
-    let t = p.dynamics.len();
-    let nz = (t + 1) * (NX + NU);
-    let nc = (t + 1) * NX; // x_0 = x_init, then T dynamics rows
-    let n = nz + nc;
-    let mut k = DMatrix::<f64>::zeros(n, n);
-    let mut r = DVector::<f64>::zeros(n);
-    let zx = |i: usize| i * (NX + NU);
-    let zu = |i: usize| i * (NX + NU) + NX;
-    for (i, c) in p.costs.iter().enumerate() {
-        k.view_mut((zx(i), zx(i)), (NX, NX)).copy_from(&c.h_xx);
-        k.view_mut((zu(i), zx(i)), (NU, NX)).copy_from(&c.h_ux);
-        k.view_mut((zx(i), zu(i)), (NX, NU)).copy_from(&c.h_ux.transpose());
-        k.view_mut((zu(i), zu(i)), (NU, NU)).copy_from(&c.h_uu);
-        r.rows_mut(zx(i), NX).copy_from(&(-c.g_x));
-        r.rows_mut(zu(i), NU).copy_from(&(-c.g_u));
-    }
-    // Constraint rows (multiplier ν_j): row block 0: −x_0 = −x_init; block i+1:
-    // A_i x_i + B_i u_i − x_{i+1} = −c_i. With L = cost + Σ ν_jᵀ(G z − b) the costate
-    // convention of the Riccati solve is λ_j = ν_j.
-    let row = |j: usize| nz + j * NX;
-    let eye = SMatrix::<f64, NX, NX>::identity();
-    k.view_mut((row(0), zx(0)), (NX, NX)).copy_from(&(-eye));
-    r.rows_mut(row(0), NX).copy_from(&(-p.x_init));
-    for (i, d) in p.dynamics.iter().enumerate() {
-        let rj = row(i + 1);
-        k.view_mut((rj, zx(i)), (NX, NX)).copy_from(&d.a);
-        k.view_mut((rj, zu(i)), (NX, NU)).copy_from(&d.b);
-        k.view_mut((rj, zx(i + 1)), (NX, NX)).copy_from(&(-eye));
-        r.rows_mut(rj, NX).copy_from(&(-d.c));
-    }
-    // Symmetric: constraint columns = transpose of the rows.
-    let g = k.view((nz, 0), (nc, nz)).into_owned();
-    k.view_mut((0, nz), (nz, nc)).copy_from(&g.transpose());
-    let eta = k.lu().solve(&r).expect("dense KKT matrix is singular");
-    let x = (0..=t).map(|i| SVector::<f64, NX>::from_iterator(eta.rows(zx(i), NX).iter().cloned())).collect();
-    let u = (0..=t).map(|i| SVector::<f64, NU>::from_iterator(eta.rows(zu(i), NU).iter().cloned())).collect();
-    // Stationarity in x_i: H z + g + A_iᵀν_{i+1} − ν_i = 0, so ν_i = ∂(cost-to-go)/∂x_i = λ_i.
-    let lambda = (0..=t).map(|j| SVector::<f64, NX>::from_iterator(eta.rows(row(j), NX).iter().cloned())).collect();
-    LqSolution { x, u, lambda }
 }
 
 #[cfg(test)]

@@ -17,6 +17,7 @@
 //!   `pullback`);
 //! - the Burn op (`op`: [`mpc_first_input`], [`MpcBackend`]).
 
+mod backward;
 mod batch;
 mod cartpole;
 mod check;
@@ -30,7 +31,8 @@ mod quadrotor;
 mod solver;
 mod unroll;
 
-pub use batch::{Batch, BatchGradients, FirstInputSensitivity, MpcBatch, backward_batch, first_inputs, is_lean, solve_batch, solve_batch_for_gradients, with_linearisation};
+pub use backward::{BatchGradients, backward_batch};
+pub use batch::{Batch, FirstInputSensitivity, MpcBatch, first_inputs, is_lean, solve_batch, solve_batch_for_gradients, with_linearisation};
 #[cfg(test)]
 pub(crate) use batch::{test_batch, test_inputs};
 pub use cartpole::CartPole;

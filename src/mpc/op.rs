@@ -34,7 +34,8 @@ use burn::tensor::{DType, Tensor, TensorData, try_read_sync};
 
 use std::any::Any;
 
-use super::batch::{Batch, BatchGradients, backward_batch, first_inputs, solve_batch, solve_batch_for_gradients};
+use super::backward::{BatchGradients, backward_batch};
+use super::batch::{Batch, first_inputs, solve_batch, solve_batch_for_gradients};
 use super::plant::{MpcProblem, Plant};
 use super::solver::Solution;
 
@@ -98,9 +99,9 @@ const CONVERT_CHUNK: usize = 1 << 14;
 
 fn read_host<B: Backend>(t: FloatTensor<B>) -> Vec<f64> {
     // A tensor whose buffer is shared (a leaf the caller keeps to read its gradient) is
-    // copied out by NdArray element by element through a dynamic-rank iterator, ~10× slower
-    // than one vectorised pass; x·1 (exact) is such a pass and leaves a tensor the read can
-    // take without copying.
+    // copied out by NdArray element by element through a dynamic-rank iterator, many times
+    // slower than one vectorised pass; x·1 (exact) is such a pass and leaves a tensor the
+    // read can take without copying.
     let t = B::float_mul_scalar(t, 1.0f64.into());
     let data = try_read_sync(B::float_into_data(t))
         .expect("the MPC op needs synchronous reads from the device")

@@ -29,6 +29,9 @@ use super::lq::{LqError, LqProblem, LqSolution, Regularisation, RiccatiFactor, S
 use super::pcg::{PcgOptions, solve_pcg};
 use super::plant::{MpcProblem, Plant, ReferenceOf, StateOf, Vector};
 
+mod stats;
+pub use stats::{Fallback, GradientPath, GradientPathCounts, SolveStats, gradient_path_counts};
+
 /// How each LQ subproblem is solved.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "kebab-case")]
@@ -84,87 +87,6 @@ impl Default for SqpOptions {
 /// [1e-12, 1e-11): at 1e-11 the fixed-point path stays more than an order of magnitude
 /// inside the 1e-6 the tests ask of the op.
 pub const DEFAULT_FIXED_POINT_TOL: f64 = 1e-11;
-
-/// Which derivative the backward computes for a problem (decided by the forward, from the
-/// solve's own convergence measure; see the module doc).
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
-pub enum GradientPath {
-    /// The iterations that ran, differentiated one by one: each LQ step by its IFT, chained
-    /// backward through the iterates (exact for the computation that ran; with one
-    /// iteration, the IFT of the single LQ step).
-    Unrolled,
-    /// The IFT of the converged fixed point of the SQP map (the solve met
-    /// [`SqpOptions::fixed_point_tol`]).
-    FixedPoint,
-    /// The solve fell back to hover: the output does not depend on Q, P or x̃ and the
-    /// gradient is zero.
-    Zero,
-}
-
-/// How many problems of a batch took each gradient path.
-#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
-pub struct GradientPathCounts {
-    /// Problems differentiated through their iterations ([`GradientPath::Unrolled`]).
-    pub unrolled: usize,
-    /// Converged problems differentiated by the fixed-point IFT.
-    pub fixed_point: usize,
-    /// Fallbacks (zero gradient).
-    pub zero: usize,
-}
-
-impl GradientPathCounts {
-    /// Adds another batch's counts.
-    pub fn add(&mut self, other: &Self) {
-        self.unrolled += other.unrolled;
-        self.fixed_point += other.fixed_point;
-        self.zero += other.zero;
-    }
-}
-
-/// Counts the gradient path of every solution.
-pub fn gradient_path_counts<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(solutions: &[Solution<M, NX, NU>]) -> GradientPathCounts {
-    let mut c = GradientPathCounts::default();
-    for s in solutions {
-        match s.stats.gradient_path {
-            GradientPath::Unrolled => c.unrolled += 1,
-            GradientPath::FixedPoint => c.fixed_point += 1,
-            GradientPath::Zero => c.zero += 1,
-        }
-    }
-    c
-}
-
-/// Why a solve fell back to the hover input.
-#[derive(Clone, Copy, Debug, PartialEq, Eq)]
-pub enum Fallback {
-    /// x̃, Q or P held a non-finite number.
-    NonFiniteInput,
-    /// Q_uu stayed indefinite after regularisation.
-    Indefinite,
-    /// The solution was not finite.
-    NonFiniteOutput,
-}
-
-/// What the solver did.
-#[derive(Clone, Debug, PartialEq)]
-pub struct SolveStats {
-    /// SQP iterations run (LQ solves).
-    pub iterations: usize,
-    /// ‖∇_u J‖∞ at the last nominal trajectory.
-    pub kkt_residual: f64,
-    /// ‖∇_u J‖∞ at the initial guess (the reference of [`SqpOptions::fixed_point_tol`]).
-    pub initial_kkt_residual: f64,
-    /// Stages whose Q_uu needed regularisation (summed over iterations).
-    pub regularised_stages: usize,
-    /// Line searches that found no decrease.
-    pub stalled: usize,
-    /// Set when the output is the hover fallback.
-    pub fallback: Option<Fallback>,
-    /// With PCG: the last forward solve's relative residual ‖γ − Sλ‖/‖γ‖ (NaN with Riccati).
-    pub pcg_residual: f64,
-    /// The derivative the backward takes for this problem.
-    pub gradient_path: GradientPath,
-}
 
 /// One MPC problem instance.
 pub struct Instance<'a, M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
@@ -224,7 +146,7 @@ pub struct Solution<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// Its inputs.
     pub nominal_inputs: Vec<Vector<NU>>,
     /// The last LQ subproblem (A_i, B_i, H_i, g_i). [`super::batch::solve_batch`] with the
-    /// Riccati solver leaves `lq.costs` empty: they are 40 % of a solution's memory and
+    /// Riccati solver leaves `lq.costs` empty: they are a large part of a solution's memory and
     /// only the x̃ and multi-iteration gradients read them, which rebuild them from the
     /// nominal ([`build_costs`], the same numbers).
     pub lq: LqProblem<NX, NU>,
@@ -275,8 +197,9 @@ pub type MpcSolution = Solution<crate::quadrotor::Quadrotor, 12, 4>;
 ///
 /// The next iterate is the rollout from x̃ of u_i = ū_i + α k_i + K_i (x_i ⊟ x̄_i), with
 /// k_i = δu*_i − K_i δx*_i; its nominal is the next step's (or the solution's) nominal.
-/// The LQ data are not kept: the backward rebuilds them from the nominal (about 12 % of the
-/// step's backward), so that a step holds about 9 kB at T = 10 instead of 45 kB.
+/// The LQ data are not kept: the backward rebuilds them from the nominal (a small part of
+/// the step's backward), so that a step holds its nominal, its factorisation and its
+/// solution alone.
 pub struct Step<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// Nominal states x̄_i of this iteration, i = 0..T.
     pub states: Vec<StateOf<M, NX, NU>>,
@@ -448,7 +371,7 @@ pub(crate) fn start<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
     // vehicle's box (the soft box lets a plan leave it, and an open-loop rollout of such
     // inputs from a new state can tumble). It is used only where its rollout costs no more
     // than the hover rollout's: a one-iteration Gauss-Newton step from a tumbling nominal
-    // is what made the shifted guess diverge (issue 29), and the hover guess bounds it.
+    // is what made the shifted guess diverge, and the hover guess bounds it.
     let us: Vec<Vector<NU>> = match inst.warm_start {
         Some(w) if w.len() == t + 1 && finite_instance(model, inst) => {
             let warm: Vec<Vector<NU>> = (0..=t).map(|i| plant.clamp_input(&w[(i + 1).min(t)])).collect();
@@ -630,121 +553,4 @@ pub(crate) fn finish<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
 }
 
 #[cfg(test)]
-mod tests {
-    use nalgebra::Vector3;
-
-    use super::*;
-    use crate::mpc::config::MpcConfig;
-    use crate::mpc::quadrotor::problem::{NW, Reference, SoftConstraints, flat_weights};
-    use crate::quadrotor::{Input, Quadrotor, QuadrotorParams, State, boxminus, boxplus, yaw_quat};
-
-    fn problem() -> (Quadrotor, Vec<f64>, Vec<f64>, SoftConstraints) {
-        let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
-        let (q, p) = MpcConfig::default().fixed_weights(&crate::quadrotor::QuadrotorParams::default().hover_input());
-        let (q, p) = (flat_weights(&q), flat_weights(&p));
-        let soft = SoftConstraints {
-            weight: 20.0,
-            obstacle_weight: 50.0,
-            sharpness: 1.0,
-            obstacle_sharpness: 30.0,
-            u_min: model.params.input_min(),
-            u_max: model.params.input_max(),
-            spheres: Vec::new(),
-            margin_m: 0.1,
-            terminal: None,
-        };
-        (model, q, p, soft)
-    }
-
-    fn instance<'a>(q: &'a [f64], p: &'a [f64], soft: &'a SoftConstraints) -> MpcInstance<'a> {
-        MpcInstance {
-            x0: State::at_rest(Vector3::new(0.15, -0.1, 0.45), 0.1),
-            reference: Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: yaw_quat(0.2) },
-            q,
-            p,
-            soft,
-            warm_start: None,
-        }
-    }
-
-    #[test]
-    fn more_sqp_iterations_converge_on_a_nominal_problem() {
-        let (model, q, p, soft) = problem();
-        let inst = instance(&q, &p, &soft);
-        let residual = |k: usize| {
-            let s = solve(&model, &SqpOptions { iterations: k, ..SqpOptions::default() }, &inst);
-            assert_eq!(s.stats.fallback, None);
-            s.stats.kkt_residual
-        };
-        let r: Vec<f64> = [1, 2, 4, 8, 30].iter().map(|&k| residual(k)).collect();
-        for w in r.windows(2) {
-            assert!(w[1] < w[0], "KKT residual did not decrease: {r:?}");
-        }
-        assert!(r[4] < 1e-6 * r[0], "not converged after 30 iterations: {r:?}");
-    }
-
-    #[test]
-    fn non_finite_input_falls_back_to_hover() {
-        let (model, q, p, soft) = problem();
-        let mut inst = instance(&q, &p, &soft);
-        inst.x0.v.x = f64::NAN;
-        let s = solve(&model, &SqpOptions::default(), &inst);
-        assert_eq!(s.stats.fallback, Some(Fallback::NonFiniteInput));
-        assert_eq!(s.u0, model.params.hover_input());
-        let mut bad_q = q.clone();
-        bad_q[3 * NW + 2] = f64::INFINITY;
-        let inst = MpcInstance { q: &bad_q, ..instance(&q, &p, &soft) };
-        assert_eq!(solve(&model, &SqpOptions::default(), &inst).stats.fallback, Some(Fallback::NonFiniteInput));
-    }
-
-    #[test]
-    fn predicted_trajectory_starts_at_the_observed_state_and_follows_the_lq_model() {
-        let (model, q, p, soft) = problem();
-        let inst = instance(&q, &p, &soft);
-        let s = solve(&model, &SqpOptions::default(), &inst);
-        assert!(boxminus(&s.states[0], &inst.x0).amax() < 1e-12);
-        // The first step of the prediction moves toward the target (dx < 0 from x = 0.15).
-        let sol = s.lq_solution.as_ref().unwrap();
-        assert_eq!(s.u0, s.nominal_inputs[0] + sol.u[0]);
-        assert!(s.states[s.states.len() - 1].p.x < inst.x0.p.x);
-    }
-
-    /// Issue 29: the shifted warm start, flown in closed loop for 400 steps from a 1.5 m
-    /// offset with a seeded disturbance on every step, stays finite, never falls back, and
-    /// its solution costs (the MPC's own objective at the solved plan) no more than the
-    /// solution from the hover guess at the same state, within 10 % at any step and on
-    /// average below it. Before the fix the same loop diverged (KKT residual 1e307).
-    #[test]
-    fn the_shifted_warm_start_stays_finite_and_within_the_hover_solutions_cost() {
-        use rand::{Rng, SeedableRng};
-        let model = Quadrotor::new(QuadrotorParams::default()).unwrap();
-        let cfg = MpcConfig::default();
-        let (q, p) = cfg.fixed_weights(&crate::quadrotor::QuadrotorParams::default().hover_input());
-        let (q, p) = (flat_weights(&q), flat_weights(&p));
-        let soft = cfg.soft_constraints(&model.params, Vec::new());
-        let opts = cfg.sqp_options();
-        let reference = Reference { p: Vector3::new(1.0, -0.8, 1.2), q_d: yaw_quat(2.5) };
-        let mut x = State::at_rest(Vector3::new(0.0, 0.0, 0.5), -0.4);
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(29);
-        let mut plan: Option<Vec<Input>> = None;
-        let (mut worst, mut ratios) = (0.0f64, Vec::new());
-        for k in 0..400 {
-            let inst = MpcInstance { x0: x, reference, q: &q, p: &p, soft: &soft, warm_start: plan.as_deref() };
-            let warm = solve(&model, &opts, &inst);
-            let hover = solve(&model, &opts, &MpcInstance { warm_start: None, ..inst.clone() });
-            for s in [&warm, &hover] {
-                assert_eq!(s.stats.fallback, None, "step {k}");
-                assert!(s.stats.kkt_residual.is_finite() && s.u0.iter().all(|v| v.is_finite()), "step {k}");
-            }
-            let (cw, ch) = (total_cost(&model, &inst, &warm.states, &warm.inputs), total_cost(&model, &inst, &hover.states, &hover.inputs));
-            worst = worst.max(cw / ch);
-            ratios.push(cw / ch);
-            plan = Some(warm.inputs.clone());
-            let d = crate::quadrotor::Tangent::from_fn(|_, _| rng.random_range(-0.5..0.5) * model.params.dt_s);
-            x = boxplus(&model.step(&x, &model.params.clamp_input(&warm.u0)), &d);
-        }
-        let mean = ratios.iter().sum::<f64>() / ratios.len() as f64;
-        assert!(worst <= 1.1 && mean <= 1.0, "warm/hover solution cost: worst {worst:.4}, mean {mean:.4}");
-        assert!((x.p - reference.p).norm() < 0.1, "the warm-started loop reached the target: {:.3} m off", (x.p - reference.p).norm());
-    }
-}
+mod tests;

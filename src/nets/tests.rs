@@ -1,4 +1,6 @@
 use super::*;
+use burn::tensor::TensorData;
+use crate::mpc::MpcConfig;
 use crate::device::{DeviceChoice, init_device};
 
 fn device() -> Device {

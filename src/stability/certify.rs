@@ -22,25 +22,25 @@
 //! column ([`super::tight`]) and the local certificate of the flown loop ([`super::local`]),
 //! reported by [`super::tight_report`].
 
-use rand::{Rng, SeedableRng};
-use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use burn::tensor::{Device, Tensor, TensorData};
+use burn::tensor::{Tensor, TensorData};
 
 use super::bounds::{BoundForm, network_bounds, scalar};
-use super::local::{MultiStep, SampleStep, Variational, history_jacobians, local_sample, step_blocks, whole_step_jacobian};
+use super::local::{MultiStep, SampleStep, Variational, local_sample, step_blocks};
 use super::metric::{DareOptions, Mat12, MpcBounds, mpc_bounds};
-use super::tight::{mpc_jacobians, mpc_tight, network_tight, raw_jacobians};
+use super::tight::{mpc_tight, network_tight, raw_jacobians};
 use super::tight_report::{LocalReport, SoundInputs, TightReport, format_multistep, format_tight, local_report, tight_report};
 use super::domain::CertDomain;
-use super::{Margin, NetScalars, StabilityConfig, margin, regulariser};
-use crate::control::Controller;
+use super::regulariser::{MpcSamples, regulariser_term};
+pub use super::block_check::{check_block, check_block_scaled};
+pub use super::flown::{FlownJacobians, flown_jacobians, loop_spread, variational_step};
+use super::flown::inputs_of;
+use super::{Margin, NetScalars, StabilityConfig, margin};
 use crate::env::{BatchEnv, ResetMode, ScenarioConfig, StepOutcome};
 use crate::mpc::VecW;
-use crate::nets::DissBlock;
-use crate::nets::policy::{NetPolicy, PolicyStep};
-use crate::quadrotor::{Input, Quadrotor};
+use crate::nets::policy::NetPolicy;
+use crate::quadrotor::Quadrotor;
 use crate::rng::EnvRng;
 
 /// What `stac certify` samples.
@@ -79,7 +79,7 @@ fn multistep_horizons(steps: usize) -> Vec<usize> {
     h
 }
 
-pub use super::report::{BlockCheck, BlockReport, LoopSpread, MarginReport, Spread};
+pub use super::report::{BlockCheck, BlockReport, LoopSpread, MarginReport, Spread, TightBlockCheck};
 use super::report::margin_summary;
 
 /// Everything `stac certify` prints.
@@ -204,138 +204,6 @@ fn margin_report(net: &NetScalars, mpc: &[MpcBounds], skipped: usize) -> MarginR
     let ms: Vec<Margin> = mpc.iter().map(|m| margin(net, m)).collect();
     let rho = mpc.iter().map(|x| x.rho).fold(0.0, f64::max);
     margin_summary(net, &ms, rho, skipped)
-}
-
-/// Runs the empirical block check (see the module doc) with `a`, `b` in both forms.
-pub fn check_block(block: &DissBlock, seq_len: usize, bounds: [[f64; 2]; 2], pairs: usize, seed: u64, device: &Device) -> BlockCheck {
-    check_block_scaled(block, seq_len, bounds, pairs, seed, 1.0, device)
-}
-
-/// [`check_block`] for inputs with entries in [−r, r] (the token scale r).
-pub fn check_block_scaled(block: &DissBlock, seq_len: usize, bounds: [[f64; 2]; 2], pairs: usize, seed: u64, r_in: f32, device: &Device) -> BlockCheck {
-    let d = block.d_model();
-    let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0xB10C);
-    let n = pairs.max(1);
-    let per = seq_len * d;
-    let (mut z1, mut p1, mut z2, mut p2) = (vec![0f32; n * per], vec![0f32; n * per], vec![0f32; n * per], vec![0f32; n * per]);
-    let scales = [1e-3f32, 1e-2, 1e-1, 0.5, 1.0];
-    for k in 0..n {
-        let flat = k % 2 == 1; // nearly constant rows
-        let which = k % 3; // 0: z, 1: p, 2: both
-        let r = scales[(k / 6) % scales.len()];
-        let range = k * per..(k + 1) * per;
-        for row in 0..seq_len {
-            let (cz, cp) = (rng.random_range(-0.9f32..0.9), rng.random_range(-0.9f32..0.9));
-            for j in 0..d {
-                let idx = range.start + row * d + j;
-                let draw = |rng: &mut ChaCha8Rng, c: f32| if flat { c + rng.random_range(-0.01f32..0.01) } else { rng.random_range(-1f32..1.0) };
-                z1[idx] = draw(&mut rng, cz);
-                p1[idx] = draw(&mut rng, cp);
-                let sign = |rng: &mut ChaCha8Rng| if rng.random_bool(0.5) { r } else { -r };
-                let dz = if which != 1 { sign(&mut rng) * rng.random_range(0.5f32..1.0) } else { 0.0 };
-                let dp = if which != 0 { sign(&mut rng) * rng.random_range(0.5f32..1.0) } else { 0.0 };
-                z2[idx] = (z1[idx] + dz).clamp(-1.0, 1.0);
-                p2[idx] = (p1[idx] + dp).clamp(-1.0, 1.0);
-            }
-        }
-    }
-    for v in [&mut z1, &mut p1, &mut z2, &mut p2] {
-        v.iter_mut().for_each(|x| *x *= r_in);
-    }
-    let t = |v: &[f32]| Tensor::<3>::from_data(TensorData::new(v.to_vec(), [n, seq_len, d]), device);
-    let f1: Vec<f32> = block.forward(t(&z1), t(&p1)).into_data().iter::<f32>().collect();
-    let f2: Vec<f32> = block.forward(t(&z2), t(&p2)).into_data().iter::<f32>().collect();
-    let maxdiff = |a: &[f32], b: &[f32]| a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).abs()).fold(0.0, f64::max);
-    let mut check = BlockCheck { pairs: n, max_ratio_sound: 0.0, max_ratio_paper: 0.0, empirical_a: 0.0, empirical_b: 0.0 };
-    for k in 0..n {
-        let r = k * per..(k + 1) * per;
-        let (dz, dp) = (maxdiff(&z1[r.clone()], &z2[r.clone()]), maxdiff(&p1[r.clone()], &p2[r.clone()]));
-        let df = maxdiff(&f1[r.clone()], &f2[r]);
-        if dz + dp == 0.0 {
-            continue;
-        }
-        let [[a_paper, a_sound], [b_paper, b_sound]] = bounds;
-        check.max_ratio_sound = check.max_ratio_sound.max(df / (a_sound * dz + b_sound * dp));
-        check.max_ratio_paper = check.max_ratio_paper.max(df / (a_paper * dz + b_paper * dp));
-        if dp == 0.0 {
-            check.empirical_a = check.empirical_a.max(df / dz);
-        }
-        if dz == 0.0 {
-            check.empirical_b = check.empirical_b.max(df / dp);
-        }
-    }
-    check
-}
-
-/// The exact Jacobians of the first `k` solves of `eval` (four IFT backward passes) and
-/// their chains through the network ([`history_jacobians`]).
-#[derive(Clone, Debug)]
-pub struct FlownJacobians {
-    /// The normalised histories `[k, L, 17]` the network read.
-    pub hist: Vec<f32>,
-    /// ∂u*₀/∂(Q, P) and ∂u*₀/∂x̃ per solve.
-    pub mpc: Vec<super::tight::MpcJacobian>,
-    /// ∂u*₀/∂h per solve `[4, L·17]`.
-    pub history: Vec<nalgebra::DMatrix<f64>>,
-}
-
-/// [`FlownJacobians`] of the first `k` environments of `env` at the policy's evaluation `eval`.
-pub fn flown_jacobians(policy: &NetPolicy, env: &BatchEnv, eval: &PolicyStep, k: usize) -> FlownJacobians {
-    let l = env.history_len();
-    let span = k * (policy.mpc.horizon + 1) * 16;
-    let hist: Vec<f32> = policy.histories(env).into_data().iter::<f32>().take(k * l * crate::env::OBS_DIM).collect();
-    let widen = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
-    let mpc = mpc_jacobians(&eval.batch, &eval.solutions[..k], &widen(&eval.q[..span]), &widen(&eval.p[..span]));
-    let history = history_jacobians(&policy.net, &policy.cost, &hist, l, &mpc, &policy.device);
-    FlownJacobians { hist, mpc, history }
-}
-
-/// Advances the variational equation by one step along the first trajectories of `env`
-/// (as many as `variational` follows, at most as many as `jac` holds), with the whole
-/// step's Jacobian through the controller that flies: `eval` is the policy's evaluation
-/// on `env` at this step, `inv_std` the normaliser's 1/σ_j.
-pub fn variational_step(policy: &NetPolicy, model: &Quadrotor, env: &BatchEnv, eval: &PolicyStep, jac: &FlownJacobians, inv_std: &[f32], variational: &mut Variational) {
-    let observed = env.config().mpc_state == crate::env::MpcState::Observed;
-    for i in 0..variational.trajectories().min(jac.mpc.len()) {
-        if !variational.alive(i) {
-            continue;
-        }
-        let u = policy.scaling.denormalise(&eval.mean[i]);
-        let sample = SampleStep { state: env.state(i), noisy: env.observed(i), input: &u, target: env.target(i), obstacle: env.obstacle(i), observed };
-        variational.step(i, &whole_step_jacobian(model, &sample, &jac.mpc[i].du_dx, &jac.history[i], inv_std));
-    }
-}
-
-fn inputs_of(policy: &NetPolicy, means: &[[f32; 4]]) -> Vec<Input> {
-    means.iter().map(|a| policy.scaling.denormalise(a)).collect()
-}
-
-/// Two noise draws from the same starts; see the module doc.
-pub fn loop_spread(policy: &mut NetPolicy, model: &Quadrotor, scenario: &ScenarioConfig, episodes: usize, steps: usize, seed: u64) -> anyhow::Result<LoopSpread> {
-    let make = || BatchEnv::new(model.clone(), scenario.clone(), ResetMode::Train, episodes, false, &mut EnvRng::new(seed, episodes));
-    let (mut e1, mut e2) = (make()?, make()?);
-    let (mut r1, mut r2) = (EnvRng::new(seed.wrapping_add(1), episodes), EnvRng::new(seed.wrapping_add(2), episodes));
-    let mut out = vec![StepOutcome::default(); episodes];
-    let mut max_spread = vec![0.0f64; episodes];
-    let mut last = vec![0.0f64; episodes];
-    let (mut u1, mut u2) = (vec![Input::zeros(); episodes], vec![Input::zeros(); episodes]);
-    for _ in 0..steps {
-        policy.act(&e1, &mut u1);
-        policy.act(&e2, &mut u2);
-        let alive: Vec<bool> = (0..episodes).map(|i| !e1.is_done(i) && !e2.is_done(i)).collect();
-        e1.step(&u1, &mut r1, &mut out)?;
-        e2.step(&u2, &mut r2, &mut out)?;
-        for i in (0..episodes).filter(|i| alive[*i]) {
-            let d = (e1.state(i).p - e2.state(i).p).abs().max();
-            max_spread[i] = max_spread[i].max(d);
-            last[i] = d;
-        }
-    }
-    Ok(LoopSpread {
-        episodes,
-        max_spread_m: Spread::of(max_spread.into_iter()),
-        final_spread_m: Spread::of(last.into_iter()),
-    })
 }
 
 /// Evaluates the certificate of `policy`'s network (see the module doc).
@@ -491,25 +359,23 @@ pub fn certify(
     if tty {
         eprintln!("\r  {} states sampled; the block check and the loop spread follow{:20}", mpc.len() + skipped + outside[0] + outside[1], "");
     }
-    let spread = |f: &dyn Fn(&MpcBounds) -> f64| Spread::of(mpc.iter().map(f));
     let sound_scalars = NetScalars::from_bounds(&bounds, BoundForm::Sound);
     let paper_scalars = NetScalars::from_bounds(&bounds, BoundForm::Paper);
-    let regulariser_value = if mpc.is_empty() {
-        f64::NAN
-    } else if stability.form == super::RegulariserForm::Tight {
-        let log_gain = super::tight_reg::log_network_gain(&policy.net, &gains, stability.domain.obs_state_gain_l2(), &mut Default::default());
-        super::tight_reg::tight_regulariser(log_gain, &tight, stability.coef, stability.ratio_target).map_or(f64::NAN, |(r, _)| scalar(&r))
-    } else {
-        let q = Tensor::<3>::from_data(TensorData::new(q_rows, [mpc.len(), stages, 16]), &device);
-        scalar(&regulariser(&bounds, q, &mpc, stability).0)
-    };
+    // The trainer's regulariser, on the certificate's samples.
+    let samples = MpcSamples { rows: (0..mpc.len()).collect(), bounds: mpc, tight };
+    let q = Tensor::<3>::from_data(TensorData::new(q_rows, [samples.rows.len(), stages, 16]), &device);
+    let regulariser_value =
+        regulariser_term(&policy.net, stability, &gains, &policy.cost, scenario.history_len, &samples, q, &mut Default::default()).map_or(f64::NAN, |(r, _)| scalar(&r));
+    let MpcSamples { bounds: mpc, tight, .. } = samples;
+    let spread = |f: &dyn Fn(&MpcBounds) -> f64| Spread::of(mpc.iter().map(f));
+    let net_tight = network_tight(&policy.net, &gains, stability.domain.obs_state_gain_l2());
     let block_check = policy.net.block.as_ref().zip(block.as_ref()).map(|(b, r)| {
-        check_block_scaled(b, scenario.history_len, [r.a_delta, r.b_delta], opts.pairs, opts.seed, policy.net.token_scale as f32, &device)
+        let tight = net_tight.block.as_ref().map(|t| [t.a_delta, t.b_delta]);
+        check_block_scaled(b, scenario.history_len, [r.a_delta, r.b_delta], tight, opts.pairs, opts.seed, policy.net.token_scale as f32, &device)
     });
     let loop_spread = loop_spread(policy, model, scenario, n, opts.steps, opts.seed)?;
     let sound = margin_report(&sound_scalars, &mpc, skipped);
     let paper = margin_report(&paper_scalars, &mpc, skipped);
-    let net_tight = network_tight(&policy.net, &gains, stability.domain.obs_state_gain_l2());
     let tight = {
         let mut report = tight_report(&net_tight, &tight, &SoundInputs { block: block.as_ref(), net: &sound_scalars, margin: &sound, mpc: &mpc, skipped });
         with_shift(&mut report, &net_tight, &tight, &mpc, &shifts, &mut runs);
@@ -658,10 +524,17 @@ pub fn format_report(r: &CertifyReport) -> String {
     let _ = writeln!(s, "\nregulariser ({label}): {formula} = {}", e(r.regulariser));
     if let Some(c) = &r.block_check {
         let _ = writeln!(s, "\nempirical δISS check of the block, {} random input pairs", c.pairs);
+        let _ = writeln!(s, "  in |·|_max (entrywise), against the sound and paper constants:");
         let _ = writeln!(s, "  max |δf| / (A_δ|δz| + B_δ|δp|), sound     {:>12}   (≤ 1: bound holds)", e(c.max_ratio_sound));
         let _ = writeln!(s, "  max |δf| / (A_δ|δz| + B_δ|δp|), paper     {:>12}", e(c.max_ratio_paper));
-        let _ = writeln!(s, "  largest observed |δf|/|δz| (p fixed)      {:>12}   vs A_δ", e(c.empirical_a));
-        let _ = writeln!(s, "  largest observed |δf|/|δp| (z fixed)      {:>12}   vs B_δ", e(c.empirical_b));
+        let _ = writeln!(s, "  largest observed |δf|/|δz| (p fixed)      {:>12}   vs sound / paper A_δ", e(c.empirical_a));
+        let _ = writeln!(s, "  largest observed |δf|/|δp| (z fixed)      {:>12}   vs sound / paper B_δ", e(c.empirical_b));
+        if let Some(t) = &c.tight {
+            let _ = writeln!(s, "  in |·|₂,∞ (largest row ℓ2 norm), against the tight constants:");
+            let _ = writeln!(s, "  max |δf| / (A_δ|δz| + B_δ|δp|), tight     {:>12}   (≤ 1: bound holds)", e(t.max_ratio));
+            let _ = writeln!(s, "  largest observed |δf|/|δz| (p fixed)      {:>12}   vs tight A_δ", e(t.empirical_a));
+            let _ = writeln!(s, "  largest observed |δf|/|δp| (z fixed)      {:>12}   vs tight B_δ", e(t.empirical_b));
+        }
     }
     let l = &r.loop_spread;
     let _ = writeln!(s, "\nclosed loop: {} episode pairs, same start, different noise draws", l.episodes);
@@ -670,102 +543,4 @@ pub fn format_report(r: &CertifyReport) -> String {
     s.push_str(&format_tight(&r.tight, &r.local, &r.loop_spread, &r.verdicts));
     s.push_str(&format_multistep(&r.multistep));
     s
-}
-
-#[cfg(test)]
-mod verdict_tests {
-    use super::*;
-
-    #[test]
-    fn a_skipped_sample_fails_a_sampled_verdict_and_every_line_names_its_kind() {
-        let all = Coverage { evaluated: 40, skipped: 0, outside_tilt: 0, outside_yaw: 0 };
-        let runs: Vec<usize> = (0..40).map(|i| i / 5).collect();
-        let pass = RunCheck::of(&runs, &[true; 40], &[]);
-        let v = Verdict::sampled("x > 0", VerdictKind::SampledModel, 40, &all, pass, "p");
-        assert!(v.holds);
-        assert!(v.statement.starts_with("HOLDS on the 40 sampled states in X̃"), "{}", v.statement);
-        assert!(v.statement.contains("not over X̃") && v.statement.contains("sampled check of a model of the MPC"), "{}", v.statement);
-        // One state that could not be evaluated: the verdict fails, whatever the others say.
-        let one_skipped = Coverage { skipped: 1, ..all };
-        let v = Verdict::sampled("x > 0", VerdictKind::SampledModel, 40, &one_skipped, RunCheck::of(&runs, &[true; 40], &[8]), "p");
-        assert!(!v.holds);
-        assert!(v.statement.starts_with("FAILS: 40 of 41") && v.statement.contains("1 could not be evaluated and count against it"), "{}", v.statement);
-        // Nothing evaluated never holds.
-        let none = Verdict::sampled("x > 0", VerdictKind::SampledFlown, 0, &Coverage::default(), RunCheck::of(&[], &[], &[]), "p");
-        assert!(!none.holds && none.statement.contains("nothing is bounded"), "{}", none.statement);
-        // States outside X̃ are said, not counted as passing.
-        let outside = Coverage { outside_yaw: 7, ..all };
-        let v = Verdict::sampled("x > 0", VerdictKind::SampledFlown, 40, &outside, pass, "p");
-        assert!(v.holds && v.statement.contains("7 more lie outside X̃"), "{}", v.statement);
-        assert!(v.line().contains("sampled check of the flown loop's linearisation"));
-        let d = Verdict::domain_bound("A_δ < 1", false, None);
-        assert!(!d.holds && d.statement.contains("bound over the domain"));
-    }
-
-    #[test]
-    fn the_near_target_verdict_holds_only_when_every_sample_passes_and_says_its_set() {
-        use super::super::common_metric::CommonMetric;
-        let metric = |passing: usize, margin: f64| CommonMetric {
-            samples: 10,
-            mean_spectral_radius: 0.95,
-            max_spectral_radius: 0.97,
-            jsr_lower: 0.97,
-            initial_worst_rate: 1.1,
-            worst_rate: 1.0 - margin,
-            mean_rate: 0.96,
-            worst_gamma: 1e-4,
-            margin,
-            passing,
-            condition: 10.0,
-            fitted_on: 12,
-            fit_passing: 12,
-            passes: (0..10).map(|i| i < passing).collect(),
-        };
-        // 22 samples near the target: 12 fitted (even runs), 10 held out (odd runs 1, 3, …, 19).
-        let near = |m: Option<CommonMetric>, samples: usize, held_out: usize| NearTarget { radius_m: 0.15, speed_max_m_s: 0.5, samples, farther: 5, held_out, metric: m };
-        let held_runs: Vec<usize> = (0..10).map(|i| 2 * i + 1).collect();
-        let runs = |m: &CommonMetric| RunCheck::of(&held_runs, &m.passes, &[]);
-        let good = metric(10, 0.01);
-        let v = near(Some(good.clone()), 22, 10).verdict(0, runs(&good), "p");
-        assert!(v.holds && v.kind == VerdictKind::SampledFlown, "{v:?}");
-        assert!(v.statement.starts_with("HOLDS on the 10 held-out sampled states in X̃_near (metric fitted to 12 others)") && v.statement.contains("not over X̃_near") && v.statement.contains("5 more"), "{}", v.statement);
-        assert!(v.statement.contains("none of the 10 independent runs (p, held out) fails it") && v.statement.contains("≤ 25.9 %"), "{}", v.statement);
-        assert!(v.name.contains("0.15 m") && v.name.contains("0.5 m/s"), "{}", v.name);
-        // One failing sample, a skipped one, no sample, no metric, nothing held out: never HOLDS.
-        let bad = metric(9, -0.01);
-        let f = near(Some(bad.clone()), 22, 10).verdict(0, runs(&bad), "p");
-        assert!(!f.holds && f.runs.is_some_and(|r| r.failing == 1 && r.runs == 10), "{f:?}");
-        let skipped = near(Some(good.clone()), 22, 10).verdict(1, RunCheck::of(&held_runs, &good.passes, &[4]), "p");
-        assert!(!skipped.holds && skipped.statement.contains("count against it") && skipped.runs.is_some_and(|r| r.failing == 1 && r.runs == 11), "{}", skipped.statement);
-        let none = RunCheck::of(&[], &[], &[]);
-        assert!(!near(None, 0, 0).verdict(0, none, "p").holds);
-        assert!(near(None, 3, 1).verdict(0, none, "p").statement.contains("not Schur stable"));
-        let unheld = near(None, 3, 0).verdict(0, none, "p");
-        assert!(!unheld.holds && unheld.statement.contains("none left to check it on"), "{}", unheld.statement);
-    }
-
-    #[test]
-    fn the_run_level_bound_counts_runs_not_states() {
-        // Five states from runs 0, 0, 1, 2, 2; one fails in run 2; run 3 could not be evaluated.
-        let r = RunCheck::of(&[0, 0, 1, 2, 2], &[true, true, true, false, true], &[3]);
-        assert_eq!((r.runs, r.failing), (4, 2));
-        assert!((r.rate_upper - crate::eval::stats::binomial_upper(2, 4, RUN_CONFIDENCE)).abs() < 1e-15);
-        // Every state of 32 runs passing: 1 − 0.05^{1/32}, whatever the states per run.
-        let ok = RunCheck::of(&(0..160).map(|i| i / 5).collect::<Vec<_>>(), &[true; 160], &[]);
-        assert_eq!((ok.runs, ok.failing), (32, 0));
-        assert!((ok.rate_upper - (1.0 - 0.05f64.powf(1.0 / 32.0))).abs() < 1e-12, "{ok:?}");
-        assert!(ok.sentence("q").contains("none of the 32 independent runs (q) fails it: at 95 % confidence a fresh run fails it with probability ≤ 8.9 %"), "{}", ok.sentence("q"));
-        assert_eq!(RunCheck::of(&[0, 1], &[false, false], &[]).sentence("q"), "all 2 independent runs (q) fail it");
-    }
-
-    #[test]
-    fn a_skipped_sample_fails_the_margin_report_itself() {
-        // The JSON's `holds` of each margin form, not only the printed verdict.
-        let net = NetScalars { a_delta: 0.1, b_delta: 1.0, l_gamma: 1.0, l_psi: 1.0, memoryless: false };
-        let good = Margin { a_delta: 0.1, b_delta: 1.0, gamma_z: 0.01, gamma_x: 0.01, s: 0.5, spectral: 0.5 };
-        assert!(margin_summary(&net, &[good, good], 0.3, 0).holds);
-        let m = margin_summary(&net, &[good, good], 0.3, 1);
-        assert!(!m.holds);
-        assert!(m.blocking.as_deref().is_some_and(|b| b.contains("1 sampled states could not be evaluated")), "{:?}", m.blocking);
-    }
 }

@@ -67,12 +67,15 @@
 //! is kept (paper and sound columns, and with the tight constants) for fidelity; the
 //! certificate reports both.
 
+mod block_check;
 pub mod bounds;
 pub mod certify;
 pub mod common_metric;
 pub mod domain;
+mod flown;
 pub mod local;
 pub mod metric;
+pub mod regulariser;
 pub mod report;
 pub mod summary;
 pub mod tight;

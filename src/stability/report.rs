@@ -65,17 +65,33 @@ impl BlockReport {
 }
 
 /// The empirical block check.
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, Default, PartialEq, Serialize)]
 pub struct BlockCheck {
     /// Pairs evaluated.
     pub pairs: usize,
-    /// Largest |δf| / (A|δz| + B|δp|), sound constants.
+    /// Largest |δf|_max / (A|δz|_max + B|δp|_max), sound constants (|·|_max).
     pub max_ratio_sound: f64,
-    /// ... paper's constants.
+    /// ... paper's constants (|·|_max).
     pub max_ratio_paper: f64,
-    /// Largest observed |δf|_max / |δz|_max with p fixed (an empirical A_δ).
+    /// Largest observed |δf|_max / |δz|_max with p fixed (an empirical A_δ in |·|_max).
     pub empirical_a: f64,
-    /// Largest observed |δf|_max / |δp|_max with z fixed (an empirical B_δ).
+    /// Largest observed |δf|_max / |δp|_max with z fixed (an empirical B_δ in |·|_max).
+    pub empirical_b: f64,
+    /// The same pairs against the tight constants in their own norm, |·|_{2,∞}.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub tight: Option<TightBlockCheck>,
+}
+
+/// The empirical block check in |·|_{2,∞} (the largest row ℓ2 norm), the tight
+/// constants' norm.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
+pub struct TightBlockCheck {
+    /// Largest |δf|_{2,∞} / (A_δ|δz|_{2,∞} + B_δ|δp|_{2,∞}), tight constants (≤ 1: the
+    /// bound holds on these pairs).
+    pub max_ratio: f64,
+    /// Largest observed |δf|_{2,∞} / |δz|_{2,∞} with p fixed (an empirical tight A_δ).
+    pub empirical_a: f64,
+    /// Largest observed |δf|_{2,∞} / |δp|_{2,∞} with z fixed (an empirical tight B_δ).
     pub empirical_b: f64,
 }
 

@@ -11,24 +11,6 @@ use super::certify::{CertifyReport, RUN_CONFIDENCE, Verdict, VerdictKind};
 /// The widest line the summary prints (characters).
 pub const WIDTH: usize = 120;
 
-/// The kind's column entry.
-fn kind_word(k: VerdictKind) -> &'static str {
-    match k {
-        VerdictKind::DomainBound => "domain",
-        VerdictKind::SampledModel => "model",
-        VerdictKind::SampledFlown => "flown",
-    }
-}
-
-/// The kind in the verdict line.
-fn kind_phrase(k: VerdictKind) -> &'static str {
-    match k {
-        VerdictKind::DomainBound => "over X̃",
-        VerdictKind::SampledModel => "sampled, MPC model",
-        VerdictKind::SampledFlown => "sampled, flown loop",
-    }
-}
-
 /// `text` broken at spaces into lines of at most [`WIDTH`] characters, the first prefixed
 /// by `first`, the others by `rest`; each line ends in a newline.
 fn wrap(text: &str, first: &str, rest: &str) -> String {
@@ -106,7 +88,7 @@ pub fn summary(r: &CertifyReport) -> String {
             });
             format!("[{}]", k + 1)
         });
-        let row = format!("  {:<38} {:<6} {:<6} {:<14} {:<10} {:<8} {}", v.label, kind_word(v.kind), result_word(v), states_cell(v), runs, eps, note.unwrap_or_default());
+        let row = format!("  {:<38} {:<6} {:<6} {:<14} {:<10} {:<8} {}", v.label, v.kind.word(), result_word(v), states_cell(v), runs, eps, note.unwrap_or_default());
         let _ = writeln!(s, "{}", row.trim_end());
     }
     for (k, n) in notes.iter().enumerate() {
@@ -139,13 +121,13 @@ pub fn verdict_line(verdicts: &[Verdict]) -> String {
     }
     // The label's name part (before its condition) and the kind.
     let name = |v: &Verdict| v.label.split(':').next().unwrap_or(&v.label).trim().to_string();
-    let listed = holds.iter().map(|v| format!("{} ({})", name(v), kind_phrase(v.kind))).collect::<Vec<_>>().join("; ");
+    let listed = holds.iter().map(|v| format!("{} ({})", name(v), v.kind.phrase())).collect::<Vec<_>>().join("; ");
     let tail = if fails == 0 { "; every check holds".to_string() } else { format!("; {fails} of {} checks fail", verdicts.len()) };
     let line = format!("verdict: HOLDS: {listed}{tail}");
     if line.chars().count() <= WIDTH {
         return line;
     }
-    let mut kinds: Vec<&str> = holds.iter().map(|v| kind_phrase(v.kind)).collect();
+    let mut kinds: Vec<&str> = holds.iter().map(|v| v.kind.phrase()).collect();
     kinds.dedup();
     format!("verdict: {} of {} checks hold ({}){tail}", holds.len(), verdicts.len(), kinds.join(", "))
 }

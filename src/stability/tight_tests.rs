@@ -551,3 +551,28 @@ fn the_metric_shift_multiplies_the_whole_step_of_the_static_condition() {
     assert!(shifted_static_margin(&net, &m, c_edge * (1.0 + 1e-9)) < 0.0);
     assert!(shifted_static_margin(&net, &m, 1.01) < 0.0, "a 1 % metric change undoes a 0.9 % contraction");
 }
+
+#[test]
+fn the_certificates_block_check_tests_the_tight_constants_in_their_own_norm() {
+    // `stac certify`'s empirical block check against block_tight in |·|₂,∞: the constants
+    // hold on its pairs (entries in [−1, 1], rows of norm ≤ √D), the observed gains stay
+    // below them, and constants a thousand times too small are caught.
+    let d = device();
+    for (seed, gain) in [(4u64, 0.5f32), (5, 2.0)] {
+        let (l, dm) = (3, 4);
+        let block = rand_block(&d, dm, 2, gain, seed);
+        let radius = (dm as f64).sqrt();
+        let bt = block_tight(&block, radius, radius);
+        let r = crate::stability::report::BlockReport::new(&crate::stability::bounds::block_bounds(&block, l, 1e-3, 1.0));
+        let bounds = [r.a_delta, r.b_delta];
+        let c = crate::stability::certify::check_block(&block, l, bounds, Some([bt.a_delta, bt.b_delta]), 600, seed, &d);
+        let t = c.tight.expect("the tight part of the check");
+        assert!(t.max_ratio > 0.0 && t.max_ratio <= 1.0, "seed {seed}: tight ratio {}", t.max_ratio);
+        assert!(t.empirical_a <= bt.a_delta && t.empirical_b <= bt.b_delta, "seed {seed}: {t:?} vs {bt:?}");
+        let too_small = crate::stability::certify::check_block(&block, l, bounds, Some([bt.a_delta * 1e-3, bt.b_delta * 1e-3]), 600, seed, &d);
+        assert!(too_small.tight.unwrap().max_ratio > 1.0, "seed {seed}: constants 1000× too small pass");
+        // The entrywise part is unchanged by the tight one.
+        let without = crate::stability::certify::check_block(&block, l, bounds, None, 600, seed, &d);
+        assert!(without.tight.is_none() && without.max_ratio_sound == c.max_ratio_sound && without.empirical_a == c.empirical_a);
+    }
+}

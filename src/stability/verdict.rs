@@ -29,6 +29,24 @@ impl VerdictKind {
             VerdictKind::SampledFlown => "sampled check of the flown loop's linearisation",
         }
     }
+
+    /// The one word of the summary table's kind column.
+    pub fn word(self) -> &'static str {
+        match self {
+            VerdictKind::DomainBound => "domain",
+            VerdictKind::SampledModel => "model",
+            VerdictKind::SampledFlown => "flown",
+        }
+    }
+
+    /// The kind as the summary's verdict line says it.
+    pub fn phrase(self) -> &'static str {
+        match self {
+            VerdictKind::DomainBound => "over X̃",
+            VerdictKind::SampledModel => "sampled, MPC model",
+            VerdictKind::SampledFlown => "sampled, flown loop",
+        }
+    }
 }
 
 /// The sampled states behind the verdicts.
@@ -313,3 +331,5 @@ pub(super) fn verdicts(
     v
 }
 
+#[cfg(test)]
+mod tests;

@@ -3,6 +3,7 @@
 use nalgebra::Vector3;
 
 use super::*;
+use crate::mpc::backward::backward_batch;
 use crate::mpc::quadrotor::problem::NW;
 use crate::mpc::solver::{MpcInstance, MpcSolution};
 use crate::quadrotor::State;

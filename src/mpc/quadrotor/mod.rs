@@ -27,52 +27,64 @@ impl Plant<12, 4> for Quadrotor {
     /// [p, v, q_w, q_x, q_y, q_z, ω].
     const STATE_LEN: usize = 13;
 
+    #[inline]
     fn state_from_flat(&self, flat: &[f64]) -> Option<State> {
         State::from_array(flat.try_into().ok()?)
     }
 
+    #[inline]
     fn non_finite_state(&self) -> State {
         let mut s = State::at_rest(Vector3::zeros(), 0.0);
         s.p.x = f64::NAN;
         s
     }
 
+    #[inline]
     fn is_finite(&self, x: &State) -> bool {
         x.is_finite()
     }
 
+    #[inline]
     fn step(&self, x: &State, u: &Input) -> State {
         Quadrotor::step(self, x, u)
     }
 
+    #[inline]
     fn jacobians(&self, x: &State, u: &Input) -> (MatXX, MatXU) {
         Quadrotor::jacobians(self, x, u)
     }
 
+    #[inline]
     fn boxplus(&self, x: &State, d: &VecX) -> State {
         boxplus(x, d)
     }
 
+    #[inline]
     fn boxminus(&self, y: &State, x: &State) -> VecX {
         boxminus(y, x)
     }
 
+    #[inline]
     fn nominal_input(&self) -> Input {
         self.params.hover_input()
     }
 
+    #[inline]
     fn input_bounds(&self) -> (Input, Input) {
         (self.params.input_min(), self.params.input_max())
     }
 
+    #[inline]
     fn clamp_input(&self, u: &Input) -> Input {
         self.params.clamp_input(u)
     }
 
+    #[inline]
     fn error(&self, x: &State, r: &Reference) -> VecX {
         error(x, r)
     }
 
+    #[inline]
     fn error_jacobian(&self, x: &State, r: &Reference) -> MatXX {
         let mut e = MatXX::identity();
         e.fixed_view_mut::<3, 3>(6, 6).copy_from(&attitude_error_jacobian(x, r));
@@ -80,6 +92,7 @@ impl Plant<12, 4> for Quadrotor {
     }
 
     /// ∂ℓ/∂q = 2 q ⊗ [0, ∂ℓ/∂δθ] (tangent to |q| = 1); p, v and ω as they are.
+    #[inline]
     fn gradient_to_flat(&self, x: &State, gc: &VecX, out: &mut [f64]) {
         out[..6].copy_from_slice(&gc.as_slice()[..6]);
         let q0 = x.q.into_inner();
@@ -88,6 +101,7 @@ impl Plant<12, 4> for Quadrotor {
         out[10..13].copy_from_slice(&gc.as_slice()[9..12]);
     }
 
+    #[inline]
     fn d_jacobians(&self, x: &State, u: &Input, d: &VecX) -> (MatXX, MatXU) {
         tangent::d_jacobians(self, x, u, d)
     }
@@ -95,6 +109,7 @@ impl Plant<12, 4> for Quadrotor {
     /// The attitude blocks at φ = Log(q_x⁻¹ q_y): ∂w_θ/∂δy_θ = J_r(φ)⁻¹ and
     /// ∂w_θ/∂δx_θ = −J_l(φ)⁻¹ = −J_r(φ)⁻ᵀ; the position, velocity and rate blocks are I
     /// and −I.
+    #[inline]
     fn boxminus_jacobians(&self, y: &State, x: &State) -> (MatXX, MatXX) {
         let (jy_t, jx_t) = boxminus_attitude_jacobians(y, x);
         let (mut jy, mut jx) = (MatXX::identity(), -MatXX::identity());
@@ -103,6 +118,7 @@ impl Plant<12, 4> for Quadrotor {
         (jy, jx)
     }
 
+    #[inline]
     fn boxminus_vjp(&self, y: &State, x: &State, w_bar: &VecX) -> (VecX, VecX) {
         let (jy, jx) = boxminus_attitude_jacobians(y, x);
         let wth = w_bar.fixed_rows::<3>(6).into_owned();
@@ -122,29 +138,37 @@ fn boxminus_attitude_jacobians(y: &State, x: &State) -> (nalgebra::Matrix3<f64>,
 }
 
 impl Cotangent<12, 4> for StageCotangent {
+    #[inline]
     fn from_gradient(g_x: VecX, g_u: VecU) -> Self {
         Self { g_x, g_u, ..Self::default() }
     }
+    #[inline]
     fn sub_g_x(&mut self, v: &VecX) {
         self.g_x -= v;
     }
+    #[inline]
     fn sub_g_u(&mut self, v: &VecU) {
         self.g_u -= v;
     }
+    #[inline]
     fn sub_sym_outer_x(&mut self, a: &VecX, b: &VecX) {
         StageCotangent::sub_sym_outer_x(self, a, b);
     }
+    #[inline]
     fn sub_sym_outer_u(&mut self, a: &VecU, b: &VecU) {
         StageCotangent::sub_sym_outer_u(self, a, b);
     }
+    #[inline]
     fn sub_outer_a(&mut self, c: &VecX, d: &VecX) {
         StageCotangent::sub_outer_a(self, c, d);
     }
+    #[inline]
     fn sub_outer_b(&mut self, c: &VecX, e: &VecU) {
         StageCotangent::sub_outer_b(self, c, e);
     }
 }
 
+#[inline]
 fn w(v: &[f64]) -> VecW {
     VecW::from_column_slice(v)
 }
@@ -154,31 +178,38 @@ impl MpcProblem<12, 4> for Quadrotor {
     type Constraints = SoftConstraints;
     type Cotangent = StageCotangent;
 
+    #[inline]
     fn plant(&self) -> &Quadrotor {
         self
     }
 
+    #[inline]
     fn stage_cost(&self, x: &State, u: &Input, q: &[f64], p: &[f64], r: &Reference, c: &SoftConstraints) -> f64 {
         problem::stage_cost(x, u, &w(q), &w(p), r, c, &self.params)
     }
 
+    #[inline]
     fn terminal_value(&self, x: &State, r: &Reference, c: &SoftConstraints) -> f64 {
         problem::terminal_value(x, r, c)
     }
 
+    #[inline]
     fn quadratise(&self, x: &State, u: &Input, q: &[f64], p: &[f64], r: &Reference, c: &SoftConstraints) -> StageCost {
         problem::quadratise(x, u, &w(q), &w(p), r, c, &self.params)
     }
 
+    #[inline]
     fn add_terminal(&self, sc: &mut StageCost, x: &State, r: &Reference, c: &SoftConstraints) {
         problem::add_terminal(sc, x, r, c);
     }
 
+    #[inline]
     fn decision(&self, x: &State, u: &Input, r: &Reference, out: &mut [f64]) {
         out.copy_from_slice(decision(x, u, r, &self.params).as_slice());
     }
 
     /// W (δx, δu) with W = blockdiag(I, I, Θ, I, I₄).
+    #[inline]
     fn chart_to_decision(&self, x: &State, r: &Reference, dx: &VecX, du: &VecU, out: &mut [f64]) {
         let theta = attitude_error_jacobian(x, r);
         out[..12].copy_from_slice(dx.as_slice());
@@ -188,6 +219,7 @@ impl MpcProblem<12, 4> for Quadrotor {
     }
 
     /// The identity rows except the attitude rows 6..9, Θ times Ẑ's.
+    #[inline]
     fn response_to_decision(&self, x: &State, r: &Reference, z: &StageResponse, out: &mut [[f64; 4]]) {
         let theta = attitude_error_jacobian(x, r);
         for (k, row) in out.iter_mut().enumerate().take(NW) {
@@ -195,6 +227,7 @@ impl MpcProblem<12, 4> for Quadrotor {
         }
     }
 
+    #[inline]
     fn pullback(
         &self,
         x: &State,
@@ -212,6 +245,7 @@ impl MpcProblem<12, 4> for Quadrotor {
         pullback::pullback(&ctx, x, u, &w(q), &w(p), h_uu, cot, last, want_u)
     }
 
+    #[inline]
     fn pullback_weights(&self, x: &State, u: &Input, r: &Reference, cot: &StageCotangent, gq: &mut [f64], gp: &mut [f64]) {
         let (qb, pb) = pullback::pullback_weights(x, u, r, &self.params, cot);
         for k in 0..NW {

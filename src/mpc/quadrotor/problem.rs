@@ -1,4 +1,5 @@
-//! The MPC problem of SPEC §5 and its Gauss-Newton quadratisation.
+//! The quadrotor's MPC problem (docs/design.md, "The differentiable MPC") and its
+//! Gauss-Newton quadratisation.
 //!
 //! Stages i = 0..T, decision ω_i = [e_i; u_i − u_h] ∈ R¹⁶ with the error of x_i to the
 //! reference x^d = (p_d, 0, q_d, 0)
@@ -23,7 +24,7 @@
 //! (negative semidefinite) curvature of −‖p − c‖ are dropped.
 //!
 //! The terminal stage may add the cost-to-go of the infinite-horizon LQR at hover
-//! (`[mpc] terminal_cost = "dare"`, the default; issue 29): e_Tᵀ M e_T with M the DARE
+//! (`[mpc] terminal_cost = "dare"`, the default): e_Tᵀ M e_T with M the DARE
 //! solution of the hover linearisation (A_h, B_h) and the running weights at raw = 0
 //! ([`terminal_metric`]), so that the horizon's end stands in for the rest of the flight.
 //! M is computed once in the yaw-0 frame; for a reference of yaw ψ the term is

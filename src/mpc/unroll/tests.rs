@@ -6,7 +6,8 @@ use nalgebra::Vector3;
 use rayon::prelude::*;
 
 use crate::env::ScenarioKind;
-use crate::mpc::batch::{MpcBatch, backward_batch, backward_batch_with, first_inputs, solve_batch};
+use crate::mpc::backward::{backward_batch, backward_batch_with};
+use crate::mpc::batch::{MpcBatch, first_inputs, solve_batch};
 use crate::mpc::quadrotor::problem::softplus;
 use crate::mpc::solver::{GradientPath, MpcSolution, gradient_path_counts};
 use crate::mpc::plant::Plant;

@@ -219,45 +219,9 @@ impl ChunkCtx<'_> {
         if stab.coef <= 0.0 {
             return None;
         }
-        let m = heads.value.dims()[0];
-        let k = self.cfg.reg_samples.min(m);
-        let stages = self.preset.mpc.horizon + 1;
-        let q_host = host(pm.q.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
-        let p_host = host(pm.p.clone().detach().slice([0..k, 0..stages, 0..16]).reshape([k * stages * 16]));
-        let stage = |v: &[f32], r: usize| (0..stages).map(|s| VecW::from_fn(|c, _| v[(r * stages + s) * 16 + c] as f64)).collect::<Vec<_>>();
-        let dare = DareOptions::default();
-        let widen = |v: &[f32]| v.iter().map(|x| *x as f64).collect::<Vec<f64>>();
-        let (q_wide, p_wide) = (widen(&q_host), widen(&p_host));
-        // The op's solutions under autodiff are lean: their linearisation, rebuilt (the
-        // forward's numbers), for the k samples.
-        let solutions: Vec<MpcSolution> =
-            (0..k).into_par_iter().map(|r| with_linearisation(batch, r, &pm.solutions[r], &q_wide, &p_wide).into_owned()).collect();
-        let consts: Vec<(usize, _)> = (0..k)
-            .into_par_iter()
-            .filter_map(|r| mpc_bounds(self.model, &solutions[r], &stage(&q_host, r), &stage(&p_host, r), &batch.references[r], &dare).ok().map(|c| (r, c)))
-            .collect();
-        if consts.is_empty() {
-            return None;
-        }
-        if stab.form == RegulariserForm::Tight {
-            // The exact MPC side of the tight column on the same samples (four IFT
-            // backward passes and four VJPs through the parameterisation), held constant.
-            // The backward reads problem b of the batch for solution b: the first k.
-            let jacs = mpc_jacobians(batch, &solutions, &q_wide, &p_wide);
-            let raw = host(heads.raw.clone().detach().slice([0..k, 0..stages, 0..32]).reshape([k * stages * 32]));
-            let raw_jacs = raw_jacobians(self.cost, &raw, &jacs, self.device);
-            let tight: Vec<_> = consts.iter().map(|(r, c)| mpc_tight(c, &jacs[*r], &raw_jacs[*r])).collect();
-            let log_gain = log_network_gain(net, &self.obs_gains, stab.domain.obs_state_gain_l2(), pairs);
-            tight_regulariser(log_gain, &tight, stab.coef, stab.ratio_target).map(|(reg, s)| (reg, s.iter().copied().fold(f64::INFINITY, f64::min)))
-        } else {
-            let rows: Vec<i64> = consts.iter().map(|(r, _)| *r as i64).collect();
-            let rows = Tensor::<1, Int>::from_data(TensorData::new(rows, [consts.len()]), self.ad_device);
-            let q_sel = pm.q.clone().select(0, rows);
-            let mpc: Vec<_> = consts.into_iter().map(|(_, c)| c).collect();
-            let bounds = network_bounds(net, &stab.domain.sound_entry_gains(&self.obs_gains), self.cost, self.history_len, stab.sigma_min);
-            let (reg, s) = regulariser(&bounds, q_sel, &mpc, stab);
-            Some((reg, host(s.detach().min())[0] as f64))
-        }
+        let k = self.cfg.reg_samples.min(heads.value.dims()[0]);
+        let samples = MpcSamples::from_op(self.model, batch, &pm.solutions, &pm.q, &pm.p, &heads.raw, self.cost, stab.form, k, self.device);
+        regulariser_term(net, stab, &self.obs_gains, self.cost, self.history_len, &samples, pm.q.clone(), pairs)
     }
 }
 
