@@ -9,8 +9,9 @@
 //!   noise, reward, observation");
 //! - [`control`]: the `Controller` trait and the baselines (cascaded PD, the fixed-weight
 //!   MPC, hover);
-//! - [`mpc`]: the differentiable MPC (problem, batched solver, Burn op with IFT backward;
-//!   "The differentiable MPC");
+//! - [`mpc`]: the differentiable MPC of any plant (the `Plant` trait, batched SQP, Burn op
+//!   with IFT backward; the quadrotor's problem and the cart-pole; "The differentiable MPC",
+//!   docs/your-own-plant.md);
 //! - [`nets`]: the δISS Transformer actor-critic and the memoryless variant ("The networks");
 //! - [`stability`]: network bounds, contraction metric, small-gain margin, regulariser and
 //!   `stac certify` ("The certificate");
@@ -28,6 +29,7 @@
 //!   anything large is allocated;
 //! - [`bench`]: throughput measurements behind `stac bench`;
 //! - [`tblog`]: TensorBoard event files of a training run's scalars;
+//! - [`normalize`]: the running observation and return normalisers;
 //! - [`rng`]: the seeded random streams; [`io`]: atomic file output; [`error`]: typed errors;
 //! - [`cli`]: the `stac` command line.
 

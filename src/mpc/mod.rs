@@ -1,21 +1,27 @@
-//! Differentiable MPC: a batched SQP solve of a T-step MPC of the quadrotor whose cost
-//! weights (Q, P) come from the caller, its exact gradients by the implicit function theorem
-//! on the KKT system, and a Burn op ([`mpc_first_input`]) that puts both on any backend.
+//! Differentiable MPC of any plant: a batched SQP solve of a T-step MPC whose cost weights
+//! (Q, P) come from the caller, its exact gradients by the implicit function theorem on the
+//! KKT system, and a Burn op ([`mpc_first_input`]) that puts both on any backend.
 //!
 //! This module's items are its public API; the files behind it are private:
-//! - the problem and its Gauss-Newton quadratisation (`problem`: [`Reference`],
-//!   [`SoftConstraints`], [`SphereConstraint`], the decision vector ω = [e(x, r); u − u_h]);
+//! - what the MPC needs from a plant and from its cost (`plant`: [`Plant`], [`MpcProblem`],
+//!   [`Tracking`], the MPC of any plant; `check`: [`check_plant`], a plant's terms against
+//!   central differences); docs/your-own-plant.md says how to write one;
+//! - the quadrotor as a plant and its MPC problem (`quadrotor`: [`Reference`],
+//!   [`SoftConstraints`], [`SphereConstraint`], the decision vector ω = [e(x, r); u − u_h],
+//!   the analytic second-order terms); the cart-pole ([`CartPole`]);
 //! - the configuration of a preset's `[mpc]` table (`config`: [`MpcConfig`]);
 //! - the LQ subproblem's Riccati solve, its IFT adjoint and a dense KKT oracle for any
-//!   dimensions ([`lq`], a
-//!   public layer of its own), PCG as the alternative LQ solver ([`PcgOptions`]);
+//!   dimensions ([`lq`], a public layer of its own), PCG as the alternative LQ solver
+//!   ([`PcgOptions`]);
 //! - the DARE and the DRE of an LQ regulator (`dare`: [`solve_dare`], [`solve_dre`]);
-//! - the SQP solver of one problem (`solver`: [`solve`], [`MpcSolution`]);
-//! - batched solves and their backward (`batch`: [`solve_batch`], [`backward_batch`]: one
-//!   iteration, unrolled iterations in `unroll`, or the fixed-point IFT of a converged
-//!   solve), the second-order terms of the linearisation (`tangent`, pulled back in
-//!   `pullback`);
-//! - the Burn op (`op`: [`mpc_first_input`], [`MpcBackend`]).
+//! - the SQP solver of one problem (`solver`: [`solve`], [`Solution`]);
+//! - batched solves (`batch`: [`solve_batch`], [`Batch`]) and their backward (`backward`:
+//!   [`backward_batch`]: one iteration, unrolled iterations in `unroll`, or the fixed-point
+//!   IFT of a converged solve);
+//! - the Burn op (`op`: [`mpc_first_input`], [`MpcBackend`], [`HostBatch`]).
+//!
+//! The quadrotor's types keep their names: [`MpcBatch`], [`MpcSolution`], [`MpcInstance`]
+//! are [`Batch`], [`Solution`], [`Instance`] of the quadrotor (12 × 4).
 
 mod backward;
 mod batch;
