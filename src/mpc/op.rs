@@ -49,6 +49,10 @@ pub type SolutionSlot = Arc<Mutex<Solutions>>;
 pub trait HostBatch: Send + Sync + std::fmt::Debug + 'static {
     /// Problems B.
     fn len(&self) -> usize;
+    /// True for a batch of no problems.
+    fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
     /// Stages T + 1.
     fn stages(&self) -> usize;
     /// (weights per stage NX + NU, flat state length, inputs NU).

@@ -446,9 +446,7 @@ impl<P: Plant<NX, NU>, const NX: usize, const NU: usize> MpcProblem<NX, NU> for 
         for k in 0..NX {
             out[k] = std::array::from_fn(|j| (0..NX).map(|c| e_jac[(k, c)] * z.x[c][j]).sum());
         }
-        for k in 0..NU {
-            out[NX + k] = z.u[k];
-        }
+        out[NX..NX + NU].copy_from_slice(&z.u);
     }
 
     fn pullback(

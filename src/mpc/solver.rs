@@ -362,7 +362,7 @@ pub(crate) fn start<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
     kkt_residual: bool,
 ) -> Result<Started<M, NX, NU>, Box<Solution<M, NX, NU>>> {
     let nw = NX + NU;
-    assert!(inst.q.len() % nw == 0 && inst.q.len() >= 2 * nw && inst.p.len() == inst.q.len(), "MPC instance: q and p need T + 1 ≥ 2 stages of {nw} weights");
+    assert!(inst.q.len().is_multiple_of(nw) && inst.q.len() >= 2 * nw && inst.p.len() == inst.q.len(), "MPC instance: q and p need T + 1 ≥ 2 stages of {nw} weights");
     let t = inst.horizon();
     let plant = model.plant();
     let hover = plant.nominal_input();
