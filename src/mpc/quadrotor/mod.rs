@@ -4,8 +4,9 @@
 //! terminal cost in the reference's yaw frame (`problem`), and analytic second-order terms
 //! (`tangent`, contracted block by block in `pullback`).
 //!
-//! Every method delegates to those files' functions, operation for operation, so the
-//! quadrotor's numbers are the ones it had before the MPC was generic.
+//! Every method delegates to those files' functions, operation for operation: the generic
+//! solver computes the quadrotor's numbers with the quadrotor's own arithmetic (the block
+//! structure of its cost and Jacobians is what makes its pullback cheap).
 
 pub(crate) mod dims;
 pub(crate) mod problem;
