@@ -176,20 +176,20 @@ fn unrolled_vjp<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
     Some(x0)
 }
 
-/// IFT backward of [`solve_batch`] for the incoming gradient `grad_u0` `[B, NU]`, given the
+/// IFT backward of [`super::solve_batch`] for the incoming gradient `grad_u0` `[B, NU]`, given the
 /// forward's `q`, `p` `[B, T+1, NX+NU]`. `want_x0` adds ∂ℓ/∂x̃ (otherwise zeros; with two or
 /// more unrolled iterations it comes at no extra cost and is always filled). Each problem
 /// takes the path its solve recorded ([`GradientPath`]):
 ///
-/// - [`GradientPath::Unrolled`]: one iteration, the VJP through the LQ subproblem at the
+/// - [`super::GradientPath::Unrolled`]: one iteration, the VJP through the LQ subproblem at the
 ///   initial guess; K ≥ 2 iterations, the derivative of the K iterations themselves
 ///   ([`super::unroll`], line-search step sizes held fixed).
-/// - [`GradientPath::FixedPoint`] (converged): the IFT of the fixed point u* = G(u*; θ) of
+/// - [`super::GradientPath::FixedPoint`] (converged): the IFT of the fixed point u* = G(u*; θ) of
 ///   the SQP map G(ū) = ū + δu*(ū): the cotangent w solves (I − ∂G/∂ū)ᵀ w = ḡ (a dense
 ///   (T+1)·NU system built from (T+1)·NU VJPs), then ∂ℓ/∂θ = (∂G/∂θ)ᵀ w. This treats the last
 ///   nominal as the fixed point; the solver only records this path when the relative KKT
-///   residual is below [`SqpOptions::fixed_point_tol`].
-/// - [`GradientPath::Zero`] (fallback to hover): zero gradients (the output does not
+///   residual is below [`super::SqpOptions::fixed_point_tol`].
+/// - [`super::GradientPath::Zero`] (fallback to hover): zero gradients (the output does not
 ///   depend on the inputs).
 pub fn backward_batch<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
     batch: &Batch<M, NX, NU>,

@@ -24,7 +24,7 @@
 //! stage's Q diagonal and P are slices of NX + NU values (stable Rust has no `NX + NU`
 //! array length).
 //!
-//! [`check_plant`] tests a plant's Jacobians and second-order terms against central
+//! [`super::check_plant`] tests a plant's Jacobians and second-order terms against central
 //! differences and names the one that is wrong.
 
 use std::fmt::Debug;
@@ -46,7 +46,7 @@ pub const FD_STEP: f64 = 1e-5;
 /// A plant the MPC can predict and differentiate: dynamics on a state space with a chart
 /// (module doc). Every method is deterministic and pure.
 ///
-/// What each method must satisfy (and [`check_plant`] tests):
+/// What each method must satisfy (and [`super::check_plant`] tests):
 /// - `boxplus(x, 0) = x` and `boxminus(boxplus(x, d), x) = d` for small d;
 /// - `jacobians(x, u)` = (∂(Φ(x ⊞ δx, u) ⊟ Φ(x, u))/∂δx, ∂(Φ(x, u + δu) ⊟ Φ(x, u))/∂δu) at 0;
 /// - `error_jacobian(x, r)` = ∂e(x ⊞ δx, r)/∂δx at 0;

@@ -6,7 +6,7 @@ use super::{LqProblem, LqSolution};
 
 /// Independent oracle: builds the full KKT matrix of `p` with nalgebra and solves it
 /// densely (LU). Returns the same [`LqSolution`] layout (costates with the sign of
-/// [`solve_with`]). Used by the tests only; O((T·16)³).
+/// [`super::solve_with`]). Used by the tests only; O((T·16)³).
 pub fn dense_kkt_solve<const NX: usize, const NU: usize>(p: &LqProblem<NX, NU>) -> LqSolution<NX, NU> {
     use nalgebra::{DMatrix, DVector};
     let t = p.dynamics.len();
