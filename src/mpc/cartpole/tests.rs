@@ -278,3 +278,32 @@ fn the_cartpole_op_gradient_equals_the_host_gradient_on_wgpu_when_an_adapter_exi
         check_op(d);
     }
 }
+
+#[test]
+fn a_non_finite_cartpole_start_falls_back_to_the_nominal_input_with_zero_gradients() {
+    let b = batch(2, 3);
+    let (q, p, mut x0) = inputs(2, 12);
+    x0[4 + 2] = f64::NAN;
+    let sols = solve_batch(&b, &q, &p, &x0);
+    assert!(sols[0].stats.fallback.is_none());
+    assert_eq!(sols[1].stats.fallback, Some(crate::mpc::Fallback::NonFiniteInput));
+    assert_eq!(sols[1].u0, b.model.0.nominal_input());
+    let g = backward_batch(&b, &sols, &q, &p, &[1.0, 1.0], true);
+    let per = 11 * 5;
+    assert!(g.q[per..].iter().chain(&g.p[per..]).chain(&g.x0[4..]).all(|v| *v == 0.0), "the fallback's gradient is zero");
+    assert!(g.q[..per].iter().any(|v| *v != 0.0) && g.x0[..4].iter().any(|v| *v != 0.0), "the other problem keeps its gradient");
+}
+
+#[test]
+fn the_op_checks_the_plants_own_shapes() {
+    let device = init_device(DeviceChoice::Ndarray).unwrap();
+    let b = Arc::new(batch(2, 1));
+    let w = Tensor::<3>::zeros([2, 11, 5], &device);
+    // A quadrotor-sized state is refused with the cart-pole's shape in the message.
+    let err = mpc_first_input(w.clone(), w.clone(), Tensor::<2>::zeros([2, 13], &device), b.clone()).unwrap_err().to_string();
+    assert!(err.contains("x0") && err.contains("[2, 4]"), "{err}");
+    let err = mpc_first_input(Tensor::<3>::zeros([2, 11, 16], &device), w.clone(), Tensor::<2>::zeros([2, 4], &device), b.clone()).unwrap_err().to_string();
+    assert!(err.contains("q_diag") && err.contains("[2, 11, 5]"), "{err}");
+    let (u0, _) = mpc_first_input(w.clone() + 1.0, w, Tensor::<2>::zeros([2, 4], &device), b).unwrap();
+    assert_eq!(u0.dims(), [2, 1]);
+}
