@@ -6,7 +6,7 @@
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
 
-use super::batch::{Batch, decision_at, rows, with_linearisation};
+use super::batch::{Batch, DecisionScratch, decision_at, rows, with_linearisation};
 use super::lq::{LqProblem, LqSolution, adjoint_problem, costates, solve_adjoint_inputs};
 use super::pcg::solve_pcg;
 use super::plant::{Cotangent, MpcProblem, Plant, Vector};
@@ -72,11 +72,13 @@ fn problem_vjp<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
             solve_pcg(&adjoint_problem(lq, &dl_dx, dl_du), &batch.opts.pcg).ok()?.0
         }
     };
-    let (mut w_hat, mut w_star, mut w_step) = (vec![0.0; nw], vec![0.0; nw], vec![0.0; nw]);
+    let (mut w_hat, mut scratch) = (vec![0.0; nw], DecisionScratch::<NU>::new(nw));
     for i in 0..=t {
         let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
-        model.chart_to_decision(xn, reference, &adj.x[i], &adj.u[i], &mut w_hat);
-        decision_at(model, xn, un, reference, &sol.x[i], &sol.u[i], &mut w_star, &mut w_step);
+        let chart = model.decision_chart(xn, reference);
+        model.chart_to_decision(&chart, &adj.x[i], &adj.u[i], &mut w_hat);
+        decision_at(model, &chart, xn, un, reference, &sol.x[i], &sol.u[i], &mut scratch);
+        let w_star = &scratch.w_star;
         for k in 0..nw {
             gq[i * nw + k] = -2.0 * w_hat[k] * w_star[k];
             gp[i * nw + k] = -w_hat[k];

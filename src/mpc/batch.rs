@@ -47,6 +47,7 @@ use super::plant::{MpcProblem, Plant, ReferenceOf, StateOf, Vector};
 use super::solver::{GradientPath, Instance, LqBuffers, LqSolver, Solution, SqpOptions, Started, build_lq, finish, start};
 
 /// Host data of one batch that is not a tensor.
+#[derive(Clone, Debug)]
 pub struct Batch<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// The prediction model: the plant and the stage problem on it.
     pub model: M,
@@ -63,25 +64,6 @@ pub struct Batch<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// which PPO needs so that the update recomputes the rollout's action exactly. The
     /// gradients hold the supplied sequence fixed (it does not depend on Q, P or x̃).
     pub warm_starts: Option<Vec<Vec<Vector<NU>>>>,
-}
-
-impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> Clone for Batch<M, NX, NU> {
-    fn clone(&self) -> Self {
-        Self {
-            model: self.model.clone(),
-            opts: self.opts.clone(),
-            horizon: self.horizon,
-            references: self.references.clone(),
-            soft: self.soft.clone(),
-            warm_starts: self.warm_starts.clone(),
-        }
-    }
-}
-
-impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> std::fmt::Debug for Batch<M, NX, NU> {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Batch").field("model", &self.model).field("opts", &self.opts).field("horizon", &self.horizon).field("references", &self.references).field("soft", &self.soft).finish_non_exhaustive()
-    }
 }
 
 /// The quadrotor's batch.
@@ -183,7 +165,7 @@ fn solve_batch_with<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(bat
                 factors: Default::default(),
                 responses: Default::default(),
                 lanes: Default::default(),
-                decision: vec![[0.0; NU]; nw],
+                decision: DecisionScratch::new(nw),
             },
             |GroupBuffers { lq: spare_lq, factors: spare_factors, responses, lanes, decision }, g| {
                 let members = g * LANES..((g + 1) * LANES).min(n);
@@ -293,8 +275,8 @@ struct GroupBuffers<const NX: usize, const NU: usize> {
     responses: [Vec<StageResponse<NX, NU>>; LANES],
     /// The lanes' per-stage data of their solves.
     lanes: LaneSolveBuffers<NX, NU>,
-    /// One stage's rows of W Ẑ (NX + NU).
-    decision: Vec<[f64; NU]>,
+    /// One stage's decision-space buffers.
+    decision: DecisionScratch<NU>,
 }
 
 /// The backward of a one-iteration Riccati solve for a loss on u*_0 alone, formed by the
@@ -306,7 +288,7 @@ struct GroupBuffers<const NX: usize, const NU: usize> {
 /// ∂ℓ/∂P_i,k = −(W_i Ẑ_i ḡ)_k        ∂ℓ/∂Q_i,k = 2 (∂ℓ/∂P_i,k) w*_i,k
 /// ```
 /// The backward then reads these entries instead of the factorisation, the dynamics and
-/// the trajectories (a third of the bytes).
+/// the trajectories.
 #[derive(Clone, Debug, PartialEq)]
 pub struct FirstInputSensitivity<const NU: usize> {
     /// Per (stage, coordinate): the row of ∂(∂ℓ/∂P)/∂ḡ and w*.
@@ -322,10 +304,10 @@ impl<const NU: usize> FirstInputSensitivity<NU> {
         reference: &ReferenceOf<M, NX, NU>,
         s: &Solution<M, NX, NU>,
         response: &mut Vec<StageResponse<NX, NU>>,
-        rows: &mut [[f64; NU]],
+        scratch: &mut DecisionScratch<NU>,
     ) -> Option<Self> {
         first_input_response_into(Self::one_iteration(s)?, &s.lq, response);
-        Self::from_response(batch, reference, s, response, rows)
+        Self::from_response(batch, reference, s, response, scratch)
     }
 
     /// The factorisation of a solve whose backward is the one-iteration VJP.
@@ -343,40 +325,55 @@ impl<const NU: usize> FirstInputSensitivity<NU> {
         reference: &ReferenceOf<M, NX, NU>,
         s: &Solution<M, NX, NU>,
         response: &[StageResponse<NX, NU>],
-        rows: &mut [[f64; NU]],
+        scratch: &mut DecisionScratch<NU>,
     ) -> Option<Self> {
         Self::one_iteration(s)?;
         let sol = s.lq_solution.as_ref()?;
         let nw = NX + NU;
         let mut entries = Vec::with_capacity(response.len() * nw);
-        let (mut w_star, mut w_step) = (vec![0.0; nw], vec![0.0; nw]);
         for (i, z) in response.iter().enumerate() {
             let (xn, un) = (&s.nominal_states[i], &s.nominal_inputs[i]);
-            decision_at(&batch.model, xn, un, reference, &sol.x[i], &sol.u[i], &mut w_star, &mut w_step);
-            batch.model.response_to_decision(xn, reference, z, rows);
-            for k in 0..nw {
-                entries.push((rows[k].map(|v| -v), w_star[k]));
-            }
+            let chart = batch.model.decision_chart(xn, reference);
+            decision_at(&batch.model, &chart, xn, un, reference, &sol.x[i], &sol.u[i], scratch);
+            batch.model.response_to_decision(&chart, z, &mut scratch.rows);
+            entries.extend(scratch.rows.iter().zip(&scratch.w_star).map(|(row, w)| (row.map(|v| -v), *w)));
         }
         Some(Self { entries })
     }
 }
 
-/// w* = ω̄ + W (δx, δu), written to `w_star` (`step` is a buffer).
+/// One stage's buffers in decision coordinates (NX + NU entries each), reused from problem
+/// to problem.
+pub(super) struct DecisionScratch<const NU: usize> {
+    /// The rows of W Ẑ.
+    pub rows: Vec<[f64; NU]>,
+    /// w* = ω̄ + W z*.
+    pub w_star: Vec<f64>,
+    /// W z*.
+    pub w_step: Vec<f64>,
+}
+
+impl<const NU: usize> DecisionScratch<NU> {
+    pub fn new(nw: usize) -> Self {
+        Self { rows: vec![[0.0; NU]; nw], w_star: vec![0.0; nw], w_step: vec![0.0; nw] }
+    }
+}
+
+/// w* = ω̄ + W (δx, δu) into `scratch.w_star`, with W's data `chart` at x.
 #[allow(clippy::too_many_arguments)]
 pub(super) fn decision_at<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
     model: &M,
+    chart: &M::Chart,
     x: &StateOf<M, NX, NU>,
     u: &Vector<NU>,
     r: &ReferenceOf<M, NX, NU>,
     dx: &Vector<NX>,
     du: &Vector<NU>,
-    w_star: &mut [f64],
-    step: &mut [f64],
+    scratch: &mut DecisionScratch<NU>,
 ) {
-    model.decision(x, u, r, w_star);
-    model.chart_to_decision(x, r, dx, du, step);
-    for (w, d) in w_star.iter_mut().zip(step.iter()) {
+    model.decision(x, u, r, &mut scratch.w_star);
+    model.chart_to_decision(chart, dx, du, &mut scratch.w_step);
+    for (w, d) in scratch.w_star.iter_mut().zip(&scratch.w_step) {
         *w += d;
     }
 }

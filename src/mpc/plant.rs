@@ -122,9 +122,9 @@ pub trait Plant<const NX: usize, const NU: usize>: Clone + Debug + Send + Sync +
         e
     }
 
-    /// d/dε E(x ⊞ εd, r) at 0. Default: second central differences of [`Plant::error`]
-    /// (about 1e-8 absolute; override with zeros when e is affine in the chart, as for a
-    /// vector-space plant with e = x − x_ref).
+    /// d/dε E(x ⊞ εd, r) at 0. Default: second central differences of [`Plant::error`], the
+    /// least accurate default (docs/your-own-plant.md); override it with zeros when e is
+    /// affine in the chart, as for a vector-space plant with e = x − x_ref.
     fn d_error_jacobian(&self, x: &Self::State, r: &Self::Reference, d: &Vector<NX>) -> Matrix<NX, NX> {
         let h = 1e-4;
         let mut out = Matrix::<NX, NX>::zeros();
@@ -139,7 +139,7 @@ pub trait Plant<const NX: usize, const NU: usize>: Clone + Debug + Send + Sync +
     }
 
     /// (dA, dB) = d/dε jacobians(x ⊞ εd, u) at 0. Default: central differences of
-    /// [`Plant::jacobians`] (about 1e-10 relative for smooth dynamics).
+    /// [`Plant::jacobians`].
     fn d_jacobians(&self, x: &Self::State, u: &Vector<NU>, d: &Vector<NX>) -> (Matrix<NX, NX>, Matrix<NX, NU>) {
         let (ap, bp) = self.jacobians(&self.boxplus(x, &(d * FD_STEP)), u);
         let (am, bm) = self.jacobians(&self.boxplus(x, &(d * -FD_STEP)), u);
@@ -260,6 +260,9 @@ pub trait MpcProblem<const NX: usize, const NU: usize>: Clone + Debug + Send + S
     type Constraints: Clone + Debug + Send + Sync + 'static;
     /// The cotangent of a stage's LQ data that the backward accumulates.
     type Cotangent: Cotangent<NX, NU>;
+    /// What the chart-to-decision map W = blockdiag(E, I) needs at a nominal state
+    /// ([`MpcProblem::decision_chart`]), formed once per stage and read by the two maps.
+    type Chart;
 
     /// The plant.
     fn plant(&self) -> &Self::Plant;
@@ -281,12 +284,15 @@ pub trait MpcProblem<const NX: usize, const NU: usize>: Clone + Debug + Send + S
     /// ω(x, u) = [e(x, r); u − u_nom], written to `out` (NX + NU values).
     fn decision(&self, x: &StateOf<Self, NX, NU>, u: &Vector<NU>, r: &ReferenceOf<Self, NX, NU>, out: &mut [f64]);
 
-    /// W (δx, δu) = [E δx; δu] at the nominal x, written to `out` (NX + NU values).
-    fn chart_to_decision(&self, x: &StateOf<Self, NX, NU>, r: &ReferenceOf<Self, NX, NU>, dx: &Vector<NX>, du: &Vector<NU>, out: &mut [f64]);
+    /// W's data at the nominal x for reference r.
+    fn decision_chart(&self, x: &StateOf<Self, NX, NU>, r: &ReferenceOf<Self, NX, NU>) -> Self::Chart;
 
-    /// The rows of W Ẑ for a first-input response Ẑ = (X; U) at the nominal x, written to
+    /// W (δx, δu) = [E δx; δu] with W's data `w`, written to `out` (NX + NU values).
+    fn chart_to_decision(&self, w: &Self::Chart, dx: &Vector<NX>, du: &Vector<NU>, out: &mut [f64]);
+
+    /// The rows of W Ẑ for a first-input response Ẑ = (X; U), with W's data `w`, written to
     /// `out` (NX + NU rows).
-    fn response_to_decision(&self, x: &StateOf<Self, NX, NU>, r: &ReferenceOf<Self, NX, NU>, z: &StageResponse<NX, NU>, out: &mut [[f64; NU]]);
+    fn response_to_decision(&self, w: &Self::Chart, z: &StageResponse<NX, NU>, out: &mut [[f64; NU]]);
 
     /// Pulls a stage's data cotangent back to its nominal point: (∂ℓ/∂δx̄ in the chart,
     /// ∂ℓ/∂ū; the latter zero unless `want_u`). `h_uu` is the stage's H_uu; `last`: the
@@ -354,7 +360,8 @@ fn box_terms<const NX: usize, const NU: usize>(u: &Vector<NU>, c: &InputBox<NX, 
     let (mut g, mut h, mut dh) = (Vector::<NU>::zeros(), Vector::<NU>::zeros(), Vector::<NU>::zeros());
     for k in 0..NU {
         for (hk, sign) in [(u[k] - c.u_max[k], 1.0), (c.u_min[k] - u[k], -1.0)] {
-            let s = 1.0 / (1.0 + (-c.sharpness * hk).exp());
+            // σ(βh) alone (the hot path needs no So_β itself).
+            let s = 1.0 / (1.0 + (-(c.sharpness * hk)).exp());
             g[k] += c.weight * s * sign;
             h[k] += c.weight * c.sharpness * s * (1.0 - s);
             dh[k] += c.weight * c.sharpness * c.sharpness * s * (1.0 - s) * (1.0 - 2.0 * s) * sign;
@@ -363,10 +370,12 @@ fn box_terms<const NX: usize, const NU: usize>(u: &Vector<NU>, c: &InputBox<NX, 
     (g, h, dh)
 }
 
-/// So_β(h), overflow-safe.
-fn softplus(h: f64, beta: f64) -> f64 {
+/// So_β(h) = log(1 + e^{βh})/β and its derivative σ(βh), overflow-safe.
+pub fn softplus(h: f64, beta: f64) -> (f64, f64) {
     let z = beta * h;
-    if z > 30.0 { h } else if z < -30.0 { z.exp() / beta } else { z.exp().ln_1p() / beta }
+    let value = if z > 30.0 { h } else if z < -30.0 { z.exp() / beta } else { z.exp().ln_1p() / beta };
+    let sigma = 1.0 / (1.0 + (-z).exp());
+    (value, sigma)
 }
 
 /// e(x, r), and 2Qω + P in the state's rows and in the input's.
@@ -382,6 +391,8 @@ impl<P: Plant<NX, NU>, const NX: usize, const NU: usize> MpcProblem<NX, NU> for 
     type Plant = P;
     type Constraints = InputBox<NX, NU>;
     type Cotangent = DenseCotangent<NX, NU>;
+    /// E, the error's Jacobian.
+    type Chart = Matrix<NX, NX>;
 
     fn plant(&self) -> &P {
         &self.0
@@ -393,7 +404,7 @@ impl<P: Plant<NX, NU>, const NX: usize, const NU: usize> MpcProblem<NX, NU> for 
         let w = |k: usize| if k < NX { e[k] } else { du[k - NX] };
         let mut cost: f64 = (0..NX + NU).map(|k| q[k] * w(k) * w(k) + p[k] * w(k)).sum();
         for k in 0..NU {
-            cost += c.weight * (softplus(u[k] - c.u_max[k], c.sharpness) + softplus(c.u_min[k] - u[k], c.sharpness));
+            cost += c.weight * (softplus(u[k] - c.u_max[k], c.sharpness).0 + softplus(c.u_min[k] - u[k], c.sharpness).0);
         }
         cost
     }
@@ -435,14 +446,16 @@ impl<P: Plant<NX, NU>, const NX: usize, const NU: usize> MpcProblem<NX, NU> for 
         out[NX..NX + NU].copy_from_slice(du.as_slice());
     }
 
-    fn chart_to_decision(&self, x: &P::State, r: &P::Reference, dx: &Vector<NX>, du: &Vector<NU>, out: &mut [f64]) {
-        let e = self.0.error_jacobian(x, r) * dx;
-        out[..NX].copy_from_slice(e.as_slice());
+    fn decision_chart(&self, x: &P::State, r: &P::Reference) -> Matrix<NX, NX> {
+        self.0.error_jacobian(x, r)
+    }
+
+    fn chart_to_decision(&self, e_jac: &Matrix<NX, NX>, dx: &Vector<NX>, du: &Vector<NU>, out: &mut [f64]) {
+        out[..NX].copy_from_slice((e_jac * dx).as_slice());
         out[NX..NX + NU].copy_from_slice(du.as_slice());
     }
 
-    fn response_to_decision(&self, x: &P::State, r: &P::Reference, z: &StageResponse<NX, NU>, out: &mut [[f64; NU]]) {
-        let e_jac = self.0.error_jacobian(x, r);
+    fn response_to_decision(&self, e_jac: &Matrix<NX, NX>, z: &StageResponse<NX, NU>, out: &mut [[f64; NU]]) {
         for k in 0..NX {
             out[k] = std::array::from_fn(|j| (0..NX).map(|c| e_jac[(k, c)] * z.x[c][j]).sum());
         }

@@ -89,6 +89,7 @@ impl Default for SqpOptions {
 pub const DEFAULT_FIXED_POINT_TOL: f64 = 1e-11;
 
 /// One MPC problem instance.
+#[derive(Clone, Debug)]
 pub struct Instance<'a, M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// Observed state x̃ (= x_0).
     pub x0: StateOf<M, NX, NU>,
@@ -103,18 +104,6 @@ pub struct Instance<'a, M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>
     pub soft: &'a M::Constraints,
     /// Optional previous input sequence u_0..u_T to shift as the initial guess.
     pub warm_start: Option<&'a [Vector<NU>]>,
-}
-
-impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> Clone for Instance<'_, M, NX, NU> {
-    fn clone(&self) -> Self {
-        Self { ..*self }
-    }
-}
-
-impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> std::fmt::Debug for Instance<'_, M, NX, NU> {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Instance").field("x0", &self.x0).field("reference", &self.reference).field("q", &self.q).field("p", &self.p).field("soft", self.soft).finish_non_exhaustive()
-    }
 }
 
 impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> Instance<'_, M, NX, NU> {
@@ -134,6 +123,7 @@ impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> Instance<'_, M, NX
 pub type MpcInstance<'a> = Instance<'a, crate::quadrotor::Quadrotor, 12, 4>;
 
 /// The solution with everything the IFT backward and the certificate need.
+#[derive(Clone, Debug)]
 pub struct Solution<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// u*_0, the input to apply.
     pub u0: Vector<NU>,
@@ -166,30 +156,6 @@ pub struct Solution<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     pub sensitivity: Option<super::batch::FirstInputSensitivity<NU>>,
 }
 
-impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> Clone for Solution<M, NX, NU> {
-    fn clone(&self) -> Self {
-        Self {
-            u0: self.u0,
-            states: self.states.clone(),
-            inputs: self.inputs.clone(),
-            nominal_states: self.nominal_states.clone(),
-            nominal_inputs: self.nominal_inputs.clone(),
-            lq: self.lq.clone(),
-            factor: self.factor.clone(),
-            lq_solution: self.lq_solution.clone(),
-            stats: self.stats.clone(),
-            steps: self.steps.clone(),
-            sensitivity: self.sensitivity.clone(),
-        }
-    }
-}
-
-impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> std::fmt::Debug for Solution<M, NX, NU> {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Solution").field("u0", &self.u0).field("states", &self.states).field("inputs", &self.inputs).field("stats", &self.stats).finish_non_exhaustive()
-    }
-}
-
 /// The quadrotor's MPC solution.
 pub type MpcSolution = Solution<crate::quadrotor::Quadrotor, 12, 4>;
 
@@ -200,6 +166,7 @@ pub type MpcSolution = Solution<crate::quadrotor::Quadrotor, 12, 4>;
 /// The LQ data are not kept: the backward rebuilds them from the nominal (a small part of
 /// the step's backward), so that a step holds its nominal, its factorisation and its
 /// solution alone.
+#[derive(Clone, Debug)]
 pub struct Step<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// Nominal states x̄_i of this iteration, i = 0..T.
     pub states: Vec<StateOf<M, NX, NU>>,
@@ -213,18 +180,6 @@ pub struct Step<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// The accepted step size α; None when the line search found no decrease and the
     /// iterate was kept.
     pub alpha: Option<f64>,
-}
-
-impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> Clone for Step<M, NX, NU> {
-    fn clone(&self) -> Self {
-        Self { states: self.states.clone(), inputs: self.inputs.clone(), factor: self.factor.clone(), solution: self.solution.clone(), alpha: self.alpha }
-    }
-}
-
-impl<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> std::fmt::Debug for Step<M, NX, NU> {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Step").field("states", &self.states).field("inputs", &self.inputs).field("alpha", &self.alpha).finish_non_exhaustive()
-    }
 }
 
 /// The quadrotor's SQP step.

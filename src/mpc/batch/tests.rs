@@ -282,7 +282,7 @@ fn lean_solutions_give_the_full_solutions_gradients_and_linearisation() {
                 assert!(l.lq.dynamics.is_empty() && l.factor.is_none() && l.lq_solution.is_none());
                 // Formed in the batch's recycled buffers (the second group's in the first's):
                 // the sensitivity of the whole solution, formed afresh.
-                let fresh = FirstInputSensitivity::of(&batch, &batch.references[b], f, &mut Vec::new(), &mut [[0.0; 4]; NW]).expect("a one-iteration Riccati solve");
+                let fresh = FirstInputSensitivity::of(&batch, &batch.references[b], f, &mut Vec::new(), &mut DecisionScratch::new(NW)).expect("a one-iteration Riccati solve");
                 let entry_bits = |s: &FirstInputSensitivity<4>| bits(&s.entries.iter().flat_map(|(row, w)| row.iter().chain([w]).copied()).collect::<Vec<_>>());
                 assert_eq!(entry_bits(l.sensitivity.as_ref().unwrap()), entry_bits(&fresh), "problem {b}: sensitivity");
                 let r = with_linearisation(&batch, b, l, &q, &p);

@@ -178,6 +178,8 @@ impl MpcProblem<12, 4> for Quadrotor {
     type Plant = Quadrotor;
     type Constraints = SoftConstraints;
     type Cotangent = StageCotangent;
+    /// Θ, the attitude error's Jacobian (W is the identity elsewhere).
+    type Chart = nalgebra::Matrix3<f64>;
 
     #[inline]
     fn plant(&self) -> &Quadrotor {
@@ -209,10 +211,15 @@ impl MpcProblem<12, 4> for Quadrotor {
         out.copy_from_slice(decision(x, u, r, &self.params).as_slice());
     }
 
+    /// Θ at the nominal.
+    #[inline]
+    fn decision_chart(&self, x: &State, r: &Reference) -> nalgebra::Matrix3<f64> {
+        attitude_error_jacobian(x, r)
+    }
+
     /// W (δx, δu) with W = blockdiag(I, I, Θ, I, I₄).
     #[inline]
-    fn chart_to_decision(&self, x: &State, r: &Reference, dx: &VecX, du: &VecU, out: &mut [f64]) {
-        let theta = attitude_error_jacobian(x, r);
+    fn chart_to_decision(&self, theta: &nalgebra::Matrix3<f64>, dx: &VecX, du: &VecU, out: &mut [f64]) {
         out[..12].copy_from_slice(dx.as_slice());
         let th = theta * dx.fixed_rows::<3>(6);
         out[6..9].copy_from_slice(th.as_slice());
@@ -221,8 +228,7 @@ impl MpcProblem<12, 4> for Quadrotor {
 
     /// The identity rows except the attitude rows 6..9, Θ times Ẑ's.
     #[inline]
-    fn response_to_decision(&self, x: &State, r: &Reference, z: &StageResponse, out: &mut [[f64; 4]]) {
-        let theta = attitude_error_jacobian(x, r);
+    fn response_to_decision(&self, theta: &nalgebra::Matrix3<f64>, z: &StageResponse, out: &mut [[f64; 4]]) {
         for (k, row) in out.iter_mut().enumerate().take(NW) {
             *row = if (6..9).contains(&k) { std::array::from_fn(|j| (0..3).fold(0.0, |acc, c| acc + theta[(k - 6, c)] * z.x[6 + c][j])) } else { *z.row(k) };
         }

@@ -194,13 +194,7 @@ pub fn flat_weights(w: &[VecW]) -> Vec<f64> {
     w.iter().flat_map(|v| v.iter().copied()).collect()
 }
 
-/// So_β(h) and its derivative σ(βh), overflow-safe.
-pub fn softplus(h: f64, beta: f64) -> (f64, f64) {
-    let z = beta * h;
-    let value = if z > 30.0 { h } else if z < -30.0 { z.exp() / beta } else { z.exp().ln_1p() / beta };
-    let sigma = 1.0 / (1.0 + (-z).exp());
-    (value, sigma)
-}
+pub use crate::mpc::plant::softplus;
 
 /// The error e(x) to the reference, 12 components.
 pub fn error(x: &State, r: &Reference) -> VecX {
