@@ -37,6 +37,7 @@ use super::config::PpoConfig;
 use super::gae::{GaeConfig, Rollout, gae};
 use super::loss::{PpoLossConfig, explained_variance, gaussian_entropy, gaussian_log_prob, normalize_advantages, policy_loss, value_loss};
 use super::normalize::{ObsNormConfig, ObsNormalizer, ReturnNormConfig, ReturnNormalizer};
+use crate::device::to_host as host;
 use crate::env::{BatchEnv, OBS_DIM, ResetMode, StepOutcome, Termination};
 use crate::mpc::MpcBatch;
 use crate::nets::policy::{Goal, goals, mpc_batch, mpc_start_rows};
@@ -119,14 +120,6 @@ fn normal(rng: &mut ChaCha8Rng) -> f64 {
     let u1: f64 = rng.random::<f64>().max(f64::MIN_POSITIVE);
     let u2: f64 = rng.random();
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-}
-
-fn host(t: Tensor<1>) -> Vec<f32> {
-    t.into_data().iter::<f32>().collect()
-}
-
-fn host2(t: Tensor<2>) -> Vec<f32> {
-    t.into_data().iter::<f32>().collect()
 }
 
 /// One rollout's buffers, time-major `[T, N, ...]`.

@@ -17,6 +17,7 @@ use super::metric::{DareOptions, MpcBounds, mpc_bounds};
 use super::tight::{MpcTight, mpc_jacobians, mpc_tight, raw_jacobians};
 use super::tight_reg::{PairCache, log_network_gain, tight_regulariser};
 use super::{RegulariserForm, StabilityConfig, regulariser};
+use crate::device::to_host as host;
 use crate::mpc::{MpcBatch, MpcSolution, VecW, with_linearisation};
 use crate::nets::{ActorCritic, CostParameterisation};
 use crate::quadrotor::Quadrotor;
@@ -30,10 +31,6 @@ pub struct MpcSamples {
     pub bounds: Vec<MpcBounds>,
     /// The tight form's MPC constants, one per sample (empty for the other forms).
     pub tight: Vec<MpcTight>,
-}
-
-fn host<const D: usize>(t: Tensor<D>) -> Vec<f32> {
-    t.into_data().iter::<f32>().collect()
 }
 
 impl MpcSamples {

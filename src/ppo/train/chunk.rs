@@ -58,7 +58,7 @@ impl PolicyRows<'_> {
                 let x0_t = Tensor::<2>::from_data(TensorData::new(x0[r.start * 13..r.end * 13].to_vec(), [k, 13]), self.device);
                 let pm = net.action_mean(&heads, self.cost, self.scaling, x0_t, batch)?;
                 let fallbacks = pm.solutions.iter().filter(|s| s.stats.fallback.is_some()).count();
-                Ok((host2(pm.mean), host(heads.value), fallbacks))
+                Ok((host(pm.mean), host(heads.value), fallbacks))
             })
             .collect::<anyhow::Result<_>>()?;
         let mut all = (Vec::with_capacity(n * 4), Vec::with_capacity(n), 0);
