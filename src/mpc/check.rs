@@ -47,19 +47,23 @@ fn describe(terms: &[TermCheck]) -> String {
         .join("; ")
 }
 
-fn compare<const R: usize, const C: usize>(term: impl Into<String>, got: &Matrix<R, C>, fd: &Matrix<R, C>) -> TermCheck {
-    let mut worst = (0, 0, got[(0, 0)], fd[(0, 0)]);
-    let mut error: f64 = 0.0;
-    for r in 0..R {
-        for c in 0..C {
-            let e = (got[(r, c)] - fd[(r, c)]).abs() / fd[(r, c)].abs().max(1.0);
-            if !(e <= error) {
-                error = e;
-                worst = (r, c, got[(r, c)], fd[(r, c)]);
-            }
+/// The worst of `entries` ((row, column), got, central differences) by relative error
+/// (a NaN counts as the worst).
+fn worst_of(term: impl Into<String>, entries: impl IntoIterator<Item = ((usize, usize), f64, f64)>) -> TermCheck {
+    let mut worst: Option<(f64, (usize, usize, f64, f64))> = None;
+    for ((r, c), got, fd) in entries {
+        let e = (got - fd).abs() / fd.abs().max(1.0);
+        let e = if e.is_nan() { f64::INFINITY } else { e };
+        if worst.is_none_or(|(w, _)| e > w) {
+            worst = Some((e, (r, c, got, fd)));
         }
     }
+    let (error, worst) = worst.unwrap_or((0.0, (0, 0, 0.0, 0.0)));
     TermCheck { term: term.into(), error, worst }
+}
+
+fn compare<const R: usize, const C: usize>(term: impl Into<String>, got: &Matrix<R, C>, fd: &Matrix<R, C>) -> TermCheck {
+    worst_of(term, (0..R).flat_map(|r| (0..C).map(move |c| (r, c))).map(|(r, c)| ((r, c), got[(r, c)], fd[(r, c)])))
 }
 
 /// Checks a plant at the point (x, u) and reference r against central differences of its
@@ -150,7 +154,7 @@ pub fn check_plant<P: Plant<NX, NU>, const NX: usize, const NU: usize>(
         let g = Vector::<NX>::from_fn(|k, _| 0.3 + 0.1 * k as f64);
         let mut grad = vec![0.0; n];
         plant.gradient_to_flat(x, &g, &mut grad);
-        let fd = nalgebra::DMatrix::<f64>::from_fn(1, n, |_, i| {
+        let fd = |i: usize| {
             let at = |s: f64| {
                 let mut v = flat.to_vec();
                 v[i] += s * h1;
@@ -158,15 +162,8 @@ pub fn check_plant<P: Plant<NX, NU>, const NX: usize, const NU: usize>(
                 g.dot(&plant.boxminus(&xi, x))
             };
             (at(1.0) - at(-1.0)) / (2.0 * h1)
-        });
-        let (mut worst, mut error) = ((0, 0, grad[0], fd[(0, 0)]), 0.0f64);
-        for i in 0..n {
-            let e = (grad[i] - fd[(0, i)]).abs() / fd[(0, i)].abs().max(1.0);
-            if !(e <= error) {
-                (error, worst) = (e, (0, i, grad[i], fd[(0, i)]));
-            }
-        }
-        terms.push(TermCheck { term: "gradient_to_flat".into(), error, worst });
+        };
+        terms.push(worst_of("gradient_to_flat", (0..n).map(|i| ((0, i), grad[i], fd(i)))));
     }
     let wrong: Vec<TermCheck> = terms.iter().filter(|t| !(t.error <= tol)).cloned().collect();
     if wrong.is_empty() { Ok(PlantCheck { terms }) } else { Err(PlantCheckError(wrong, tol)) }
