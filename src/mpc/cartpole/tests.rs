@@ -307,3 +307,48 @@ fn the_op_checks_the_plants_own_shapes() {
     let (u0, _) = mpc_first_input(w.clone() + 1.0, w, Tensor::<2>::zeros([2, 4], &device), b).unwrap();
     assert_eq!(u0.dims(), [2, 1]);
 }
+
+#[test]
+fn the_central_difference_defaults_match_the_quadrotors_analytic_terms_term_by_term() {
+    // The accuracy docs/your-own-plant.md states for each default, measured on the
+    // quadrotor at a generic point: FdQuadrotor's defaults against the analytic terms.
+    use crate::mpc::quadrotor::tangent::d_data_du;
+    use crate::quadrotor::{Tangent, boxplus, quat_exp, skew};
+    use nalgebra::{Matrix3, Vector3};
+    let quad = Quadrotor::new(QuadrotorParams::default()).unwrap();
+    let fd = FdQuadrotor(quad.clone());
+    let x = crate::quadrotor::State { p: Vector3::new(0.2, -0.1, 0.6), v: Vector3::new(0.4, 0.3, -0.2), q: quat_exp(&Vector3::new(0.3, -0.4, 0.9)), w: Vector3::new(0.5, -0.7, 0.3) };
+    let y = boxplus(&x, &Tangent::from_fn(|k, _| 0.03 * (k as f64 + 0.5).cos()));
+    let u = nalgebra::Vector4::new(11.0, 0.05, -0.03, 0.02);
+    let r = crate::mpc::Reference { p: Vector3::new(0.0, 0.0, 0.5), q_d: crate::quadrotor::yaw_quat(0.4) };
+    let rel = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(p, q)| (p - q).abs()).fold(0.0, f64::max) / b.iter().fold(1.0f64, |m, v| m.max(v.abs()));
+    let e_err = rel(fd.error_jacobian(&x, &r).as_slice(), Plant::error_jacobian(&quad, &x, &r).as_slice());
+    let (fy, fx) = fd.boxminus_jacobians(&y, &x);
+    let (ay, ax) = Plant::boxminus_jacobians(&quad, &y, &x);
+    let bm_err = rel(fy.as_slice(), ay.as_slice()).max(rel(fx.as_slice(), ax.as_slice()));
+    let (mut dj_err, mut de_err, mut du_err) = (0.0f64, 0.0f64, 0.0f64);
+    // dΘ along δθ_j (the error's Jacobian moves only in its attitude block).
+    let qe = (r.q_d.inverse() * x.q).into_inner();
+    let (sgn, ve) = (if qe.w >= 0.0 { 1.0 } else { -1.0 }, qe.vector().into_owned());
+    for j in 0..12 {
+        let d = crate::mpc::unit::<12>(j);
+        let ((da, db), (aa, ab)) = (fd.d_jacobians(&x, &u, &d), Plant::d_jacobians(&quad, &x, &u, &d));
+        dj_err = dj_err.max(rel(da.as_slice(), aa.as_slice())).max(rel(db.as_slice(), ab.as_slice()));
+        let mut de = Matrix::<12, 12>::zeros();
+        if (6..9).contains(&j) {
+            let e = Vector3::ith(j - 6, 1.0);
+            let dve = (e * qe.w + ve.cross(&e)) * 0.5;
+            de.fixed_view_mut::<3, 3>(6, 6).copy_from(&((Matrix3::identity() * (-0.5 * ve[j - 6]) + skew(&dve)) * sgn));
+        }
+        de_err = de_err.max(rel(fd.d_error_jacobian(&x, &r, &d).as_slice(), de.as_slice()));
+    }
+    let soft = &test_batch(1, 1, false).soft[0];
+    for k in 0..4 {
+        let (da, db) = fd.d_jacobians_du(&x, &u, &crate::mpc::unit::<4>(k));
+        du_err = du_err.max(rel(da.as_slice(), d_data_du(&quad, &x, &u, soft, k).0.as_slice())).max(db.amax());
+    }
+    // Measured: 6.7e-12, 1.5e-11, 8.6e-12, 4.6e-14 and 5.0e-9.
+    for (name, err, bound) in [("error_jacobian", e_err, 1e-9), ("boxminus_jacobians", bm_err, 1e-9), ("d_jacobians", dj_err, 1e-9), ("d_jacobians_du", du_err, 1e-9), ("d_error_jacobian", de_err, 1e-7)] {
+        assert!(err <= bound, "{name}: the default is {err:.1e} off the analytic term (bound {bound:.0e})");
+    }
+}
