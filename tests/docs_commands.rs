@@ -294,10 +294,12 @@ fn semantic_problems(cli: &Cli) -> Vec<String> {
         // config.toml), or model/stac.toml without a checkpoint.
         Command::Certify(a) => match (&a.model, &a.checkpoint) {
             (Some(m), _) => check(preset(m, &a.overrides)),
-            (None, Some(c)) => {
-                let run = if c.ends_with("checkpoint") || c.extension().is_some() { c.parent().unwrap_or(c).to_path_buf() } else { c.clone() };
-                check(preset(&run.join("config.toml"), &a.overrides))
-            }
+            // A checkpoint the docs' own commands produce (under runs/) does not exist yet.
+            (None, Some(c)) if !r.join(c).exists() => {}
+            (None, Some(c)) => match stac_mpc::ppo::checkpoint::resolve(&r.join(c)) {
+                Ok(dir) => check(preset(&dir.join("preset.toml"), &a.overrides)),
+                Err(e) => check(Err(e.to_string())),
+            },
             (None, None) => check(preset(Path::new("model/stac.toml"), &a.overrides)),
         },
         Command::Fly(a) => {
