@@ -151,7 +151,7 @@ mod tests {
 
     #[test]
     fn failed_write_leaves_the_old_file_intact() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::tempfile::tempdir().unwrap();
         let path = dir.path().join("result.json");
         write_atomic(&path, b"old").unwrap();
         let err = atomic_with(&path, |tmp| {

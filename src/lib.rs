@@ -53,3 +53,8 @@ pub mod reproduce;
 pub mod rng;
 pub mod stability;
 pub mod tblog;
+
+/// Scratch directories for the crate's tests (shared with `tests/` through `tests/common`).
+#[cfg(test)]
+#[path = "../tests/common/tempdir.rs"]
+pub(crate) mod tempfile;

@@ -260,7 +260,7 @@ mod tests {
 
     #[test]
     fn reopening_cuts_later_steps_keeps_wall_times_and_rebuilds_missing_ones() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::tempfile::tempdir().unwrap();
         let step = |x: f64| vec![("rollout/episode_return".to_string(), x)];
         let (mut log, note) = EventLog::open(dir.path(), &[]).unwrap();
         assert!(note.is_none());

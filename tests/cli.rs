@@ -1,5 +1,7 @@
 //! End-to-end checks of the `stac` binary as a user runs it.
 
+mod common;
+
 use std::path::Path;
 use std::process::{Command, Output};
 
@@ -13,7 +15,7 @@ fn text(b: &[u8]) -> String {
 
 #[test]
 fn fly_pd_reach_writes_outputs_and_reaches_the_target() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let out = dir.path().join("run");
     let o = stac(&[
         "fly", "--controller", "pd", "--scenario", "reach", "--episodes", "3", "--noise", "0", "--disturbance", "0",
@@ -33,7 +35,7 @@ fn fly_pd_reach_writes_outputs_and_reaches_the_target() {
 
 #[test]
 fn fly_is_deterministic_in_the_seed() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let run = |name: &str, seed: &str| {
         let out = dir.path().join(name);
         let o = stac(&["fly", "--episodes", "2", "--seed", seed, "--out", out.to_str().unwrap()]);
@@ -47,7 +49,7 @@ fn fly_is_deterministic_in_the_seed() {
 
 #[test]
 fn malformed_preset_is_a_clear_error() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let path = dir.path().join("broken.toml");
     let shipped = std::fs::read_to_string(Path::new(env!("CARGO_MANIFEST_DIR")).join("model/reach.toml")).unwrap();
     std::fs::write(&path, shipped.replace("dt_s = 0.02", "dt_s = 0.02\nwind_m_s = 3.0")).unwrap();
@@ -101,7 +103,7 @@ fn bench_env_prints_figures() {
 fn wgpu_without_an_adapter_or_its_feature_is_a_clear_error() {
     // Hide every Vulkan and EGL driver from the loader: wgpu then finds no adapter (and a
     // build without the `wgpu` feature has none to look for).
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let o = Command::new(env!("CARGO_BIN_EXE_stac"))
         .args(["fly", "--device", "wgpu", "--episodes", "1", "--out", dir.path().to_str().unwrap()])
         .env("VK_ICD_FILENAMES", "/nonexistent/icd.json")
@@ -133,7 +135,7 @@ fn tiny_model(dir: &Path) -> std::path::PathBuf {
 
 #[test]
 fn train_then_resume_then_eval_and_certify_the_checkpoint() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let model = tiny_model(dir.path());
     let run = dir.path().join("run");
     let (m, r) = (model.to_str().unwrap(), run.to_str().unwrap());
@@ -196,7 +198,7 @@ fn train_then_resume_then_eval_and_certify_the_checkpoint() {
 #[test]
 fn certify_with_another_mpc_certifies_one_consistent_policy_or_refuses() {
     use stac_mpc::preset::Preset;
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let model = tiny_model(dir.path());
     let run = dir.path().join("run");
     let o = stac(&["train", "--model", model.to_str().unwrap(), "--out", run.to_str().unwrap(), "--iterations", "1"]);
@@ -252,7 +254,7 @@ fn certify_with_another_mpc_certifies_one_consistent_policy_or_refuses() {
 
 #[test]
 fn eval_of_a_missing_or_corrupt_checkpoint_is_a_clear_error() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let o = stac(&["eval", "--checkpoint", dir.path().join("nothing").to_str().unwrap()]);
     assert!(!o.status.success());
     assert!(text(&o.stderr).contains("is not a stac checkpoint"), "{}", text(&o.stderr));
@@ -260,7 +262,7 @@ fn eval_of_a_missing_or_corrupt_checkpoint_is_a_clear_error() {
 
 #[test]
 fn certify_prints_the_table_on_initial_weights() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let json = dir.path().join("certify.json");
     // The default report is short and ends on the verdict; --full has every constant.
     let o = stac(&["certify", "--model", "model/stac.toml", "--samples", "2", "--steps", "4", "--pairs", "64"]);
@@ -355,7 +357,7 @@ fn certify_prints_the_table_on_initial_weights() {
 fn the_shipped_checkpoints_load_and_fly() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
     for scenario in ["reach", "obstacle"] {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = common::tempdir::tempdir().unwrap();
         let policies: &[&str] = if scenario == "obstacle" { &["stac", "vanilla", "acmpc", "stac-certified"] } else { &["stac", "vanilla", "acmpc"] };
         let ck: Vec<String> = policies
             .iter()
@@ -392,7 +394,7 @@ fn metrics_without_timings(run: &Path) -> Vec<serde_json::Value> {
 
 #[test]
 fn training_is_determined_by_the_seed_and_resume_continues_it_exactly() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let model = tiny_model(dir.path());
     let m = model.to_str().unwrap();
     let train = |name: &str, extra: &[&str]| {
@@ -418,7 +420,7 @@ fn training_is_determined_by_the_seed_and_resume_continues_it_exactly() {
 
 #[test]
 fn sizes_beyond_the_machine_and_non_finite_values_are_clear_errors_before_anything_is_written() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let cases = [
         ("huge.toml", "extends = \"stac.toml\"\n[ppo]\nn_envs = 3000000000\n", "would need about"),
         ("wide.toml", "extends = \"stac.toml\"\n[net]\nd_model = 100000000\nheads = 1\n", "would need about"),
@@ -444,7 +446,7 @@ fn sizes_beyond_the_machine_and_non_finite_values_are_clear_errors_before_anythi
 
 #[test]
 fn resume_of_a_directory_without_a_run_says_which_command_starts_one() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let o = stac(&["train", "--resume", dir.path().to_str().unwrap()]);
     let err = text(&o.stderr);
     assert!(!o.status.success() && err.contains("holds no stac run") && err.contains("stac train --model"), "{err}");
@@ -452,7 +454,7 @@ fn resume_of_a_directory_without_a_run_says_which_command_starts_one() {
 
 #[test]
 fn reproduce_resumes_a_half_finished_directory_without_redoing_finished_work() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let out = dir.path().join("rep");
     let o = out.to_str().unwrap();
     let base = ["reproduce", "--out", o, "--size", "tiny", "--seeds", "1", "--episodes", "3", "--policies", "stac", "--scenarios", "reach"];
@@ -515,7 +517,7 @@ fn reproduce_resumes_a_half_finished_directory_without_redoing_finished_work() {
 /// --resume` refuses it with what to do instead.
 #[test]
 fn an_evaluation_only_checkpoint_evaluates_as_the_whole_one_and_refuses_to_resume() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let copy = |name: &str| {
         let to = dir.path().join(name);
         std::fs::create_dir_all(to.join("checkpoint")).unwrap();

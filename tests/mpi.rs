@@ -4,6 +4,8 @@
 //! to exactly the run that was not interrupted.
 #![cfg(feature = "mpi")]
 
+mod common;
+
 use std::path::Path;
 use std::process::{Command, Output, Stdio};
 
@@ -62,7 +64,7 @@ fn assert_same(a: &[serde_json::Value], b: &[serde_json::Value], rel: f64) {
 
 #[test]
 fn two_ranks_train_what_one_process_trains_and_a_killed_job_resumes_exactly() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let d = dir.path();
     let model = tiny(d, 5);
     let (one, two) = (d.join("one"), d.join("two"));

@@ -8,6 +8,8 @@
 //! state, for `stac` (regularised) and `vanilla` (every `margin_min` is null), and the
 //! TensorBoard event file (every step once, in order, with the same values).
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
@@ -252,7 +254,7 @@ const POINTS: &[&str] = &[
 
 #[test]
 fn killed_and_resumed_stac_and_vanilla_runs_equal_uninterrupted_ones() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = common::tempdir::tempdir().unwrap();
     let mut total = 0;
     for (k, base) in ["stac.toml", "vanilla.toml"].iter().enumerate() {
         let sub = dir.path().join(base);

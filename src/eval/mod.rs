@@ -500,7 +500,7 @@ mod tests {
     fn trajectories_csv_has_one_row_per_state() {
         let (model, cfg, mut pd) = quiet(ScenarioKind::Reach);
         let traces = run_episodes(&model, &cfg, &mut pd, 2, 0).unwrap();
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::tempfile::tempdir().unwrap();
         let path = dir.path().join("t.csv");
         write_trajectories_csv(&path, &traces, 0.02).unwrap();
         let text = std::fs::read_to_string(&path).unwrap();

@@ -476,7 +476,7 @@ mod tests {
         let mut cfg = preset.scenario.clone();
         cfg.episode_steps = 30;
         let traces = super::super::run_episodes(&model, &cfg, &mut PdController::default(), 2, 0).unwrap();
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::tempfile::tempdir().unwrap();
         let path = dir.path().join("p.png");
         plot_episodes(&path, "test", &[PolicyTraces { label: "pd", traces: &traces }], 0.02).unwrap();
         check_png(&path, (1400, 1050));

@@ -109,7 +109,7 @@ fn resume_after_an_interruption_matches_the_uninterrupted_run() {
     // KL-adaptive learning rate, steered to a KL it never reaches so that it moves every
     // iteration (the checkpoint must carry it).
     for two_adam in [false, true] {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::tempfile::tempdir().unwrap();
         let (ck0, ck2) = (dir.path().join("start"), dir.path().join("checkpoint"));
         let mut preset = tiny(Variant::Transformer, if two_adam { 1.0 } else { 1e-3 });
         preset.stability.gradient = if two_adam { crate::ppo::combine::RegGradient::TwoAdam } else { crate::ppo::combine::RegGradient::Shared };
@@ -187,7 +187,7 @@ fn chunked_gradients_equal_the_one_pass_gradient() {
 /// iteration from the same checkpoint gives identical rollout metrics with 1 and 3 chunks.
 #[test]
 fn chunked_rollouts_are_bit_identical() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::tempfile::tempdir().unwrap();
     let ck = dir.path().join("start");
     save(&Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 4).unwrap(), &ck, "test").unwrap();
     let metrics = |chunks: usize| {
@@ -209,7 +209,7 @@ fn actions_on(policy: &mut crate::nets::policy::NetPolicy, preset: &Preset) -> V
 
 #[test]
 fn save_then_load_gives_the_same_actions_on_every_backend() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::tempfile::tempdir().unwrap();
     let ck = dir.path().join("checkpoint");
     let mut t = Trainer::new(tiny(Variant::Transformer, 1e-3), cpu(), 5).unwrap();
     run(&mut t, 1);
@@ -248,7 +248,7 @@ fn save_then_load_gives_the_same_actions_on_every_backend() {
 
 #[test]
 fn bad_checkpoints_are_clear_errors() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::tempfile::tempdir().unwrap();
     let missing = load_policy(&dir.path().join("nope"), &cpu(), "x").unwrap_err().to_string();
     assert!(missing.contains("is not a stac checkpoint"), "{missing}");
     let ck = dir.path().join("checkpoint");
@@ -274,7 +274,7 @@ fn bad_checkpoints_are_clear_errors() {
 
 #[test]
 fn a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint() {
-    let dir = tempfile::tempdir().unwrap();
+    let dir = crate::tempfile::tempdir().unwrap();
     let ck = dir.path().join("checkpoint");
     let mut t = Trainer::new(tiny(Variant::Transformer, 0.0), cpu(), 2).unwrap();
     run(&mut t, 1);
@@ -315,7 +315,7 @@ mod run_dir {
 
     #[test]
     fn nan_figures_survive_resume_and_lines_past_the_checkpoint_are_cut() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::tempfile::tempdir().unwrap();
         let root = dir.path().join("run");
         // Checkpoint at iteration 2, a third line after it (as a kill before the next
         // checkpoint leaves).
@@ -343,7 +343,7 @@ mod run_dir {
 
     #[test]
     fn an_unreadable_or_edited_log_is_an_error_that_names_the_line() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::tempfile::tempdir().unwrap();
         let root = dir.path().join("run");
         let (lines, _) = vanilla_run(&root, 2, 1);
         let log = root.join("metrics.jsonl");
@@ -365,7 +365,7 @@ mod run_dir {
 
     #[test]
     fn an_interrupted_checkpoint_swap_is_recovered_and_a_run_without_checkpoint_starts_afresh() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::tempfile::tempdir().unwrap();
         let root = dir.path().join("run");
         vanilla_run(&root, 1, 1);
         // What a kill between "old aside" and "new in place" leaves: no checkpoint/, the
@@ -393,7 +393,7 @@ mod run_dir {
 
     #[test]
     fn one_process_owns_a_run() {
-        let dir = tempfile::tempdir().unwrap();
+        let dir = crate::tempfile::tempdir().unwrap();
         let root = dir.path().join("run");
         let t = Trainer::new(tiny(Variant::Memoryless, 0.0), cpu(), 1).unwrap();
         let held = RunDir::create(&root, &t, &info(1), "tiny").unwrap();
