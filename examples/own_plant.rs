@@ -2,7 +2,7 @@
 //! its MPC's cost weights learned by gradient descent through the differentiable MPC op.
 //!
 //! ```text
-//! cargo run --release --example own_plant [iterations = 300]
+//! cargo run --release --example own_plant [adam-steps = 300] [sqp-iterations = 1]
 //! ```
 //!
 //! The car: state [x, y, ψ, v] (position [m], heading [rad], speed [m/s]), input
@@ -104,6 +104,7 @@ const NW: usize = 6;
 
 fn main() -> anyhow::Result<()> {
     let iterations: usize = std::env::args().nth(1).map(|a| a.parse()).transpose()?.unwrap_or(300);
+    let sqp_iterations: usize = std::env::args().nth(2).map(|a| a.parse()).transpose()?.unwrap_or(1);
     let car = Car { wheelbase_m: 2.5, dt_s: 0.1 };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
 
@@ -111,12 +112,13 @@ fn main() -> anyhow::Result<()> {
     let report = check_plant(&car, &Vector4::new(1.0, -0.5, 0.4, 3.0), &Vector2::new(0.5, 0.1), &Vector4::zeros(), Some(&[1.0, -0.5, 0.4, 3.0]), 1e-6)?;
     let worst = report.terms.iter().map(|t| t.error).fold(0.0, f64::max);
     println!("check_plant: {} terms, worst relative error {worst:.1e}", report.terms.len());
+    println!("imitation: {iterations} Adam steps through the op, {sqp_iterations} SQP iteration(s) per solve");
 
     // The problems: drive to the origin at rest, heading 0, from random states.
     let starts: Vec<f64> = (0..BATCH).flat_map(|_| [rng.random_range(-1.0..1.0), rng.random_range(-1.0..1.0), rng.random_range(-0.5..0.5), rng.random_range(0.0..1.0)]).collect();
     let batch = Arc::new(Batch {
         model: Tracking(car.clone()),
-        opts: SqpOptions { iterations: 1, ..SqpOptions::default() },
+        opts: SqpOptions { iterations: sqp_iterations, ..SqpOptions::default() },
         horizon: HORIZON,
         references: vec![Vector4::zeros(); BATCH],
         soft: vec![InputBox::of(&car, 1.0, 5.0); BATCH],

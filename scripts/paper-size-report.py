@@ -4,7 +4,7 @@ per run and the learning curves of every run on one figure.
 
 Usage: scripts/paper-size-report.py OUT_DIR RUN_DIR [RUN_DIR ...]
   e.g. scripts/paper-size-report.py results/paper-size runs/paper-size/stac-obstacle runs/paper-size/vanilla-obstacle
-Reads RUN_DIR/metrics.jsonl; writes OUT_DIR/iterations.md (per iteration: return, crash and
+Reads RUN_DIR/metrics.jsonl; writes OUT_DIR/iterations.md (per iteration: return, termination (crash or collision) and
 collision rates of the episodes that ended, approx-KL, clip fraction, learning rate, the
 regulariser, log10(-s_min) of the certificate's training proxy while it is negative, and
 the wall time of the rollout and the update), OUT_DIR/learning.png (the same curves, every
@@ -34,6 +34,9 @@ for d in dirs:
 
 
 def num(m, key):
+    # Metrics files before the rename call the termination rate `crash_rate`.
+    if key == "termination_rate" and key not in m:
+        key = "crash_rate"
     v = m.get(key)
     return float("nan") if v is None else float(v)
 
@@ -54,11 +57,11 @@ lines = ["# Paper-size runs, per iteration", "",
          "regulariser); wall time on the 2-core machine, the two runs side by side on one core each.", ""]
 for name, ms in runs.items():
     lines += [f"## {name}", "",
-              "| iteration | return | crash | collision | approx-KL | clip fraction | lr | regulariser | log₁₀(−s_min) | rollout [s] | update [s] |",
+              "| iteration | return | terminated (crash or collision) | collision | approx-KL | clip fraction | lr | regulariser | log₁₀(−s_min) | rollout [s] | update [s] |",
               "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |"]
     for m in ms:
         lines.append("| " + " | ".join([
-            str(m["iteration"]), fmt(num(m, "episode_return"), ".1f"), fmt(num(m, "crash_rate"), ".3f"),
+            str(m["iteration"]), fmt(num(m, "episode_return"), ".1f"), fmt(num(m, "termination_rate"), ".3f"),
             fmt(num(m, "collision_rate"), ".3f"), fmt(num(m, "approx_kl"), ".3g"), fmt(num(m, "clip_fraction"), ".3f"),
             fmt(num(m, "learning_rate"), ".0e"), fmt(num(m, "regulariser"), ".3g"), fmt(neg_log(m), ".2f"),
             fmt(num(m, "rollout_s"), ".0f"), fmt(num(m, "update_s"), ".0f")]) + " |")
@@ -68,7 +71,7 @@ with open(os.path.join(out, "iterations.md"), "w") as f:
 
 panels = [
     ("episode return", lambda m: num(m, "episode_return"), "linear"),
-    ("crash rate (incl. collisions)", lambda m: num(m, "crash_rate"), "linear"),
+    ("termination rate (crashes and collisions)", lambda m: num(m, "termination_rate"), "linear"),
     ("collision rate", lambda m: num(m, "collision_rate"), "linear"),
     ("approx-KL", lambda m: num(m, "approx_kl"), "log"),
     ("clip fraction", lambda m: num(m, "clip_fraction"), "linear"),

@@ -39,7 +39,7 @@ def neg_log(m):
 
 panels = [
     ("episode return", lambda m: m["episode_return"]),
-    ("crash rate", lambda m: m["crash_rate"]),
+    ("termination rate (crash or collision)", lambda m: m.get("termination_rate", m.get("crash_rate"))),
     ("approx-KL", lambda m: m["approx_kl"]),
     ("clip fraction", lambda m: m["clip_fraction"]),
     ("PPO share of the step", lambda m: m.get("ppo_share", float("nan"))),

@@ -42,7 +42,8 @@ rows = []
 for name, ms in runs.items():
     kl = st.median(r["approx_kl"] for r in ms)
     r0, r1 = ms[0]["episode_return"], st.mean(r["episode_return"] for r in ms[-3:])
-    c0, c1 = ms[0]["crash_rate"], st.mean(r["crash_rate"] for r in ms[-3:])
+    term = lambda r: r.get("termination_rate", r.get("crash_rate"))  # the old files' name
+    c0, c1 = term(ms[0]), st.mean(term(r) for r in ms[-3:])
     rows.append((name, kl, max(r["approx_kl"] for r in ms), st.median(r["clip_fraction"] for r in ms), r0, r1, c0, c1))
     ax.scatter(kl, r1 - r0, marker={"ours": "o", "metres": "s", "authors": "^"}[name.split("_")[0]])
     ax.annotate(name, (kl, r1 - r0), fontsize=6)
@@ -56,7 +57,7 @@ fig.tight_layout()
 fig.savefig(stem + ".png", dpi=90)
 with open(stem + ".md", "w") as f:
     f.write(f"Regime sweep from `{runs_dir}` (scripts/sweep-regime.sh; vanilla, 100 Adam steps per iteration).\n\n")
-    f.write("| run | median KL | max KL | median clip | return first -> last 3 | crash first -> last 3 |\n| --- | --- | --- | --- | --- | --- |\n")
+    f.write("| run | median KL | max KL | median clip | return first -> last 3 | terminated first -> last 3 |\n| --- | --- | --- | --- | --- | --- |\n")
     for name, kl, klmax, cf, r0, r1, c0, c1 in rows:
         f.write(f"| {name} | {kl:.4f} | {klmax:.3f} | {cf:.2f} | {r0:.1f} -> {r1:.1f} | {c0:.2f} -> {c1:.2f} |\n")
 print(f"wrote {stem}.png, {stem}.md")

@@ -59,13 +59,13 @@ impl DeviceChoice {
     }
 }
 
-/// Initialises the chosen backend's device (without autodiff; call `.autodiff()` on it
-/// for training). For wgpu the adapter is acquired once per process; without a usable
 /// A tensor's values on the host, as f32 (any dtype is converted).
 pub fn to_host<const D: usize>(t: burn::tensor::Tensor<D>) -> Vec<f32> {
     t.into_data().iter::<f32>().collect()
 }
 
+/// Initialises the chosen backend's device (without autodiff; call `.autodiff()` on it
+/// for training). For wgpu the adapter is acquired once per process; without a usable
 /// adapter this returns [`DeviceError::NoAdapter`] with what to do.
 pub fn init_device(choice: DeviceChoice) -> Result<Device, DeviceError> {
     match choice {

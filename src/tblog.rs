@@ -138,7 +138,7 @@ pub fn scalars_event(step: i64, wall_time: f64, scalars: &[(String, f64)]) -> Ev
 /// `gradient/`, `stability/`, `mpc/`, `time/`).
 pub fn tag_of(field: &str) -> String {
     let group = match field {
-        "episode_return" | "reward_per_step" | "episode_length" | "success_rate" | "crash_rate" | "collision_rate" | "episodes" | "env_steps" => {
+        "episode_return" | "reward_per_step" | "episode_length" | "success_rate" | "termination_rate" | "collision_rate" | "episodes" | "env_steps" => {
             "rollout"
         }
         "policy_loss" | "value_loss" | "entropy" | "approx_kl" | "clip_fraction" | "explained_variance" | "action_std" | "learning_rate" | "adam_steps"

@@ -165,7 +165,7 @@ fn train_then_resume_then_eval_and_certify_the_checkpoint() {
     for (e, line) in steps.iter().zip(lines.lines()) {
         let m: serde_json::Value = serde_json::from_str(line).unwrap();
         let values = &e.summary.as_ref().unwrap().value;
-        for key in ["episode_return", "reward_per_step", "approx_kl", "clip_fraction", "regulariser", "crash_rate", "collision_rate"] {
+        for key in ["episode_return", "reward_per_step", "approx_kl", "clip_fraction", "regulariser", "termination_rate", "collision_rate"] {
             let want = m[key].as_f64().map(|x| x as f32);
             let got = values.iter().find(|v| v.tag.ends_with(&format!("/{key}"))).and_then(|v| v.simple_value);
             assert_eq!(got, want, "step {} {key}", e.step);

@@ -91,12 +91,13 @@ pub(super) fn train(device: DeviceChoice, args: &TrainArgs) -> anyhow::Result<()
         &mut |it, phase, done, n, started| progress.show(it, total, phase, done, n, started),
         &mut |m| {
             println!(
-                "iter {:>4}/{total}  return {:>8.2} ({} ep, success {:.2}, crash {:.2})  reward/step {:.3}  pl {:+.4} vl {:.4} kl {:.4} clip {:.3} lr {:.1e} ev {:+.2}  reg {:.3e} s_min {:.3e} ppo share {:.2}  σ {:.3}  rollout {:.1}s ({:.0} steps/s) update {:.1}s ({:.0} samples/s)",
+                "iter {:>4}/{total}  return {:>8.2} ({} ep, success {:.2}, crash {:.2}, collision {:.2})  reward/step {:.3}  pl {:+.4} vl {:.4} kl {:.4} clip {:.3} lr {:.1e} ev {:+.2}  reg {:.3e} s_min {:.3e} ppo share {:.2}  σ {:.3}  rollout {:.1}s ({:.0} steps/s) update {:.1}s ({:.0} samples/s)",
                 m.iteration,
                 m.episode_return,
                 m.episodes,
                 m.success_rate,
-                m.crash_rate,
+                m.crash_rate(),
+                m.collision_rate,
                 m.reward_per_step,
                 m.policy_loss,
                 m.value_loss,

@@ -63,8 +63,17 @@ const LABEL_PX: u32 = 18;
 const GRID_LIGHT: RGBColor = RGBColor(242, 242, 242);
 const GRID_BOLD: RGBColor = RGBColor(215, 215, 215);
 
-/// A tick label: as few decimals as the step between ticks needs, and never "-0".
+/// A tick label: as few decimals as the step between ticks needs, and never "-0"; below a
+/// step of 10⁻³ a mantissa and exponent with the digits the step needs (`1.05e-4`, where
+/// fixed decimals would print `0.000105` or, rounded to six places, one label for all).
 fn tick(v: f64, step: f64) -> String {
+    if step.is_finite() && step > 0.0 && step < 1e-3 {
+        if v.abs() < step / 2.0 {
+            return "0".to_string();
+        }
+        let digits = (v.abs().log10().floor() - step.log10().floor()).clamp(0.0, 4.0) as usize;
+        return format!("{v:.digits$e}");
+    }
     let decimals = if step >= 1.0 || step <= 0.0 || !step.is_finite() { 0 } else { (-step.log10()).ceil().clamp(0.0, 6.0) as usize };
     let s = format!("{v:.decimals$}");
     if s.trim_start_matches('-').chars().all(|c| c == '0' || c == '.') { s.trim_start_matches('-').to_string() } else { s }
@@ -75,6 +84,56 @@ fn tick_step(lo: f64, hi: f64, n: f64) -> f64 {
     let raw = ((hi - lo) / n).abs().max(1e-12);
     let mag = 10f64.powf(raw.log10().floor());
     [1.0, 2.0, 5.0, 10.0].into_iter().map(|m| m * mag).find(|s| *s >= raw).unwrap_or(10.0 * mag)
+}
+
+/// The y range of a chart of values in [lo, hi]: the range itself, or, where it is empty or
+/// narrower than a millionth of the values (a constant series, such as a fixed learning
+/// rate), ±5 % around them (±1 around 0), so that the ticks read as distinct values.
+fn y_range(lo: f64, hi: f64) -> (f64, f64) {
+    if !lo.is_finite() || !hi.is_finite() {
+        return (0.0, 1.0);
+    }
+    let scale = lo.abs().max(hi.abs());
+    if hi - lo > 1e-6 * scale && hi > lo {
+        return (lo, hi);
+    }
+    let c = 0.5 * (lo + hi);
+    let h = if c == 0.0 { 1.0 } else { 0.05 * c.abs() };
+    (c - h, c + h)
+}
+
+/// The y ticks a chart drew: (value, label) in drawing order.
+pub(crate) type Ticks = Vec<(f64, String)>;
+
+/// Draws the legend of `entries` (label, colour) in rows across the top of `area`, above
+/// the chart and so never over its data, and returns the area left below it.
+fn legend_strip<'a>(area: &Area<'a>, entries: &[(String, RGBColor)]) -> anyhow::Result<Area<'a>> {
+    if entries.is_empty() {
+        return Ok(area.clone());
+    }
+    let font = TextStyle::from((FONT, LABEL_PX - 3).into_font());
+    let (width, _) = area.dim_in_pixel();
+    let (row_h, left, gap, swatch) = (LABEL_PX as i32 + 4, 70i32, 18i32, 22i32);
+    // Lay the entries out in rows: (x, row) of each.
+    let mut at = Vec::with_capacity(entries.len());
+    let (mut x, mut row) = (left, 0i32);
+    for (label, _) in entries {
+        let w = swatch + 6 + area.estimate_text_size(label, &font).map_err(err)?.0 as i32;
+        if x > left && x + w > width as i32 - 8 {
+            x = left;
+            row += 1;
+        }
+        at.push((x, row));
+        x += w + gap;
+    }
+    let height = (row + 1) * row_h + 6;
+    let (strip, rest) = area.split_vertically(height);
+    for ((label, c), (x, row)) in entries.iter().zip(at) {
+        let y = 4 + row * row_h + row_h / 2;
+        strip.draw(&PathElement::new(vec![(x, y), (x + swatch, y)], c.stroke_width(3))).map_err(err)?;
+        strip.draw(&Text::new(label.clone(), (x + swatch + 6, y - (LABEL_PX as i32 - 3) / 2 - 1), font.clone())).map_err(err)?;
+    }
+    Ok(rest)
 }
 
 /// Renders a `size` figure with `draw` and writes it to `path` atomically as a palette PNG.
@@ -131,13 +190,18 @@ fn style_mesh<DB: DrawingBackend>(
     x_desc: &str,
     y_desc: &str,
     int_x: bool,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Ticks> {
     let (xr, yr) = (chart.x_range(), chart.y_range());
     // Plotters puts up to about ten ticks per axis, sometimes twenty: size the decimals for
     // the finer spacing.
     let (xs, ys) = (tick_step(xr.start, xr.end, 20.0), tick_step(yr.start, yr.end, 20.0));
     let fx = move |v: &f64| if int_x { if (v - v.round()).abs() < 1e-9 { tick(*v, 1.0) } else { String::new() } } else { tick(*v, xs) };
-    let fy = move |v: &f64| tick(*v, ys);
+    let drawn = std::cell::RefCell::new(Ticks::new());
+    let fy = |v: &f64| {
+        let label = tick(*v, ys);
+        drawn.borrow_mut().push((*v, label.clone()));
+        label
+    };
     chart
         .configure_mesh()
         .x_desc(x_desc)
@@ -150,24 +214,34 @@ fn style_mesh<DB: DrawingBackend>(
         .y_label_formatter(&fy)
         .draw()
         .map_err(|e| anyhow!("plotting failed: {e:?}"))?;
-    Ok(())
+    // Plotters may format a tick more than once: keep each value once, in order.
+    let mut ticks = drawn.into_inner();
+    ticks.dedup_by(|a, b| a.0 == b.0);
+    Ok(ticks)
 }
 
 /// Draws the error-over-time panel and the two path views into `path` (PNG, written
 /// atomically). `dt_s` converts steps to seconds.
 pub fn plot_episodes(path: &Path, title: &str, policies: &[PolicyTraces], dt_s: f64) -> anyhow::Result<()> {
+    plot_episodes_ticks(path, title, policies, dt_s).map(|_| ())
+}
+
+/// [`plot_episodes`], returning the error chart's y ticks.
+fn plot_episodes_ticks(path: &Path, title: &str, policies: &[PolicyTraces], dt_s: f64) -> anyhow::Result<Ticks> {
+    let mut ticks = Ticks::new();
     render(path, (1400, 1050), |root| {
         let root = root.titled(title, (FONT, 26)).map_err(err)?;
         let (top, bottom) = root.split_vertically(450);
         let (left, right) = bottom.split_horizontally(700);
         let (steps, t_max) = time_axis(policies, dt_s);
         let bands: Vec<_> = policies.iter().map(|p| (format!("{} (mean ± std, {} episodes)", p.label, p.traces.len()), error_band(p.traces, steps, dt_s))).collect();
-        draw_bands(&top, &bands, "position error [m]", t_max)?;
+        ticks = draw_bands(&top, &bands, "position error [m]", t_max)?;
         let all: Vec<(usize, &PolicyTraces)> = policies.iter().enumerate().collect();
         draw_view_of(&left.titled(&format!("from above (x–y)  {MARKER_KEY}"), (FONT, 17)).map_err(err)?, &all, (0, 1), ("x [m]", "y [m]"))?;
         draw_view_of(&right.titled("from the side (y–z)", (FONT, 17)).map_err(err)?, &all, (1, 2), ("y [m]", "z [m]"))?;
         Ok(())
-    })
+    })?;
+    Ok(ticks)
 }
 
 /// What the path views' markers mean.
@@ -201,38 +275,28 @@ fn band(series: &[Vec<f64>], steps: usize, dt_s: f64) -> Vec<(f64, f64, f64)> {
 /// (t, mean, std) points of one band.
 type Band = Vec<(f64, f64, f64)>;
 
-/// A chart of mean ± std bands over time, one per policy.
-fn draw_bands(area: &Area, bands: &[(String, Band)], y_label: &str, t_max: f64) -> anyhow::Result<()> {
+/// A chart of mean ± std bands over time, one per policy, its legend in a strip above it.
+fn draw_bands(area: &Area, bands: &[(String, Band)], y_label: &str, t_max: f64) -> anyhow::Result<Ticks> {
     let y_max = bands.iter().flat_map(|(_, b)| b.iter()).map(|(_, m, s)| m + s).filter(|v| v.is_finite()).fold(1e-3f64, f64::max) * 1.05;
-    let mut chart = ChartBuilder::on(area)
+    let legend: Vec<(String, RGBColor)> = bands.iter().enumerate().map(|(k, (l, _))| (l.clone(), PALETTE[k % PALETTE.len()])).collect();
+    let below = legend_strip(area, &legend)?;
+    let mut chart = ChartBuilder::on(&below)
         .margin(12)
+        .margin_top(4)
         .x_label_area_size(40)
         .y_label_area_size(60)
         .build_cartesian_2d(0f64..t_max.max(1e-3), 0f64..y_max)
         .map_err(err)?;
-    style_mesh(&mut chart, "time [s]", y_label, false)?;
-    for (k, (label, band)) in bands.iter().enumerate() {
+    let ticks = style_mesh(&mut chart, "time [s]", y_label, false)?;
+    for (k, (_, band)) in bands.iter().enumerate() {
         let c = PALETTE[k % PALETTE.len()];
         let band: Vec<(f64, f64, f64)> = band.iter().copied().filter(|(_, m, s)| m.is_finite() && s.is_finite()).collect();
         let upper = band.iter().map(|(t, m, s)| (*t, m + s));
         let lower = band.iter().rev().map(|(t, m, s)| (*t, (m - s).max(0.0)));
         chart.draw_series(std::iter::once(Polygon::new(upper.chain(lower).collect::<Vec<_>>(), c.mix(0.15).filled()))).map_err(err)?;
-        chart
-            .draw_series(LineSeries::new(band.iter().map(|(t, m, _)| (*t, *m)), c.stroke_width(2)))
-            .map_err(err)?
-            .label(label.clone())
-            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+        chart.draw_series(LineSeries::new(band.iter().map(|(t, m, _)| (*t, *m)), c.stroke_width(2))).map_err(err)?;
     }
-    // The errors fall over time: the upper right is where the bands are not.
-    chart
-        .configure_series_labels()
-        .position(SeriesLabelPosition::UpperRight)
-        .background_style(WHITE.mix(0.9))
-        .border_style(GRID_BOLD)
-        .label_font((FONT, LABEL_PX - 2))
-        .draw()
-        .map_err(err)?;
-    Ok(())
+    Ok(ticks)
 }
 
 /// The paper's validation figure (Fig. 2) for one scenario and loop, written atomically:
@@ -404,9 +468,15 @@ pub struct Panel {
 
 /// Charts in a grid of `columns` columns (a learning dashboard), written atomically.
 pub fn plot_panels(path: &Path, title: &str, panels: &[Panel], columns: usize) -> anyhow::Result<()> {
+    plot_panels_ticks(path, title, panels, columns).map(|_| ())
+}
+
+/// [`plot_panels`], returning each panel's y ticks (for the tests of what a reader sees).
+pub(crate) fn plot_panels_ticks(path: &Path, title: &str, panels: &[Panel], columns: usize) -> anyhow::Result<Vec<Ticks>> {
     let columns = columns.clamp(1, panels.len().max(1));
     let rows = panels.len().div_ceil(columns).max(1);
-    let size = if panels.len() == 1 { (1000, 600) } else { (560 * columns as u32, 400 * rows as u32 + 40) };
+    let size = if panels.len() == 1 { (1000, 600) } else { (560 * columns as u32, 410 * rows as u32 + 40) };
+    let mut all = Vec::with_capacity(panels.len());
     render(path, size, |root| {
         let root = root.titled(title, (FONT, 22)).map_err(err)?;
         let areas = root.split_evenly((rows, columns));
@@ -415,50 +485,37 @@ pub fn plot_panels(path: &Path, title: &str, panels: &[Panel], columns: usize) -
             let (x0, x1) = pts().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (x, _)| (a.min(*x), b.max(*x)));
             let (y0, y1) = pts().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), (_, y)| (a.min(*y), b.max(*y)));
             let (x0, x1) = if x0.is_finite() { (x0, x1.max(x0 + 1.0)) } else { (0.0, 1.0) };
-            let (y0, y1) = if y0.is_finite() { (y0, y1.max(y0 + 1e-9)) } else { (0.0, 1.0) };
+            let (y0, y1) = y_range(y0, y1);
             let pad = 0.05 * (y1 - y0);
-            let mut chart = ChartBuilder::on(area)
+            let legend: Vec<(String, RGBColor)> = panel.series.iter().enumerate().map(|(k, (l, _))| (l.clone(), PALETTE[k % PALETTE.len()])).collect();
+            let below = legend_strip(area, &legend)?;
+            let mut chart = ChartBuilder::on(&below)
                 .margin(12)
+                .margin_top(4)
                 .x_label_area_size(45)
                 .y_label_area_size(95)
                 .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))
                 .map_err(err)?;
-            style_mesh(&mut chart, "iteration", panel.y_label.as_str(), true)?;
-            for (k, (label, s)) in panel.series.iter().enumerate() {
+            all.push(style_mesh(&mut chart, "iteration", panel.y_label.as_str(), true)?);
+            for (k, (_, s)) in panel.series.iter().enumerate() {
                 let c = PALETTE[k % PALETTE.len()];
                 let pts: Vec<(f64, f64)> = s.iter().copied().filter(|(x, y)| x.is_finite() && y.is_finite()).collect();
-                chart
-                    .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
-                    .map_err(err)?
-                    .label(label.clone())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+                chart.draw_series(LineSeries::new(pts.clone(), c.stroke_width(2))).map_err(err)?;
                 chart.draw_series(pts.into_iter().map(|p| Circle::new(p, 3, c.filled()))).map_err(err)?;
             }
-            chart
-                .configure_series_labels()
-                .position(emptiest_corner(panel, (x0, x1), (y0 - pad, y1 + pad)))
-                .background_style(WHITE.mix(0.9))
-                .border_style(GRID_BOLD)
-                .label_font((FONT, LABEL_PX - 3))
-                .draw()
-                .map_err(err)?;
         }
         Ok(())
-    })
+    })?;
+    Ok(all)
 }
 
-/// The corner of a panel whose quarter holds the fewest of its points (where the legend
-/// hides the least data).
-fn emptiest_corner(panel: &Panel, (x0, x1): (f64, f64), (y0, y1): (f64, f64)) -> SeriesLabelPosition {
-    let (xm, ym) = ((x0 + x1) / 2.0, (y0 + y1) / 2.0);
-    let mut count = [0usize; 4]; // upper left, upper right, lower left, lower right
-    for (x, y) in panel.series.iter().flat_map(|(_, s)| s.iter()).filter(|(x, y)| x.is_finite() && y.is_finite()) {
-        count[(*y < ym) as usize * 2 + (*x >= xm) as usize] += 1;
-    }
-    let corners = [SeriesLabelPosition::UpperLeft, SeriesLabelPosition::UpperRight, SeriesLabelPosition::LowerLeft, SeriesLabelPosition::LowerRight];
-    // Ties go to the upper right, then the others in order.
-    let order = [1usize, 0, 3, 2];
-    corners[order.into_iter().min_by_key(|k| count[*k]).unwrap_or(1)].clone()
+/// What a reader needs of an axis (for the tests of the figures): at least three ticks, and
+/// no two of them with one label.
+#[cfg(test)]
+pub(crate) fn assert_readable(ticks: &Ticks, what: &str) {
+    assert!(ticks.len() >= 3, "{what}: only {} ticks: {ticks:?}", ticks.len());
+    let labels: std::collections::BTreeSet<&str> = ticks.iter().map(|(_, l)| l.as_str()).collect();
+    assert_eq!(labels.len(), ticks.len(), "{what}: ticks of different values share a label: {ticks:?}");
 }
 
 #[cfg(test)]
@@ -489,7 +546,7 @@ mod tests {
         let panel = Panel { y_label: "y".into(), series: vec![("rising".into(), (0..20).map(|i| (i as f64, i as f64)).collect())] };
         let path = dir.path().join("c.png");
         plot_panels(&path, "test", &[panel.clone(), panel], 2).unwrap();
-        check_png(&path, (1120, 440));
+        check_png(&path, (1120, 450));
     }
 
     /// A palette PNG of the given size that decodes, uses several colours and is not blank.
@@ -521,7 +578,42 @@ mod tests {
     }
 
     #[test]
+    fn every_axis_reads_distinct_ticks_even_for_a_constant_or_tiny_series() {
+        let dir = crate::tempfile::tempdir().unwrap();
+        let flat = |v: f64| (1..=20).map(|i| (i as f64, v)).collect::<Vec<_>>();
+        let panels = [
+            ("constant learning rate", flat(1e-4)),
+            ("constant zero", flat(0.0)),
+            ("constant one", flat(1.0)),
+            ("tiny and varying", (1..=20).map(|i| (i as f64, 1e-4 + 1e-6 * i as f64)).collect()),
+            ("large", (1..=20).map(|i| (i as f64, 600.0 + 5.0 * i as f64)).collect()),
+            ("fraction", (1..=20).map(|i| (i as f64, i as f64 / 20.0)).collect()),
+        ]
+        .map(|(l, s)| Panel { y_label: l.into(), series: vec![(l.into(), s)] });
+        let ticks = plot_panels_ticks(&dir.path().join("p.png"), "test", &panels, 3).unwrap();
+        assert_eq!(ticks.len(), panels.len());
+        for (t, p) in ticks.iter().zip(&panels) {
+            assert_readable(t, &p.y_label);
+        }
+        // The constant learning rate's ticks bracket its value.
+        let lr = &ticks[0];
+        assert!(lr.first().unwrap().0 < 1e-4 && lr.last().unwrap().0 > 1e-4, "{lr:?}");
+        let traces_dir = dir.path().join("e.png");
+        let preset = crate::preset::Preset::builtin(ScenarioKind::Reach);
+        let model = Quadrotor::new(preset.quadrotor).unwrap();
+        let mut cfg = preset.scenario.clone();
+        cfg.episode_steps = 30;
+        let traces = super::super::run_episodes(&model, &cfg, &mut PdController::default(), 2, 0).unwrap();
+        let t = plot_episodes_ticks(&traces_dir, "test", &[PolicyTraces { label: "pd", traces: &traces }], 0.02).unwrap();
+        assert_readable(&t, "eval.png's error chart");
+    }
+
+    #[test]
     fn ticks_have_no_negative_zero_and_as_many_decimals_as_their_step() {
+        assert_eq!(tick(1.05e-4, 5e-6), "1.05e-4");
+        assert_eq!(tick(1e-4, 2e-6), "1.00e-4");
+        assert_eq!(tick(9.6e-5, 2e-6), "9.6e-5");
+        assert_eq!(tick(1e-12, 2e-6), "0");
         assert_eq!(tick(-0.0001, 0.1), "0.0");
         assert_eq!(tick(-0.25, 0.05), "-0.25");
         assert_eq!(tick(5.0, 1.0), "5");

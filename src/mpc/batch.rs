@@ -44,7 +44,7 @@ use super::lq::{
     factorize_solve_lanes, first_input_response_into, solve_states,
 };
 use super::plant::{MpcProblem, Plant, ReferenceOf, StateOf, Vector};
-use super::solver::{GradientPath, Instance, LqBuffers, LqSolver, Solution, SqpOptions, Started, build_lq, finish, start};
+use super::solver::{FirstInputSensitivity, GradientPath, Instance, LqBuffers, LqSolver, Solution, SqpOptions, Started, build_lq, finish, start};
 
 /// Host data of one batch that is not a tensor.
 #[derive(Clone, Debug)]
@@ -60,7 +60,7 @@ pub struct Batch<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// Per environment: the problem's constants (soft constraints, terminal metric).
     pub soft: Vec<M::Constraints>,
     /// Optional per environment: a previous input sequence u_0..u_T, shifted by one step
-    /// as the initial guess (the warm start of docs/design.md, "SQP"). Absent: the hover rollout from x̃,
+    /// as the initial guess (the warm start of docs/design.md, "SQP"). Absent: the rollout of the plant's nominal input from x̃,
     /// which PPO needs so that the update recomputes the rollout's action exactly. The
     /// gradients hold the supplied sequence fixed (it does not depend on Q, P or x̃).
     pub warm_starts: Option<Vec<Vec<Vector<NU>>>>,
@@ -277,22 +277,6 @@ struct GroupBuffers<const NX: usize, const NU: usize> {
     lanes: LaneSolveBuffers<NX, NU>,
     /// One stage's decision-space buffers.
     decision: DecisionScratch<NU>,
-}
-
-/// The backward of a one-iteration Riccati solve for a loss on u*_0 alone, formed by the
-/// forward while its factorisation and dynamics are in cache. With Ẑ_i = (X_i; U_i) the
-/// adjoint's response to ḡ = ∂ℓ/∂u*_0 ([`first_input_response_into`]) and W_i the chart-to-
-/// decision map, entry i·(NX + NU) + k holds the row ∂(∂ℓ/∂P_i,k)/∂ḡ = −(W_i Ẑ_i)_k and the
-/// decision w*_i,k = (ω̄_i + W_i z*_i)_k, so that (module doc)
-/// ```text
-/// ∂ℓ/∂P_i,k = −(W_i Ẑ_i ḡ)_k        ∂ℓ/∂Q_i,k = 2 (∂ℓ/∂P_i,k) w*_i,k
-/// ```
-/// The backward then reads these entries instead of the factorisation, the dynamics and
-/// the trajectories.
-#[derive(Clone, Debug, PartialEq)]
-pub struct FirstInputSensitivity<const NU: usize> {
-    /// Per (stage, coordinate): the row of ∂(∂ℓ/∂P)/∂ḡ and w*.
-    pub entries: Vec<([f64; NU], f64)>,
 }
 
 impl<const NU: usize> FirstInputSensitivity<NU> {

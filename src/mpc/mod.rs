@@ -38,7 +38,7 @@ mod solver;
 mod unroll;
 
 pub use backward::{BatchGradients, backward_batch};
-pub use batch::{Batch, FirstInputSensitivity, MpcBatch, first_inputs, is_lean, solve_batch, solve_batch_for_gradients, with_linearisation};
+pub use batch::{Batch, MpcBatch, first_inputs, is_lean, solve_batch, solve_batch_for_gradients, with_linearisation};
 #[cfg(test)]
 pub(crate) use batch::{test_batch, test_inputs};
 pub use cartpole::CartPole;
@@ -50,4 +50,4 @@ pub use pcg::{PcgError, PcgOptions, PcgStats, solve_pcg};
 pub use plant::{Cotangent, DenseCotangent, FD_STEP, InputBox, Matrix, MpcProblem, Plant, ReferenceOf, StateOf, Tracking, Vector, unit};
 pub use quadrotor::pullback::StageCotangent as QuadrotorCotangent;
 pub use quadrotor::problem::{NW, Reference, SoftConstraints, SphereConstraint, VecW, add_terminal, decision, flat_weights, quadratise, split_weights, stage_cost, terminal_metric, terminal_value};
-pub use solver::{DEFAULT_FIXED_POINT_TOL, Fallback, GradientPath, GradientPathCounts, Instance, LqSolver, MpcInstance, MpcSolution, Solution, SolveStats, SqpOptions, SqpStep, Step, gradient_path_counts, solve};
+pub use solver::{DEFAULT_FIXED_POINT_TOL, Fallback, FirstInputSensitivity, GradientPath, GradientPathCounts, Instance, LqSolver, MpcInstance, MpcSolution, Solution, SolveStats, SqpOptions, SqpStep, Step, gradient_path_counts, solve};

@@ -259,7 +259,8 @@ pub struct ShapeError {
 }
 
 /// The differentiable MPC on tensors: u*_0 `[B, NU]` for `q_diag` `[B, T+1, NX+NU]`
-/// (already ≥ its floor), `p` `[B, T+1, NX+NU]` and `x0` `[B, STATE_LEN]` (the quadrotor's
+/// (positive; the networks' cost map adds its floor before the op, and the op itself
+/// applies none: a `Tracking` takes these weights as they are), `p` `[B, T+1, NX+NU]` and `x0` `[B, STATE_LEN]` (the quadrotor's
 /// `[B, 4]`, `[B, T+1, 16]`, `[B, 13]`). Gradients flow to every input that requires them.
 /// The solutions (trajectory, linearisation, statistics) are returned too; under autodiff
 /// they may be lean ([`super::batch::is_lean`]).

@@ -44,7 +44,9 @@ pub type Matrix<const R: usize, const C: usize> = SMatrix<f64, R, C>;
 pub const FD_STEP: f64 = 1e-5;
 
 /// A plant the MPC can predict and differentiate: dynamics on a state space with a chart
-/// (module doc). Every method is deterministic and pure.
+/// ⊞ / ⊟ (for a vector space, + and −), its chart Jacobians, an input box and the error to
+/// a reference (docs/your-own-plant.md walks through one). Every method is deterministic
+/// and pure.
 ///
 /// What each method must satisfy (and [`super::check_plant`] tests):
 /// - `boxplus(x, 0) = x` and `boxminus(boxplus(x, d), x) = d` for small d;
@@ -249,7 +251,7 @@ impl<const NX: usize, const NU: usize> Cotangent<NX, NU> for DenseCotangent<NX, 
 pub type StateOf<M, const NX: usize, const NU: usize> = <<M as MpcProblem<NX, NU>>::Plant as Plant<NX, NU>>::State;
 pub type ReferenceOf<M, const NX: usize, const NU: usize> = <<M as MpcProblem<NX, NU>>::Plant as Plant<NX, NU>>::Reference;
 
-/// One stage of the MPC of a plant (module doc): the cost in the decision coordinates
+/// One stage of the MPC of a plant: the cost in the decision coordinates
 /// ω = [e(x, r); u − u_nom], its quadratisation in the chart at a nominal (x̄, ū), and
 /// the transposes of their derivatives. `q` and `p` are one stage's Q diagonal and P,
 /// NX + NU values each; `c` the problem's constants (constraints, terminal metric).

@@ -1,7 +1,7 @@
 //! Gauss-Newton SQP for the MPC of any [`MpcProblem`] (the quadrotor's, [`super::Tracking`]
 //! of a [`super::Plant`]), on the host in f64.
 //!
-//! Iterate: nominal (x̄_i, ū_i) from a rollout of x̃ (initial guess: the hover input, or a
+//! Iterate: nominal (x̄_i, ū_i) from a rollout of x̃ (initial guess: the plant's nominal input, or a
 //! caller's input sequence shifted by one step). Each iteration linearises Φ (A_i, B_i in
 //! the tangent chart, defects c_i = 0 because the nominal is a rollout), quadratises the
 //! cost (Gauss-Newton) and solves the LQ subproblem exactly ([`super::lq`]). Between
@@ -22,7 +22,7 @@
 //!
 //! Failure policy (counted in [`SolveStats`], never silent, never a panic): non-finite
 //! x̃, Q or P, an LQ factorisation that stays indefinite after regularisation, or a
-//! non-finite result → the output is the hover input and `fallback` says why.
+//! non-finite result → the output is the plant's nominal input and `fallback` says why.
 //! Q_uu made positive definite by μI is counted in `regularised_stages`.
 
 use super::lq::{LqError, LqProblem, LqSolution, Regularisation, RiccatiFactor, StageCost, StageDynamics, factorize, reduced_gradient_norm, solve_states};
@@ -153,7 +153,23 @@ pub struct Solution<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     pub steps: Vec<Step<M, NX, NU>>,
     /// The backward's data for a loss on u*_0, formed in the forward when asked for
     /// ([`super::batch::solve_batch_for_gradients`]; None otherwise).
-    pub sensitivity: Option<super::batch::FirstInputSensitivity<NU>>,
+    pub sensitivity: Option<FirstInputSensitivity<NU>>,
+}
+
+/// The backward of a one-iteration Riccati solve for a loss on u*_0 alone, formed by the
+/// forward while its factorisation and dynamics are in cache. With Ẑ_i = (X_i; U_i) the
+/// adjoint's response to ḡ = ∂ℓ/∂u*_0 (`batch::first_input_response_into`) and W_i the chart-to-
+/// decision map, entry i·(NX + NU) + k holds the row ∂(∂ℓ/∂P_i,k)/∂ḡ = −(W_i Ẑ_i)_k and the
+/// decision w*_i,k = (ω̄_i + W_i z*_i)_k, so that (the `batch` module's doc)
+/// ```text
+/// ∂ℓ/∂P_i,k = −(W_i Ẑ_i ḡ)_k        ∂ℓ/∂Q_i,k = 2 (∂ℓ/∂P_i,k) w*_i,k
+/// ```
+/// The backward then reads these entries instead of the factorisation, the dynamics and
+/// the trajectories.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FirstInputSensitivity<const NU: usize> {
+    /// Per (stage, coordinate): the row of ∂(∂ℓ/∂P)/∂ḡ and w*.
+    pub entries: Vec<([f64; NU], f64)>,
 }
 
 /// The quadrotor's MPC solution.
@@ -362,7 +378,7 @@ pub(crate) fn start<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
     Ok(started)
 }
 
-/// The hover fallback of a solve that failed for `why`.
+/// The nominal-input fallback of a solve that failed for `why`.
 fn fallback<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
     model: &M,
     xs: Vec<StateOf<M, NX, NU>>,

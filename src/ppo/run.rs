@@ -422,43 +422,54 @@ impl RunDir {
         self.plot_learning()
     }
 
-    /// `learning.png`: nine panels over the iterations: the episode return, the reward
-    /// per step, the success / crash / collision rates, approx-KL and clip fraction, the
-    /// losses, the gradient norm, the action σ, the regulariser, and the certificate's
-    /// margin during training (log₁₀ of −s_min while it is negative).
+    /// `learning.png`: the panels of [`learning_panels`] in four columns.
     pub fn plot_learning(&self) -> anyhow::Result<()> {
-        use crate::eval::plot::{Panel, plot_panels};
-        let h = &self.history;
-        let curve = |f: &dyn Fn(&IterationMetrics) -> f64| h.iter().map(|m| (m.iteration as f64, f(m))).collect::<Vec<_>>();
-        let panel = |y: &str, s: Vec<(&str, Vec<(f64, f64)>)>| Panel { y_label: y.to_string(), series: s.into_iter().map(|(l, c)| (l.to_string(), c)).collect() };
-        let panels = [
-            panel("episode return", vec![("mean undiscounted return of the episodes that ended", curve(&|m| m.episode_return))]),
-            panel("reward per step", vec![("rollout mean", curve(&|m| m.reward_per_step))]),
-            panel(
-                "fraction of episodes",
-                vec![("success", curve(&|m| m.success_rate)), ("crash", curve(&|m| m.crash_rate)), ("collision", curve(&|m| m.collision_rate))],
-            ),
-            panel("PPO step size", vec![("approx-KL", curve(&|m| m.approx_kl)), ("clip fraction", curve(&|m| m.clip_fraction))]),
-            panel("loss", vec![("value loss", curve(&|m| m.value_loss)), ("policy loss", curve(&|m| m.policy_loss))]),
-            panel(
-                "gradient norm / share",
-                vec![
-                    ("whole gradient before clipping", curve(&|m| m.grad_norm)),
-                    ("PPO part alone", curve(&|m| m.ppo_grad_norm)),
-                    ("regulariser part alone", curve(&|m| m.reg_grad_norm)),
-                    ("PPO share of the step (0-1)", curve(&|m| m.ppo_share)),
-                ],
-            ),
-            panel("action σ", vec![("exploration σ of the policy", curve(&|m| m.action_std))]),
-            panel("learning rate", vec![("Adam's learning rate (ppo.lr_schedule)", curve(&|m| m.learning_rate))]),
-            panel("regulariser", vec![("stability term of the loss", curve(&|m| m.regulariser))]),
-            panel(
-                "log10(−s_min), minibatch worst",
-                vec![("s_min < 0 on the training samples (a sampled proxy, not the certificate): orders short", curve(&|m| if m.margin_min < 0.0 { (-m.margin_min).log10() } else { f64::NAN }))],
-            ),
-        ];
-        plot_panels(&self.root.join("learning.png"), &format!("{} — learning curves", self.origin), &panels, 3)
+        use crate::eval::plot::plot_panels;
+        plot_panels(&self.root.join("learning.png"), &format!("{} — learning curves", self.origin), &learning_panels(&self.history), 4)
     }
+}
+
+/// The panels of `learning.png`, one quantity per axis, over the iterations: the episode
+/// return, the reward per step, the success / crash / collision rates, approx-KL, the clip
+/// fraction, the value and policy losses, the gradient norms, PPO's share of the step, the action σ, the
+/// learning rate, the regulariser, and the certificate's margin during training (log₁₀ of
+/// −s_min while it is negative).
+pub fn learning_panels(h: &[IterationMetrics]) -> Vec<crate::eval::plot::Panel> {
+    use crate::eval::plot::Panel;
+    let curve = |f: &dyn Fn(&IterationMetrics) -> f64| h.iter().map(|m| (m.iteration as f64, f(m))).collect::<Vec<_>>();
+    let panel = |y: &str, s: Vec<(&str, Vec<(f64, f64)>)>| Panel { y_label: y.to_string(), series: s.into_iter().map(|(l, c)| (l.to_string(), c)).collect() };
+    vec![
+        panel("episode return", vec![("mean undiscounted return of the episodes that ended", curve(&|m| m.episode_return))]),
+        panel("reward per step", vec![("rollout mean", curve(&|m| m.reward_per_step))]),
+        panel(
+            "fraction of episodes",
+            vec![
+                ("success", curve(&|m| m.success_rate)),
+                ("crash (left the box, tilted, non-finite)", curve(&|m| m.crash_rate())),
+                ("collision", curve(&|m| m.collision_rate)),
+            ],
+        ),
+        panel("approx-KL", vec![("approximate KL divergence of the update", curve(&|m| m.approx_kl))]),
+        panel("clip fraction", vec![("fraction of samples whose ratio was clipped", curve(&|m| m.clip_fraction))]),
+        panel("value loss", vec![("mean value loss", curve(&|m| m.value_loss))]),
+        panel("policy loss", vec![("mean clipped-surrogate loss", curve(&|m| m.policy_loss))]),
+        panel(
+            "gradient norm",
+            vec![
+                ("whole gradient before clipping", curve(&|m| m.grad_norm)),
+                ("PPO part alone", curve(&|m| m.ppo_grad_norm)),
+                ("regulariser part alone", curve(&|m| m.reg_grad_norm)),
+            ],
+        ),
+        panel("PPO share of the step", vec![("PPO's share of the combined step (0 to 1)", curve(&|m| m.ppo_share))]),
+        panel("action σ", vec![("exploration σ of the policy", curve(&|m| m.action_std))]),
+        panel("learning rate", vec![("Adam's learning rate (ppo.lr_schedule)", curve(&|m| m.learning_rate))]),
+        panel("regulariser", vec![("stability term of the loss", curve(&|m| m.regulariser))]),
+        panel(
+            "log10(−s_min), minibatch worst",
+            vec![("s_min < 0 on the training samples (a sampled proxy, not the certificate): orders short", curve(&|m| if m.margin_min < 0.0 { (-m.margin_min).log10() } else { f64::NAN }))],
+        ),
+    ]
 }
 
 /// Removes the temporary files a killed writer left in `root` (`.<name>.tmp-<pid>.<ext>`

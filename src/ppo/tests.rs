@@ -431,3 +431,34 @@ fn presets_saved_before_terminal_cost_existed_read_as_the_diagonal_terminal_cost
     assert_eq!(super::checkpoint::saved_preset(&old, path).unwrap().mpc.terminal_cost, TerminalCost::Diagonal);
     assert_eq!(super::checkpoint::saved_preset(&text, path).unwrap().mpc.terminal_cost, TerminalCost::Dare);
 }
+
+/// `learning.png` from a fixed metrics file (the main job's 20 iterations, written before
+/// the crash rate was split from the termination rate, so it also reads the old name):
+/// every panel's ticks are distinct, each panel holds one quantity, and the crash curve is
+/// the terminations less the collisions.
+#[test]
+fn learning_png_from_a_fixed_metrics_file_is_readable() {
+    let text = include_str!("../../tests/data/metrics-stac-20.jsonl");
+    let history: Vec<IterationMetrics> = text.lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(history.len(), 20);
+    assert!(history.iter().all(|m| m.termination_rate.is_finite() && m.crash_rate() <= m.termination_rate));
+    // The old files' `crash_rate` is the termination rate under its new name.
+    let old: serde_json::Value = serde_json::from_str(text.lines().next().unwrap()).unwrap();
+    assert_eq!(history[0].termination_rate, old["crash_rate"].as_f64().unwrap());
+    // The learning rate is constant in this run: the axis that once printed one label ten times.
+    assert!(history.iter().all(|m| m.learning_rate == history[0].learning_rate));
+    let panels = super::run::learning_panels(&history);
+    let dir = crate::tempfile::tempdir().unwrap();
+    let ticks = crate::eval::plot::plot_panels_ticks(&dir.path().join("learning.png"), "test", &panels, 4).unwrap();
+    for (panel, t) in panels.iter().zip(&ticks) {
+        crate::eval::plot::assert_readable(t, &panel.y_label);
+    }
+    // One quantity per axis: the share (0 to 1) has a panel of its own, apart from the norms.
+    let share = panels.iter().find(|p| p.series.iter().any(|(l, _)| l.contains("share"))).unwrap();
+    assert_eq!(share.series.len(), 1, "{:?}", share.series.iter().map(|s| &s.0).collect::<Vec<_>>());
+    let fractions = panels.iter().find(|p| p.y_label == "fraction of episodes").unwrap();
+    let crash = &fractions.series.iter().find(|(l, _)| l.starts_with("crash")).unwrap().1;
+    for (m, (_, c)) in history.iter().zip(crash) {
+        assert_eq!(*c, (m.termination_rate - m.collision_rate).max(0.0));
+    }
+}

@@ -141,7 +141,8 @@ struct RolloutStats {
     returns: Vec<f64>,
     lengths: Vec<usize>,
     successes: usize,
-    crashes: usize,
+    /// Episodes that ended early (a crash or a collision).
+    terminations: usize,
     collisions: usize,
     reward_sum: f64,
     fallbacks: usize,
@@ -234,7 +235,7 @@ impl Trainer {
             truncated: Vec::with_capacity(t_max * n),
             final_values: vec![0.0; t_max * n],
         };
-        let mut stats = RolloutStats { returns: vec![], lengths: vec![], successes: 0, crashes: 0, collisions: 0, reward_sum: 0.0, fallbacks: 0 };
+        let mut stats = RolloutStats { returns: vec![], lengths: vec![], successes: 0, terminations: 0, collisions: 0, reward_sum: 0.0, fallbacks: 0 };
         let mut out = vec![StepOutcome::default(); n];
         for step in 0..t_max {
             let mut hist = vec![0f32; n * per];
@@ -263,7 +264,7 @@ impl Trainer {
                     stats.returns.push(self.episodes.ret[i]);
                     stats.lengths.push(self.episodes.len[i]);
                     stats.successes += (o.truncated && o.position_error_m < self.preset.scenario.success_radius_m) as usize;
-                    stats.crashes += o.terminated.is_some() as usize;
+                    stats.terminations += o.terminated.is_some() as usize;
                     stats.collisions += (o.terminated == Some(Termination::Collision)) as usize;
                     self.episodes.ret[i] = 0.0;
                     self.episodes.len[i] = 0;
@@ -366,7 +367,7 @@ impl Trainer {
             reward_per_step: stats.reward_sum / total as f64,
             episode_length: if ne == 0 { f64::NAN } else { stats.lengths.iter().sum::<usize>() as f64 / ne as f64 },
             success_rate: frac(stats.successes),
-            crash_rate: frac(stats.crashes),
+            termination_rate: frac(stats.terminations),
             collision_rate: frac(stats.collisions),
             policy_loss: acc.policy_loss / c,
             value_loss: acc.value_loss / c,

@@ -81,6 +81,7 @@ pub mod summary;
 pub mod tight;
 pub mod tight_reg;
 pub mod tight_report;
+pub mod tight_text;
 pub mod verdict;
 
 use burn::tensor::activation::relu;

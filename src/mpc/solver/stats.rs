@@ -14,8 +14,8 @@ pub enum GradientPath {
     /// The IFT of the converged fixed point of the SQP map (the solve met
     /// [`super::SqpOptions::fixed_point_tol`]).
     FixedPoint,
-    /// The solve fell back to hover: the output does not depend on Q, P or x̃ and the
-    /// gradient is zero.
+    /// The solve fell back to the plant's nominal input: the output does not depend on Q, P
+    /// or x̃ and the gradient is zero.
     Zero,
 }
 
@@ -52,7 +52,8 @@ pub fn gradient_path_counts<M: MpcProblem<NX, NU>, const NX: usize, const NU: us
     c
 }
 
-/// Why a solve fell back to the hover input.
+/// Why a solve fell back to the plant's nominal input ([`super::super::Plant::nominal_input`];
+/// the quadrotor's is hover).
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Fallback {
     /// x̃, Q or P held a non-finite number.
@@ -76,7 +77,7 @@ pub struct SolveStats {
     pub regularised_stages: usize,
     /// Line searches that found no decrease.
     pub stalled: usize,
-    /// Set when the output is the hover fallback.
+    /// Set when the output is the nominal-input fallback.
     pub fallback: Option<Fallback>,
     /// With PCG: the last forward solve's relative residual ‖γ − Sλ‖/‖γ‖ (NaN with Riccati).
     pub pcg_residual: f64,

@@ -25,9 +25,12 @@ pub struct IterationMetrics {
     /// Fraction that timed out within the success radius.
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub success_rate: f64,
-    /// Fraction that terminated (crash, collision, safety box, tilt).
-    #[serde(deserialize_with = "crate::io::nan_if_null")]
-    pub crash_rate: f64,
+    /// Fraction that ended early: a crash (left the safety box, tilted past the limit, a
+    /// non-finite state) or a collision with the obstacle. Metrics files written before the
+    /// field had this name call it `crash_rate`; they are read under this name.
+    /// [`Self::crash_rate`] is the crashes alone, as `stac eval` counts them.
+    #[serde(alias = "crash_rate", deserialize_with = "crate::io::nan_if_null")]
+    pub termination_rate: f64,
     /// Fraction that collided with the obstacle.
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub collision_rate: f64,
@@ -114,6 +117,12 @@ impl IterationMetrics {
     /// The line without the wall-clock fields (what a resumed run must reproduce).
     pub fn without_timings(&self) -> Self {
         Self { rollout_s: 0.0, update_s: 0.0, ..self.clone() }
+    }
+
+    /// Fraction of the episodes that crashed (left the safety box, tilted past the limit,
+    /// or reached a non-finite state), collisions not counted: `stac eval`'s crashes.
+    pub fn crash_rate(&self) -> f64 {
+        (self.termination_rate - self.collision_rate).max(0.0)
     }
 }
 
