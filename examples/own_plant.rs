@@ -18,10 +18,21 @@
 //! first input u*_0 at 64 random states; a learner with the same problem and weights
 //! Q = exp(θ) (one per decision coordinate, shared over stages) starts from θ = 0 and
 //! descends the mean squared difference of its own u*_0 by Adam, the gradient coming
-//! through the op's IFT backward (one SQP iteration, the paper's). It prints the loss and
-//! the weights as it goes, the learned weights over the expert's, and the factor by which
-//! the loss fell (on this machine, 2 cores: from 1.4 to about 1e-14, the f32 round-off,
-//! in 300 iterations and 0.2 s).
+//! through the op's IFT backward. It prints the loss and the weights as it goes, the
+//! learned weights over the expert's, and the factor by which the loss fell.
+//!
+//! What it identifies, measured on this machine (2 cores):
+//! - **One SQP iteration (the default, the paper's):** the weights only up to a common
+//!   factor. Where the soft box does not bind, one LQ step's u*_0 is unchanged when Q (with
+//!   P = 0) is scaled, so the loss has a flat valley: 300 Adam steps take it from 1.4 to
+//!   4e-14 (the f32 round-off) in 0.2 s, with learned / expert = 1.152 for five weights
+//!   and 1.170 for the sixth (the box's softplus, which does not scale, breaks the tie
+//!   only slightly).
+//! - **Three SQP iterations (`-- 3000 3`):** the expert's weights themselves. The iterated
+//!   solve's nominal moves toward the box, where the softplus (whose γ does not scale with
+//!   Q) weighs in, so the valley has a bottom: 3000 Adam steps take the loss from 1.0 to 1.1e-14
+//!   in 10 s, with learned / expert = 1.000 for all six (300 steps: 3.6e-5, ratios
+//!   1.055–1.069).
 
 use std::sync::Arc;
 use std::time::Instant;

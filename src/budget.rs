@@ -58,7 +58,7 @@ pub fn human(bytes: f64) -> String {
 pub struct TooLarge {
     /// The estimate.
     pub estimate: Estimate,
-    /// The limit [bytes].
+    /// The limit \[bytes\].
     pub limit: f64,
     /// Where the limit came from.
     pub origin: &'static str,
@@ -121,7 +121,7 @@ fn parse_bytes(s: &str) -> Option<f64> {
     (v.is_finite() && v >= 0.0).then_some(v * mult)
 }
 
-/// The process's peak resident memory so far (`VmHWM` in `/proc/self/status`) [bytes];
+/// The process's peak resident memory so far (`VmHWM` in `/proc/self/status`) \[bytes\];
 /// none where the kernel does not report it.
 pub fn peak_resident() -> Option<f64> {
     let status = std::fs::read_to_string("/proc/self/status").ok()?;

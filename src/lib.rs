@@ -1,11 +1,26 @@
-//! stac-mpc: Stable Transformer-Actor-Critic Model Predictive Control for a 3D
-//! quadrotor (Marino, Modugno, Cognetti), on Burn 0.22.
+//! stac-mpc: a differentiable MPC of any plant with exact gradients, and Stable
+//! Transformer-Actor-Critic Model Predictive Control for a 3D quadrotor (Marino, Modugno,
+//! Cognetti), on Burn 0.22.
+//!
+//! # Where to start
+//! - **The MPC as a layer, for a plant of your own:** implement [`mpc::Plant`] (the step,
+//!   its chart Jacobians, ⊞/⊟, the input box, the error to a reference), check it with
+//!   [`mpc::check_plant`], and solve batches on the host with [`mpc::solve_batch`] and
+//!   [`mpc::backward_batch`], or on Burn tensors under autodiff with
+//!   [`mpc::mpc_first_input`]; [`mpc::Tracking`] is the MPC of any plant. The walk-through,
+//!   with a `Cargo.toml` to copy: `docs/your-own-plant.md`; a complete plant outside the
+//!   crate: `examples/own_plant.rs`.
+//! - **Training, evaluating and certifying STAC-MPC on the quadrotor:** the `stac` binary
+//!   (`stac train --model model/stac.toml`, `stac eval`, `stac certify`; README.md), or
+//!   from code [`ppo::train::Trainer`], [`eval`] and [`stability::certify`].
+//! - **The math of each part:** `docs/design.md`; what the certificate says:
+//!   `docs/certificate.md`.
 //!
 //! Modules, one concern each (a quoted heading names the section of docs/design.md with
 //! the module's math):
 //! - [`quadrotor`]: the vehicle model Φ, the tangent chart and its Jacobians ("Vehicle and
 //!   tangent chart");
-//! - [`env`]: batched `reach` / `obstacle` scenarios with the paper's reward ("Scenarios,
+//! - [`env`](mod@env): batched `reach` / `obstacle` scenarios with the paper's reward ("Scenarios,
 //!   noise, reward, observation");
 //! - [`control`]: the `Controller` trait and the baselines (cascaded PD, the fixed-weight
 //!   MPC, hover);
@@ -27,7 +42,7 @@
 //!   process's rank, its shares of the environments and rows, the collectives;
 //! - [`budget`]: memory estimates of a request, checked against the available memory before
 //!   anything large is allocated;
-//! - [`bench`]: throughput measurements behind `stac bench`;
+//! - [`bench`](mod@bench): throughput measurements behind `stac bench`;
 //! - [`tblog`]: TensorBoard event files of a training run's scalars;
 //! - [`normalize`]: the running observation and return normalisers;
 //! - [`rng`]: the seeded random streams; [`io`]: atomic file output; [`error`]: typed errors;

@@ -2,9 +2,9 @@
 //! the 12-D tangent-space chart (⊞ / ⊟ with the quaternion exponential map), the
 //! attitude error θ(q; q_d) and the chart Jacobians A = ∂x⁺/∂δx (12×12), B = ∂x⁺/∂u (12×4).
 //!
-//! State x = [p, v, q, ω] ∈ R¹³ (world position [m], world velocity [m/s], unit quaternion
+//! State x = [p, v, q, ω] ∈ R¹³ (world position \[m\], world velocity [m/s], unit quaternion
 //! [w, x, y, z] body→world, body angular velocity [rad/s]); input u = [f, τx, τy, τz]
-//! (collective thrust [N], body torques [N m]).
+//! (collective thrust \[N\], body torques [N m]).
 //!
 //! Discretisation (paper §Validation, step Δt):
 //! ```text
@@ -48,17 +48,17 @@ pub type MatB = SMatrix<f64, 12, 4>;
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct QuadrotorParams {
-    /// Mass m [kg].
+    /// Mass m \[kg\].
     pub mass_kg: f64,
     /// Principal moments of inertia diag(Jxx, Jyy, Jzz) [kg m²].
     pub inertia_kg_m2: [f64; 3],
     /// Gravitational acceleration g [m/s²], acting along −e3.
     pub gravity_m_s2: f64,
-    /// Sampling time Δt [s] of the discretisation.
+    /// Sampling time Δt \[s\] of the discretisation.
     pub dt_s: f64,
-    /// Lower bound of the collective thrust f [N].
+    /// Lower bound of the collective thrust f \[N\].
     pub thrust_min_n: f64,
-    /// Upper bound of the collective thrust f [N].
+    /// Upper bound of the collective thrust f \[N\].
     pub thrust_max_n: f64,
     /// Bound |τx|, |τy| ≤ this [N m].
     pub torque_xy_max_nm: f64,
@@ -107,7 +107,7 @@ impl QuadrotorParams {
         Ok(())
     }
 
-    /// Hover thrust m g [N].
+    /// Hover thrust m g \[N\].
     pub fn hover_thrust_n(&self) -> f64 {
         self.mass_kg * self.gravity_m_s2
     }
@@ -142,7 +142,7 @@ impl QuadrotorParams {
 /// Full state x = [p, v, q, ω].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct State {
-    /// World position [m].
+    /// World position \[m\].
     pub p: Vector3<f64>,
     /// World velocity [m/s].
     pub v: Vector3<f64>,
@@ -191,7 +191,7 @@ impl State {
     }
 }
 
-/// Skew-symmetric matrix [v]× with [v]× w = v × w.
+/// Skew-symmetric matrix \[v\]× with \[v\]× w = v × w.
 pub fn skew(v: &Vector3<f64>) -> Matrix3<f64> {
     Matrix3::new(0.0, -v.z, v.y, v.z, 0.0, -v.x, -v.y, v.x, 0.0)
 }
@@ -236,7 +236,7 @@ pub fn yaw_quat(yaw_rad: f64) -> UnitQuaternion<f64> {
     quat_exp(&Vector3::new(0.0, 0.0, yaw_rad))
 }
 
-/// ZYX yaw angle of q [rad] in (−π, π].
+/// ZYX yaw angle of q \[rad\] in (−π, π].
 pub fn yaw_of(q: &UnitQuaternion<f64>) -> f64 {
     let q = q.quaternion();
     (2.0 * (q.w * q.k + q.i * q.j)).atan2(1.0 - 2.0 * (q.j * q.j + q.k * q.k))

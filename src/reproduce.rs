@@ -85,7 +85,7 @@ pub struct EvalRecord {
     /// of an older checkpoint is evaluated again.
     #[serde(default)]
     pub iteration: Option<usize>,
-    /// Final position error of each episode [m].
+    /// Final position error of each episode \[m\].
     pub final_err_m: Vec<f64>,
     /// Episodes that collided with the obstacle.
     pub collisions: usize,
@@ -93,7 +93,7 @@ pub struct EvalRecord {
     pub crashes: usize,
     /// Episodes that ended within the success radius.
     pub successes: usize,
-    /// Standard deviation of the attitude error over every step [rad] (a cached record
+    /// Standard deviation of the attitude error over every step \[rad\] (a cached record
     /// without it is evaluated again).
     #[serde(default)]
     pub attitude_err_std_rad: Option<f64>,
@@ -112,7 +112,7 @@ pub struct ResultRow {
     pub seeds: usize,
     /// Episodes pooled.
     pub episodes: usize,
-    /// Mean final error [m] with its 95 % t interval.
+    /// Mean final error \[m\] with its 95 % t interval.
     pub final_err_m: Interval,
     /// Collision rate, 95 % Wilson.
     pub collision_rate: Interval,
@@ -120,7 +120,7 @@ pub struct ResultRow {
     pub crash_rate: Interval,
     /// Success rate, 95 % Wilson.
     pub success_rate: Interval,
-    /// Attitude-error std [rad], the mean over the seeds of each run's std over all steps.
+    /// Attitude-error std \[rad\], the mean over the seeds of each run's std over all steps.
     pub attitude_err_std_rad: f64,
 }
 
@@ -137,9 +137,9 @@ pub struct BundleRow {
     pub seed: Option<u64>,
     /// Rollouts in the bundle.
     pub rollouts: usize,
-    /// Largest spread over time (RMS distance from the bundle's mean position) [m].
+    /// Largest spread over time (RMS distance from the bundle's mean position) \[m\].
     pub peak_spread_m: f64,
-    /// Mean spread over the last second [m]; NaN (null) if fewer than two rollouts flew
+    /// Mean spread over the last second \[m\]; NaN (null) if fewer than two rollouts flew
     /// to the end.
     pub final_spread_m: f64,
     /// Rollouts that collided or crashed.

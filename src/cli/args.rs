@@ -1,4 +1,7 @@
 //! The options of every `stac` subcommand: their doc comments are the `--help` text.
+//! That text is written for a terminal (units in brackets, `<placeholders>`), so rustdoc's
+//! link and HTML checks, which would have it escaped, are off in this module.
+#![allow(rustdoc::broken_intra_doc_links, rustdoc::invalid_html_tags)]
 
 use std::path::PathBuf;
 

@@ -37,7 +37,7 @@ pub struct PdGains {
     pub kp_att: [f64; 3],
     /// Angular-rate gain K_ω per body axis [1/s] (multiplied by J).
     pub kd_att: [f64; 3],
-    /// Largest commanded tilt [rad] (clips the horizontal acceleration).
+    /// Largest commanded tilt \[rad\] (clips the horizontal acceleration).
     pub max_tilt_rad: f64,
 }
 

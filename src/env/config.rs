@@ -45,15 +45,15 @@ pub enum ResetMode {
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct ObstacleConfig {
-    /// Sphere radius r [m]; a collision is ‖p − c‖ ≤ r.
+    /// Sphere radius r \[m\]; a collision is ‖p − c‖ ≤ r.
     pub radius_m: f64,
-    /// Training: the centre is the start–target midpoint plus this offset [m] (the
+    /// Training: the centre is the start–target midpoint plus this offset \[m\] (the
     /// authors' code uses the midpoint).
     pub train_offset_m: [f64; 3],
     /// Training: starts and targets are redrawn until they are at least this far apart
-    /// [m], so the obstacle never swallows the start or the target.
+    /// \[m\], so the obstacle never swallows the start or the target.
     pub train_min_separation_m: f64,
-    /// Evaluation: obstacle centre [m].
+    /// Evaluation: obstacle centre \[m\].
     pub eval_centre_m: [f64; 3],
 }
 
@@ -79,7 +79,7 @@ pub struct RewardConfig {
     pub weights: [f64; 7],
     /// k in S_pos = exp(−k ‖p − p_target‖) [1/m].
     pub pos_gain: f64,
-    /// R_yaw = 1 when e_yaw < this [rad] ...
+    /// R_yaw = 1 when e_yaw < this \[rad\] ...
     pub yaw_threshold_rad: f64,
     /// ... else exp(−k e_yaw), this k [1/rad].
     pub yaw_gain: f64,
@@ -95,7 +95,7 @@ pub struct RewardConfig {
     pub vel_gain: f64,
     /// diag(W_v).
     pub vel_weights: [f64; 3],
-    /// B_close is paid when ‖p − p_target‖ < this [m].
+    /// B_close is paid when ‖p − p_target‖ < this \[m\].
     pub close_radius_m: f64,
     /// Value of B_close.
     pub close_bonus: f64,
@@ -163,17 +163,17 @@ pub struct ScenarioConfig {
     pub mpc_state: MpcState,
     /// Observation history length L fed to the network (default T + 1 = 11).
     pub history_len: usize,
-    /// Lower corner of the arena box [m] that starts and targets are drawn from.
+    /// Lower corner of the arena box \[m\] that starts and targets are drawn from.
     pub arena_min_m: [f64; 3],
-    /// Upper corner of the arena box [m].
+    /// Upper corner of the arena box \[m\].
     pub arena_max_m: [f64; 3],
-    /// Termination when |p_x| or |p_y| exceeds this [m].
+    /// Termination when |p_x| or |p_y| exceeds this \[m\].
     pub safety_xy_m: f64,
-    /// Termination when p_z is below this [m].
+    /// Termination when p_z is below this \[m\].
     pub safety_z_min_m: f64,
-    /// Termination when p_z is above this [m].
+    /// Termination when p_z is above this \[m\].
     pub safety_z_max_m: f64,
-    /// Termination when the tilt (angle between body z and world z) exceeds this [rad].
+    /// Termination when the tilt (angle between body z and world z) exceeds this \[rad\].
     pub max_tilt_rad: f64,
     /// Observation noise bounds per tangent component [δp (m), δv (m/s), δθ (rad),
     /// δω (rad/s)]: n ~ U(−b, b), x̃ = x ⊞ n. Paper: 0.4 everywhere.
@@ -181,7 +181,7 @@ pub struct ScenarioConfig {
     /// Process disturbance bounds per tangent component, applied as a rate:
     /// x⁺ = Φ(x, u) ⊞ (Δt d), d ~ U(−b, b). Paper: 0.5 everywhere.
     pub disturbance: [f64; 12],
-    /// Training: the target yaw is drawn from U(−this, this) [rad].
+    /// Training: the target yaw is drawn from U(−this, this) \[rad\].
     pub train_yaw_range_rad: f64,
     /// Training: the fraction of resets drawn from the evaluation geometry (the
     /// evaluation start, target, yaw and obstacle; fresh noise) instead of the training
@@ -190,13 +190,13 @@ pub struct ScenarioConfig {
     /// An option for policies that, trained on random starts alone, fly the 2 m evaluation
     /// crossing worse the longer they train; not in the paper.
     pub train_eval_fraction: f64,
-    /// Evaluation: target position [m].
+    /// Evaluation: target position \[m\].
     pub eval_target_m: [f64; 3],
-    /// Evaluation: target yaw [rad].
+    /// Evaluation: target yaw \[rad\].
     pub eval_yaw_rad: f64,
-    /// Evaluation: fixed start position [m]; absent → uniform in the arena.
+    /// Evaluation: fixed start position \[m\]; absent → uniform in the arena.
     pub eval_start_m: Option<[f64; 3]>,
-    /// A final position error below this counts as a success [m] (eval metric only).
+    /// A final position error below this counts as a success \[m\] (eval metric only).
     pub success_radius_m: f64,
     /// The obstacle (required by `kind = "obstacle"`, ignored by `reach`).
     pub obstacle: ObstacleConfig,

@@ -49,9 +49,9 @@ const PAR_MIN_BATCH: usize = 128;
 /// Goal of one environment: position, yaw and the yaw-only reference attitude q_d.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Target {
-    /// Target position p_d [m].
+    /// Target position p_d \[m\].
     pub p: Vector3<f64>,
-    /// Target yaw ψ_d [rad].
+    /// Target yaw ψ_d \[rad\].
     pub yaw_rad: f64,
     /// Reference attitude q_d = Exp(ψ_d e3).
     pub q_d: UnitQuaternion<f64>,
@@ -67,9 +67,9 @@ impl Target {
 /// A spherical obstacle.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Sphere {
-    /// Centre c [m].
+    /// Centre c \[m\].
     pub centre: Vector3<f64>,
-    /// Radius r [m].
+    /// Radius r \[m\].
     pub radius_m: f64,
 }
 
@@ -95,7 +95,7 @@ pub struct StepOutcome {
     pub terminated: Option<Termination>,
     /// The episode ended by time-out (bootstrap from the final history).
     pub truncated: bool,
-    /// ‖p − p_d‖ after the step [m] (before any automatic reset; 0 for a frozen env).
+    /// ‖p − p_d‖ after the step \[m\] (before any automatic reset; 0 for a frozen env).
     pub position_error_m: f64,
 }
 

@@ -33,36 +33,36 @@ pub struct EpisodeTrace {
     pub obstacle: Option<Sphere>,
     /// How the episode ended early, if it did.
     pub termination: Option<Termination>,
-    /// The simulation step [s].
+    /// The simulation step \[s\].
     pub dt_s: f64,
 }
 
-/// The window at the end of an episode over which settling is measured [s].
+/// The window at the end of an episode over which settling is measured \[s\].
 pub const SETTLE_WINDOW_S: f64 = 1.0;
 
 /// How well one episode settled over its last [`SETTLE_WINDOW_S`].
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Settling {
-    /// max − min of the tilt (the angle between body z and world z) [rad].
+    /// max − min of the tilt (the angle between body z and world z) \[rad\].
     pub tilt_swing_rad: f64,
-    /// Largest tilt [rad].
+    /// Largest tilt \[rad\].
     pub tilt_peak_rad: f64,
-    /// Largest ‖p − p_d‖ [m].
+    /// Largest ‖p − p_d‖ \[m\].
     pub pos_err_peak_m: f64,
 }
 
 impl EpisodeTrace {
-    /// ‖p_k − p_d‖ for every recorded state [m].
+    /// ‖p_k − p_d‖ for every recorded state \[m\].
     pub fn position_errors(&self) -> Vec<f64> {
         self.states.iter().map(|x| (x.p - self.target.p).norm()).collect()
     }
 
-    /// |θ(q_k; q_d)|, the attitude error's angle, for every recorded state [rad].
+    /// |θ(q_k; q_d)|, the attitude error's angle, for every recorded state \[rad\].
     pub fn attitude_errors(&self) -> Vec<f64> {
         self.states.iter().map(|x| crate::quadrotor::attitude_error(&x.q, &self.target.q_d).norm()).collect()
     }
 
-    /// The tilt, the angle between body z and world z, for every recorded state [rad].
+    /// The tilt, the angle between body z and world z, for every recorded state \[rad\].
     pub fn tilts(&self) -> Vec<f64> {
         self.states.iter().map(|x| (x.q * nalgebra::Vector3::z()).z.clamp(-1.0, 1.0).acos()).collect()
     }
@@ -82,7 +82,7 @@ impl EpisodeTrace {
         Some(Settling { tilt_swing_rad: hi - lo, tilt_peak_rad: hi, pos_err_peak_m })
     }
 
-    /// |wrap(ψ_k − ψ_d)| for every recorded state [rad].
+    /// |wrap(ψ_k − ψ_d)| for every recorded state \[rad\].
     pub fn yaw_errors(&self) -> Vec<f64> {
         self.states.iter().map(|x| wrap_angle(yaw_of(&x.q) - self.target.yaw_rad).abs()).collect()
     }
@@ -185,15 +185,15 @@ pub struct Metrics {
     pub controller: String,
     /// Number of episodes.
     pub episodes: usize,
-    /// Final ‖p − p_d‖ (at time-out or termination), mean over episodes [m].
+    /// Final ‖p − p_d‖ (at time-out or termination), mean over episodes \[m\].
     pub final_pos_err_mean_m: f64,
-    /// ... and its standard deviation [m].
+    /// ... and its standard deviation \[m\].
     pub final_pos_err_std_m: f64,
-    /// Largest final position error [m].
+    /// Largest final position error \[m\].
     pub final_pos_err_max_m: f64,
-    /// ‖p − p_d‖ averaged over all recorded steps and episodes [m].
+    /// ‖p − p_d‖ averaged over all recorded steps and episodes \[m\].
     pub mean_tracking_err_m: f64,
-    /// Final |yaw error|, mean over episodes [rad].
+    /// Final |yaw error|, mean over episodes \[rad\].
     pub final_yaw_err_mean_rad: f64,
     /// Episodes that timed out with a final error under the success radius.
     pub successes: usize,
@@ -203,9 +203,9 @@ pub struct Metrics {
     pub collisions: usize,
     /// Undiscounted return, mean over episodes.
     pub return_mean: f64,
-    /// Standard deviation of the attitude error |θ(q; q_d)| over all recorded steps [rad].
+    /// Standard deviation of the attitude error |θ(q; q_d)| over all recorded steps \[rad\].
     pub attitude_err_std_rad: f64,
-    /// 95 % Student-t interval of the mean final position error [m].
+    /// 95 % Student-t interval of the mean final position error \[m\].
     pub final_pos_err_ci_m: stats::Interval,
     /// 95 % Wilson interval of the success rate.
     pub success_rate_ci: stats::Interval,
@@ -214,13 +214,13 @@ pub struct Metrics {
     /// 95 % Wilson interval of the collision rate.
     pub collision_rate_ci: stats::Interval,
     /// Tilt swing (max − min) over the last second, mean over the episodes that ran to the
-    /// end [rad] (NaN when none did).
+    /// end \[rad\] (NaN when none did).
     pub settle_tilt_swing_rad: f64,
-    /// ... and its largest value over those episodes [rad].
+    /// ... and its largest value over those episodes \[rad\].
     pub settle_tilt_swing_max_rad: f64,
-    /// Peak position error over the last second, mean over those episodes [m].
+    /// Peak position error over the last second, mean over those episodes \[m\].
     pub settle_pos_err_peak_m: f64,
-    /// ... and its largest value [m].
+    /// ... and its largest value \[m\].
     pub settle_pos_err_peak_max_m: f64,
 }
 
@@ -265,7 +265,7 @@ pub fn metrics(controller: &str, traces: &[EpisodeTrace], success_radius_m: f64)
 }
 
 /// Standard deviation of the attitude error's angle over every recorded step of `traces`
-/// [rad] (the paper's "attitude-error std").
+/// \[rad\] (the paper's "attitude-error std").
 pub fn attitude_err_std(traces: &[EpisodeTrace]) -> f64 {
     mean_std(&traces.iter().flat_map(|t| t.attitude_errors()).collect::<Vec<f64>>()).1
 }

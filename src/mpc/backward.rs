@@ -145,13 +145,14 @@ fn unrolled_vjp<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
 ) -> Option<Vector<NX>> {
     let t = batch.horizon;
     let mut dl_du = vec![Vector::<NU>::zeros(); t + 1];
-    dl_du[0] = *g0;
+    // u*_0 = ū_0 + α δu*_0: the last LQ step enters scaled by its line search's α.
+    dl_du[0] = *g0 * s.last_alpha;
     let v = problem_vjp(batch, b, s, qb, pb, &dl_du, true, chain, gq, gp)?;
     let mut x0 = v.x0;
     if !chain {
         return Some(x0);
     }
-    // u*_0 = ū_0 + δu*_0: the identity part of the last iteration's output.
+    // u*_0 = ū_0 + α δu*_0: the identity part of the last iteration's output.
     let mut zeta = v.u_nominal;
     zeta[0] += g0;
     let inst = Instance::<M, NX, NU> {
@@ -185,7 +186,7 @@ fn unrolled_vjp<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
 ///
 /// - [`super::GradientPath::Unrolled`]: one iteration, the VJP through the LQ subproblem at the
 ///   initial guess; K ≥ 2 iterations, the derivative of the K iterations themselves
-///   ([`super::unroll`], line-search step sizes held fixed).
+///   (the `unroll` module, line-search step sizes held fixed).
 /// - [`super::GradientPath::FixedPoint`] (converged): the IFT of the fixed point u* = G(u*; θ) of
 ///   the SQP map G(ū) = ū + δu*(ū): the cotangent w solves (I − ∂G/∂ū)ᵀ w = ḡ (a dense
 ///   (T+1)·NU system built from (T+1)·NU VJPs), then ∂ℓ/∂θ = (∂G/∂θ)ᵀ w. This treats the last

@@ -19,17 +19,17 @@ use super::plant::{Matrix, Plant, Vector};
 /// The cart-pole's parameters and its step.
 #[derive(Clone, Debug, PartialEq)]
 pub struct CartPole {
-    /// Cart mass m_c [kg].
+    /// Cart mass m_c \[kg\].
     pub cart_mass_kg: f64,
-    /// Pole mass m_p [kg].
+    /// Pole mass m_p \[kg\].
     pub pole_mass_kg: f64,
-    /// Half the pole's length l [m].
+    /// Half the pole's length l \[m\].
     pub half_length_m: f64,
     /// Gravity g [m/s²].
     pub gravity_m_s2: f64,
-    /// Step Δt [s].
+    /// Step Δt \[s\].
     pub dt_s: f64,
-    /// The force bound: u ∈ [−f_max, f_max] [N].
+    /// The force bound: u ∈ [−f_max, f_max] \[N\].
     pub max_force_n: f64,
 }
 

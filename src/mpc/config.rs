@@ -150,7 +150,7 @@ pub struct MpcConfig {
     pub input_sharpness: f64,
     /// Softplus sharpness β for the obstacle constraint [1/m].
     pub obstacle_sharpness: f64,
-    /// Safety margin added to obstacle radii [m].
+    /// Safety margin added to obstacle radii \[m\].
     pub safety_margin_m: f64,
     /// diag(Q_i) at raw = 0 for the stages i < T, as [p(3), v(3), θ(3), ω(3), f, τ(3)].
     pub q_stage: Weights,

@@ -43,7 +43,7 @@ pub use response::{StageResponse, first_input_response_into};
 mod dense;
 pub use dense::dense_kkt_solve;
 
-/// Cost of one stage: ½ [x;u]ᵀ [[H_xx, H_uxᵀ],[H_ux, H_uu]] [x;u] + g_xᵀx + g_uᵀu.
+/// Cost of one stage: ½ \[x;u\]ᵀ [[H_xx, H_uxᵀ],[H_ux, H_uu]] \[x;u\] + g_xᵀx + g_uᵀu.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct StageCost<const NX: usize, const NU: usize> {
     pub h_xx: SMatrix<f64, NX, NX>,

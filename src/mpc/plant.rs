@@ -322,6 +322,16 @@ pub trait MpcProblem<const NX: usize, const NU: usize>: Clone + Debug + Send + S
 
 /// The constants of a [`Tracking`] problem: the soft input box and an optional terminal
 /// metric.
+///
+/// What the soft box guarantees: nothing at one SQP iteration from a nominal input inside
+/// the box (the softplus's slope and curvature there are ≈ 0, so the LQ step does not see
+/// the box: it binds only where the nominal is within a few 1/β of a corner). With two or
+/// more iterations every step, the last included, is line-searched on the cost, so the
+/// output never costs more than the initial guess and the first input's violation obeys
+/// γ·So_β(u_k − u_max,k) ≤ J(initial guess); a converged solve holds the box to the soft
+/// optimum's own tolerance. Measured on a pendulum (|u| ≤ 6 N·m, `examples/pendulum_box.rs`):
+/// at γ = 100 the worst violation is 14 N·m at one iteration and at most 0.04 N·m at 2 to
+/// 30.
 #[derive(Clone, Debug, PartialEq)]
 pub struct InputBox<const NX: usize, const NU: usize> {
     /// Weight γ of the box's softplus penalties (0 switches them off).

@@ -138,7 +138,7 @@ pub struct Solution<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// The last LQ subproblem (A_i, B_i, H_i, g_i). [`super::batch::solve_batch`] with the
     /// Riccati solver leaves `lq.costs` empty: they are a large part of a solution's memory and
     /// only the x̃ and multi-iteration gradients read them, which rebuild them from the
-    /// nominal ([`build_costs`], the same numbers).
+    /// nominal (the same numbers).
     pub lq: LqProblem<NX, NU>,
     /// Its Riccati factorisation, reused by the backward (None with the PCG solver, whose
     /// backward runs PCG on the adjoint problem, and after a fallback).
@@ -154,6 +154,12 @@ pub struct Solution<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize> {
     /// The backward's data for a loss on u*_0, formed in the forward when asked for
     /// ([`super::batch::solve_batch_for_gradients`]; None otherwise).
     pub sensitivity: Option<FirstInputSensitivity<NU>>,
+    /// The step size α of the last iteration's update: u*_0 = ū_0 + α δu*_0. With one
+    /// iteration it is 1 (the LQ step as it is, the paper's). With two or more the last
+    /// step is line-searched like the others (the full Gauss-Newton step of a soft box far
+    /// outside its corner, or of any cost the model underestimates, can land far from the
+    /// iterate); 0 when no step size decreased the cost and the iterate was kept.
+    pub last_alpha: f64,
 }
 
 /// The backward of a one-iteration Riccati solve for a loss on u*_0 alone, formed by the
@@ -401,6 +407,7 @@ fn fallback<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
         stats,
         steps: Vec::new(),
         sensitivity: None,
+        last_alpha: 1.0,
     }
 }
 
@@ -432,8 +439,8 @@ pub(crate) fn finish<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
         };
         let last = stats.iterations + 1 >= opts.iterations.max(1);
         // Riccati needs its factorisation; with PCG it is only needed for the feedback
-        // gains of the line search between iterations, so the last PCG solve skips it.
-        let factor = if opts.solver == LqSolver::Riccati || !last {
+        // gains of the line search, which a one-iteration solve does not run.
+        let factor = if opts.solver == LqSolver::Riccati || opts.iterations > 1 {
             match first_factor.take().unwrap_or_else(|| factorize(&lq, opts.regularisation)) {
                 Ok(f) => {
                     stats.regularised_stages += f.regularised_stages;
@@ -456,14 +463,28 @@ pub(crate) fn finish<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
         };
         stats.iterations += 1;
         if last {
-            let states: Vec<StateOf<M, NX, NU>> = (0..=t).map(|i| plant.boxplus(&xs[i], &sol.x[i])).collect();
-            let inputs: Vec<Vector<NU>> = (0..=t).map(|i| us[i] + sol.u[i]).collect();
+            let mut states: Vec<StateOf<M, NX, NU>> = (0..=t).map(|i| plant.boxplus(&xs[i], &sol.x[i])).collect();
+            let mut inputs: Vec<Vector<NU>> = (0..=t).map(|i| us[i] + sol.u[i]).collect();
+            let mut last_alpha = 1.0;
+            if opts.iterations > 1 {
+                // The last step is line-searched too; a full step that lowers the cost is
+                // kept as it is (the LQ step and its prediction).
+                let f = factor.as_ref().expect("factorised whenever the solve runs two or more iterations");
+                match line_search(model, opts, inst, &xs, &us, f, &sol, cost) {
+                    Some((1.0, ..)) => {}
+                    Some((alpha, new_x, new_u, _)) => (last_alpha, states, inputs) = (alpha, new_x, new_u),
+                    None => {
+                        stats.stalled += 1;
+                        (last_alpha, states, inputs) = (0.0, xs.clone(), us.clone());
+                    }
+                }
+            }
             let u0 = inputs[0];
             if !u0.iter().all(|v| v.is_finite()) {
                 return fallback(model, xs, us, lq, stats, Fallback::NonFiniteOutput);
             }
             // A converged solve needs only its last LQ step (fixed-point IFT).
-            if stats.iterations > 1 && stats.kkt_residual <= opts.fixed_point_tol * stats.initial_kkt_residual {
+            if stats.iterations > 1 && last_alpha == 1.0 && stats.kkt_residual <= opts.fixed_point_tol * stats.initial_kkt_residual {
                 stats.gradient_path = GradientPath::FixedPoint;
                 steps = Vec::new();
             }
@@ -479,36 +500,12 @@ pub(crate) fn finish<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
                 stats,
                 steps,
                 sensitivity: None,
+                last_alpha,
             };
         }
         // Line search on the rollout of the feedback update.
         let factor = factor.expect("factorised whenever another iteration follows");
-        let mut alpha = 1.0;
-        let mut accepted = None;
-        for _ in 0..=opts.line_search_steps {
-            let mut new_x = Vec::with_capacity(t + 1);
-            let mut new_u = Vec::with_capacity(t + 1);
-            new_x.push(inst.x0);
-            for i in 0..=t {
-                let dx = plant.boxminus(&new_x[i], &xs[i]);
-                let k_ff = sol.u[i] - factor.gain(i) * sol.x[i];
-                let u = us[i] + k_ff * alpha + factor.gain(i) * dx;
-                new_u.push(u);
-                if i < t {
-                    new_x.push(plant.step(&new_x[i], &u));
-                }
-            }
-            let c = total_cost(model, inst, &new_x, &new_u);
-            // Accept a step that does not raise the cost beyond rounding, so that the
-            // iteration keeps converging once the decrease is below the cost's precision.
-            if c.is_finite() && c <= cost + 1e-12 * cost.abs().max(1.0) {
-                accepted = Some((alpha, new_x, new_u, c));
-                break;
-            }
-            alpha *= 0.5;
-        }
-        // The step is kept for the unrolled backward (moved, not copied; its LQ data are
-        // dropped and rebuilt by the backward).
+        let accepted = line_search(model, opts, inst, &xs, &us, &factor, &sol, cost);
         let (states, inputs, alpha) = match accepted {
             Some((alpha, new_x, new_u, c)) => {
                 cost = c;
@@ -521,6 +518,51 @@ pub(crate) fn finish<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
         };
         steps.push(Step { states, inputs, factor, solution: sol, alpha });
     }
+}
+
+/// An accepted step of the line search: (α, states, inputs, cost).
+type Accepted<M, const NX: usize, const NU: usize> = (f64, Vec<StateOf<M, NX, NU>>, Vec<Vector<NU>>, f64);
+
+/// The line search of an SQP iteration: the rollout from x̃ of the feedback update
+/// u_i = ū_i + α k'_i + K_i (x_i ⊟ x̄_i), α = 1, ½, ¼, … (`opts.line_search_steps`
+/// halvings), the first that does not raise the cost beyond rounding: (α, states, inputs,
+/// cost), or None.
+#[allow(clippy::too_many_arguments)]
+fn line_search<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
+    model: &M,
+    opts: &SqpOptions,
+    inst: &Instance<M, NX, NU>,
+    xs: &[StateOf<M, NX, NU>],
+    us: &[Vector<NU>],
+    factor: &RiccatiFactor<NX, NU>,
+    sol: &LqSolution<NX, NU>,
+    cost: f64,
+) -> Option<Accepted<M, NX, NU>> {
+    let t = inst.horizon();
+    let plant = model.plant();
+    let mut alpha = 1.0;
+    for _ in 0..=opts.line_search_steps {
+        let mut new_x = Vec::with_capacity(t + 1);
+        let mut new_u = Vec::with_capacity(t + 1);
+        new_x.push(inst.x0);
+        for i in 0..=t {
+            let dx = plant.boxminus(&new_x[i], &xs[i]);
+            let k_ff = sol.u[i] - factor.gain(i) * sol.x[i];
+            let u = us[i] + k_ff * alpha + factor.gain(i) * dx;
+            new_u.push(u);
+            if i < t {
+                new_x.push(plant.step(&new_x[i], &u));
+            }
+        }
+        let c = total_cost(model, inst, &new_x, &new_u);
+        // Accept a step that does not raise the cost beyond rounding, so that the
+        // iteration keeps converging once the decrease is below the cost's precision.
+        if c.is_finite() && c <= cost + 1e-12 * cost.abs().max(1.0) {
+            return Some((alpha, new_x, new_u, c));
+        }
+        alpha *= 0.5;
+    }
+    None
 }
 
 #[cfg(test)]

@@ -66,7 +66,7 @@ pub fn gaussian_log_prob(actions: Tensor<2>, mean: Tensor<2>, log_std: Tensor<1>
     per_dim.sum_dim(1).squeeze_dim::<1>(1)
 }
 
-/// Entropy H[π] `[1]` of the diagonal Gaussian with log σ = `log_std` `[A]`; it does not
+/// Entropy H\[π\] `[1]` of the diagonal Gaussian with log σ = `log_std` `[A]`; it does not
 /// depend on the state, so it is also the batch mean.
 pub fn gaussian_entropy(log_std: Tensor<1>) -> Tensor<1> {
     log_std.add_scalar(0.5 + HALF_LOG_2PI).sum()
@@ -158,9 +158,9 @@ pub fn normalize_advantages(advantages: Tensor<1>, epsilon: f64) -> Tensor<1> {
     (advantages - mean) / var.sqrt().add_scalar(epsilon)
 }
 
-/// Explained variance 1 − Var[y − ŷ]/Var[y] of predictions ŷ = `predicted` for targets
+/// Explained variance 1 − Var[y − ŷ]/Var\[y\] of predictions ŷ = `predicted` for targets
 /// y = `target` (SB3's `explained_variance`; population variances in f64). NaN when
-/// Var[y] = 0 or the slices are empty; 1 is a perfect fit, ≤ 0 no better than the mean.
+/// Var\[y\] = 0 or the slices are empty; 1 is a perfect fit, ≤ 0 no better than the mean.
 ///
 /// # Panics
 /// If the slices have different lengths (a programmer error).

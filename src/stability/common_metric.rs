@@ -140,7 +140,7 @@ pub fn target_frame(x: &Mat12, yaw_rad: f64) -> Mat12 {
 }
 
 /// A lower estimate of the joint spectral radius of `fs`: max of ρ(F_i), of ρ(F_i F_j)^{1/2}
-/// for the [`JSR_PAIR_LEADERS`] samples of largest ρ paired with every sample, and of
+/// for the `JSR_PAIR_LEADERS` samples of largest ρ paired with every sample, and of
 /// ρ(Π)^{1/k} over a fixed pseudo-random family of products of length 4–32.
 pub fn jsr_lower(fs: &[DMatrix<f64>]) -> f64 {
     let radii: Vec<f64> = fs.iter().map(spectral_radius).collect();

@@ -39,11 +39,11 @@ use crate::quadrotor::{State, wrap_angle, yaw_of};
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct CertDomain {
-    /// θ̄: the largest tilt of x̃ (angle between the body and world z axes) [rad], < π/2.
+    /// θ̄: the largest tilt of x̃ (angle between the body and world z axes) \[rad\], < π/2.
     pub tilt_max_rad: f64,
-    /// ψ̄: the largest |yaw error| of x̃ [rad], < π/2 (the module doc says why).
+    /// ψ̄: the largest |yaw error| of x̃ \[rad\], < π/2 (the module doc says why).
     pub yaw_error_max_rad: f64,
-    /// r: the target's neighbourhood X̃_near = {x ∈ X̃ : |p − p_d| ≤ r, |v| ≤ v̄} [m] in
+    /// r: the target's neighbourhood X̃_near = {x ∈ X̃ : |p − p_d| ≤ r, |v| ≤ v̄} \[m\] in
     /// which `stac certify` checks the flown loop's small gain in one common metric
     /// ([`super::common_metric`]; the flown step is not Schur stable on the approach).
     pub near_radius_m: f64,
@@ -152,7 +152,7 @@ impl CertDomain {
     }
 }
 
-/// The angle between the body z axis and the world z axis [rad].
+/// The angle between the body z axis and the world z axis \[rad\].
 pub fn tilt(x: &State) -> f64 {
     let z = x.q * nalgebra::Vector3::z();
     z.z.clamp(-1.0, 1.0).acos()

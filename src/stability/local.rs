@@ -128,7 +128,7 @@ pub struct LocalSample {
     /// The chart block (0 p, 1 v, 2 θ, 3 ω) that carries most of A + B J_x's dominant mode
     /// (power iteration).
     pub dominant_block: usize,
-    /// Where the sample lies: the plant state's distance to the target [m], tilt [rad],
+    /// Where the sample lies: the plant state's distance to the target \[m\], tilt \[rad\],
     /// speed [m/s] and body rate [rad/s] (the report locates the unstable samples by them).
     pub at: SampleAt,
 }
@@ -136,9 +136,9 @@ pub struct LocalSample {
 /// Where a sample lies in the state space (see [`LocalSample::at`]).
 #[derive(Clone, Copy, Debug, Default, PartialEq, Serialize)]
 pub struct SampleAt {
-    /// |p − p_d| [m].
+    /// |p − p_d| \[m\].
     pub distance_m: f64,
-    /// Tilt of the body z axis [rad].
+    /// Tilt of the body z axis \[rad\].
     pub tilt_rad: f64,
     /// |v| [m/s].
     pub speed_m_s: f64,

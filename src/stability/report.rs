@@ -100,9 +100,9 @@ pub struct TightBlockCheck {
 pub struct LoopSpread {
     /// Pairs of episodes.
     pub episodes: usize,
-    /// max_t |p¹ − p²|∞ over time, over episodes [m].
+    /// max_t |p¹ − p²|∞ over time, over episodes \[m\].
     pub max_spread_m: Spread,
-    /// |p¹ − p²|∞ at the last common step [m].
+    /// |p¹ − p²|∞ at the last common step \[m\].
     pub final_spread_m: Spread,
 }
 

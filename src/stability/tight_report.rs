@@ -135,9 +135,9 @@ pub struct LocalReport {
 pub struct AtRange {
     /// Samples in the set.
     pub count: usize,
-    /// |p − p_d| [m].
+    /// |p − p_d| \[m\].
     pub distance_m: Spread,
-    /// Tilt [rad].
+    /// Tilt \[rad\].
     pub tilt_rad: Spread,
     /// |v| [m/s].
     pub speed_m_s: Spread,

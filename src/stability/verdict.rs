@@ -188,7 +188,7 @@ impl Verdict {
 /// The common-metric check within `[stability.domain] near_radius_m` of the target.
 #[derive(Clone, Debug, PartialEq, Serialize)]
 pub struct NearTarget {
-    /// r [m].
+    /// r \[m\].
     pub radius_m: f64,
     /// v̄ [m/s].
     pub speed_max_m_s: f64,

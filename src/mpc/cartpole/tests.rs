@@ -159,6 +159,72 @@ fn cartpole_gradients_match_finite_differences_of_the_whole_forward_at_every_ite
     }
 }
 
+/// A strong soft box (γ = 100, β = 20 on |f| ≤ 20 N) and starts far from upright: the full
+/// Gauss-Newton step of the last iteration overshoots (the softplus's model is flat away
+/// from the corner), so with two or more iterations it is line-searched like the others.
+/// Then the output never costs more than the initial guess, so the box's violation is at
+/// most J(initial guess)/γ at every iteration count, and the gradients of solves whose last
+/// step was shortened (α < 1) match finite differences of the whole forward.
+#[test]
+fn a_bounded_problem_from_far_away_keeps_its_first_input_near_the_box_at_every_iteration_count() {
+    let plant = CartPole::default();
+    let (gamma, f_max) = (100.0, plant.max_force_n);
+    let n = 24;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(48);
+    let x0: Vec<f64> = (0..n).flat_map(|_| [rng.random_range(-2.0..2.0), rng.random_range(-2.0..2.0), rng.random_range(-1.0..1.0), rng.random_range(-3.0..3.0)]).collect();
+    let q: Vec<f64> = (0..n * 11).flat_map(|_| [5.0, 0.5, 20.0, 0.5, 0.02]).collect();
+    let p = vec![0.0; q.len()];
+    let make = |iterations: usize| Batch {
+        model: Tracking(plant.clone()),
+        opts: SqpOptions { iterations, ..SqpOptions::default() },
+        horizon: 10,
+        references: vec![Vector4::zeros(); n],
+        soft: vec![InputBox::of(&plant, gamma, 20.0); n],
+        warm_starts: None,
+    };
+    // J of the initial guess (the nominal input's rollout), per problem.
+    let model = Tracking(plant.clone());
+    let soft = InputBox::of(&plant, gamma, 20.0);
+    let initial_cost = |b: usize| {
+        let mut x = Vector4::from_column_slice(&x0[4 * b..4 * b + 4]);
+        let w = 5;
+        let mut j = 0.0;
+        for i in 0..=10 {
+            let u = plant.nominal_input();
+            j += model.stage_cost(&x, &u, &q[(b * 11 + i) * w..(b * 11 + i + 1) * w], &p[..w], &Vector4::zeros(), &soft);
+            x = plant.step(&x, &u);
+        }
+        j
+    };
+    let mut shortened = Vec::new();
+    for iterations in [2, 3, 5, 10, 30] {
+        let batch = make(iterations);
+        let sols = solve_batch(&batch, &q, &p, &x0);
+        for (b, s) in sols.iter().enumerate() {
+            assert!(s.stats.fallback.is_none(), "K = {iterations}, problem {b}: fell back");
+            let violation = (s.u0[0].abs() - f_max).max(0.0);
+            let bound = initial_cost(b) / gamma;
+            assert!(violation <= bound + 1e-9, "K = {iterations}, problem {b}: u0 = {} leaves the ±{f_max} box by {violation}, beyond J0/γ = {bound}", s.u0[0]);
+            if s.last_alpha < 1.0 && s.last_alpha > 0.0 && iterations <= 3 {
+                shortened.push((iterations, b));
+            }
+        }
+    }
+    assert!(!shortened.is_empty(), "no last step was shortened: the test no longer exercises the line search of the last step");
+    // The gradients where the last step was shortened (two problems of each such K).
+    for iterations in [2, 3] {
+        let picked: Vec<usize> = shortened.iter().filter(|(k, _)| *k == iterations).map(|(_, b)| *b).take(2).collect();
+        if picked.is_empty() {
+            continue;
+        }
+        let sub = |v: &[f64], w: usize| picked.iter().flat_map(|b| v[b * w..(b + 1) * w].to_vec()).collect::<Vec<f64>>();
+        let mut batch = make(iterations);
+        batch.references.truncate(picked.len());
+        batch.soft.truncate(picked.len());
+        assert_gradients_match_fd(&batch, &sub(&q, 55), &sub(&p, 55), &sub(&x0, 4), 1e-6, &format!("K = {iterations}, last step shortened"));
+    }
+}
+
 /// The quadrotor with only the methods a plant must provide: every second-order term,
 /// the error's Jacobian and the chart Jacobians come from the trait's central differences.
 #[derive(Clone, Debug)]
@@ -352,3 +418,4 @@ fn the_central_difference_defaults_match_the_quadrotors_analytic_terms_term_by_t
         assert!(err <= bound, "{name}: the default is {err:.1e} off the analytic term (bound {bound:.0e})");
     }
 }
+

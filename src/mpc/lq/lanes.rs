@@ -30,7 +30,7 @@ pub fn factorize_lanes<const NX: usize, const NU: usize>(problems: &[&LqProblem<
 
 /// [`factorize_lanes`] that builds problem l's stages in `spare[l]`'s allocation where
 /// there is one (taken; the values do not matter): a batch recycles the stages of the
-/// factorisations it has done with ([`crate::mpc::batch`]'s lean solutions).
+/// factorisations it has done with (the batched solve's lean solutions, [`crate::mpc::solve_batch`]).
 pub fn factorize_lanes_reusing<const NX: usize, const NU: usize>(problems: &[&LqProblem<NX, NU>], reg: Regularisation, spare: &mut [Vec<RiccatiStage<NX, NU>>]) -> Vec<Result<RiccatiFactor<NX, NU>, LqError>> {
     factorize_lanes_with(problems, reg, spare, &mut LaneSolveBuffers::default(), false).0
 }

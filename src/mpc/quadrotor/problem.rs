@@ -54,16 +54,16 @@ pub type VecW = SVector<f64, NW>;
 /// position, penalised by So_β like the input box.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct SphereConstraint {
-    /// Centre c [m].
+    /// Centre c \[m\].
     pub centre: Vector3<f64>,
-    /// Radius r [m].
+    /// Radius r \[m\].
     pub radius_m: f64,
 }
 
 /// Reference of one MPC problem.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Reference {
-    /// Target position p_d [m].
+    /// Target position p_d \[m\].
     pub p: Vector3<f64>,
     /// Reference attitude q_d (yaw-only).
     pub q_d: nalgebra::UnitQuaternion<f64>,
@@ -86,7 +86,7 @@ pub struct SoftConstraints {
     pub u_max: Input,
     /// Spheres to keep out of; each uses radius + margin.
     pub spheres: Vec<SphereConstraint>,
-    /// Safety margin added to every sphere radius [m].
+    /// Safety margin added to every sphere radius \[m\].
     pub margin_m: f64,
     /// Not a constraint: the DARE terminal cost's M in the yaw-0 frame (module doc), carried
     /// with the problem's other constants; None for the diagonal terminal cost alone.

@@ -19,7 +19,7 @@ pub struct IterationMetrics {
     /// Mean undiscounted reward per environment step of the rollout (always defined).
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub reward_per_step: f64,
-    /// Their mean length [steps].
+    /// Their mean length \[steps\].
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub episode_length: f64,
     /// Fraction that timed out within the success radius.
@@ -105,10 +105,10 @@ pub struct IterationMetrics {
     /// it short; 0 from a log line without it).
     #[serde(default)]
     pub adam_steps: usize,
-    /// Rollout wall time [s].
+    /// Rollout wall time \[s\].
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub rollout_s: f64,
-    /// Update wall time [s].
+    /// Update wall time \[s\].
     #[serde(deserialize_with = "crate::io::nan_if_null")]
     pub update_s: f64,
 }
