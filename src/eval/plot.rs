@@ -215,8 +215,12 @@ fn style_mesh<DB: DrawingBackend>(
         .draw()
         .map_err(|e| anyhow!("plotting failed: {e:?}"))?;
     // Plotters may format a tick more than once: keep each value once, in order.
+    let mut seen = Vec::new();
     let mut ticks = drawn.into_inner();
-    ticks.dedup_by(|a, b| a.0 == b.0);
+    ticks.retain(|(v, _)| !seen.contains(&v.to_bits()) && {
+        seen.push(v.to_bits());
+        true
+    });
     Ok(ticks)
 }
 
