@@ -10,12 +10,21 @@ use std::process::Command;
 fn tree(extra: &[&str]) -> BTreeSet<String> {
     let cargo = std::env::var("CARGO").unwrap_or_else(|_| "cargo".into());
     let manifest = concat!(env!("CARGO_MANIFEST_DIR"), "/Cargo.toml");
-    let out = Command::new(cargo)
-        .args(["tree", "--offline", "--locked", "--manifest-path", manifest])
-        .args(["--prefix", "none", "-f", "{p} {f}"])
-        .args(extra)
-        .output()
-        .expect("cargo tree runs");
+    // Offline first (everything the build needed is cached); where the cache lacks a
+    // manifest `cargo tree` reads (an optional dependency's), the same with the registry.
+    let run = |offline: bool| {
+        Command::new(&cargo)
+            .args(["tree", "--locked", "--manifest-path", manifest])
+            .args(if offline { &["--offline"][..] } else { &[][..] })
+            .args(["--prefix", "none", "-f", "{p} {f}"])
+            .args(extra)
+            .output()
+            .expect("cargo tree runs")
+    };
+    let out = match run(true) {
+        out if out.status.success() => out,
+        _ => run(false),
+    };
     assert!(out.status.success(), "cargo tree failed: {}", String::from_utf8_lossy(&out.stderr));
     String::from_utf8_lossy(&out.stdout)
         .lines()
