@@ -516,6 +516,8 @@ pub(crate) fn finish<M: MpcProblem<NX, NU>, const NX: usize, const NU: usize>(
                 (xs.clone(), us.clone(), None)
             }
         };
+        // The step is kept for the unrolled backward (moved, not copied; its LQ data are
+        // dropped and rebuilt by the backward).
         steps.push(Step { states, inputs, factor, solution: sol, alpha });
     }
 }
